@@ -1,0 +1,1 @@
+"""The streaming runtime and the `eprecon` command line; calls into `eprecon`."""

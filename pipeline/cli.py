@@ -1,0 +1,101 @@
+"""The `eprecon` command line: one parser, one subcommand per user job.
+
+Subcommands are registered in `_SUBCOMMANDS`; each has a `configure(parser)` that adds its
+arguments and a `run(args) -> int` that returns the exit code. Nothing here runs at import
+time, and heavy imports (torch, the model) happen inside `run` so that `--help` is fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed as one line, exit code 2, no traceback."""
+
+
+@dataclass(frozen=True)
+class Subcommand:
+    name: str
+    help: str
+    configure: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+def _configure_demo(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    # The demo needs the scene generator (data issue), the model with shipped weights
+    # (model issue) and the streaming runtime (pipeline issue); none has landed yet.
+    print(
+        "eprecon demo: not available yet: it needs the synthetic scene generator, the "
+        "trained weights and the streaming pipeline, which have not landed",
+        file=sys.stderr,
+    )
+    return 3
+
+
+def _configure_info(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=int, default=None, help="torch threads to report with")
+
+
+def _run_info(args: argparse.Namespace) -> int:
+    import platform
+
+    import numpy
+    import torch
+
+    import eprecon
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    print(f"eprecon {eprecon.__version__}")
+    print(f"python {platform.python_version()} on {platform.machine()}")
+    print(f"torch {torch.__version__} (threads {torch.get_num_threads()}), numpy {numpy.__version__}")
+    print(f"cuda available: {torch.cuda.is_available()}")
+    return 0
+
+
+_SUBCOMMANDS: tuple[Subcommand, ...] = (
+    Subcommand("demo", "run the whole pipeline on the embedded default scene", _configure_demo,
+               _run_demo),
+    Subcommand("info", "print versions, threads and devices", _configure_info, _run_info),
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="eprecon",
+        description="Real-time panoptic 3D reconstruction from monocular video (EPRecon).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for cmd in _SUBCOMMANDS:
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
+        cmd.configure(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args._run(args))
+    except UserError as err:
+        print(f"eprecon {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"eprecon {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
