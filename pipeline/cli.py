@@ -56,7 +56,8 @@ def _run_info(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     print(f"eprecon {eprecon.__version__}")
     print(f"python {platform.python_version()} on {platform.machine()}")
-    print(f"torch {torch.__version__} (threads {torch.get_num_threads()}), numpy {numpy.__version__}")
+    print(f"torch {torch.__version__} (threads {torch.get_num_threads()}), "
+          f"numpy {numpy.__version__}")
     print(f"cuda available: {torch.cuda.is_available()}")
     return 0
 
