@@ -173,7 +173,7 @@ class Projection:
         uv: (V, N, 2) float pixel coordinates (garbage where `depth <= 0`).
         depth: (V, N) float, metres along the camera's +z axis.
         in_front: (V, N) bool, depth > `min_depth_m`.
-        in_image: (V, N) bool, the projection falls inside the image.
+        in_image: (V, N) bool, in front and the projection falls inside the image.
     """
 
     uv: torch.Tensor
