@@ -1,0 +1,1 @@
+"""Frames from datasets and videos, the synthetic scene generator, and ground truth."""

@@ -1,0 +1,68 @@
+"""The one frame type every reader produces, and the errors readers raise."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from eprecon.geometry.camera import Intrinsics
+
+
+class DataError(ValueError):
+    """Bad input data. `str(err)` is one line naming the file (and line) and the problem."""
+
+    def __init__(self, path: object, problem: str, line: int | None = None) -> None:
+        where = f"{path}:{line}" if line is not None else f"{path}"
+        super().__init__(f"{where}: {problem}")
+        self.path = str(path)
+        self.line = line
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image of a sequence with what is known about it.
+
+    Attributes:
+        index: position in the sequence, 0-based, after skipped frames are dropped.
+        timestamp_s: capture time, seconds (frame index / fps where the data has none).
+        image: (H, W, 3) uint8 RGB.
+        intrinsics: of `image`.
+        world_from_cam: (4, 4) float64 rigid pose, metres, OpenCV axes; None when the
+            sequence has no poses (the pose stage estimates them).
+        depth_m: (Hd, Wd) float32 metres, 0 = no measurement; None when absent.
+        depth_intrinsics: of `depth_m` (its resolution may differ from the image's).
+        semantic: (Hd, Wd) uint16 NYU40 ids, 0 = unlabelled; None when absent.
+        instance: (Hd, Wd) int32 instance ids, 0 = none; None when absent.
+        source: where the frame came from (a file path), for error messages.
+    """
+
+    index: int
+    timestamp_s: float
+    image: np.ndarray
+    intrinsics: Intrinsics
+    world_from_cam: np.ndarray | None = None
+    depth_m: np.ndarray | None = None
+    depth_intrinsics: Intrinsics | None = None
+    semantic: np.ndarray | None = None
+    instance: np.ndarray | None = None
+    source: str = ""
+    extras: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        img = self.image
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise DataError(self.source or "frame", f"image must be (H, W, 3) uint8, got "
+                            f"{img.shape} {img.dtype}")
+        if (img.shape[1], img.shape[0]) != (self.intrinsics.width, self.intrinsics.height):
+            raise DataError(self.source or "frame", f"image is {img.shape[1]}x{img.shape[0]} "
+                            f"but intrinsics are for {self.intrinsics.width}x"
+                            f"{self.intrinsics.height}")
+        if self.world_from_cam is not None and self.world_from_cam.shape != (4, 4):
+            raise DataError(self.source or "frame", "world_from_cam must be 4x4")
+        if self.depth_m is not None:
+            k = self.depth_intrinsics or self.intrinsics
+            if self.depth_m.shape != (k.height, k.width):
+                raise DataError(self.source or "frame", f"depth is {self.depth_m.shape[::-1]} "
+                                f"but its intrinsics are for {k.width}x{k.height}")
