@@ -115,10 +115,10 @@ def check_rigid(world_from_cam: torch.Tensor, atol: float = _RIGID_ATOL) -> torc
     finite = torch.isfinite(t).flatten(-2).all(-1)
     t = torch.where(torch.isfinite(t), t, torch.zeros_like(t))
     r = t[..., :3, :3]
-    eye = torch.eye(3, dtype=t.dtype)
+    eye = torch.eye(3, dtype=t.dtype, device=t.device)
     ortho = (r @ r.transpose(-1, -2) - eye).abs().flatten(-2).amax(-1) <= atol
     det_ok = (torch.linalg.det(r) - 1.0).abs() <= atol
-    last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype)
+    last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=t.dtype, device=t.device)
     last_ok = (t[..., 3, :] - last).abs().amax(-1) <= atol
     return finite & ortho & det_ok & last_ok
 
@@ -217,13 +217,14 @@ def project_points(
             f"got {tuple(intrinsics.shape)}"
         )
     height, width = image_size
-    cam_from_world = invert_rigid(world_from_cam.to(points_world.dtype))
+    cam_from_world = invert_rigid(world_from_cam.to(dtype=points_world.dtype,
+                                                    device=points_world.device))
     p_cam = transform_points(cam_from_world, points_world)  # (V, N, 3)
     depth = p_cam[..., 2]
     in_front = depth > min_depth_m
     # Dividing by a clamped depth keeps uv finite behind the camera; those are masked out.
     z = torch.where(in_front, depth, torch.ones_like(depth))
-    k = intrinsics.to(points_world.dtype)
+    k = intrinsics.to(dtype=points_world.dtype, device=points_world.device)
     u = k[:, 0, 0, None] * p_cam[..., 0] / z + k[:, 0, 2, None]
     v = k[:, 1, 1, None] * p_cam[..., 1] / z + k[:, 1, 2, None]
     uv = torch.stack([u, v], dim=-1)
@@ -253,10 +254,11 @@ def unproject_pixels(uv: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Te
     return torch.stack([x, y, depth], dim=-1)
 
 
-def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+def pixel_grid(height: int, width: int, dtype: torch.dtype = torch.float32,
+               device: torch.device | str | None = None) -> torch.Tensor:
     """(H, W, 2) pixel centres (u, v)."""
-    v, u = torch.meshgrid(torch.arange(height, dtype=dtype), torch.arange(width, dtype=dtype),
-                          indexing="ij")
+    v, u = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
+                          torch.arange(width, dtype=dtype, device=device), indexing="ij")
     return torch.stack([u, v], dim=-1)
 
 
@@ -278,9 +280,10 @@ def backproject_depth(
     v_count, height, width = depth.shape
     valid = torch.isfinite(depth) & (depth > 0)
     d = torch.where(valid, depth, torch.zeros_like(depth))
-    uv = pixel_grid(height, width, depth.dtype).reshape(1, -1, 2).expand(v_count, -1, -1)
+    uv = pixel_grid(height, width, depth.dtype, depth.device).reshape(1, -1, 2)
+    uv = uv.expand(v_count, -1, -1)
     p_cam = unproject_pixels(uv, d.reshape(v_count, -1), intrinsics)
-    p_world = transform_points(world_from_cam.to(depth.dtype), p_cam)
+    p_world = transform_points(world_from_cam.to(dtype=depth.dtype, device=depth.device), p_cam)
     return p_world.reshape(v_count, height, width, 3), valid
 
 
@@ -315,15 +318,16 @@ def frustum_corners(
         with the camera centre.
     """
     height, width = image_size
-    dtype = world_from_cam.dtype
+    dtype, device = world_from_cam.dtype, world_from_cam.device
     corners_uv = torch.tensor(
         [[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]],
-        dtype=dtype,
+        dtype=dtype, device=device,
     )
     v_count = world_from_cam.shape[0]
     uv = corners_uv.repeat(2, 1).unsqueeze(0).expand(v_count, 8, 2)
-    depth = torch.tensor([min_depth_m] * 4 + [max_depth_m] * 4, dtype=dtype).expand(v_count, 8)
-    p_cam = unproject_pixels(uv, depth, intrinsics.to(dtype))
+    depth = torch.tensor([min_depth_m] * 4 + [max_depth_m] * 4, dtype=dtype,
+                         device=device).expand(v_count, 8)
+    p_cam = unproject_pixels(uv, depth, intrinsics.to(dtype=dtype, device=device))
     return transform_points(world_from_cam, p_cam)
 
 
