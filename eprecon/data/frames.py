@@ -61,8 +61,9 @@ class Frame:
                             f"{self.intrinsics.height}")
         if self.world_from_cam is not None and self.world_from_cam.shape != (4, 4):
             raise DataError(self.source or "frame", "world_from_cam must be 4x4")
-        if self.depth_m is not None:
-            k = self.depth_intrinsics or self.intrinsics
-            if self.depth_m.shape != (k.height, k.width):
-                raise DataError(self.source or "frame", f"depth is {self.depth_m.shape[::-1]} "
-                                f"but its intrinsics are for {k.width}x{k.height}")
+        k = self.depth_intrinsics or self.intrinsics
+        for name in ("depth_m", "semantic", "instance"):
+            arr = getattr(self, name)
+            if arr is not None and arr.shape != (k.height, k.width):
+                raise DataError(self.source or "frame", f"{name} is {arr.shape[::-1]} but "
+                                f"the depth intrinsics are for {k.width}x{k.height}")
