@@ -1,0 +1,1 @@
+"""Metrics: geometry (Acc, Comp, F-score), semantics, instances, panoptic quality."""
