@@ -62,10 +62,60 @@ def _run_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_make_data(parser: argparse.ArgumentParser) -> None:
+    # Values are parsed in `_run_make_data` so that every bad argument is one UserError
+    # line (argparse's own errors print the usage too).
+    parser.add_argument("--out", default=None, help="output folder (required)")
+    parser.add_argument("--scenes", default=None, help="number of scenes (required)")
+    parser.add_argument("--frames", default=None,
+                        help="frames per scene (default: the preset's)")
+    parser.add_argument("--seed", default="0", help="dataset seed (default: 0)")
+    parser.add_argument("--preset", default="default",
+                        help="tiny, default or train (default: default)")
+    parser.add_argument("--workers", default="1", help="parallel processes (default: 1)")
+
+
+def _parse_int(name: str, text: str | None, minimum: int) -> int:
+    if text is None:
+        raise UserError(f"--{name} is required")
+    try:
+        value = int(text)
+    except ValueError:
+        raise UserError(f"--{name} must be an integer, got {text!r}") from None
+    if value < minimum:
+        raise UserError(f"--{name} must be >= {minimum}, got {value}")
+    return value
+
+
+def _run_make_data(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    if not args.out:
+        raise UserError("--out is required")
+    scenes = _parse_int("scenes", args.scenes, 1)
+    frames = None if args.frames is None else _parse_int("frames", args.frames, 1)
+    seed = _parse_int("seed", args.seed, 0)
+    workers = _parse_int("workers", args.workers, 1)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+
+    from eprecon.data.synthetic import PRESETS, generate_dataset
+
+    if args.preset not in PRESETS:
+        raise UserError(f"unknown --preset {args.preset!r}; choose from {', '.join(PRESETS)}")
+    paths = generate_dataset(out, scenes, frames=frames, seed=seed, preset=args.preset,
+                             workers=workers, progress=True)
+    print(f"wrote {len(paths)} scenes to {out}")
+    return 0
+
+
 _SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "run the whole pipeline on the embedded default scene", _configure_demo,
                _run_demo),
     Subcommand("info", "print versions, threads and devices", _configure_info, _run_info),
+    Subcommand("make-data", "generate synthetic scenes in ScanNet's layout",
+               _configure_make_data, _run_make_data),
 )
 
 
