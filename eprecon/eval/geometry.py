@@ -117,3 +117,57 @@ def mesh_metrics(pred: Mesh, gt: Mesh, threshold_m: float = 0.05, spacing_m: flo
     """`surface_metrics` of two meshes sampled by `sample_surface`."""
     return surface_metrics(sample_surface(pred, spacing_m, seed=seed),
                            sample_surface(gt, spacing_m, seed=seed + 1), threshold_m)
+
+
+def visible_points(
+    points_world: np.ndarray,
+    depths_m: np.ndarray,
+    intrinsics: np.ndarray,
+    world_from_cam: np.ndarray,
+    max_depth_m: float = 3.0,
+    tolerance_m: float = 0.05,
+    chunk: int = 1 << 20,
+) -> np.ndarray:
+    """Which surface points some camera saw: the visibility test of the Atlas protocol.
+
+    A point counts as seen when, in at least one view, it projects inside the image, lies
+    within `max_depth_m`, and the view's depth at that pixel is within `tolerance_m` of the
+    point's own depth (so points behind what the camera saw are not). With ground-truth
+    depth this trims a mesh to what was scanned; with depth rendered from a predicted
+    mesh it is the same test as re-fusing the rendered depth.
+
+    Args:
+        points_world: (N, 3) float, metres.
+        depths_m: (V, H, W) float depth maps, metres, 0 = none.
+        intrinsics: (V, 3, 3) or (3, 3) camera matrices of the depth maps.
+        world_from_cam: (V, 4, 4) poses.
+    Returns:
+        (N,) bool.
+    """
+    import torch
+
+    from eprecon.geometry.camera import project_points
+
+    pts = torch.as_tensor(np.asarray(points_world, dtype=np.float64))
+    depth = torch.as_tensor(np.asarray(depths_m, dtype=np.float32))
+    if depth.dim() != 3:
+        raise ValueError(f"depths_m must be (V, H, W), got {tuple(depth.shape)}")
+    v_count, height, width = depth.shape
+    k = torch.as_tensor(np.asarray(intrinsics, dtype=np.float64))
+    if k.dim() == 2:
+        k = k.expand(v_count, 3, 3)
+    poses = torch.as_tensor(np.asarray(world_from_cam, dtype=np.float64))
+    seen = torch.zeros(pts.shape[0], dtype=torch.bool)
+    for v in range(v_count):
+        flat = depth[v].reshape(-1)
+        for start in range(0, pts.shape[0], chunk):
+            p = pts[start:start + chunk]
+            proj = project_points(p, poses[v], k[v], (height, width))
+            ok = proj.valid[0] & (proj.depth[0] <= max_depth_m)
+            uv = torch.round(proj.uv[0]).long()
+            u = uv[:, 0].clamp(0, width - 1)
+            r = uv[:, 1].clamp(0, height - 1)
+            d = flat[r * width + u].double()
+            ok &= (d > 0) & ((d - proj.depth[0]).abs() <= tolerance_m)
+            seen[start:start + chunk] |= ok
+    return seen.numpy()

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch
 
 from eprecon.eval.geometry import (
     mesh_metrics,
@@ -67,3 +68,22 @@ def test_empty_inputs():
     assert m.fscore == 0.0 and m.acc_cm == float("inf")
     with pytest.raises(ValueError):
         surface_metrics(np.ones((3, 3)), np.zeros((0, 3)))
+
+
+def test_visibility_known_answer():
+    from eprecon.eval.geometry import visible_points
+    from eprecon.geometry.camera import Intrinsics, look_at
+
+    k = Intrinsics(50.0, 50.0, 31.5, 23.5, 64, 48).matrix(torch.float64).numpy()
+    pose = look_at([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], up=[0.0, 1.0, 0.0]).numpy()
+    depth = np.full((1, 48, 64), 2.0)  # a floor at z = 0 seen from 2 m above
+    pts = np.array([
+        [0.0, 0.0, 0.0],    # on the floor: seen
+        [0.3, -0.2, 0.02],  # 2 cm off the floor: within tolerance
+        [0.0, 0.0, -0.5],   # under the floor: hidden
+        [5.0, 0.0, 0.0],    # outside the image
+        [0.0, 0.0, 1.0],    # in front of the measured surface: not on it
+    ])
+    seen = visible_points(pts, depth, k, pose[None], max_depth_m=3.0, tolerance_m=0.05)
+    assert seen.tolist() == [True, True, False, False, False]
+    assert not visible_points(pts[:1], depth, k, pose[None], max_depth_m=1.5)[0]
