@@ -110,12 +110,72 @@ def _run_make_data(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_make_gt(parser: argparse.ArgumentParser) -> None:
+    # Values are parsed in `_run_make_gt`, as for make-data: every bad argument is one line.
+    parser.add_argument("--data", default=None,
+                        help="dataset folder holding scene folders (required)")
+    parser.add_argument("--out", default=None,
+                        help="write OUT/SCENE/ (and OUT/splits.json) instead of SCENE/gt/")
+    parser.add_argument("--workers", default="1", help="parallel processes (default: 1)")
+    parser.add_argument("--voxel-size-m", default="0.04",
+                        help="finest voxel, metres; levels are 4x, 2x, 1x (default: 0.04)")
+    parser.add_argument("--fragment-size", default="9",
+                        help="keyframes per fragment (default: 9)")
+
+
+def _parse_positive_float(name: str, text: str) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise UserError(f"--{name} must be a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise UserError(f"--{name} must be positive, got {text}")
+    return value
+
+
+def _run_make_gt(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    if not args.data:
+        raise UserError("--data is required")
+    workers = _parse_int("workers", args.workers, 1)
+    fragment_size = _parse_int("fragment-size", args.fragment_size, 1)
+    voxel_size_m = _parse_positive_float("voxel-size-m", args.voxel_size_m)
+    data = Path(args.data)
+    if not data.is_dir():
+        raise UserError(f"--data {data} is not a folder")
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+
+    from eprecon.data.frames import DataError
+    from eprecon.data.groundtruth import GroundTruthConfig, make_ground_truth
+
+    # The shortest last fragment kept is 3 keyframes (the default), or the whole fragment
+    # when fragments are shorter than that.
+    config = GroundTruthConfig(voxel_size_m=voxel_size_m, fragment_size=fragment_size,
+                               min_fragment_size=min(3, fragment_size))
+    try:
+        # No progress bar unless stderr is a terminal: logs and captured output stay clean.
+        run = make_ground_truth(data, out=out, workers=workers,
+                                progress=sys.stderr.isatty(), config=config)
+    except DataError as err:
+        raise UserError(str(err)) from None
+    print(f"ground truth of {len(run.made) + len(run.skipped)} scenes ({len(run.made)} made, "
+          f"{len(run.skipped)} already complete); splits in {run.splits_path}")
+    return 0
+
+
 _SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "run the whole pipeline on the embedded default scene", _configure_demo,
                _run_demo),
     Subcommand("info", "print versions, threads and devices", _configure_info, _run_info),
     Subcommand("make-data", "generate synthetic scenes in ScanNet's layout",
                _configure_make_data, _run_make_data),
+    Subcommand("make-gt", "make training ground truth (TSDF, labels, fragments) per scene",
+               _configure_make_gt, _run_make_gt),
 )
 
 

@@ -19,6 +19,11 @@ class DataError(ValueError):
         self.line = line
         self.problem = problem
 
+    def __reduce__(self):
+        # Rebuild from the constructor's arguments so the error survives pickling, e.g.
+        # from a worker process back to the parent.
+        return (DataError, (self.path, self.problem, self.line))
+
 
 @dataclass(frozen=True)
 class Frame:

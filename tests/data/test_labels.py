@@ -32,3 +32,12 @@ def test_colors_distinct():
     colors = class_colors()
     assert set(SCANNET20_IDS) <= set(colors)
     assert len(set(colors.values())) == len(colors)
+
+
+def test_data_error_pickles():
+    import pickle
+
+    from eprecon.data.frames import DataError
+
+    err = pickle.loads(pickle.dumps(DataError("poses.txt", "pose is not rigid", line=7)))
+    assert isinstance(err, DataError) and str(err) == "poses.txt:7: pose is not rigid"

@@ -242,3 +242,19 @@ def test_cli_make_data(tmp_path, capsys):
         assert main(["make-data", "--out", str(out), *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "error" in err
+
+
+def test_keyframes_only_writes_the_keyframes_under_their_ids(tmp_path):
+    from eprecon.data.readers import open_sequence
+    from eprecon.data.synthetic import build_scene_description, generate_scene
+
+    cfg = replace(SMALL, keyframes_only=True, video=False)
+    path = generate_scene(tmp_path, 1, frames=24, seed=5, preset=cfg)
+    _, poses = build_scene_description(5, 1, cfg, 24)
+    expected = keyframes(poses)
+    written = sorted(int(p.stem) for p in (path / "color").glob("*.jpg"))
+    assert written == expected.tolist() and 1 < len(written) < 24
+    assert not (path / "video.mp4").exists()
+    frames = list(open_sequence(path))
+    assert [f.extras["frame_id"] for f in frames] == written
+    np.testing.assert_allclose(frames[-1].world_from_cam, poses[written[-1]], atol=1e-6)

@@ -60,6 +60,10 @@ class SyntheticConfig:
         principal_jitter_px: standard deviation of cx, cy from the image centre.
         mesh_max_edge_m: longest mesh edge, metres (vertex label density).
         video: write video.mp4.
+        keyframes_only: walk `frames` frames but render and write only those the keyframe
+            rule (15 deg / 0.1 m) selects, under their original frame ids (ScanNet exports
+            number frames with gaps too). Training reads only keyframes, so this makes a
+            training set about 4x faster to make and smaller, with the same camera motion.
     """
 
     name: str
@@ -71,6 +75,7 @@ class SyntheticConfig:
     principal_jitter_px: float = 1.0
     mesh_max_edge_m: float = 0.1
     video: bool = True
+    keyframes_only: bool = False
     layout: LayoutConfig = field(default_factory=LayoutConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
@@ -82,7 +87,7 @@ PRESETS: dict[str, SyntheticConfig] = {
                             layout=LayoutConfig(side_m=(3.0, 5.0), objects=(5, 8))),
     "default": SyntheticConfig("default"),
     # What the shipped model trains on: more L-shaped rooms, fuller rooms, longer walks.
-    "train": SyntheticConfig("train", frames=400,
+    "train": SyntheticConfig("train", frames=400, keyframes_only=True, video=False,
                              layout=LayoutConfig(l_shape_prob=0.45, objects=(8, 25))),
 }
 
@@ -190,7 +195,13 @@ def generate_scene(out_dir: str | Path, scene_index: int, frames: int | None = N
                                 30.0, (k.width, k.height))
     try:
         exposure = None
-        for i in range(frames):
+        if cfg.keyframes_only:
+            from eprecon.data.keyframes import select_keyframes
+
+            frame_ids = [int(i) for i in select_keyframes(poses)]
+        else:
+            frame_ids = list(range(frames))
+        for i in frame_ids:
             view, exposure = renderer.render(poses[i], k, _rng(seed, scene_index, _STAGE_NOISE,
                                                                i), exposure)
             writer.write_frame(tmp, i, view.rgb, view.depth_m, view.semantic, view.instance,

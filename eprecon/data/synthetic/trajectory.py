@@ -17,6 +17,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from eprecon.data.keyframes import select_keyframes
 from eprecon.data.synthetic.scene import Scene, points_in_polygon
 
 
@@ -278,14 +279,8 @@ def make_trajectory(scene: Scene, frames: int, rng: np.random.Generator,
 
 def keyframes(world_from_cam: np.ndarray, max_deg: float = 15.0, max_m: float = 0.1
               ) -> np.ndarray:
-    """Indices of frames the paper's rule keeps: moved > max_m or turned > max_deg since
-    the last keyframe (frame 0 is one). world_from_cam: (F, 4, 4). Returns (K,) int64."""
-    keep = [0]
-    for i in range(1, len(world_from_cam)):
-        a, b = world_from_cam[keep[-1]], world_from_cam[i]
-        moved = np.linalg.norm(a[:3, 3] - b[:3, 3])
-        rel = a[:3, :3].T @ b[:3, :3]
-        ang = math.degrees(math.acos(float(np.clip((np.trace(rel) - 1) / 2, -1, 1))))
-        if moved > max_m or ang > max_deg:
-            keep.append(i)
-    return np.array(keep, dtype=np.int64)
+    """Indices of frames the paper's rule keeps: moved max_m or turned max_deg since
+    the last keyframe (frame 0 is one). world_from_cam: (F, 4, 4). Returns (K,) int64.
+
+    The one rule of the code base: `eprecon.data.keyframes.select_keyframes` ("or")."""
+    return select_keyframes(world_from_cam, max_deg, max_m, rule="or")
