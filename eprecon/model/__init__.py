@@ -1,0 +1,1 @@
+"""The EPRecon network: backbone, depth prior, coarse-to-fine reconstruction, panoptic head."""

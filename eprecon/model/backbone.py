@@ -1,0 +1,173 @@
+"""A MnasNet-style image backbone with a feature pyramid, features at strides 4 / 8 / 16.
+
+MnasNet-1.0 (Tan et al., 2019) is what EPRecon and NeuralRecon use, ImageNet-pretrained;
+no weights can be downloaded here, so it is written out and trained from scratch. The
+layer sizes follow MnasNet-1.0 up to stride 16 (channels 24 / 40 / 80, scaled by
+`width_mult`); the FPN (Lin et al., 2017) adds top-down context so that stride-4 features
+also see the stride-16 receptive field.
+
+Loading ImageNet MnasNet weights, where a user has them: torchvision's `mnasnet1_0`
+state dict maps onto `MnasNetFPN.stages` block by block (`layers.0-7` -> `stem`,
+`layers.8` -> `stages.0`, `layers.9` -> `stages.1`, `layers.10` -> `stages.2`); see
+`load_torchvision_mnasnet`. Always load such files with `weights_only=True`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+# (expansion, out channels, repeats, first stride, kernel) of MnasNet-1.0's stages that
+# reach stride 16.
+_MNASNET_STAGES: tuple[tuple[int, int, int, int, int], ...] = (
+    (3, 24, 3, 2, 3),
+    (3, 40, 3, 2, 5),
+    (6, 80, 3, 2, 5),
+)
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Sizes of the image backbone.
+
+    Attributes:
+        width_mult: channel multiplier of MnasNet (1.0 = the paper's 24 / 40 / 80).
+        repeats: blocks per stage (MnasNet-1.0: 3, 3, 3).
+        norm: "batch" (as MnasNet) or "group" (batch-size independent: a fragment is one
+            batch of 9 views, and statistics over 9 views of one room are poor).
+    """
+
+    width_mult: float = 1.0
+    repeats: tuple[int, int, int] = (3, 3, 3)
+    norm: str = "group"
+
+    @property
+    def channels(self) -> tuple[int, int, int]:
+        """Output channels at strides 4, 8, 16."""
+        return tuple(_round8(c * self.width_mult) for _, c, _, _, _ in _MNASNET_STAGES)
+
+
+def _round8(x: float) -> int:
+    # MnasNet rounds channels to multiples of 8, never below 90% of the scaled value.
+    v = max(8, int(x + 4) // 8 * 8)
+    return v + 8 if v < 0.9 * x else v
+
+
+def _norm(kind: str, channels: int) -> nn.Module:
+    if kind == "batch":
+        return nn.BatchNorm2d(channels)
+    if kind == "group":
+        groups = 8 if channels % 8 == 0 else 1
+        return nn.GroupNorm(groups, channels)
+    raise ValueError(f"norm must be 'batch' or 'group', got {kind!r}")
+
+
+class _InvertedResidual(nn.Module):
+    def __init__(self, c_in: int, c_out: int, kernel: int, stride: int, expansion: int,
+                 norm: str) -> None:
+        super().__init__()
+        mid = c_in * expansion
+        self.residual = c_in == c_out and stride == 1
+        self.layers = nn.Sequential(
+            nn.Conv2d(c_in, mid, 1, bias=False), _norm(norm, mid), nn.ReLU(inplace=True),
+            nn.Conv2d(mid, mid, kernel, stride, kernel // 2, groups=mid, bias=False),
+            _norm(norm, mid), nn.ReLU(inplace=True),
+            nn.Conv2d(mid, c_out, 1, bias=False), _norm(norm, c_out),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.layers(x)
+        return x + y if self.residual else y
+
+
+class MnasNetFPN(nn.Module):
+    """Images to features at strides 4, 8 and 16.
+
+    forward(images: (V, 3, H, W) float, RGB in [0, 1]) -> [(V, C4, H/4, W/4),
+    (V, C8, H/8, W/8), (V, C16, H/16, W/16)] with (C4, C8, C16) = `config.channels`
+    (sizes rounded up for H, W not divisible by 16).
+    """
+
+    # ImageNet statistics, as MnasNet was trained with; kept so that pretrained weights
+    # (if a user loads them) see the input they expect.
+    _MEAN = (0.485, 0.456, 0.406)
+    _STD = (0.229, 0.224, 0.225)
+
+    def __init__(self, config: BackboneConfig = BackboneConfig()) -> None:
+        super().__init__()
+        self.config = config
+        n = config.norm
+        c0 = _round8(32 * config.width_mult)
+        c1 = _round8(16 * config.width_mult)
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, c0, 3, 2, 1, bias=False), _norm(n, c0), nn.ReLU(inplace=True),
+            nn.Conv2d(c0, c0, 3, 1, 1, groups=c0, bias=False), _norm(n, c0),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c0, c1, 1, bias=False), _norm(n, c1),
+        )
+        stages = []
+        c_in = c1
+        for (expansion, _, _, stride, kernel), c_out, reps in zip(
+                _MNASNET_STAGES, config.channels, config.repeats):
+            blocks = [_InvertedResidual(c_in if i == 0 else c_out, c_out, kernel,
+                                        stride if i == 0 else 1, expansion, n)
+                      for i in range(reps)]
+            stages.append(nn.Sequential(*blocks))
+            c_in = c_out
+        self.stages = nn.ModuleList(stages)
+        c4, c8, c16 = config.channels
+        self.lateral = nn.ModuleList([nn.Conv2d(c4, c16, 1), nn.Conv2d(c8, c16, 1)])
+        self.smooth = nn.ModuleList([nn.Conv2d(c16, c4, 3, padding=1),
+                                     nn.Conv2d(c16, c8, 3, padding=1)])
+        self.register_buffer("mean", torch.tensor(self._MEAN).view(1, 3, 1, 1),
+                             persistent=False)
+        self.register_buffer("std", torch.tensor(self._STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (V, 3, H, W), got {tuple(images.shape)}")
+        x = (images - self.mean) / self.std
+        x = self.stem(x)
+        f4 = self.stages[0](x)
+        f8 = self.stages[1](f4)
+        f16 = self.stages[2](f8)
+        top = f16
+        mid = self.lateral[1](f8) + nn.functional.interpolate(top, size=f8.shape[-2:],
+                                                              mode="nearest")
+        low = self.lateral[0](f4) + nn.functional.interpolate(mid, size=f4.shape[-2:],
+                                                              mode="nearest")
+        return [self.smooth[0](low), self.smooth[1](mid), top]
+
+
+def torchvision_name(name: str) -> str | None:
+    """The torchvision `mnasnet1_0` state-dict key of one of our parameters, if it has one.
+
+    Our stem and stages repeat torchvision's module order exactly, so names map by prefix:
+    `stem.i.*` -> `layers.i.*` and `stages.s.*` -> `layers.(8 + s).*`.
+    """
+    if name.startswith("stem."):
+        return "layers." + name[len("stem."):]
+    if name.startswith("stages."):
+        stage, rest = name[len("stages."):].split(".", 1)
+        return f"layers.{8 + int(stage)}.{rest}"
+    return None
+
+
+def load_torchvision_mnasnet(model: MnasNetFPN, state: Mapping[str, Tensor]) -> list[str]:
+    """Copy a torchvision `mnasnet1_0` state dict into `model` where names and shapes agree.
+
+    Meaningful for `BackboneConfig(width_mult=1.0, repeats=(3, 3, 3), norm="batch")`; the
+    FPN layers stay as initialised. Returns the names of the entries that were loaded.
+    """
+    own = model.state_dict()
+    loaded = []
+    with torch.no_grad():
+        for mine, value in own.items():
+            src = torchvision_name(mine)
+            if src is not None and src in state and state[src].shape == value.shape:
+                value.copy_(state[src])
+                loaded.append(mine)
+    return loaded
