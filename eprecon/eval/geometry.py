@@ -80,10 +80,21 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     if points.shape[0] == 0:
         return np.zeros((0, 3))
     keys = np.floor(points / voxel_m).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    # One int64 per voxel, mixed-radix over the keys' box: it sorts like the rows do
+    # (lexicographically), so the output order is that of np.unique(keys, axis=0), which
+    # is several times slower on the 10^6 points of a room sampled at 2 cm.
+    rel = keys - keys.min(axis=0)
+    ext = rel.max(axis=0) + 1
+    if float(np.prod(ext.astype(np.float64))) < 2.0**62:
+        linear = (rel[:, 0] * ext[1] + rel[:, 1]) * ext[2] + rel[:, 2]
+        _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True,
+                                       return_counts=True)
     inverse = inverse.reshape(-1)
-    sums = np.zeros((counts.shape[0], 3))
-    np.add.at(sums, inverse, points.astype(np.float64))
+    pts = points.astype(np.float64)
+    sums = np.stack([np.bincount(inverse, weights=pts[:, a], minlength=counts.shape[0])
+                     for a in range(3)], axis=1)
     return sums / counts[:, None]
 
 
