@@ -136,6 +136,39 @@ class Prediction:
     instances: dict[int, tuple[int, float]]
 
 
+def save_prediction(pred_dir: str | Path, mesh: Mesh,
+                    instances: dict[int, tuple[int, float]] | None = None) -> Path:
+    """Write a prediction folder: `mesh.ply` (with `label` and `instance`) and
+    `instances.json` ([{"id", "label", "score"}]), the format `load_prediction` reads.
+
+    Args:
+        mesh: world-frame mesh; labels / instances default to 0 where absent.
+        instances: {id: (NYU40 class, score)}; None derives one entry per instance id in
+            the mesh, with its majority vertex label and score 1.
+    """
+    import json as _json
+
+    from eprecon.geometry.ply import write_ply
+
+    folder = Path(pred_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    n = mesh.num_vertices
+    labels = mesh.labels if mesh.labels is not None else np.zeros(n, np.uint16)
+    inst = mesh.instances if mesh.instances is not None else np.zeros(n, np.int32)
+    mesh = mesh.replace(labels=labels, instances=inst)
+    if instances is None:
+        instances = {}
+        for i in np.unique(inst[inst > 0]):
+            instances[int(i)] = (int(np.bincount(labels[inst == i]).argmax()), 1.0)
+    write_ply(folder / "mesh.ply", mesh)
+    entries = [{"id": int(i), "label": int(c), "score": float(sc)}
+               for i, (c, sc) in sorted(instances.items())]
+    tmp = folder / "instances.json.tmp"
+    tmp.write_text(_json.dumps(entries, indent=1))
+    tmp.replace(folder / "instances.json")
+    return folder
+
+
 def load_prediction(pred_dir: str | Path) -> Prediction:
     """Read and check `mesh.ply` and `instances.json` (module docstring).
 

@@ -254,3 +254,18 @@ def test_config_validation():
         EvalConfig(threshold_m=0)
     with pytest.raises(ValueError):
         EvalConfig(frame_stride=0)
+
+
+def test_save_prediction_round_trip(tmp_path):
+    from eprecon.eval.evaluate import load_prediction, save_prediction
+    from eprecon.geometry.mesh import Mesh
+
+    verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    mesh = Mesh(verts, faces, labels=np.array([5, 5, 5, 1], np.uint16),
+                instances=np.array([2, 2, 0, 0], np.int32))
+    pred = load_prediction(save_prediction(tmp_path / "p", mesh))
+    assert pred.instances == {2: (5, 1.0)}
+    np.testing.assert_array_equal(pred.mesh.instances, mesh.instances)
+    bare = load_prediction(save_prediction(tmp_path / "q", Mesh(verts, faces)))
+    assert bare.instances == {} and (bare.mesh.labels == 0).all()
