@@ -1,0 +1,538 @@
+"""Coarse-to-fine surface reconstruction with GRU fusion into the scene state (EPRecon,
+Sec. III-C "Surface Reconstruction", after NeuralRecon).
+
+Three levels over the fragment's FBV, 16 / 8 / 4 cm for a 4 cm FBV. At each level:
+
+1. Voxels: the depth prior's coarse voxels at level 0; at the finer levels the 8 children
+   of every voxel the previous level predicted occupied (logit > threshold). In training,
+   with ground truth given and `train_with_gt_occupancy`, the children of ground-truth
+   occupied voxels are added (teacher forcing), so that the fine levels see the surface
+   while the coarse occupancy is still poor.
+2. Features: every voxel centre is projected into every view at the level's image stride
+   and the bilinear feature samples are averaged over the views that see it ("the average
+   pixel features"), with the view count as one more feature. From level 1 on, the parent
+   voxel's features, TSDF and occupancy logit are appended (nearest-neighbour upsampling,
+   as in the paper). A linear layer maps this to the level's channels.
+3. Sparse 3D network: submanifold residual blocks, optionally one strided down / transposed
+   up stage back onto the same voxels for a larger receptive field.
+4. GRU fusion (a sparse 3D conv-GRU, NeuralRecon's "GRUFusion"): the level's hidden state
+   from earlier fragments is looked up at the current voxels through global lattice
+   coordinates (zeros where the scene has none), updated by the GRU, and written back.
+5. Heads: MLPs give an occupancy logit and a TSDF (tanh, in units of the level's
+   truncation).
+
+The scene state (`ReconState`) is an input and an output; nothing is kept on the module.
+Its coordinates are global (`local + lattice_offset(grid)`), unique, and, as this module
+writes them, sorted by `encode_coords` key, so that looking the current voxels up and
+merging them in costs a binary search per current voxel and one pass over the state, never
+a sort of the whole scene (an unsorted state from elsewhere is sorted once).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from eprecon.geometry.sparse import SparseVoxelTensor, decode_keys, encode_coords
+from eprecon.geometry.sparse_conv import (
+    SparseConvDown3d,
+    SparseConvTransposeUp3d,
+    SparseModule,
+    SubmanifoldConv3d,
+)
+from eprecon.geometry.volume import VoxelGrid, child_coords, level_grids
+from eprecon.model.projection import project_to_views, sample_features
+from eprecon.model.types import (
+    FragmentInput,
+    LevelOutput,
+    LevelTargets,
+    ReconOutput,
+    ReconState,
+    SparseState,
+    lattice_offset,
+)
+
+# Strides of the backbone's outputs, in the order `features` lists them.
+BACKBONE_STRIDES: tuple[int, int, int] = (4, 8, 16)
+
+
+@dataclass(frozen=True)
+class ReconConfig:
+    """Sizes and thresholds of the coarse-to-fine reconstruction.
+
+    Attributes:
+        level_factors: voxel size of each level over the fine FBV voxel, coarse first
+            ((4, 2, 1): 16 / 8 / 4 cm for a 4 cm FBV). Each must divide the one before.
+        feature_strides: backbone stride (4, 8 or 16) whose features each level samples
+            (paper: coarse levels take coarse features, 16 / 8 / 4).
+        channels: voxel feature channels per level (NeuralRecon-sized: (96, 48, 24)).
+        num_blocks: submanifold residual blocks per level (each two 3^3 convs).
+        unet: add one strided down / transposed up stage per level (receptive field x2).
+        occ_threshold: a voxel's children go to the next level where its occupancy logit
+            exceeds this (0: probability 0.5).
+        max_depth_m: views do not see voxels farther than this (paper: 3 m).
+        train_with_gt_occupancy: teacher forcing: in training mode and with targets
+            given, the children of ground-truth occupied voxels go to the next level too.
+            Never used at inference (no targets) nor in eval mode.
+    """
+
+    level_factors: tuple[int, ...] = (4, 2, 1)
+    feature_strides: tuple[int, ...] = (16, 8, 4)
+    channels: tuple[int, ...] = (96, 48, 24)
+    num_blocks: int = 1
+    unet: bool = True
+    occ_threshold: float = 0.0
+    max_depth_m: float = 3.0
+    train_with_gt_occupancy: bool = True
+
+    def __post_init__(self) -> None:
+        n = len(self.level_factors)
+        if n == 0 or len(self.feature_strides) != n or len(self.channels) != n:
+            raise ValueError("level_factors, feature_strides and channels need one entry "
+                             "per level")
+        if any(f < 1 for f in self.level_factors):
+            raise ValueError(f"level_factors must be positive, got {self.level_factors}")
+        for a, b in zip(self.level_factors, self.level_factors[1:]):
+            if a <= b or a % b:
+                raise ValueError(f"each level factor must be a multiple of the next, got "
+                                 f"{self.level_factors}")
+        if any(s not in BACKBONE_STRIDES for s in self.feature_strides):
+            raise ValueError(f"feature_strides must be in {BACKBONE_STRIDES}, got "
+                             f"{self.feature_strides}")
+        if any(c < 1 for c in self.channels) or self.num_blocks < 0:
+            raise ValueError("channels must be positive and num_blocks >= 0")
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.level_factors)
+
+
+# ----------------------------------------------------------------------------- functions
+
+
+def backproject_features(grid: VoxelGrid, coords: Tensor, feats: Tensor,
+                         world_from_cam: Tensor, intrinsics: Tensor, stride: int,
+                         max_depth_m: float | None) -> Tensor:
+    """Mean image features of voxels over the views that see them, and the view count.
+
+    Args:
+        grid: the level's grid; coords: (N, 3) int64 local voxel indices of it.
+        feats: (V, C, h, w) float feature maps at `stride`.
+        world_from_cam: (V, 4, 4) float poses (metres, OpenCV axes).
+        intrinsics: (V, 3, 3) float matrices of the full-resolution images.
+        stride: image pixels per feature pixel.
+        max_depth_m: views do not see voxels farther than this along +z (None: no limit).
+    Returns:
+        (N, C + 1) float: the masked mean over views (0 where no view sees the voxel),
+        then log1p(number of views that see it).
+    """
+    centres = grid.centers(coords).to(device=feats.device, dtype=feats.dtype)
+    views = project_to_views(centres, world_from_cam, intrinsics, tuple(feats.shape[-2:]),
+                             stride, max_depth_m)
+    # The mean only, not `masked_mean_var`: its variance is not used here and would cost
+    # 2.5x the mean at the fine level (9 views x ~140k voxels).
+    m = views.valid.to(feats.dtype)
+    count = m.sum(0)
+    mean = (sample_features(feats, views.grid) * m.unsqueeze(-1)).sum(0)
+    mean = mean / count.clamp_min(1.0).unsqueeze(1)
+    return torch.cat([mean, torch.log1p(count).unsqueeze(1)], dim=1)
+
+
+def clean_coords(coords: Tensor, grid: VoxelGrid) -> Tensor:
+    """(M, 3) int64 unique voxels of (N, 3) integer `coords` inside `grid`, sorted (x, y, z)."""
+    if coords.dim() != 2 or coords.shape[1] != 3:
+        raise ValueError(f"coords must be (N, 3), got {tuple(coords.shape)}")
+    coords = coords.long()
+    coords = coords[grid.contains(coords)]
+    return decode_keys(torch.unique(encode_coords(coords)))
+
+
+def select_children(coords: Tensor, keep: Tensor, factor: int, grid: VoxelGrid
+                    ) -> tuple[Tensor, Tensor]:
+    """The next level's voxels: the children of the kept voxels, inside the next grid.
+
+    Args:
+        coords: (N, 3) int64 local voxels of the coarser level, unique.
+        keep: (N,) bool, the voxels whose children go on.
+        factor: size ratio between the levels.
+        grid: the finer level's grid.
+    Returns:
+        children: (M, 3) int64 local voxels of `grid`, unique (parent-major order).
+        parent: (M,) int64 row of `coords` each child came from.
+    """
+    rows = torch.nonzero(keep).squeeze(1)
+    children, parent = child_coords(coords[rows], factor)
+    inside = grid.contains(children)
+    return children[inside], rows[parent[inside]]
+
+
+@dataclass(frozen=True)
+class IndexedState:
+    """A level's scene state in key order, ready for lookups and merges.
+
+    Attributes:
+        keys: (S,) int64 `encode_coords` keys, strictly increasing.
+        coords: (S, 3) int64 global voxels in key order.
+        feats: (S, C) float features in key order.
+    """
+
+    keys: Tensor
+    coords: Tensor
+    feats: Tensor
+
+    @classmethod
+    def of(cls, state: SparseState) -> IndexedState:
+        """Index `state`: one pass to encode its keys; sorted once only if it is not in key
+        order already (every state `update_state` writes is)."""
+        keys = encode_coords(state.coords)
+        if keys.numel() > 1 and not bool((keys[1:] > keys[:-1]).all()):
+            keys, perm = torch.sort(keys)
+            return cls(keys, state.coords[perm], state.feats[perm])
+        return cls(keys, state.coords, state.feats)
+
+    def find(self, query: Tensor) -> Tensor:
+        """(M,) int64 row of each (M,) query key, -1 where absent."""
+        n = self.keys.numel()
+        if n == 0 or query.numel() == 0:
+            return torch.full_like(query, -1)
+        pos = torch.searchsorted(self.keys, query).clamp_(max=n - 1)
+        return torch.where(self.keys[pos] == query, pos, -1)
+
+    def gather(self, coords: Tensor) -> tuple[Tensor, Tensor]:
+        """Features at (N, 3) int64 global voxels: (N, C), zeros where absent; found (N,)."""
+        row = self.find(encode_coords(coords))
+        found = row >= 0
+        if self.keys.numel() == 0:
+            return self.feats.new_zeros((coords.shape[0], self.feats.shape[1])), found
+        out = self.feats[row.clamp(min=0)]
+        return torch.where(found.unsqueeze(1), out, torch.zeros_like(out)), found
+
+    def merge(self, coords: Tensor, feats: Tensor) -> SparseState:
+        """The state with (N, 3) unique global `coords` set to (N, C) `feats` (inserted or
+        replaced), in key order; feats in `feats`' dtype, autograd history kept.
+
+        One gather of the old rows and one scatter of the new, no sort of the state: a new
+        key lands after the old keys below it and the new keys before it; every other
+        output row takes the old row its index minus the insertions so far points at.
+        """
+        if coords.shape[0] == 0:
+            return SparseState(self.coords, self.feats)
+        new_keys, order = torch.sort(encode_coords(coords))
+        new_coords, new_feats = coords[order], feats[order]
+        s = self.keys.numel()
+        if s == 0:
+            return SparseState(new_coords, new_feats)
+        pos = torch.searchsorted(self.keys, new_keys)  # old keys below each new key
+        inserted = self.keys[pos.clamp(max=s - 1)] != new_keys
+        ins = inserted.long()
+        place_new = pos + torch.cumsum(ins, 0) - ins
+        total = s + int(ins.sum())
+        slot_inserted = torch.zeros(total, dtype=torch.long, device=pos.device)
+        slot_inserted[place_new[inserted]] = 1
+        src = (torch.arange(total, device=pos.device) - torch.cumsum(slot_inserted, 0))
+        src = src.clamp_(0, s - 1)  # inserted slots get overwritten below
+        out_feats = self.feats.index_select(0, src).to(new_feats.dtype)
+        out_coords = self.coords.index_select(0, src)
+        out_feats.index_copy_(0, place_new, new_feats)
+        out_coords.index_copy_(0, place_new, new_coords)
+        return SparseState(out_coords, out_feats)
+
+
+def gather_state(state: SparseState, coords: Tensor) -> tuple[Tensor, Tensor]:
+    """The state's features at given global voxels.
+
+    Args:
+        state: a level's scene state (global coords, unique).
+        coords: (N, 3) int64 global voxels.
+    Returns:
+        feats: (N, C) the state's features, zeros where the state has no such voxel.
+        found: (N,) bool.
+    """
+    return IndexedState.of(state).gather(coords)
+
+
+def update_state(state: SparseState, coords: Tensor, feats: Tensor) -> SparseState:
+    """The state with the features of `coords` inserted or replaced, all others kept.
+
+    Args:
+        state: a level's scene state (global coords, unique).
+        coords: (N, 3) int64 global voxels, unique.
+        feats: (N, C) float new features (autograd history kept).
+    Returns:
+        A new state (`state` itself when N = 0), coords unique and in `encode_coords` key
+        order; feats in `feats`' dtype. Linear in the state's size plus binary searches for
+        the N voxels; no sort of the state, no pairwise comparisons.
+    """
+    if coords.shape[0] == 0:
+        return state
+    return IndexedState.of(state).merge(coords, feats)
+
+
+def _signed_log(x: Tensor) -> Tensor:
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def recon_losses(output: ReconOutput, targets: list[LevelTargets],
+                 pos_weight: float | None = None, *, pos_weight_scale: float = 1.5,
+                 pos_weight_range: tuple[float, float] = (1.0, 20.0)) -> dict[str, Tensor]:
+    """Occupancy BCE and log-L1 TSDF losses per level (EPRecon eq. 5-6), over the voxels
+    each level worked on whose ground truth is observed.
+
+    Args:
+        output: the reconstruction of a fragment, coarse first.
+        targets: one `LevelTargets` per level, dense over that level's grid.
+        pos_weight: BCE weight of occupied voxels; None: per level and batch,
+            `pos_weight_scale * negatives / positives` clamped to `pos_weight_range`
+            (computed without gradient; the voxel sets are mostly near the surface, yet
+            free space still outnumbers it).
+    Returns:
+        `occ_l{i}`, `tsdf_l{i}` per level and their sums `occ`, `tsdf`: () float tensors;
+        0 (with a gradient path to the outputs) for levels without observed voxels.
+    """
+    if len(targets) != len(output.levels):
+        raise ValueError(f"{len(output.levels)} levels but {len(targets)} targets")
+    losses: dict[str, Tensor] = {}
+    occ_total: Tensor | None = None
+    tsdf_total: Tensor | None = None
+    for i, (lvl, tgt) in enumerate(zip(output.levels, targets)):
+        if tuple(tgt.tsdf.shape) != lvl.grid.dims:
+            raise ValueError(f"level {i}: targets of shape {tuple(tgt.tsdf.shape)} for a grid "
+                             f"of {lvl.grid.dims}")
+        logits, tsdf = lvl.occ_logits.float(), lvl.tsdf.float()
+        # Zero that still depends on the outputs, so that backward always runs.
+        zero = logits.sum() * 0.0 + tsdf.sum() * 0.0
+        c = lvl.coords.to(tgt.tsdf.device)
+        obs = tgt.observed[c[:, 0], c[:, 1], c[:, 2]].to(logits.device)
+        if not bool(obs.any()):
+            occ, tsd = zero, zero
+        else:
+            gt_occ = tgt.occupied[c[:, 0], c[:, 1], c[:, 2]].to(logits.device)[obs].float()
+            gt_tsdf = tgt.tsdf[c[:, 0], c[:, 1], c[:, 2]].to(logits.device)[obs].float()
+            with torch.no_grad():
+                if pos_weight is None:
+                    pos = gt_occ.sum()
+                    w = (pos_weight_scale * (gt_occ.numel() - pos) / pos.clamp_min(1.0))
+                    w = w.clamp(*pos_weight_range).reshape(1)
+                else:
+                    w = torch.tensor([float(pos_weight)], device=logits.device)
+            occ = F.binary_cross_entropy_with_logits(logits[obs], gt_occ, pos_weight=w)
+            tsd = (_signed_log(tsdf[obs]) - _signed_log(gt_tsdf.clamp(-1.0, 1.0))).abs().mean()
+        losses[f"occ_l{i}"] = occ
+        losses[f"tsdf_l{i}"] = tsd
+        occ_total = occ if occ_total is None else occ_total + occ
+        tsdf_total = tsd if tsdf_total is None else tsdf_total + tsd
+    assert occ_total is not None and tsdf_total is not None
+    losses["occ"] = occ_total
+    losses["tsdf"] = tsdf_total
+    return losses
+
+
+# ----------------------------------------------------------------------------- modules
+
+
+class VoxelBatchNorm(nn.BatchNorm1d):
+    """BatchNorm1d over voxels that falls back to the running statistics when a training
+    batch has fewer than 2 voxels (a level can hold a single voxel; plain BatchNorm1d then
+    raises, and with 0 voxels it would write NaN into the running statistics)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.training and x.shape[0] < 2:
+            return F.batch_norm(x, self.running_mean, self.running_var, self.weight,
+                                self.bias, False, 0.0, self.eps)
+        return super().forward(x)
+
+
+class SparseResBlock(SparseModule):
+    """x + BN(conv(ReLU(BN(conv(x))))), then ReLU; two 3^3 submanifold convs."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.conv1 = SubmanifoldConv3d(channels, channels, 3, bias=False)
+        self.bn1 = VoxelBatchNorm(channels)
+        self.conv2 = SubmanifoldConv3d(channels, channels, 3, bias=False)
+        self.bn2 = VoxelBatchNorm(channels)
+
+    def forward(self, x: SparseVoxelTensor) -> SparseVoxelTensor:
+        y = F.relu(self.bn1(self.conv1(x).feats))
+        y = self.bn2(self.conv2(x.replace_feats(y)).feats)
+        return x.replace_feats(F.relu(x.feats + y))
+
+
+class SparseUStage(SparseModule):
+    """One U-Net stage: stride-2 down, a residual block at half resolution, transposed up
+    back onto the input voxels (the down map is reused transposed), added to the input."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        inner = 2 * channels
+        self.down = SparseConvDown3d(channels, inner, 2, 2, bias=False)
+        self.bn_down = VoxelBatchNorm(inner)
+        self.block = SparseResBlock(inner)
+        self.up = SparseConvTransposeUp3d(inner, channels, 2, 2, bias=False)
+        self.bn_up = VoxelBatchNorm(channels)
+
+    def forward(self, x: SparseVoxelTensor) -> SparseVoxelTensor:
+        d = self.down(x)
+        d = self.block(d.replace_feats(F.relu(self.bn_down(d.feats))))
+        u = self.up(d, out_coords=x)
+        return x.replace_feats(F.relu(x.feats + self.bn_up(u.feats)))
+
+
+class SparseConvGRU(nn.Module):
+    """A convolutional GRU on sparse voxels: z, r = sigmoid(conv([h, x])),
+    q = tanh(conv([r * h, x])), h' = (1 - z) * h + z * q, every conv a 3^3 submanifold conv
+    on the current voxels (hidden and input share them).
+
+    forward(x: SparseVoxelTensor (N, C_in), h: (N, C) float) -> (N, C) h'.
+    """
+
+    def __init__(self, in_channels: int, hidden_channels: int) -> None:
+        super().__init__()
+        self.hidden_channels = hidden_channels
+        self.gates = SubmanifoldConv3d(hidden_channels + in_channels, 2 * hidden_channels, 3)
+        self.candidate = SubmanifoldConv3d(hidden_channels + in_channels, hidden_channels, 3)
+
+    def forward(self, x: SparseVoxelTensor, h: Tensor) -> Tensor:
+        zr = torch.sigmoid(self.gates(x.replace_feats(torch.cat([h, x.feats], 1))).feats)
+        z, r = zr.split(self.hidden_channels, dim=1)
+        q = torch.tanh(self.candidate(x.replace_feats(torch.cat([r * h, x.feats], 1))).feats)
+        return (1.0 - z) * h + z * q
+
+
+def _mlp(channels: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(channels, channels), nn.ReLU(inplace=True),
+                         nn.Linear(channels, 1))
+
+
+class ReconLevel(nn.Module):
+    """One level: input projection, sparse 3D network, GRU fusion, heads.
+
+    forward(coords, image_feats, parent, hidden) -> (feats h', occ_logits, tsdf)
+        coords: (N, 3) int64 global voxels (global, so that the U-Net's stride-2 cells
+            are the same world cells in every fragment, whatever the FBV's origin).
+        image_feats: (N, C_img + 1) from `backproject_features`.
+        parent: (N, C_prev + 2) the parent's features, tsdf and logit; None at level 0.
+        hidden: (N, C) the scene state at the voxels (zeros where it has none).
+    """
+
+    def __init__(self, image_channels: int, parent_channels: int, channels: int,
+                 num_blocks: int, unet: bool) -> None:
+        super().__init__()
+        self.channels = channels
+        self.parent_channels = parent_channels
+        in_ch = image_channels + 1 + (parent_channels + 2 if parent_channels else 0)
+        self.inp = nn.Linear(in_ch, channels)
+        self.inp_bn = VoxelBatchNorm(channels)
+        self.blocks = nn.ModuleList(SparseResBlock(channels) for _ in range(num_blocks))
+        self.ustage = SparseUStage(channels) if unet else None
+        self.gru = SparseConvGRU(channels, channels)
+        self.occ_head = _mlp(channels)
+        self.tsdf_head = _mlp(channels)
+
+    def forward(self, coords: Tensor, image_feats: Tensor, parent: Tensor | None,
+                hidden: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        x_in = image_feats if parent is None else torch.cat([image_feats, parent], 1)
+        x = self.inp(x_in)
+        if coords.shape[0] == 0:
+            # Nothing to convolve; the heads still run so that the (empty) outputs have a
+            # gradient path and the losses can always backprop.
+            return x, self.occ_head(x).squeeze(1), torch.tanh(self.tsdf_head(x)).squeeze(1)
+        t = SparseVoxelTensor(coords, F.relu(self.inp_bn(x)))
+        for block in self.blocks:
+            t = block(t)
+        if self.ustage is not None:
+            t = self.ustage(t)
+        h = self.gru(t, hidden.to(t.dtype))
+        return h, self.occ_head(h).squeeze(1), torch.tanh(self.tsdf_head(h)).squeeze(1)
+
+
+class CoarseToFineRecon(nn.Module):
+    """Coarse-to-fine sparse reconstruction of one fragment, fused into the scene state.
+
+    forward(inp, features, init_coords, state, targets=None) -> (ReconOutput, ReconState)
+        inp: the fragment (poses, intrinsics, FBV).
+        features: backbone outputs [(V, C4, ., .), (V, C8, ., .), (V, C16, ., .)] at
+            strides 4 / 8 / 16.
+        init_coords: (M, 3) integer local voxels of the coarse level (the depth prior's
+            `coarse_coords`); repeats and voxels outside the grid are dropped.
+        state: the scene state from earlier fragments; `ReconState()` for a new scene.
+        targets: one `LevelTargets` per level, only for teacher forcing (see
+            `ReconConfig.train_with_gt_occupancy`); the losses are `recon_losses`.
+
+    Pure: neither `state` nor the module is changed (BatchNorm's running statistics aside,
+    in training mode). Deterministic. A level without voxels gives empty outputs (N = 0)
+    and leaves its state as it was, and so do the levels after it.
+    """
+
+    def __init__(self, in_channels: tuple[int, int, int],
+                 config: ReconConfig = ReconConfig()) -> None:
+        super().__init__()
+        if len(in_channels) != len(BACKBONE_STRIDES):
+            raise ValueError(f"in_channels must list the channels at strides "
+                             f"{BACKBONE_STRIDES}, got {in_channels}")
+        self.config = config
+        self.in_channels = tuple(in_channels)
+        levels = []
+        for i, (s, c) in enumerate(zip(config.feature_strides, config.channels)):
+            c_img = in_channels[BACKBONE_STRIDES.index(s)]
+            c_prev = config.channels[i - 1] if i else 0
+            levels.append(ReconLevel(c_img, c_prev, c, config.num_blocks, config.unet))
+        self.levels = nn.ModuleList(levels)
+
+    def forward(self, inp: FragmentInput, features: list[Tensor], init_coords: Tensor,
+                state: ReconState, targets: list[LevelTargets] | None = None
+                ) -> tuple[ReconOutput, ReconState]:
+        cfg = self.config
+        if len(features) != len(BACKBONE_STRIDES):
+            raise ValueError(f"expected features at strides {BACKBONE_STRIDES}, got "
+                             f"{len(features)} maps")
+        if state.levels and len(state.levels) != cfg.num_levels:
+            raise ValueError(f"state has {len(state.levels)} levels, the model "
+                             f"{cfg.num_levels}")
+        if targets is not None and len(targets) != cfg.num_levels:
+            raise ValueError(f"{len(targets)} targets for {cfg.num_levels} levels")
+        teacher = targets is not None and cfg.train_with_gt_occupancy and self.training
+        device = features[0].device
+        grids = level_grids(inp.fbv, cfg.level_factors)
+        outputs: list[LevelOutput] = []
+        new_levels: list[SparseState] = []
+        prev: LevelOutput | None = None
+        for i, (grid, level) in enumerate(zip(grids, self.levels)):
+            if prev is None:
+                coords = clean_coords(init_coords.to(device), grid)
+                parent = None
+            else:
+                with torch.no_grad():
+                    keep = prev.occ_logits > cfg.occ_threshold
+                    if teacher:
+                        assert targets is not None
+                        occ = targets[i - 1].occupied.to(device)
+                        c = prev.coords
+                        keep = keep | occ[c[:, 0], c[:, 1], c[:, 2]]
+                factor = cfg.level_factors[i - 1] // cfg.level_factors[i]
+                coords, rows = select_children(prev.coords, keep, factor, grid)
+                parent = torch.cat([prev.feats[rows], prev.tsdf[rows, None],
+                                    prev.occ_logits[rows, None]], dim=1)
+            fmap = features[BACKBONE_STRIDES.index(cfg.feature_strides[i])]
+            img = backproject_features(grid, coords, fmap, inp.world_from_cam, inp.intrinsics,
+                                       cfg.feature_strides[i], cfg.max_depth_m)
+            old = (state.levels[i] if state.levels
+                   else SparseState.empty(level.channels, device, fmap.dtype))
+            if old.feats.shape[1] != level.channels:
+                raise ValueError(f"state level {i} has {old.feats.shape[1]} channels, the "
+                                 f"model {level.channels}")
+            global_coords = coords + lattice_offset(grid).to(device)
+            if coords.shape[0] == 0:
+                h, logits, tsdf = level(global_coords, img, parent, old.feats[:0])
+                new_levels.append(old)
+            else:
+                indexed = IndexedState.of(old)  # encoded once for lookup and merge
+                hidden, _ = indexed.gather(global_coords)
+                h, logits, tsdf = level(global_coords, img, parent, hidden)
+                new_levels.append(indexed.merge(global_coords, h))
+            prev = LevelOutput(grid, coords, h, logits, tsdf)
+            outputs.append(prev)
+        return ReconOutput(outputs), ReconState(tuple(new_levels))
