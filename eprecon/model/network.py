@@ -1,0 +1,216 @@
+"""The whole EPRecon network, its losses, and its configuration (saved as plain JSON).
+
+    net = EPRecon(get_preset("cpu"))
+    out, state = net(fragment, ReconState())          # one fragment; state carries over
+    losses = net.losses(out, targets)                  # training
+
+Each part is also callable on its own (`encode`, `prior`, `reconstruct`, `segment`) so the
+streaming runtime can run them as separate stages and time them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from eprecon.geometry.volume import VoxelGrid
+from eprecon.model.backbone import BackboneConfig, MnasNetFPN
+from eprecon.model.depth_prior import (
+    DepthPrior,
+    DepthPriorConfig,
+    DepthPriorOutput,
+    depth_prior_loss,
+)
+from eprecon.model.panoptic import PanopticConfig, PanopticHead, panoptic_loss
+from eprecon.model.projection import project_to_views
+from eprecon.model.recon import CoarseToFineRecon, ReconConfig, recon_losses
+from eprecon.model.types import (
+    FragmentInput,
+    LevelTargets,
+    PanopticOutput,
+    ReconOutput,
+    ReconState,
+)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """The paper's {lambda_D, lambda_O, lambda_T, lambda_M, lambda_C}."""
+
+    depth: float = 0.5
+    occupancy: float = 1.0
+    tsdf: float = 1.0
+    mask: float = 0.6
+    cls: float = 0.24
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that defines a network; saved as JSON beside its weights.
+
+    Attributes:
+        name: preset name.
+        image_size: (H, W) the network sees; inputs are resized to it.
+        voxel_size_m: fine voxel size; fbv_dims: fine voxels per FBV side.
+        max_depth_m: views see voxels up to this depth.
+        use_depth_prior: False is the Table V ablation "without depth prior": the coarse
+            level starts from every coarse voxel some view sees (NeuralRecon's start).
+    """
+
+    name: str = "custom"
+    image_size: tuple[int, int] = (480, 640)
+    voxel_size_m: float = 0.04
+    fbv_dims: tuple[int, int, int] = (96, 96, 96)
+    max_depth_m: float = 3.0
+    use_depth_prior: bool = True
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    depth_prior: DepthPriorConfig = field(default_factory=DepthPriorConfig)
+    recon: ReconConfig = field(default_factory=ReconConfig)
+    panoptic: PanopticConfig = field(default_factory=PanopticConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Inverse of `to_dict`; unknown keys are an error (a config from elsewhere)."""
+        return _from_dict(cls, data)
+
+
+def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__}: expected an object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        ftype = fields[name].default_factory if fields[name].default_factory is not \
+            dataclasses.MISSING else None
+        if ftype is not None and dataclasses.is_dataclass(ftype):
+            kwargs[name] = _from_dict(ftype, value)
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+@dataclass
+class NetworkOutput:
+    """One fragment through the network (parts are None when not run)."""
+
+    prior: DepthPriorOutput
+    recon: ReconOutput | None
+    panoptic: PanopticOutput | None
+
+
+class EPRecon(nn.Module):
+    """The network. Stateless: the scene state is an argument and a return value."""
+
+    def __init__(self, config: ModelConfig = ModelConfig()) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = MnasNetFPN(config.backbone)
+        channels = config.backbone.channels
+        coarse_factor = config.recon.level_factors[0]
+        self.depth_prior = DepthPrior(channels, coarse_factor, config.depth_prior)
+        self.recon = CoarseToFineRecon(channels, config.recon)
+        self.panoptic = PanopticHead(tuple(config.recon.channels), channels, config.panoptic)
+
+    # -- the parts, in dataflow order ---------------------------------------------------
+    def encode(self, images: Tensor) -> list[Tensor]:
+        """(V, 3, H, W) images -> backbone features at strides 4 / 8 / 16."""
+        return self.backbone(images)
+
+    def prior(self, inp: FragmentInput, features: list[Tensor]) -> DepthPriorOutput:
+        """Depth prior of the fragment (or, without it, every coarse voxel in view)."""
+        out = self.depth_prior(features, inp.intrinsics, inp.world_from_cam, inp.fbv,
+                               inp.image_size)
+        if self.config.use_depth_prior:
+            return out
+        return dataclasses.replace(out, coarse_coords=self._coarse_in_view(inp))
+
+    def reconstruct(self, inp: FragmentInput, features: list[Tensor],
+                    prior: DepthPriorOutput, state: ReconState,
+                    targets: list[LevelTargets] | None = None
+                    ) -> tuple[ReconOutput, ReconState]:
+        return self.recon(inp, features, prior.coarse_coords, state, targets)
+
+    def segment(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput
+                ) -> PanopticOutput:
+        return self.panoptic(inp, features, recon)
+
+    def forward(self, inp: FragmentInput, state: ReconState,
+                targets: list[LevelTargets] | None = None, stage: str = "all"
+                ) -> tuple[NetworkOutput, ReconState]:
+        """One fragment. `stage="depth_prior"` runs the backbone and depth prior only (the
+        paper's first training stage); "all" runs everything."""
+        if stage not in ("all", "depth_prior"):
+            raise ValueError(f"stage must be 'all' or 'depth_prior', got {stage!r}")
+        features = self.encode(inp.images)
+        prior = self.prior(inp, features)
+        if stage == "depth_prior":
+            return NetworkOutput(prior, None, None), state
+        recon, state = self.reconstruct(inp, features, prior, state, targets)
+        panoptic = self.segment(inp, features, recon)
+        return NetworkOutput(prior, recon, panoptic), state
+
+    def losses(self, out: NetworkOutput, targets: list[LevelTargets]) -> dict[str, Tensor]:
+        """All losses of one fragment and their weighted `total` (paper eq. 7).
+
+        Args:
+            targets: coarse, medium, fine `LevelTargets` over the fragment's FBV.
+        """
+        w = self.config.loss
+        prior_level = self._prior_level()
+        t = targets[prior_level]
+        c = out.prior.coords
+        l_d = depth_prior_loss(out.prior.logits, t.tsdf[c[:, 0], c[:, 1], c[:, 2]],
+                               t.observed[c[:, 0], c[:, 1], c[:, 2]])
+        losses: dict[str, Tensor] = {"depth": l_d}
+        total = w.depth * l_d
+        if out.recon is not None:
+            rl = recon_losses(out.recon, targets)
+            losses.update(rl)
+            total = total + w.occupancy * rl["occ"] + w.tsdf * rl["tsdf"]
+        if out.panoptic is not None:
+            fine = targets[-1]
+            pc = out.panoptic.coords
+            sem = fine.semantic[pc[:, 0], pc[:, 1], pc[:, 2]].long()
+            ins = fine.instance[pc[:, 0], pc[:, 1], pc[:, 2]].long()
+            pl = panoptic_loss(out.panoptic, sem, ins, self.config.panoptic)
+            losses.update({f"pan_{k}": v for k, v in pl.items()})
+            # panoptic_loss weighs mask and class with the head's own weights; the network
+            # applies the paper's lambda_M and lambda_C here so that one place holds them.
+            total = total + w.mask * pl["mask"] + w.cls * pl["cls"]
+        losses["total"] = total
+        return losses
+
+    # -- helpers ------------------------------------------------------------------------
+    def _prior_level(self) -> int:
+        factor = self.config.depth_prior.level_factor
+        factors = tuple(self.config.recon.level_factors)
+        if factor not in factors:
+            raise ValueError(f"depth-prior level factor {factor} is not a recon level "
+                             f"{factors}")
+        return factors.index(factor)
+
+    @torch.no_grad()
+    def _coarse_in_view(self, inp: FragmentInput) -> Tensor:
+        coarse: VoxelGrid = inp.fbv.coarser(self.config.recon.level_factors[0])
+        coords = coarse.all_indices(device=inp.images.device)
+        views = project_to_views(coarse.centers(coords).to(inp.images.device),
+                                 inp.world_from_cam, inp.intrinsics, inp.image_size, 1,
+                                 self.config.max_depth_m)
+        return coords[views.valid.any(0)]

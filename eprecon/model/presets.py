@@ -1,0 +1,61 @@
+"""The one registry of network sizes.
+
+- `paper`: the paper's sizes (640 x 480 images, 96^3 FBV at 4 cm, MnasNet-1.0 channels
+  24 / 40 / 80, recon channels 96 / 48 / 24, 80 queries, 6 decoder blocks, hidden 48).
+- `cpu`: the preset we ship, sized to train on a 2-core CPU and run in real time there.
+  Changes from `paper`, and why: images at 320 x 240 (the backbone's cost is ~4x lower and
+  decides whether training fits a session; anchors.md: 0.3 s vs 2.0 s per step); recon
+  channels 48 / 24 / 16 (the fine level's sparse convs dominate inference); 40 queries
+  and 3 decoder blocks, one per scale (a room fragment holds far fewer than 80 segments,
+  and the fine-scale masked attention is the head's main cost); 16 similarity channels
+  and 2 deformable points in the depth prior (its budget is 15% of a fragment). The FBV
+  and voxel sizes are the paper's, so geometry and ground truth are shared.
+- `tiny`: for tests: every part present, everything small.
+"""
+
+from __future__ import annotations
+
+from eprecon.model.backbone import BackboneConfig
+from eprecon.model.depth_prior import DepthPriorConfig
+from eprecon.model.network import ModelConfig
+from eprecon.model.panoptic import PanopticConfig
+from eprecon.model.recon import ReconConfig
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(
+        name="paper",
+        image_size=(480, 640),
+        backbone=BackboneConfig(width_mult=1.0),
+        depth_prior=DepthPriorConfig(channels=32, num_points=4, conv_channels=(32, 32)),
+        recon=ReconConfig(channels=(96, 48, 24)),
+        panoptic=PanopticConfig(num_queries=80, num_blocks=6, hidden=48, heads=8, ffn=192),
+    ),
+    "cpu": ModelConfig(
+        name="cpu",
+        image_size=(240, 320),
+        backbone=BackboneConfig(width_mult=1.0),
+        depth_prior=DepthPriorConfig(channels=16, num_points=2, conv_channels=(16, 16)),
+        recon=ReconConfig(channels=(48, 24, 16)),
+        panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
+                                pe_dims=32),
+    ),
+    "tiny": ModelConfig(
+        name="tiny",
+        image_size=(48, 64),
+        fbv_dims=(16, 16, 16),
+        backbone=BackboneConfig(width_mult=0.5, repeats=(1, 1, 1)),
+        depth_prior=DepthPriorConfig(channels=8, num_points=2, conv_channels=(8,)),
+        recon=ReconConfig(channels=(16, 8, 8)),
+        panoptic=PanopticConfig(num_queries=8, num_blocks=3, hidden=16, heads=2, ffn=32,
+                                pe_dims=16),
+    ),
+}
+
+
+def get_preset(name: str) -> ModelConfig:
+    """A preset by name; ValueError naming the choices otherwise."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown model preset {name!r}; choose from "
+                         f"{', '.join(PRESETS)}") from None

@@ -1,0 +1,94 @@
+"""The whole network: every preset runs a forward and backward step on a tiny fragment."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from eprecon.geometry.camera import Intrinsics, look_at
+from eprecon.geometry.volume import VoxelGrid
+from eprecon.model.network import EPRecon, ModelConfig
+from eprecon.model.presets import PRESETS, get_preset
+from eprecon.model.types import FragmentInput, LevelTargets, ReconState
+
+FBV = VoxelGrid((0.0, 0.0, 0.0), 0.08, (16, 16, 16))  # 1.28 m cube; levels 32/16/8 cm
+
+
+def fragment(h: int = 48, w: int = 64, views: int = 3) -> FragmentInput:
+    k = Intrinsics(0.9 * w, 0.9 * w, (w - 1) / 2, (h - 1) / 2, w, h).matrix()
+    poses = torch.stack([look_at([0.3 + 0.3 * i, -0.6, 1.0], [0.64, 0.64, 0.4])
+                         for i in range(views)]).float()
+    gen = torch.Generator().manual_seed(0)
+    return FragmentInput(torch.rand(views, 3, h, w, generator=gen), k.expand(views, 3, 3),
+                         poses, FBV)
+
+
+def plane_targets(fbv: VoxelGrid, factors=(4, 2, 1)) -> list[LevelTargets]:
+    """A floor at z = 0.3 m: a chair instance on one half, floor stuff on the other."""
+    out = []
+    for f in factors:
+        g = fbv.coarser(f)
+        c = g.centers(dtype=torch.float32).reshape(*g.dims, 3)
+        trunc = 3 * g.voxel_size_m
+        tsdf = ((c[..., 2] - 0.3) / trunc).clamp(-1, 1)
+        band = tsdf.abs() < 1
+        sem = torch.where(band, torch.where(c[..., 0] < 0.64, 5, 2), 0)
+        ins = torch.where(band & (c[..., 0] < 0.64), 1, 0)
+        out.append(LevelTargets(tsdf, torch.ones(g.dims, dtype=torch.bool), sem.long(),
+                                ins.long()))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_trains_one_step(name):
+    cfg = get_preset(name)
+    net = EPRecon(cfg).train()
+    inp = fragment()
+    out, state = net(inp, ReconState(), targets=plane_targets(FBV))
+    losses = net.losses(out, plane_targets(FBV))
+    assert torch.isfinite(losses["total"])
+    losses["total"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.backbone.parameters())
+    assert len(state.levels) == 3
+
+
+def test_depth_prior_stage_only():
+    net = EPRecon(get_preset("tiny")).train()
+    out, state = net(fragment(), ReconState(), stage="depth_prior")
+    assert out.recon is None and out.panoptic is None and state.levels == ()
+    losses = net.losses(out, plane_targets(FBV))
+    assert set(losses) == {"depth", "total"}
+    losses["total"].backward()
+    assert all(p.grad is None for p in net.recon.parameters())
+    with pytest.raises(ValueError):
+        net(fragment(), ReconState(), stage="recon")
+
+
+def test_eval_inference_and_state_carry_over():
+    net = EPRecon(get_preset("tiny")).eval()
+    with torch.no_grad():
+        out1, s1 = net(fragment(), ReconState())
+        _, s2 = net(fragment(), s1)
+        again, _ = net(fragment(), ReconState())
+    assert out1.panoptic is not None
+    torch.testing.assert_close(again.prior.logits, out1.prior.logits)
+    assert len(s2.levels) == 3
+
+
+def test_without_depth_prior_starts_from_every_voxel_in_view():
+    cfg = dataclasses.replace(get_preset("tiny"), use_depth_prior=False)
+    net = EPRecon(cfg).eval()
+    with torch.no_grad():
+        prior = net.prior(fragment(), net.encode(fragment().images))
+    assert prior.coarse_coords.shape[0] > 0
+    assert (prior.coarse_coords < 4).all()
+
+
+def test_config_json_round_trip():
+    for cfg in PRESETS.values():
+        back = ModelConfig.from_dict(__import__("json").loads(cfg.to_json()))
+        assert back == cfg
+    with pytest.raises(ValueError, match="unknown keys"):
+        ModelConfig.from_dict({"name": "x", "bogus": 1})
+    with pytest.raises(ValueError, match="unknown model preset"):
+        get_preset("huge")
