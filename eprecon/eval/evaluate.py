@@ -345,7 +345,9 @@ def load_ground_truth(scene_dir: str | Path, config: EvalConfig | None = None
     reader = _open_frames(scene, config)
     k_depth = reader.depth_intrinsics
     k = k_depth.matrix().numpy().astype(np.float64)
-    points = sample_surface(mesh, config.spacing_m, seed=config.seed + 1)
+    # The same seed as the prediction's samples: identical meshes give identical points,
+    # so a mesh scored against itself is exactly perfect.
+    points = sample_surface(mesh, config.spacing_m, seed=config.seed)
     vis_points = _Visibility(points, config)
     vis_vertices = _Visibility(mesh.vertices, config)
     caster = MeshRaycaster(mesh)

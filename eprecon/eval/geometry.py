@@ -127,7 +127,7 @@ def mesh_metrics(pred: Mesh, gt: Mesh, threshold_m: float = 0.05, spacing_m: flo
                  seed: int = 0) -> SurfaceMetrics:
     """`surface_metrics` of two meshes sampled by `sample_surface`."""
     return surface_metrics(sample_surface(pred, spacing_m, seed=seed),
-                           sample_surface(gt, spacing_m, seed=seed + 1), threshold_m)
+                           sample_surface(gt, spacing_m, seed=seed), threshold_m)
 
 
 def visible_points(

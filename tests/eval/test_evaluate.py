@@ -75,7 +75,7 @@ def test_ground_truth_reading_and_visibility(gt):
 def test_ground_truth_scored_against_itself(gt):
     ev = evaluate_prediction(as_prediction(gt.mesh), gt)
     row = ev.row
-    assert row["fscore"] > 0.999 and row["precision"] > 0.999 and row["recall"] > 0.999
+    assert row["fscore"] == 1.0 and row["precision"] == 1.0 and row["recall"] == 1.0
     assert row["acc_cm"] < 1.0 and row["comp_cm"] < 1.0
     assert row["miou"] == 100.0
     assert row["ap50"] == 1.0 and row["ap"] == 1.0 and row["ap25"] == 1.0
