@@ -245,6 +245,81 @@ def _run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_train(parser: argparse.ArgumentParser) -> None:
+    # Values are parsed in `_run_train`, as for make-data: every bad argument is one line.
+    parser.add_argument("--data", default=None,
+                        help="dataset folder with ground truth and splits.json (required)")
+    parser.add_argument("--out", default=None,
+                        help="run folder: checkpoints, logs, curves; a run there is resumed "
+                             "(required)")
+    parser.add_argument("--preset", default="cpu", help="model preset (default: cpu)")
+    parser.add_argument("--stage", default="all",
+                        help="depth_prior (stage 1) or all (stage 2; default)")
+    parser.add_argument("--init", default=None, metavar="CKPT",
+                        help="start from these weights (stage 2: stage 1's "
+                             "final.safetensors; the depth prior is then frozen)")
+    parser.add_argument("--steps", default=None, help="optimizer steps")
+    parser.add_argument("--epochs", default=None, help="epochs (with --steps: the first "
+                                                       "reached ends the run)")
+    parser.add_argument("--lr", default="1e-3", help="peak learning rate (default: 1e-3)")
+    parser.add_argument("--threads", default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--time-budget-s", default=None,
+                        help="stop cleanly with a checkpoint before this many seconds")
+    parser.add_argument("--seed", default="0", help="seed (default: 0)")
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    if not args.data:
+        raise UserError("--data is required")
+    if not args.out:
+        raise UserError("--out is required")
+    data, out = Path(args.data), Path(args.out)
+    if not data.is_dir():
+        raise UserError(f"--data {data} is not a folder")
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+    if args.stage not in ("depth_prior", "all"):
+        raise UserError(f"--stage must be depth_prior or all, got {args.stage!r}")
+    steps = None if args.steps is None else _parse_int("steps", args.steps, 1)
+    epochs = None if args.epochs is None else _parse_int("epochs", args.epochs, 1)
+    if steps is None and epochs is None:
+        raise UserError("give --steps or --epochs")
+    lr = _parse_positive_float("lr", args.lr)
+    threads = None if args.threads is None else _parse_int("threads", args.threads, 1)
+    budget = (None if args.time_budget_s is None
+              else _parse_positive_float("time-budget-s", args.time_budget_s))
+    seed = _parse_int("seed", args.seed, 0)
+    if args.init is not None and not Path(args.init).is_file():
+        raise UserError(f"--init {args.init} is not a file")
+
+    from eprecon.data.frames import DataError
+    from eprecon.model.checkpoint import CheckpointError
+    from eprecon.model.presets import PRESETS
+
+    if args.preset not in PRESETS:
+        raise UserError(f"unknown --preset {args.preset!r}; choose from {', '.join(PRESETS)}")
+    from eprecon.train.loop import TrainConfig, train
+
+    try:
+        config = TrainConfig(data_dir=str(data), out_dir=str(out), preset=args.preset,
+                             stage=args.stage, init=args.init, epochs=epochs, max_steps=steps,
+                             lr=lr, threads=threads, time_budget_s=budget, seed=seed,
+                             progress=sys.stderr.isatty())
+        result = train(config)
+    except (DataError, CheckpointError, ValueError) as err:
+        raise UserError(str(err)) from None
+    if result.rank == 0:
+        loss = result.last_losses.get("total")
+        print(f"stage {config.stage}: step {result.step} of {result.total_steps} "
+              f"({result.stopped}; {result.steps_run} this run, {result.seconds:.0f} s"
+              + (f", last loss {loss:.4g}" if loss is not None else "") + ")")
+        print(f"checkpoint {result.checkpoint}"
+              + (f"; final weights {result.final}" if result.final else ""))
+    return 130 if result.stopped == "signal" else 0
+
+
 _SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "run the whole pipeline on the embedded default scene", _configure_demo,
                _run_demo),
@@ -255,6 +330,8 @@ _SUBCOMMANDS: tuple[Subcommand, ...] = (
                _configure_make_gt, _run_make_gt),
     Subcommand("eval", "score predictions against ground truth (Acc/Comp/F, mIoU, AP, PQ)",
                _configure_eval, _run_eval),
+    Subcommand("train", "train the network (stage depth_prior, then all), resumable",
+               _configure_train, _run_train),
 )
 
 

@@ -1,0 +1,249 @@
+"""The training loop: two stages, logs and curves, exact resume after a stop or a kill."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import pytest
+import torch
+
+from eprecon.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
+from eprecon.model.network import EPRecon, ModelConfig
+from eprecon.model.presets import get_preset
+from eprecon.train.loop import (
+    TrainConfig,
+    learning_rate,
+    plot_curves,
+    train,
+    weights_sha256,
+)
+from tests.train import tiny_dataset
+
+# Five train fragments (3 + 2) per epoch, two per step: steps 1-3 are epoch 0 (the third
+# takes the last fragment alone), steps 4-5 epoch 1. Validation at steps 2, 3 (epoch end)
+# 4 and 5 (the end). Checkpoints every step.
+RUN = dict(preset="tiny", stage="all", max_steps=5, accumulation_steps=2, warmup_steps=1,
+           checkpoint_every_steps=1, val_every_steps=2, threads=1, progress=False, seed=0)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return tiny_dataset(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def baseline(data, tmp_path_factory):
+    """The uninterrupted run every resumed run must reproduce bit for bit."""
+    out = tmp_path_factory.mktemp("baseline")
+    result = train(TrainConfig(str(data), str(out), **RUN))
+    assert result.stopped == "done" and result.step == 5 and result.epoch == 1
+    return result
+
+
+def _rows(path, drop=("seconds",)):
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+
+
+def _same_run(a, b) -> None:
+    assert b.weights_sha256 == a.weights_sha256
+    assert _rows(b.out_dir / "train.csv") == _rows(a.out_dir / "train.csv")
+    assert _rows(b.out_dir / "val.csv") == _rows(a.out_dir / "val.csv")
+    ca, cb = read_checkpoint(a.out_dir / "last.safetensors"), read_checkpoint(
+        b.out_dir / "last.safetensors")
+    assert ca.optim_tensors.keys() == cb.optim_tensors.keys()
+    assert all(torch.equal(ca.optim_tensors[k], cb.optim_tensors[k]) for k in ca.optim_tensors)
+
+
+def test_learning_rate_schedules():
+    cfg = TrainConfig("d", "o", max_steps=100, warmup_steps=10, lr=1e-3, min_lr_ratio=0.0)
+    assert learning_rate(0, cfg, 100) == pytest.approx(1e-4)
+    assert learning_rate(9, cfg, 100) == pytest.approx(1e-3)
+    assert learning_rate(10, cfg, 100) == pytest.approx(1e-3)
+    assert learning_rate(55, cfg, 100) == pytest.approx(0.5e-3)
+    assert learning_rate(100, cfg, 100) == pytest.approx(0.0, abs=1e-12)
+    step = TrainConfig("d", "o", max_steps=90, warmup_steps=0, schedule="step", step_gamma=0.5)
+    assert [learning_rate(s, step, 90) for s in (0, 29, 30, 60)] == pytest.approx(
+        [1e-3, 1e-3, 5e-4, 2.5e-4])
+    const = TrainConfig("d", "o", epochs=1, warmup_steps=0, schedule="constant")
+    assert learning_rate(1000, const, 5) == 1e-3
+
+
+def test_config_validation_and_json_round_trip():
+    cfg = TrainConfig("d", "o", epochs=2, image_size=[60, 80])
+    assert cfg.image_size == (60, 80)
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    for bad in ({}, {"max_steps": 0}, {"max_steps": 1, "stage": "recon"},
+                {"max_steps": 1, "lr": -1.0}, {"max_steps": 1, "accumulation_steps": 0},
+                {"max_steps": 1, "time_budget_s": 0.0}):
+        with pytest.raises(ValueError):
+            TrainConfig("d", "o", **bad)
+    with pytest.raises(ValueError, match="unknown"):
+        TrainConfig.from_dict({"data_dir": "d", "out_dir": "o", "max_steps": 1, "x": 1})
+
+
+def test_plot_curves_draws_a_png(tmp_path):
+    xs = list(range(1, 51))
+    path = plot_curves(tmp_path / "c.png", [
+        ("train", xs, [math.exp(-x / 10) + 0.1 for x in xs]),
+        ("with zeros", xs, [0.0] * 10 + [0.5] * 40),
+        ("val", [10, 20], [0.5, float("nan")]),
+        ("empty", [], [])], title="t")
+    img = cv2.imread(str(path))
+    assert img.shape == (540, 960, 3) and (img < 250).any()
+    assert list(tmp_path.iterdir()) == [path]
+    plot_curves(tmp_path / "empty.png", [])  # no data: still a valid (empty) chart
+
+
+def test_two_stages_freeze_the_depth_prior(data, tmp_path):
+    s1 = train(TrainConfig(str(data), str(tmp_path / "s1"), preset="tiny",
+                           stage="depth_prior", max_steps=3, warmup_steps=1, threads=1,
+                           progress=False))
+    assert s1.stopped == "done" and s1.final is not None
+    assert set(s1.last_losses) == {"depth", "total"}
+    for name in ("train.csv", "val.csv", "curves.png", "config.json", "train_config.json",
+                 "last.safetensors", "final.safetensors"):
+        assert (tmp_path / "s1" / name).is_file(), name
+    assert ModelConfig.from_dict(json.loads((tmp_path / "s1" / "config.json").read_text())
+                                 ) == get_preset("tiny")
+    assert cv2.imread(str(tmp_path / "s1" / "curves.png")) is not None
+    stage1, _, _ = load_checkpoint(s1.final)
+    torch.manual_seed(0)
+    untrained = EPRecon(get_preset("tiny"))
+    # Stage 1 trains the backbone and depth prior only.
+    sd1, sd0 = stage1.state_dict(), untrained.state_dict()
+    assert all(torch.equal(sd1[k], sd0[k]) for k in sd0 if k.startswith(("recon.",
+                                                                          "panoptic.")))
+    assert not all(torch.equal(sd1[k], sd0[k]) for k in sd0 if k.startswith("depth_prior."))
+
+    s2 = train(TrainConfig(str(data), str(tmp_path / "s2"), preset="tiny", stage="all",
+                           init=str(s1.final), max_steps=2, warmup_steps=1, threads=1,
+                           progress=False))
+    assert "occ" in s2.last_losses and "pan_mask" in s2.last_losses
+    stage2, _, _ = load_checkpoint(s2.final)
+    sd2 = stage2.state_dict()
+    prior = [k for k in sd1 if k.startswith("depth_prior.")]
+    # Frozen: weights and BatchNorm statistics (eval mode) are stage 1's, bit for bit.
+    assert any("running_mean" in k for k in prior)
+    assert all(torch.equal(sd2[k], sd1[k]) for k in prior)
+    assert not all(torch.equal(sd2[k], sd1[k]) for k in sd1 if k.startswith("backbone."))
+    assert not all(torch.equal(sd2[k], sd1[k]) for k in sd1 if k.startswith("recon."))
+    # A stage-1 run folder cannot be resumed as stage 2.
+    with pytest.raises(CheckpointError, match="stage"):
+        train(TrainConfig(str(data), str(tmp_path / "s1"), preset="tiny", stage="all",
+                          max_steps=4, threads=1, progress=False))
+
+
+def test_resume_after_a_signal_is_bit_identical(data, tmp_path, baseline):
+    def stop_at_step_2(model, dataset, step):
+        if step == 2:
+            os.kill(os.getpid(), signal.SIGTERM)  # handled: stop at the next step boundary
+        return {}
+
+    out = tmp_path / "b"
+    first = train(TrainConfig(str(data), str(out), **RUN), stop_at_step_2)
+    assert first.stopped == "signal" and first.step == 2 and first.final is None
+    # Stopped inside a scene: its carried state is in the checkpoint.
+    meta = read_checkpoint(out / "last.safetensors").extra["train"]
+    assert (meta["epoch"], meta["position"], meta["recon_levels"]) == (0, 4, [3])
+    second = train(TrainConfig(str(data), str(out), **RUN))
+    assert second.resumed_from == 2 and second.stopped == "done" and second.steps_run == 3
+    _same_run(baseline, second)
+
+
+_KILL_SCRIPT = """
+import json, os, signal, sys
+import torch
+torch.set_num_threads(1)
+from eprecon.train.loop import TrainConfig, train
+
+def die(model, dataset, step):
+    if step == 3:
+        os.kill(os.getpid(), signal.SIGKILL)  # no clean-up at all
+    return {}
+
+train(TrainConfig.from_dict(json.loads(sys.argv[1])), die)
+"""
+
+
+def test_resume_after_a_kill_is_bit_identical(data, tmp_path, baseline):
+    out = tmp_path / "k"
+    cfg = TrainConfig(str(data), str(out), **RUN)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", _KILL_SCRIPT, json.dumps(cfg.to_dict())],
+                          env=env, capture_output=True, text=True, timeout=120,
+                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    # Killed at step 3 after its log row, before its checkpoint: the resume drops that row.
+    assert read_checkpoint(out / "last.safetensors").extra["train"]["step"] == 2
+    assert len(_rows(out / "train.csv")) == 3
+    resumed = train(cfg)
+    assert resumed.resumed_from == 2 and resumed.stopped == "done"
+    _same_run(baseline, resumed)
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_time_budget_stops_with_a_checkpoint_and_resumes(data, tmp_path, baseline):
+    budget = 3.0
+    t0 = time.monotonic()
+
+    def slow_validation(model, dataset, step):
+        if step == 2:  # make the run overrun its budget here, whatever the machine
+            time.sleep(max(0.0, budget - (time.monotonic() - t0)) + 0.05)
+        return {}
+
+    out = tmp_path / "t"
+    first = train(TrainConfig(str(data), str(out), **RUN, time_budget_s=budget),
+                  slow_validation)
+    assert first.stopped == "time_budget" and 0 <= first.step <= 2
+    assert first.seconds < budget + 2.0
+    assert (out / "last.safetensors").is_file()
+    second = train(TrainConfig(str(data), str(out), **RUN))
+    assert second.resumed_from == first.step and second.stopped == "done"
+    _same_run(baseline, second)
+    # A finished run started again does nothing and keeps its weights.
+    again = train(TrainConfig(str(data), str(out), **RUN))
+    assert again.steps_run == 0 and again.weights_sha256 == baseline.weights_sha256
+
+
+def test_weights_hash_tracks_every_tensor():
+    net = EPRecon(get_preset("tiny"))
+    h = weights_sha256(net)
+    assert h == weights_sha256(net)
+    with torch.no_grad():
+        next(net.parameters()).view(-1)[0] += 1e-7
+    assert weights_sha256(net) != h
+
+
+def test_cli_train(data, tmp_path, capsys):
+    from pipeline.cli import main
+
+    out = tmp_path / "cli"
+    code = main(["train", "--data", str(data), "--out", str(out), "--preset", "tiny",
+                 "--stage", "depth_prior", "--steps", "2", "--threads", "1", "--seed", "1"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "stage depth_prior: step 2 of 2 (done" in printed
+    assert (out / "final.safetensors").is_file()
+    for argv in (["--out", str(out), "--steps", "1"],
+                 ["--data", str(data), "--out", str(out)],
+                 ["--data", str(data), "--out", str(out), "--steps", "0"],
+                 ["--data", str(data), "--out", str(out), "--steps", "1", "--stage", "x"],
+                 ["--data", str(data), "--out", str(out), "--steps", "1", "--preset", "x"],
+                 ["--data", str(data), "--out", str(out), "--steps", "1", "--lr", "-1"],
+                 ["--data", str(data), "--out", str(out), "--steps", "1", "--init", "nope"],
+                 ["--data", str(tmp_path / "none"), "--out", str(out), "--steps", "1"],
+                 # the folder holds a stage 1 run:
+                 ["--data", str(data), "--out", str(out), "--steps", "3", "--threads", "1",
+                  "--preset", "tiny"]):
+        assert main(["train", *argv]) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("eprecon train: error: ") and "\n" not in err, err
