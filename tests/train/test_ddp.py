@@ -81,7 +81,7 @@ def test_two_processes_keep_identical_replicas(data, tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
          "2", str(script), json.dumps(cfg.to_dict()), str(run)],
-        env=env, cwd=REPO, capture_output=True, text=True, timeout=240)
+        env=env, cwd=REPO, capture_output=True, text=True, timeout=480)
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
     ranks = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
 

@@ -1,0 +1,531 @@
+"""MCAP recording of a run: Foxglove well-known schemas plus exact tensors of every stage.
+
+Viewers (Foxglove, `rerun mcap`) see the camera (`foxglove.CompressedImage`,
+`foxglove.CameraCalibration`, `foxglove.FrameTransform` world -> camera), voxel sets
+(`foxglove.PointCloud`) and the mesh, FBV and instance boxes (`foxglove.SceneUpdate`).
+
+Exact tensors: every stage output is one `eprecon.TensorSet` message on the stage's topic
+(`paths.tensor_topic`): {index, kind ("frame" / "fragment"), timestamp_s, repeated
+Tensor {name, dtype (numpy's dtype.str, little-endian, e.g. "<f4"), shape, data (C-order
+bytes), sha256 (hex of data)}}. The protobuf schema is built at runtime with
+`descriptor_pb2` and stored in the file, so any protobuf reader decodes it;
+`read_tensors` verifies every checksum.
+
+Durability: the file is chunked (zstd) and indexed; `flush()` (called once per fragment
+by the recorder) closes the open chunk and writes it out, so a killed run leaves a file
+whose every chunk up to the last flush is complete. Such a file has no summary;
+`read_tensors` then scans it linearly and stops at the cut.
+
+Message log times are capture times (timestamp_s in ns), not wall-clock times, so a
+recording replays in capture time and two runs write the same messages.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import threading
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrimitive
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.schema import register_schema
+
+from eprecon.data.frames import DataError
+from eprecon.data.labels import class_colors
+from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.volume import VoxelGrid
+from pipeline.messages import FrameMsg
+from pipeline.record import paths
+
+_FD = descriptor_pb2.FieldDescriptorProto
+
+
+def build_tensor_messages() -> tuple[type, type]:
+    """The (Tensor, TensorSet) protobuf classes, built from a descriptor at runtime.
+
+    Each call builds them in a fresh descriptor pool (no process-wide registration).
+    """
+    fdp = descriptor_pb2.FileDescriptorProto(name="eprecon/tensor.proto",
+                                             package=paths.TENSOR_PACKAGE, syntax="proto3")
+    tensor = fdp.message_type.add(name="Tensor")
+    for number, (name, kind, label) in enumerate((
+            ("name", _FD.TYPE_STRING, _FD.LABEL_OPTIONAL),
+            ("dtype", _FD.TYPE_STRING, _FD.LABEL_OPTIONAL),
+            ("shape", _FD.TYPE_INT64, _FD.LABEL_REPEATED),
+            ("data", _FD.TYPE_BYTES, _FD.LABEL_OPTIONAL),
+            ("sha256", _FD.TYPE_STRING, _FD.LABEL_OPTIONAL)), start=1):
+        tensor.field.add(name=name, number=number, type=kind, label=label)
+    tensor_set = fdp.message_type.add(name="TensorSet")
+    for number, (name, kind, label) in enumerate((
+            ("index", _FD.TYPE_INT64, _FD.LABEL_OPTIONAL),
+            ("kind", _FD.TYPE_STRING, _FD.LABEL_OPTIONAL),
+            ("timestamp_s", _FD.TYPE_DOUBLE, _FD.LABEL_OPTIONAL)), start=1):
+        tensor_set.field.add(name=name, number=number, type=kind, label=label)
+    tensor_set.field.add(name="tensors", number=4, type=_FD.TYPE_MESSAGE,
+                         label=_FD.LABEL_REPEATED, type_name=f".{paths.TENSOR_MESSAGE}")
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(fdp)
+    classes = message_factory.GetMessageClassesForFiles([fdp.name], pool)
+    return classes[paths.TENSOR_MESSAGE], classes[paths.TENSOR_SET_MESSAGE]
+
+
+def _timestamp(seconds: float) -> Timestamp:
+    ts = Timestamp()
+    ts.FromNanoseconds(_ns(seconds))
+    return ts
+
+
+def _ns(seconds: float) -> int:
+    return max(0, round(float(seconds) * 1e9))
+
+
+def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """(4,) float64 unit quaternion (x, y, z, w), w >= 0, of a (3, 3) rotation matrix."""
+    r = np.asarray(rotation, dtype=np.float64)
+    # Shepperd's method: branch on the largest of the four squared components, which
+    # keeps the division well conditioned for every rotation.
+    t = np.trace(r)
+    cands = np.array([t, r[0, 0], r[1, 1], r[2, 2]])
+    i = int(np.argmax(cands))
+    if i == 0:
+        w = np.sqrt(1.0 + t) / 2.0
+        q = np.array([(r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w),
+                      (r[1, 0] - r[0, 1]) / (4 * w), w])
+    elif i == 1:
+        x = np.sqrt(1.0 + 2 * r[0, 0] - t) / 2.0
+        q = np.array([x, (r[0, 1] + r[1, 0]) / (4 * x), (r[0, 2] + r[2, 0]) / (4 * x),
+                      (r[2, 1] - r[1, 2]) / (4 * x)])
+    elif i == 2:
+        y = np.sqrt(1.0 + 2 * r[1, 1] - t) / 2.0
+        q = np.array([(r[0, 1] + r[1, 0]) / (4 * y), y, (r[1, 2] + r[2, 1]) / (4 * y),
+                      (r[0, 2] - r[2, 0]) / (4 * y)])
+    else:
+        z = np.sqrt(1.0 + 2 * r[2, 2] - t) / 2.0
+        q = np.array([(r[0, 2] + r[2, 0]) / (4 * z), (r[1, 2] + r[2, 1]) / (4 * z), z,
+                      (r[1, 0] - r[0, 1]) / (4 * z)])
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def _identity_pose() -> Pose:
+    return Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
+                orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+
+
+def _color(rgb: tuple[int, int, int] | np.ndarray, alpha: float = 1.0) -> Color:
+    return Color(r=float(rgb[0]) / 255.0, g=float(rgb[1]) / 255.0, b=float(rgb[2]) / 255.0,
+                 a=float(alpha))
+
+
+class McapSink:
+    """Writes a run to an MCAP file (thread-safe).
+
+    Args:
+        path: the `.mcap` file (created / overwritten).
+        chunk_size: bytes after which a chunk is closed even without a flush.
+        image_jpeg_quality: quality of the Foxglove camera images (the exact frames are
+            in the capture stage's tensor topic).
+    """
+
+    def __init__(self, path: str | Path, *, chunk_size: int = 4 << 20,
+                 image_jpeg_quality: int = 85) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.image_jpeg_quality = int(image_jpeg_quality)
+        self._tensor_cls, self._tensor_set_cls = build_tensor_messages()
+        self._lock = threading.Lock()
+        self._file = open(self.path, "wb")  # closed by close()
+        self._writer = Writer(self._file, chunk_size=int(chunk_size),
+                              compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="eprecon")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._sequence: dict[str, int] = {}
+        self._closed = False
+
+    # -- writing
+
+    def _write(self, topic: str, message: Any, timestamp_s: float) -> None:
+        """Write one protobuf message; the caller holds the lock."""
+        if self._closed:
+            raise RuntimeError(f"{self.path}: the MCAP recording is closed")
+        name = type(message).DESCRIPTOR.full_name
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = register_schema(self._writer, type(message))
+            channel = self._writer.register_channel(topic=topic, message_encoding="protobuf",
+                                                    schema_id=self._schemas[name])
+            self._channels[topic] = (channel, name)
+            self._sequence[topic] = 0
+        channel, expected = self._channels[topic]
+        if name != expected:
+            raise TypeError(f"topic {topic} carries {expected}, not {name}")
+        t = _ns(timestamp_s)
+        self._writer.add_message(channel_id=channel, log_time=t, publish_time=t,
+                                 data=message.SerializeToString(),
+                                 sequence=self._sequence[topic])
+        self._sequence[topic] += 1
+
+    def log_tensors(self, topic: str, index: int, tensors: dict[str, np.ndarray], *,
+                    timestamp_s: float = 0.0, kind: str = "fragment") -> None:
+        """One `eprecon.TensorSet` of exact tensors on `topic`.
+
+        Args:
+            index: the frame or fragment the tensors belong to.
+            tensors: name -> array (any numeric/bool dtype; stored C-order little-endian).
+            kind: "frame" or "fragment": what `index` counts.
+        """
+        msg = self._tensor_set_cls(index=int(index), kind=str(kind),
+                                   timestamp_s=float(timestamp_s))
+        for name, value in tensors.items():
+            arr = np.asarray(value)
+            if arr.dtype.kind not in "biufc":
+                raise TypeError(f"tensor {name!r} has dtype {arr.dtype}; only numeric and "
+                                f"bool arrays are recorded")
+            if arr.dtype.byteorder == ">":
+                arr = arr.astype(arr.dtype.newbyteorder("<"))
+            data = np.ascontiguousarray(arr).tobytes()
+            msg.tensors.add(name=str(name), dtype=arr.dtype.str, shape=list(arr.shape),
+                            data=data, sha256=hashlib.sha256(data).hexdigest())
+        with self._lock:
+            self._write(topic, msg, timestamp_s)
+
+    def log_frame(self, frame: FrameMsg) -> None:
+        """Camera image (jpeg), calibration, and world -> camera transform when posed."""
+        k = frame.intrinsics
+        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(frame.image[..., ::-1]),
+                                [cv2.IMWRITE_JPEG_QUALITY, self.image_jpeg_quality])
+        if not ok:
+            raise RuntimeError(f"cannot encode frame {frame.index} as JPEG")
+        ts = _timestamp(frame.timestamp_s)
+        image = CompressedImage(timestamp=ts, frame_id=paths.FOXGLOVE_CAMERA_FRAME,
+                                data=jpeg.tobytes(), format="jpeg")
+        # Foxglove's (ROS's) pixel convention is OpenCV's, as eprecon's: no shift.
+        kmat = [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0]
+        calib = CameraCalibration(
+            timestamp=ts, frame_id=paths.FOXGLOVE_CAMERA_FRAME, width=k.width,
+            height=k.height, distortion_model="plumb_bob", D=[0.0] * 5, K=kmat,
+            R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            P=[k.fx, 0.0, k.cx, 0.0, 0.0, k.fy, k.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+        transform = None
+        if frame.world_from_cam is not None:
+            pose = frame.world_from_cam
+            q = quaternion_xyzw(pose[:3, :3])
+            transform = FrameTransform(
+                timestamp=ts, parent_frame_id=paths.FOXGLOVE_WORLD_FRAME,
+                child_frame_id=paths.FOXGLOVE_CAMERA_FRAME,
+                translation=Vector3(x=pose[0, 3], y=pose[1, 3], z=pose[2, 3]),
+                rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+        with self._lock:
+            self._write(paths.TOPIC_IMAGE, image, frame.timestamp_s)
+            self._write(paths.TOPIC_CALIBRATION, calib, frame.timestamp_s)
+            if transform is not None:
+                self._write(paths.TOPIC_TF, transform, frame.timestamp_s)
+
+    def log_voxels(self, fragment: int, name: str, coords_world: np.ndarray,
+                   values: np.ndarray | None = None, class_ids: np.ndarray | None = None,
+                   timestamp_s: float = 0.0) -> None:
+        """A named voxel set as a `foxglove.PointCloud` in the world frame.
+
+        Fields: x, y, z float32 metres; `value` float32 when `values` is given;
+        `class_id` uint32 (NYU40) when `class_ids` is given; red, green, blue, alpha uint8
+        (the class colour, else grey) so that Foxglove can colour by "rgba".
+        """
+        pts = np.asarray(coords_world, dtype=np.float32).reshape(-1, 3)
+        n = len(pts)
+        dtype = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+        if values is not None:
+            dtype.append(("value", "<f4"))
+        if class_ids is not None:
+            dtype.append(("class_id", "<u4"))
+        dtype += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+        rec = np.zeros(n, dtype=dtype)
+        rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+        rgb = np.full((n, 3), 160, dtype=np.uint8)
+        if values is not None:
+            rec["value"] = np.asarray(values, dtype=np.float32).reshape(-1)
+        if class_ids is not None:
+            ids = np.asarray(class_ids, dtype=np.int64).reshape(-1)
+            rec["class_id"] = ids
+            lut = np.full((65536, 3), 128, dtype=np.uint8)
+            for i, c in class_colors().items():
+                lut[i] = c
+            rgb = lut[ids.clip(0, 65535)]
+        rec["red"], rec["green"], rec["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        rec["alpha"] = 255
+        numeric = {"f4": PackedElementField.FLOAT32, "u4": PackedElementField.UINT32,
+                   "u1": PackedElementField.UINT8}
+        fields = [PackedElementField(name=f, offset=rec.dtype.fields[f][1],
+                                     type=numeric[rec.dtype.fields[f][0].str[1:]])
+                  for f in rec.dtype.names]
+        cloud = PointCloud(timestamp=_timestamp(timestamp_s),
+                           frame_id=paths.FOXGLOVE_WORLD_FRAME, pose=_identity_pose(),
+                           point_stride=rec.dtype.itemsize, fields=fields,
+                           data=rec.tobytes())
+        with self._lock:
+            self._write(paths.voxel_topic(name), cloud, timestamp_s)
+
+    def log_mesh(self, mesh: Mesh, fragment: int, timestamp_s: float = 0.0) -> None:
+        """The scene mesh as one `foxglove.SceneUpdate` triangle list, coloured by class
+        (or by the mesh's colours when it has no labels)."""
+        if mesh.labels is not None:
+            lut = np.full((65536, 3), 128, dtype=np.uint8)
+            for i, c in class_colors().items():
+                lut[i] = c
+            rgb = lut[mesh.labels.astype(np.int64)]
+        elif mesh.colors is not None:
+            rgb = mesh.colors
+        else:
+            rgb = np.full((mesh.num_vertices, 3), 180, dtype=np.uint8)
+        v = mesh.vertices.astype(np.float64)
+        rgbf = rgb.astype(np.float64) / 255.0
+        prim = TriangleListPrimitive(
+            pose=_identity_pose(),
+            points=[Point3(x=p[0], y=p[1], z=p[2]) for p in v.tolist()],
+            colors=[Color(r=c[0], g=c[1], b=c[2], a=1.0) for c in rgbf.tolist()],
+            indices=mesh.faces.reshape(-1).astype(np.int64).tolist())
+        entity = SceneEntity(timestamp=_timestamp(timestamp_s),
+                             frame_id=paths.FOXGLOVE_WORLD_FRAME, id="mesh",
+                             triangles=[prim])
+        with self._lock:
+            self._write(paths.TOPIC_MESH, SceneUpdate(entities=[entity]), timestamp_s)
+
+    def log_fbv(self, fragment: int, grid: VoxelGrid, timestamp_s: float = 0.0) -> None:
+        """The fragment bounding volume as a translucent cube."""
+        lo = np.array(grid.origin_m)
+        size = np.array(grid.extent_m)
+        c = lo + size / 2
+        cube = CubePrimitive(pose=Pose(position=Vector3(x=c[0], y=c[1], z=c[2]),
+                                       orientation=Quaternion(w=1.0)),
+                             size=Vector3(x=size[0], y=size[1], z=size[2]),
+                             color=_color((255, 200, 0), 0.15))
+        entity = SceneEntity(timestamp=_timestamp(timestamp_s),
+                             frame_id=paths.FOXGLOVE_WORLD_FRAME, id="fbv", cubes=[cube])
+        with self._lock:
+            self._write(paths.TOPIC_FBV, SceneUpdate(entities=[entity]), timestamp_s)
+
+    def log_boxes(self, fragment: int, centers: np.ndarray, half_sizes: np.ndarray,
+                  class_ids: np.ndarray | None = None, timestamp_s: float = 0.0) -> None:
+        """Instance boxes as cubes, coloured by class."""
+        c = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+        h = np.asarray(half_sizes, dtype=np.float64).reshape(-1, 3)
+        colors = class_colors()
+        ids = (np.zeros(len(c), dtype=np.int64) if class_ids is None
+               else np.asarray(class_ids, dtype=np.int64).reshape(-1))
+        cubes = [CubePrimitive(pose=Pose(position=Vector3(x=p[0], y=p[1], z=p[2]),
+                                         orientation=Quaternion(w=1.0)),
+                               size=Vector3(x=2 * s[0], y=2 * s[1], z=2 * s[2]),
+                               color=_color(colors.get(int(i), (128, 128, 128)), 0.4))
+                 for p, s, i in zip(c.tolist(), h.tolist(), ids.tolist())]
+        entity = SceneEntity(timestamp=_timestamp(timestamp_s),
+                             frame_id=paths.FOXGLOVE_WORLD_FRAME, id="instances", cubes=cubes)
+        with self._lock:
+            self._write(paths.TOPIC_BOXES, SceneUpdate(entities=[entity]), timestamp_s)
+
+    def log_summary(self, name: str, data: dict[str, object]) -> None:
+        """A key/value summary as an MCAP metadata record."""
+        with self._lock:
+            self._writer.add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
+
+    # -- lifetime
+
+    def flush(self) -> None:
+        """Close the open chunk and write it out: everything so far survives a kill."""
+        with self._lock:
+            if not self._closed:
+                self._writer.flush()
+
+    def close(self) -> None:
+        """Write the index and footer and close the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+
+
+# --------------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True, eq=False)
+class TensorRecord:
+    """One recorded `eprecon.TensorSet`.
+
+    Attributes:
+        topic: where it was recorded (a stage's tensor topic).
+        index: frame or fragment index; kind: "frame" or "fragment".
+        timestamp_s: capture time, seconds.
+        tensors: name -> array, exactly as recorded (checksums verified).
+    """
+
+    topic: str
+    index: int
+    kind: str
+    timestamp_s: float
+    tensors: dict[str, np.ndarray]
+
+
+def _decode_tensor_set(path: Path, topic: str, msg: Any) -> TensorRecord:
+    out: dict[str, np.ndarray] = {}
+    for t in msg.tensors:
+        data = bytes(t.data)
+        where = f"{topic} {msg.kind} {msg.index}, tensor {t.name!r}"
+        if hashlib.sha256(data).hexdigest() != t.sha256:
+            raise DataError(path, f"{where} fails its sha256 check (corrupt recording)")
+        try:
+            dtype = np.dtype(t.dtype)
+            shape = tuple(int(s) for s in t.shape)
+            arr = np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+        except (TypeError, ValueError) as err:
+            raise DataError(path, f"{where}: cannot rebuild a {t.dtype} {list(t.shape)} "
+                                  f"array: {err}") from None
+        out[t.name] = arr
+    return TensorRecord(topic=topic, index=int(msg.index), kind=str(msg.kind),
+                        timestamp_s=float(msg.timestamp_s), tensors=out)
+
+
+def _iter_raw(path: Path, topics: set[str] | None
+              ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """Messages in file order; the index when the file has one, else a linear scan that
+    stops at the first incomplete record (a killed run's file)."""
+    with open(path, "rb") as f:
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+        except InvalidMagic:
+            raise DataError(path, "not an MCAP file") from None
+        except (McapError, struct.error, ValueError, EOFError, OSError):
+            summary = None
+        if summary is not None and summary.chunk_indexes:
+            yield from reader.iter_messages(topics=None if topics is None else sorted(topics),
+                                            log_time_order=False)
+            return
+        f.seek(0)
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        records = StreamReader(f, validate_crcs=True).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except InvalidMagic:
+                raise DataError(path, "not an MCAP file") from None
+            except CRCValidationError as err:
+                raise DataError(path, f"corrupt recording: {err}") from None
+            except (EndOfFile, struct.error):
+                # The cut of a killed run: a record (usually the chunk being written)
+                # ends early. Everything before it is complete.
+                return
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None or (topics is not None and channel.topic not in topics):
+                    continue
+                yield schemas.get(channel.schema_id), channel, record
+
+
+def iter_tensors(path: str | Path, topic: str | Iterable[str] | None = None
+                 ) -> Iterator[TensorRecord]:
+    """The exact-tensor messages of a recording, in file order, checksums verified.
+
+    Args:
+        path: an MCAP file written by `McapSink` (complete, or cut short by a kill).
+        topic: one topic or several to read; None reads every tensor topic.
+    Raises:
+        DataError: a missing or non-MCAP file, or a tensor whose checksum fails.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "recording is missing")
+    topics = {topic} if isinstance(topic, str) else (None if topic is None else set(topic))
+    decoders = DecoderFactory()
+    cache: dict[int, Any] = {}
+    for schema, channel, message in _iter_raw(path, topics):
+        if schema is None or schema.name != paths.TENSOR_SET_MESSAGE:
+            continue
+        decode = cache.get(schema.id)
+        if decode is None:
+            decode = decoders.decoder_for(channel.message_encoding, schema)
+            cache[schema.id] = decode
+        yield _decode_tensor_set(path, channel.topic, decode(message.data))
+
+
+def read_tensors(path: str | Path, topic: str | Iterable[str] | None = None
+                 ) -> list[TensorRecord]:
+    """All of `iter_tensors` as a list."""
+    return list(iter_tensors(path, topic))
+
+
+def recorded_topics(path: str | Path) -> dict[str, str]:
+    """topic -> schema name of every channel with at least one readable message."""
+    out: dict[str, str] = {}
+    for schema, channel, _ in _iter_raw(Path(path), None):
+        out.setdefault(channel.topic, schema.name if schema is not None else "")
+    return out
+
+
+def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """name -> key/value of every metadata record (e.g. summaries), also of a cut file.
+
+    Metadata records sit between chunks, so the scan skips chunk contents unread.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "recording is missing")
+    out: dict[str, dict[str, str]] = {}
+    with open(path, "rb") as f:
+        records = StreamReader(f, emit_chunks=True).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                break
+            except InvalidMagic:
+                raise DataError(path, "not an MCAP file") from None
+            except (EndOfFile, struct.error):
+                break
+            if isinstance(record, Metadata):
+                out[record.name] = dict(record.metadata)
+    return out
+
+
+def recording_is_complete(path: str | Path) -> bool:
+    """Whether the file ends with its summary and footer (False for a killed run's file)."""
+    with open(path, "rb") as f:
+        try:
+            return make_reader(f).get_summary() is not None
+        except (McapError, struct.error, ValueError, EOFError, OSError):
+            return False

@@ -1,0 +1,79 @@
+"""Every Rerun entity path, timeline and MCAP topic the runtime writes, in one place.
+
+Rerun: the world is +z up, metres; the camera follows the pose stage. Timings live under
+`perf/` only, so `rerun rrd compare` of two runs can leave that subtree out (wall-clock
+numbers always differ).
+
+MCAP: Foxglove's well-known schemas for what a viewer shows (frame ids `world` and
+`camera`), plus one exact-tensor topic per stage output (`tensor_topic`): stage k's
+input is stage k-1's output topic, the capture stage's input is the source itself, so
+any stage can be re-run from a recording.
+"""
+
+from __future__ import annotations
+
+APP_ID = "eprecon"
+
+# -- Rerun timelines
+TIMELINE_FRAME = "frame"
+TIMELINE_FRAGMENT = "fragment"
+
+# -- Rerun entities
+WORLD = "world"
+CAMERA = "world/camera"  # Transform3D (world_from_cam) + Pinhole
+CAMERA_IMAGE = "world/camera/image"  # Image (jpeg-compressed RGB)
+FBV = "world/fbv"  # Boxes3D: the current fragment bounding volume
+VOXELS = "world/voxels"  # Points3D per named voxel set: world/voxels/<name>
+MESH = "world/mesh"  # Mesh3D: the scene mesh so far
+BOXES = "world/instances"  # Boxes3D: instance boxes
+PERF = "perf"  # Scalars: perf/<stage>/<what>
+SUMMARY = "summary"  # TextDocument per summary: summary/<name>
+
+
+def voxel_entity(name: str) -> str:
+    """The entity of a named voxel set (e.g. "depth_prior", "occupancy")."""
+    return f"{VOXELS}/{_clean(name)}"
+
+
+def perf_entity(stage: str, what: str = "process_ms") -> str:
+    """The entity of one stage's timing series."""
+    return f"{PERF}/{_clean(stage)}/{_clean(what)}"
+
+
+def summary_entity(name: str) -> str:
+    return f"{SUMMARY}/{_clean(name)}"
+
+
+# -- MCAP: Foxglove frames and topics
+FOXGLOVE_WORLD_FRAME = "world"
+FOXGLOVE_CAMERA_FRAME = "camera"
+TOPIC_IMAGE = "/camera/image"  # foxglove.CompressedImage (jpeg)
+TOPIC_CALIBRATION = "/camera/calibration"  # foxglove.CameraCalibration
+TOPIC_TF = "/tf"  # foxglove.FrameTransform world -> camera
+TOPIC_FBV = "/scene/fbv"  # foxglove.SceneUpdate (one cube)
+TOPIC_MESH = "/scene/mesh"  # foxglove.SceneUpdate (triangle list)
+TOPIC_BOXES = "/scene/instances"  # foxglove.SceneUpdate (cubes)
+TOPIC_VOXELS = "/voxels"  # foxglove.PointCloud per named voxel set: /voxels/<name>
+TOPIC_TENSORS = "/eprecon"  # eprecon.TensorSet: /eprecon/<stage>/out
+
+# Protobuf names of the exact-tensor messages (built at runtime, see mcap_sink).
+TENSOR_PACKAGE = "eprecon"
+TENSOR_MESSAGE = "eprecon.Tensor"
+TENSOR_SET_MESSAGE = "eprecon.TensorSet"
+
+
+def voxel_topic(name: str) -> str:
+    return f"{TOPIC_VOXELS}/{_clean(name)}"
+
+
+def tensor_topic(stage: str) -> str:
+    """The exact-tensor topic of a stage's outputs (e.g. "/eprecon/capture/out")."""
+    return f"{TOPIC_TENSORS}/{_clean(stage)}/out"
+
+
+def _clean(name: str) -> str:
+    """A path component: no slashes or spaces, which would nest or break paths."""
+    text = str(name).strip().replace("/", "_").replace(" ", "_")
+    if not text:
+        raise ValueError("an entity/topic name must not be empty")
+    return text

@@ -1,0 +1,258 @@
+"""Rerun recording of a run: one `rr.RecordingStream` per run, saved to an `.rrd` file.
+
+The stream is never Rerun's global one: a sink owns (or is handed) its stream and every
+call goes through it, so several runs (tests, a server) can record side by side. Times
+are per thread in Rerun, so every method sets the timelines it logs on itself
+(`frame` and/or `fragment`, as sequences) after clearing the thread's others.
+
+What is logged (entity paths in `pipeline.record.paths`):
+- static: world axes (+z up), an AnnotationContext of the ScanNet-20 classes keyed by
+  NYU40 id (so `class_ids` colour voxels, boxes and points), and a default blueprint.
+- per frame: the camera (Pinhole; Transform3D once the pose is known) and its image.
+- per fragment: the FBV, named voxel sets, the scene mesh, instance boxes.
+- timings: Scalars under `perf/<stage>/...` on the stage's own timeline.
+
+The wall-clock `log_time` timeline is turned off, so two runs on the same input give the
+same recording apart from `perf/` (what `rerun rrd compare` checks).
+"""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from eprecon.data.labels import CEILING_ID, SCANNET20, class_colors
+from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.volume import VoxelGrid
+from pipeline.messages import FrameMsg
+from pipeline.record import paths
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """The scene in 3D on the left; the camera image and the stage timings on the right."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="scene", origin=paths.WORLD),
+            rrb.Vertical(
+                rrb.Spatial2DView(name="camera", origin=paths.CAMERA),
+                rrb.TimeSeriesView(name="stage latency (ms)", origin=paths.PERF),
+            ),
+            column_shares=[3, 2],
+        ),
+    )
+
+
+def annotation_context() -> rr.AnnotationContext:
+    """Class id -> name and colour for NYU40 ids of the ScanNet-20 classes (+ 0, ceiling)."""
+    colors = class_colors()
+    infos = [rr.AnnotationInfo(id=0, label="unlabelled", color=colors[0]),
+             rr.AnnotationInfo(id=CEILING_ID, label="ceiling", color=colors[CEILING_ID])]
+    infos += [rr.AnnotationInfo(id=i, label=name, color=colors[i]) for i, name in SCANNET20]
+    return rr.AnnotationContext(infos)
+
+
+def label_colors(labels: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 class colours of (N,) NYU40 ids (grey for ids without a colour)."""
+    lut = np.full((65536, 3), 128, dtype=np.uint8)
+    for i, c in class_colors().items():
+        lut[i] = c
+    return lut[np.asarray(labels, dtype=np.int64).clip(0, 65535)]
+
+
+def value_colors(values: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 viridis colours of (N,) values scaled to their own min..max."""
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if v.size == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    lo, hi = float(np.nanmin(v)), float(np.nanmax(v))
+    scaled = np.zeros_like(v) if hi <= lo else (v - lo) / (hi - lo)
+    u8 = np.nan_to_num(scaled * 255.0).clip(0, 255).astype(np.uint8).reshape(-1, 1)
+    bgr = cv2.applyColorMap(u8, cv2.COLORMAP_VIRIDIS).reshape(-1, 3)
+    return bgr[:, ::-1].copy()
+
+
+class RerunSink:
+    """Writes a run to an `.rrd` file through one RecordingStream (thread-safe).
+
+    Args:
+        path: the `.rrd` file (created / overwritten); None records into `stream`'s
+            own sinks only (e.g. a viewer the caller connected).
+        recording_id: this run's id (default: a fresh UUID); every run needs its own.
+        stream: a RecordingStream to use instead of creating one.
+        image_jpeg_quality: camera images are stored JPEG-compressed at this quality;
+            None stores raw RGB (exact, ~30x larger).
+    """
+
+    def __init__(self, path: str | Path | None, *, recording_id: str | None = None,
+                 app_id: str = paths.APP_ID, stream: rr.RecordingStream | None = None,
+                 image_jpeg_quality: int | None = 85) -> None:
+        if stream is None:
+            stream = rr.RecordingStream(app_id, recording_id=recording_id or str(uuid.uuid4()))
+        self.stream = stream
+        self.path = Path(path) if path is not None else None
+        self.image_jpeg_quality = image_jpeg_quality
+        self._lock = threading.Lock()
+        self._closed = False
+        # Wall-clock times would make every run's recording differ; timings are logged
+        # explicitly under perf/ instead.
+        stream.set_log_time_enabled(False)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            stream.save(self.path, default_blueprint=default_blueprint())
+        with self._lock:
+            stream.reset_time()
+            stream.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            stream.log(paths.WORLD, annotation_context(), static=True)
+
+    @property
+    def recording_id(self) -> str:
+        return str(self.stream.get_recording_id())
+
+    def _set_time(self, frame: int | None = None, fragment: int | None = None) -> None:
+        self.stream.reset_time()
+        if frame is not None:
+            self.stream.set_time(paths.TIMELINE_FRAME, sequence=int(frame))
+        if fragment is not None:
+            self.stream.set_time(paths.TIMELINE_FRAGMENT, sequence=int(fragment))
+
+    # -- per frame
+
+    def log_frame(self, frame: FrameMsg) -> None:
+        """The camera at `frame.index`: Pinhole, its image, and its pose when known (an
+        unposed frame leaves the camera where the last pose put it)."""
+        k = frame.intrinsics
+        # Rerun's image origin is the top-left corner of the top-left pixel; eprecon's is
+        # that pixel's centre, so the principal point moves by half a pixel.
+        matrix = np.array([[k.fx, 0.0, k.cx + 0.5], [0.0, k.fy, k.cy + 0.5], [0.0, 0.0, 1.0]])
+        image = rr.Image(frame.image)
+        if self.image_jpeg_quality is not None:
+            image = image.compress(jpeg_quality=int(self.image_jpeg_quality))
+        with self._lock:
+            self._set_time(frame=frame.index)
+            self.stream.log(paths.CAMERA, rr.Pinhole(
+                image_from_camera=matrix, resolution=[k.width, k.height],
+                camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
+            if frame.world_from_cam is not None:
+                pose = frame.world_from_cam
+                self.stream.log(paths.CAMERA, rr.Transform3D(
+                    translation=pose[:3, 3], mat3x3=pose[:3, :3]))
+            self.stream.log(paths.CAMERA_IMAGE, image)
+
+    # -- per fragment
+
+    def log_fbv(self, fragment: int, grid: VoxelGrid, frame: int | None = None) -> None:
+        """The fragment bounding volume as a wire box."""
+        with self._lock:
+            self._set_time(frame=frame, fragment=fragment)
+            self.stream.log(paths.FBV, rr.Boxes3D(
+                mins=[grid.origin_m], sizes=[grid.extent_m], colors=[(255, 200, 0)],
+                labels=[f"fragment {fragment}"]))
+
+    def log_voxels(self, fragment: int, name: str, coords_world: np.ndarray,
+                   values: np.ndarray | None = None, class_ids: np.ndarray | None = None,
+                   radius_m: float | None = None, frame: int | None = None) -> None:
+        """A named voxel set as points.
+
+        Args:
+            coords_world: (N, 3) float voxel centres, world metres.
+            values: optional (N,) float, coloured viridis over their range.
+            class_ids: optional (N,) int NYU40 ids, coloured by the annotation context
+                (takes precedence over `values`).
+            radius_m: point radius (e.g. half the voxel size).
+            frame: also place it on the frame timeline (e.g. the last keyframe's index).
+        """
+        pts = np.asarray(coords_world, dtype=np.float32).reshape(-1, 3)
+        colors = None
+        ids = None
+        if class_ids is not None:
+            ids = np.asarray(class_ids, dtype=np.uint16).reshape(-1)
+        elif values is not None:
+            colors = value_colors(values)
+        with self._lock:
+            self._set_time(frame=frame, fragment=fragment)
+            self.stream.log(paths.voxel_entity(name), rr.Points3D(
+                pts, class_ids=ids, colors=colors,
+                radii=None if radius_m is None else float(radius_m)))
+
+    def log_mesh(self, mesh: Mesh, fragment: int, frame: int | None = None,
+                 color_by: str = "labels") -> None:
+        """The scene mesh; vertices coloured by class ("labels") or by `mesh.colors`
+        ("colors"), whichever the mesh has, preferring `color_by`."""
+        with self._lock:
+            self._set_time(frame=frame, fragment=fragment)
+            if mesh.num_faces == 0:
+                self.stream.log(paths.MESH, rr.Clear(recursive=False))
+                return
+            self.stream.log(paths.MESH, rr.Mesh3D(
+                vertex_positions=mesh.vertices,
+                triangle_indices=mesh.faces.astype(np.uint32),
+                vertex_normals=mesh.normals,
+                vertex_colors=_mesh_colors(mesh, color_by)))
+
+    def log_boxes(self, fragment: int, centers: np.ndarray, half_sizes: np.ndarray,
+                  class_ids: np.ndarray | None = None, instance_ids: np.ndarray | None = None,
+                  frame: int | None = None) -> None:
+        """Instance boxes: (N, 3) centres and half sizes, world metres; optional (N,)
+        NYU40 class ids and instance ids (used as labels)."""
+        c = np.asarray(centers, dtype=np.float32).reshape(-1, 3)
+        h = np.asarray(half_sizes, dtype=np.float32).reshape(-1, 3)
+        labels = None
+        if instance_ids is not None:
+            labels = [f"#{int(i)}" for i in np.asarray(instance_ids).reshape(-1)]
+        with self._lock:
+            self._set_time(frame=frame, fragment=fragment)
+            self.stream.log(paths.BOXES, rr.Boxes3D(
+                centers=c, half_sizes=h, labels=labels,
+                class_ids=None if class_ids is None
+                else np.asarray(class_ids, dtype=np.uint16).reshape(-1)))
+
+    # -- timings and summaries
+
+    def log_latency(self, stage: str, ms: float, *, frame: int | None = None,
+                    fragment: int | None = None, what: str = "process_ms") -> None:
+        """One timing sample of a stage, on the frame or fragment timeline."""
+        with self._lock:
+            self._set_time(frame=frame, fragment=fragment)
+            self.stream.log(paths.perf_entity(stage, what), rr.Scalars([float(ms)]))
+
+    def log_summary(self, name: str, data: dict[str, object]) -> None:
+        """A key/value summary (e.g. how poses were obtained) as a static text document."""
+        text = "\n".join(f"- **{k}**: {v}" for k, v in data.items())
+        with self._lock:
+            self.stream.reset_time()
+            self.stream.log(paths.summary_entity(name),
+                            rr.TextDocument(text, media_type="text/markdown"), static=True)
+
+    # -- lifetime
+
+    def flush(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self.stream.flush(timeout_sec=30.0)
+
+    def close(self) -> None:
+        """Flush and close the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self.stream.flush(timeout_sec=30.0)
+            self.stream.disconnect()
+
+
+def _mesh_colors(mesh: Mesh, color_by: str) -> np.ndarray | None:
+    if color_by not in ("labels", "colors"):
+        raise ValueError(f"color_by must be 'labels' or 'colors', got {color_by!r}")
+    if color_by == "labels" and mesh.labels is not None:
+        return label_colors(mesh.labels)
+    if mesh.colors is not None:
+        return mesh.colors
+    if mesh.labels is not None:
+        return label_colors(mesh.labels)
+    return None

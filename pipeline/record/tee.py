@@ -1,0 +1,171 @@
+"""One recorder for a run: fans every call out to the Rerun and the MCAP sink.
+
+`Recorder` is what stages are handed (one per run, one RecordingStream inside) and the
+graph's observer: it records every stage output as exact tensors, every stage timing
+under `perf/`, and flushes both files when the last stage has finished a fragment.
+Either sink may be absent (`--no-rrd`, `--no-mcap`); with neither, every call is a
+no-op.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.volume import VoxelGrid
+from pipeline.messages import FrameMsg, message_index, message_timestamp
+from pipeline.record import paths
+from pipeline.record.mcap_sink import McapSink
+from pipeline.record.rerun_sink import RerunSink
+
+
+class Recorder:
+    """Fan-out to an optional `RerunSink` and an optional `McapSink` (thread-safe: each
+    sink has its own lock).
+
+    Args:
+        rerun: the run's Rerun sink, or None.
+        mcap: the run's MCAP sink, or None.
+        record_tensors: write every stage output's `tensors()` to MCAP.
+    """
+
+    def __init__(self, rerun: RerunSink | None = None, mcap: McapSink | None = None, *,
+                 record_tensors: bool = True) -> None:
+        self.rerun = rerun
+        self.mcap = mcap
+        self.record_tensors = record_tensors
+
+    @classmethod
+    def open(cls, out_dir: str | Path, *, rrd: bool = True, mcap: bool = True,
+             recording_id: str | None = None, name: str = "recording",
+             image_jpeg_quality: int = 85) -> Recorder:
+        """Recorder writing `out_dir/<name>.rrd` and/or `out_dir/<name>.mcap`."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        rerun_sink = RerunSink(out / f"{name}.rrd", recording_id=recording_id,
+                               image_jpeg_quality=image_jpeg_quality) if rrd else None
+        mcap_sink = McapSink(out / f"{name}.mcap",
+                             image_jpeg_quality=image_jpeg_quality) if mcap else None
+        return cls(rerun_sink, mcap_sink)
+
+    @property
+    def enabled(self) -> bool:
+        return self.rerun is not None or self.mcap is not None
+
+    # -- what stages log
+
+    def log_frame(self, frame: FrameMsg) -> None:
+        if self.rerun is not None:
+            self.rerun.log_frame(frame)
+        if self.mcap is not None:
+            self.mcap.log_frame(frame)
+
+    def log_fbv(self, fragment: int, grid: VoxelGrid, *, frame: int | None = None,
+                timestamp_s: float = 0.0) -> None:
+        if self.rerun is not None:
+            self.rerun.log_fbv(fragment, grid, frame=frame)
+        if self.mcap is not None:
+            self.mcap.log_fbv(fragment, grid, timestamp_s=timestamp_s)
+
+    def log_voxels(self, fragment: int, name: str, coords_world: np.ndarray,
+                   values: np.ndarray | None = None, class_ids: np.ndarray | None = None, *,
+                   radius_m: float | None = None, frame: int | None = None,
+                   timestamp_s: float = 0.0) -> None:
+        """See `RerunSink.log_voxels` (coords (N, 3) float metres, values (N,), class_ids
+        (N,) NYU40)."""
+        if self.rerun is not None:
+            self.rerun.log_voxels(fragment, name, coords_world, values, class_ids,
+                                  radius_m=radius_m, frame=frame)
+        if self.mcap is not None:
+            self.mcap.log_voxels(fragment, name, coords_world, values, class_ids,
+                                 timestamp_s=timestamp_s)
+
+    def log_mesh(self, mesh: Mesh, fragment: int, *, frame: int | None = None,
+                 timestamp_s: float = 0.0) -> None:
+        if self.rerun is not None:
+            self.rerun.log_mesh(mesh, fragment, frame=frame)
+        if self.mcap is not None:
+            self.mcap.log_mesh(mesh, fragment, timestamp_s=timestamp_s)
+
+    def log_boxes(self, fragment: int, centers: np.ndarray, half_sizes: np.ndarray,
+                  class_ids: np.ndarray | None = None, instance_ids: np.ndarray | None = None,
+                  *, frame: int | None = None, timestamp_s: float = 0.0) -> None:
+        if self.rerun is not None:
+            self.rerun.log_boxes(fragment, centers, half_sizes, class_ids, instance_ids,
+                                 frame=frame)
+        if self.mcap is not None:
+            self.mcap.log_boxes(fragment, centers, half_sizes, class_ids,
+                                timestamp_s=timestamp_s)
+
+    def log_latency(self, stage: str, ms: float, *, frame: int | None = None,
+                    fragment: int | None = None, what: str = "process_ms") -> None:
+        # Timings go to Rerun only: the MCAP holds what is needed to re-run, and wall
+        # clock numbers there would make two recordings of one input differ.
+        if self.rerun is not None:
+            self.rerun.log_latency(stage, ms, frame=frame, fragment=fragment, what=what)
+
+    def log_tensors(self, topic: str, index: int, tensors: dict[str, np.ndarray], *,
+                    timestamp_s: float = 0.0, kind: str = "fragment") -> None:
+        if self.mcap is not None:
+            self.mcap.log_tensors(topic, index, tensors, timestamp_s=timestamp_s, kind=kind)
+
+    def log_message(self, stage: str, msg: Any) -> None:
+        """A stage output's exact tensors on `paths.tensor_topic(stage)`."""
+        if self.mcap is None or not self.record_tensors:
+            return
+        tensors = getattr(msg, "tensors", None)
+        position = message_index(msg)
+        if tensors is None or position is None:
+            return
+        kind, index = position
+        self.mcap.log_tensors(paths.tensor_topic(stage), index, tensors(),
+                              timestamp_s=message_timestamp(msg), kind=kind)
+
+    def log_summary(self, name: str, data: dict[str, object]) -> None:
+        if self.rerun is not None:
+            self.rerun.log_summary(name, data)
+        if self.mcap is not None:
+            self.mcap.log_summary(name, data)
+
+    # -- the graph's observer
+
+    def on_output(self, stage: str, msg: Any) -> None:
+        self.log_message(stage, msg)
+
+    def on_timing(self, stage: str, msg: Any, process_ms: float, wait_ms: float) -> None:
+        position = message_index(msg)
+        if position is None or self.rerun is None:
+            return
+        kind, index = position
+        where = {"frame": index} if kind == "frame" else {"fragment": index}
+        self.rerun.log_latency(stage, process_ms, what="process_ms", **where)
+        self.rerun.log_latency(stage, wait_ms, what="wait_ms", **where)
+
+    def on_fragment_done(self, fragment: int) -> None:
+        self.flush()
+
+    # -- lifetime
+
+    def flush(self) -> None:
+        if self.mcap is not None:
+            self.mcap.flush()
+        if self.rerun is not None:
+            self.rerun.flush()
+
+    def close(self) -> None:
+        """Finish both files (idempotent); the MCAP index and footer are written here."""
+        try:
+            if self.mcap is not None:
+                self.mcap.close()
+        finally:
+            if self.rerun is not None:
+                self.rerun.close()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,411 @@
+"""The stage graph: order, back-pressure, sync == threaded, failures, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from pipeline.graph import Graph, Source, Stage, StageError
+from pipeline.messages import EndOfStream
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class Msg:
+    index: int
+    value: int = 0
+    timestamp_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class FragMsg:
+    fragment: int
+    timestamp_s: float = 0.0
+
+
+class Counter(Source):
+    name = "source"
+
+    def __init__(self, n: int, delay_s: float = 0.0, log: list | None = None) -> None:
+        self.n = n
+        self.delay_s = delay_s
+        self.log = log
+        self.closed = False
+
+    def messages(self):
+        for i in range(self.n):
+            if self.delay_s:
+                time.sleep(self.delay_s)
+            if self.log is not None:
+                self.log.append(("produced", i))
+            yield Msg(i, i)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class Endless(Source):
+    name = "source"
+
+    def messages(self):
+        i = 0
+        while True:
+            yield Msg(i, i)
+            i += 1
+
+
+class Fan(Stage):
+    """Each input -> two outputs; a generator, to cover that form of `process`."""
+
+    name = "fan"
+
+    def process(self, msg):
+        yield Msg(msg.index, msg.value * 10)
+        yield Msg(msg.index, msg.value * 10 + 1)
+
+
+class Jitter(Stage):
+    """Sleeps a message-dependent time, so threads interleave differently."""
+
+    name = "jitter"
+
+    def process(self, msg):
+        time.sleep(0.001 * (msg.value % 3))
+        return [msg]
+
+
+class Batch(Stage):
+    """Groups 3 inputs into one fragment; emits the partial group at end of stream."""
+
+    name = "batch"
+
+    def __init__(self) -> None:
+        self.pending: list[int] = []
+        self.fragment = 0
+        self.finished = False
+
+    def _emit(self):
+        out = FragMsg(self.fragment)
+        self.fragment += 1
+        self.pending = []
+        return out
+
+    def process(self, msg):
+        self.pending.append(msg.value)
+        return [self._emit()] if len(self.pending) == 3 else []
+
+    def finish(self):
+        self.finished = True
+        return [self._emit()] if self.pending else []
+
+
+class Collect(Stage):
+    name = "sink"
+
+    def __init__(self, delay_s: float = 0.0, log: list | None = None) -> None:
+        self.seen: list = []
+        self.delay_s = delay_s
+        self.log = log
+        self.closed = False
+
+    def process(self, msg):
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        if self.log is not None:
+            self.log.append(("consumed", getattr(msg, "index", None)))
+        self.seen.append(msg)
+        return [msg]
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class Boom(Stage):
+    name = "boom"
+
+    def __init__(self, at: int, fragment: bool = False) -> None:
+        self.at = at
+        self.fragment = fragment
+
+    def process(self, msg):
+        key = msg.fragment if self.fragment else msg.index
+        if key == self.at:
+            raise ValueError("bad input\nsecond line of detail")
+        return [msg]
+
+
+class Stuck(Stage):
+    """Blocks on an event far longer than the stop time-out."""
+
+    name = "stuck"
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+
+    def process(self, msg):
+        if msg.index == 3:
+            self.release.wait(30)
+        return [msg]
+
+
+class Observer:
+    def __init__(self) -> None:
+        self.outputs: list[tuple[str, object]] = []
+        self.timings: list[tuple[str, float]] = []
+        self.done: list[int] = []
+        self.lock = threading.Lock()
+
+    def on_output(self, stage, msg):
+        with self.lock:
+            self.outputs.append((stage, msg))
+
+    def on_timing(self, stage, msg, process_ms, wait_ms):
+        with self.lock:
+            self.timings.append((stage, process_ms))
+
+    def on_fragment_done(self, fragment):
+        with self.lock:
+            self.done.append(fragment)
+
+
+def _threads() -> set[threading.Thread]:
+    return set(threading.enumerate())
+
+
+def test_order_preserved_threaded():
+    before = _threads()
+    result = Graph([Counter(60), Fan(), Jitter(), Collect()], queue_size=2).run()
+    values = [m.value for m in result.outputs]
+    assert values == [v for i in range(60) for v in (10 * i, 10 * i + 1)]
+    assert not result.interrupted
+    assert _threads() == before
+
+
+@pytest.mark.parametrize("queue_size", [1, 3])
+def test_back_pressure_bounds_the_queues(queue_size):
+    # A fast source and a slow sink: the source may run ahead by at most what the
+    # queues and the stages in between can hold.
+    log: list = []
+    lock = threading.Lock()
+
+    class Logged(list):
+        def append(self, item):
+            with lock:
+                super().append(item)
+
+    log = Logged()
+    graph = Graph([Counter(40, log=log), Jitter(), Collect(delay_s=0.004, log=log)],
+                  queue_size=queue_size)
+    result = graph.run()
+    assert len(result.outputs) == 40
+    assert all(h <= queue_size for h in result.queue_high_water.values())
+    assert max(result.queue_high_water.values()) >= 1
+    produced = consumed = lead = 0
+    for kind, _ in log:
+        produced += kind == "produced"
+        consumed += kind == "consumed"
+        lead = max(lead, produced - consumed)
+    # Two queues, one message inside each of jitter and sink, one being produced.
+    assert lead <= 2 * queue_size + 3
+
+
+def test_sync_and_threaded_give_identical_outputs():
+    def build():
+        return [Counter(20), Fan(), Jitter(), Batch(), Collect()]
+
+    threaded = Graph(build(), queue_size=2).run(sync=False)
+    stages = build()
+    sync = Graph(stages, queue_size=2).run(sync=True)
+    assert [m.fragment for m in threaded.outputs] == [m.fragment for m in sync.outputs]
+    assert len(sync.outputs) == 14  # 40 messages in threes: 13 full + 1 partial
+    assert stages[3].finished and stages[-1].closed and stages[0].closed
+    assert sync.timings["fan"].calls == 20 and threaded.timings["batch"].calls == 40
+    assert sync.queue_high_water == {"fan": 0, "jitter": 0, "batch": 0, "sink": 0}
+
+
+def test_observer_sees_outputs_timings_and_finished_fragments():
+    obs = Observer()
+    Graph([Counter(7), Batch(), Collect()], observer=obs).run()
+    stages = [s for s, _ in obs.outputs]
+    assert stages.count("source") == 7 and stages.count("batch") == 3
+    assert stages.count("sink") == 3
+    assert obs.done == [0, 1, 2]
+    assert {s for s, _ in obs.timings} == {"source", "batch", "sink"}
+
+
+@pytest.mark.parametrize("sync", [False, True])
+def test_middle_stage_failure_names_stage_and_frame(sync):
+    before = _threads()
+    t0 = time.monotonic()
+    with pytest.raises(StageError) as info:
+        Graph([Endless(), Fan(), Boom(at=5), Collect()], queue_size=2).run(sync=sync)
+    elapsed = time.monotonic() - t0
+    err = info.value
+    assert elapsed < 2.0
+    assert err.stage == "boom" and err.index == 5 and err.kind == "frame"
+    assert str(err) == "stage 'boom' failed on frame 5: ValueError: bad input"
+    assert isinstance(err.__cause__, ValueError)
+    assert _threads() == before
+
+
+@pytest.mark.parametrize("sync", [False, True])
+def test_failure_on_a_fragment_is_named_by_fragment(sync):
+    with pytest.raises(StageError, match=r"stage 'boom' failed on fragment 2: ValueError"):
+        Graph([Counter(30), Batch(), Boom(at=2, fragment=True), Collect()]).run(sync=sync)
+
+
+def test_failure_in_the_source_and_at_end_of_stream():
+    class BadSource(Source):
+        name = "capture"
+
+        def messages(self):
+            yield Msg(0)
+            yield Msg(1)
+            raise OSError("disk gone")
+
+    class BadFinish(Stage):
+        name = "flush"
+
+        def process(self, msg):
+            return [msg]
+
+        def finish(self):
+            raise RuntimeError("cannot flush")
+
+    with pytest.raises(StageError, match=r"^stage 'capture' failed on frame 2: OSError: "
+                                         r"disk gone$"):
+        Graph([BadSource(), Collect()]).run()
+    for sync in (False, True):
+        with pytest.raises(StageError, match=r"stage 'flush' failed at end of stream"):
+            Graph([Counter(3), BadFinish(), Collect()]).run(sync=sync)
+
+
+def test_a_stuck_stage_does_not_hang_the_run():
+    stuck = Stuck()
+    t0 = time.monotonic()
+    with pytest.raises(StageError, match="boom"):
+        Graph([Counter(50), Boom(at=1), stuck, Collect()], stop_timeout_s=0.5).run()
+    assert time.monotonic() - t0 < 2.0
+    stuck.release.set()
+
+
+def test_request_drain_stops_the_source_and_finishes():
+    class Drainer(Stage):
+        name = "drainer"
+
+        def __init__(self) -> None:
+            self.graph: Graph | None = None
+
+        def process(self, msg):
+            if msg.index == 4 and self.graph is not None:
+                self.graph.request_drain()
+            return [msg]
+
+    for sync in (False, True):
+        drainer = Drainer()
+        batch = Batch()
+        graph = Graph([Endless(), drainer, batch, Collect()], queue_size=1)
+        drainer.graph = graph
+        result = graph.run(sync=sync)
+        assert result.interrupted
+        assert batch.finished
+        n = sum(1 for _ in result.outputs)
+        assert 2 <= n <= 4  # the messages in flight when the drain began, in threes
+
+
+def test_graph_validation():
+    with pytest.raises(TypeError, match="Source"):
+        Graph([Collect()])
+    with pytest.raises(ValueError, match="unique"):
+        Graph([Counter(1), Collect(), Collect()])
+    with pytest.raises(ValueError, match="queue_size"):
+        Graph([Counter(1)], queue_size=0)
+
+
+def test_source_only_graph_and_end_of_stream_sentinel():
+    result = Graph([Counter(3)]).run()
+    assert [m.index for m in result.outputs] == [0, 1, 2]
+    assert EndOfStream().interrupted is False
+
+
+_SIGINT_SCRIPT = textwrap.dedent("""
+    import json, signal, sys, time
+    from dataclasses import dataclass
+    from pipeline.graph import Graph, Source, Stage
+
+    @dataclass(frozen=True)
+    class Msg:
+        index: int
+
+    class Endless(Source):
+        name = "source"
+        def messages(self):
+            i = 0
+            while True:
+                yield Msg(i)
+                i += 1
+
+    class Slow(Stage):
+        name = "slow"
+        def __init__(self, signals):
+            self.signals = signals
+            self.finished = False
+        def process(self, msg):
+            if msg.index == 5:
+                for _ in range(self.signals):
+                    signal.raise_signal(signal.SIGINT)
+                    time.sleep(0.2)
+            time.sleep(0.01)
+            return [msg]
+        def finish(self):
+            self.finished = True
+            return []
+
+    out = {}
+    for sync in (False, True):
+        slow = Slow(1)
+        r = Graph([Endless(), slow], queue_size=2).run(sync=sync)
+        out["sync" if sync else "threaded"] = {
+            "interrupted": r.interrupted, "n": len(r.outputs), "finished": slow.finished,
+            "handler_restored": signal.getsignal(signal.SIGINT) is signal.default_int_handler}
+    try:
+        Graph([Endless(), Slow(2)], queue_size=2).run()
+        out["second"] = "returned"
+    except KeyboardInterrupt:
+        out["second"] = "KeyboardInterrupt"
+    print(json.dumps(out))
+""")
+
+
+def test_sigint_drains_and_returns_interrupted():
+    proc = subprocess.run([sys.executable, "-c", _SIGINT_SCRIPT], cwd=REPO, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    for mode in ("threaded", "sync"):
+        assert out[mode]["interrupted"] and out[mode]["finished"]
+        assert out[mode]["handler_restored"]
+        # Frames 0..5 are in flight or done when the signal comes; a few more may be
+        # queued (threaded), none after the drain.
+        assert 6 <= out[mode]["n"] <= 12, out
+    assert out["second"] == "KeyboardInterrupt"
+
+
+@pytest.mark.parametrize("sync", [False, True])
+def test_a_failing_observer_stops_the_run_like_a_stage(sync):
+    class Full(Observer):
+        def on_output(self, stage, msg):
+            if stage == "source" and msg.index == 2:
+                raise OSError("no space left on device")
+
+    with pytest.raises(StageError, match=r"stage 'source' failed on frame 2: OSError"):
+        Graph([Counter(5), Collect()], observer=Full()).run(sync=sync)

@@ -1,0 +1,306 @@
+"""Recording: .rrd readable, MCAP readable by mcap's own reader, tensors bit-exact with
+checksums, and a killed run's MCAP readable up to its last flushed fragment."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eprecon.data.frames import DataError
+from eprecon.geometry.camera import Intrinsics
+from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.volume import VoxelGrid
+from pipeline.graph import Graph
+from pipeline.messages import DepthPriorMsg, FrameMsg, payload_tensors
+from pipeline.record import McapSink, Recorder, RerunSink, paths, read_tensors
+from pipeline.record.mcap_sink import (
+    _decode_tensor_set,
+    build_tensor_messages,
+    quaternion_xyzw,
+    read_metadata,
+    recorded_topics,
+    recording_is_complete,
+)
+from pipeline.stages import CaptureStage, KeyframeStage, make_pose_stage
+from tests.data import fixtures as fx
+
+RERUN = Path(sys.executable).with_name("rerun")
+K = Intrinsics(40.0, 41.0, 15.5, 11.5, 32, 24)
+
+
+def _frame(i: int, posed: bool = True) -> FrameMsg:
+    image = np.full((24, 32, 3), (i * 7) % 256, np.uint8)
+    pose = np.eye(4) if posed else None
+    if posed:
+        pose[0, 3] = 0.1 * i
+    return FrameMsg(i, i / 30.0, image, K, pose, f"frame {i}", i)
+
+
+def _exact(rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {
+        "f32": rng.normal(size=(3, 4, 5)).astype(np.float32),
+        "f16": rng.normal(size=(7,)).astype(np.float16),
+        "f64_big_endian": rng.normal(size=(2, 2)).astype(">f8"),
+        "i64": rng.integers(-2**60, 2**60, size=(4,)),
+        "u8": rng.integers(0, 255, size=(2, 3, 3), dtype=np.uint8),
+        "bool": rng.random(9) > 0.5,
+        "scalar": np.float64(3.25),
+        "empty": np.zeros((0, 3), np.int32),
+        "strided": np.arange(24, dtype=np.int16).reshape(4, 6)[:, ::2],
+    }
+
+
+def test_tensors_round_trip_bit_exactly(tmp_path):
+    rng = np.random.default_rng(0)
+    sent = [_exact(rng) for _ in range(3)]
+    sink = McapSink(tmp_path / "t.mcap")
+    for i, tensors in enumerate(sent):
+        sink.log_tensors("/eprecon/test/out", i, tensors, timestamp_s=i * 0.5)
+    sink.close()
+    got = read_tensors(tmp_path / "t.mcap")
+    assert [(r.topic, r.index, r.kind, r.timestamp_s) for r in got] == [
+        ("/eprecon/test/out", i, "fragment", i * 0.5) for i in range(3)]
+    for tensors, record in zip(sent, got):
+        assert list(record.tensors) == list(tensors)
+        for name, arr in tensors.items():
+            back = record.tensors[name]
+            assert back.shape == np.shape(arr)
+            assert back.dtype == np.asarray(arr).dtype.newbyteorder("<")
+            assert np.array_equal(back, arr)
+            assert back.tobytes() == np.ascontiguousarray(arr).astype(back.dtype).tobytes()
+    with pytest.raises(TypeError, match="only numeric"):
+        McapSink(tmp_path / "u.mcap").log_tensors("/x", 0, {"s": np.array(["a"])})
+
+
+def test_checksum_mismatch_is_reported(tmp_path):
+    _, tensor_set = build_tensor_messages()
+    msg = tensor_set(index=4, kind="fragment", timestamp_s=0.0)
+    data = np.arange(4, dtype=np.float32).tobytes()
+    msg.tensors.add(name="x", dtype="<f4", shape=[4], data=data,
+                    sha256=hashlib.sha256(data[:-1]).hexdigest())
+    with pytest.raises(DataError, match=r"fragment 4, tensor 'x' fails its sha256 check"):
+        _decode_tensor_set(tmp_path / "r.mcap", "/eprecon/x/out", msg)
+
+
+def test_mcap_opens_with_mcap_reader_and_foxglove_schemas(tmp_path):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    rng = np.random.default_rng(2)
+    sink = McapSink(tmp_path / "r.mcap")
+    for i in range(3):
+        sink.log_frame(_frame(i, posed=i > 0))
+    grid = VoxelGrid((0.0, 0.0, -0.2), 0.04, (96, 96, 96))
+    sink.log_fbv(0, grid, timestamp_s=0.1)
+    sink.log_voxels(0, "occupancy", rng.random((50, 3)), values=rng.random(50),
+                    class_ids=np.full(50, 5), timestamp_s=0.1)
+    mesh = Mesh(rng.random((9, 3)), np.arange(9).reshape(3, 3), labels=np.full(9, 1))
+    sink.log_mesh(mesh, 0, timestamp_s=0.1)
+    sink.log_boxes(0, np.zeros((2, 3)), np.ones((2, 3)), class_ids=[5, 7], timestamp_s=0.1)
+    sink.log_summary("pose", {"scale": 1.0})
+    sink.close()
+    assert recording_is_complete(tmp_path / "r.mcap")
+    with open(tmp_path / "r.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        schemas = {c.topic: summary.schemas[c.schema_id].name
+                   for c in summary.channels.values()}
+        decoded = list(reader.iter_decoded_messages())
+    assert schemas == {
+        paths.TOPIC_IMAGE: "foxglove.CompressedImage",
+        paths.TOPIC_CALIBRATION: "foxglove.CameraCalibration",
+        paths.TOPIC_TF: "foxglove.FrameTransform",
+        paths.TOPIC_FBV: "foxglove.SceneUpdate",
+        paths.voxel_topic("occupancy"): "foxglove.PointCloud",
+        paths.TOPIC_MESH: "foxglove.SceneUpdate",
+        paths.TOPIC_BOXES: "foxglove.SceneUpdate"}
+    assert summary.chunk_indexes  # chunked and indexed
+    by_topic = {}
+    for d in decoded:
+        by_topic.setdefault(d.channel.topic, []).append(d.decoded_message)
+    image = by_topic[paths.TOPIC_IMAGE][1]
+    assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+    calib = by_topic[paths.TOPIC_CALIBRATION][0]
+    assert list(calib.K) == [40.0, 0.0, 15.5, 0.0, 41.0, 11.5, 0.0, 0.0, 1.0]
+    tf = by_topic[paths.TOPIC_TF][1]
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("world", "camera")
+    assert abs(tf.translation.x - 0.2) < 1e-12
+    cloud = by_topic[paths.voxel_topic("occupancy")][0]
+    assert len(cloud.data) == 50 * cloud.point_stride
+    assert [f.name for f in cloud.fields][:3] == ["x", "y", "z"]
+    tri = by_topic[paths.TOPIC_MESH][0].entities[0].triangles[0]
+    assert len(tri.points) == 9 and list(tri.indices) == list(range(9))
+    assert read_metadata(tmp_path / "r.mcap") == {"pose": {"scale": "1.0"}}
+
+
+def test_quaternion_of_rotation():
+    from eprecon.data.readers import z_up_from_axis
+
+    for axis in ("+x", "-x", "+y", "-y", "-z"):
+        r = z_up_from_axis(axis)[:3, :3]
+        x, y, z, w = quaternion_xyzw(r)
+        back = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        np.testing.assert_allclose(back, r, atol=1e-12)
+
+
+def test_killed_run_is_readable_up_to_the_last_flushed_fragment(tmp_path):
+    rng = np.random.default_rng(1)
+    path = tmp_path / "run.mcap"
+    sink = McapSink(path, chunk_size=1 << 30)  # chunks close at flushes only
+    sent = {}
+    sizes = []
+    for fragment in range(3):
+        sent[fragment] = {"tsdf": rng.normal(size=(16, 16, 16)).astype(np.float32)}
+        sink.log_tensors("/eprecon/recon/out", fragment, sent[fragment])
+        sink.log_frame(_frame(fragment))
+        sink.flush()
+        sizes.append(path.stat().st_size)
+    # Fragment 3 is being written when the process dies: in memory, not flushed.
+    sink.log_tensors("/eprecon/recon/out", 3, {"tsdf": np.zeros((16, 16, 16), np.float32)})
+    data = path.read_bytes()
+    assert len(data) == sizes[-1]
+    assert not recording_is_complete(path)
+    # Any cut after the last flush keeps fragments 0..2; a cut inside a later chunk (as
+    # when the kill comes mid-write) loses only that chunk.
+    for cut, expect in ((len(data), 3), (sizes[1] + 1000, 2), (sizes[0] + 17, 1)):
+        copy = tmp_path / f"cut{cut}.mcap"
+        copy.write_bytes(data[:cut])
+        got = read_tensors(copy, "/eprecon/recon/out")
+        assert [r.index for r in got] == list(range(expect))
+        for r in got:
+            assert np.array_equal(r.tensors["tsdf"], sent[r.index]["tsdf"])
+        assert paths.TOPIC_IMAGE in recorded_topics(copy)
+    sink.close()
+    assert [r.index for r in read_tensors(path, "/eprecon/recon/out")] == [0, 1, 2, 3]
+
+
+def test_a_really_killed_process_leaves_a_readable_file(tmp_path):
+    script = (
+        "import os, sys, numpy as np\n"
+        "from pipeline.record import McapSink\n"
+        f"sink = McapSink({str(tmp_path / 'k.mcap')!r})\n"
+        "for i in range(2):\n"
+        "    sink.log_tensors('/eprecon/x/out', i, {'v': np.full(5, i, np.int32)})\n"
+        "    sink.flush()\n"
+        "sink.log_tensors('/eprecon/x/out', 2, {'v': np.zeros(5, np.int32)})\n"
+        "os._exit(9)\n")
+    proc = subprocess.run([sys.executable, "-c", script], cwd=Path(__file__).parents[2],
+                          capture_output=True, timeout=60)
+    assert proc.returncode == 9, proc.stderr
+    got = read_tensors(tmp_path / "k.mcap")
+    assert [(r.index, r.tensors["v"].tolist()) for r in got] == [(0, [0] * 5), (1, [1] * 5)]
+
+
+def test_payload_tensors_flatten_model_outputs():
+    import torch
+
+    payload = {"occupancy": torch.ones(2, 3), "levels": [np.zeros(2), np.ones(1)],
+               "score": 0.5, "name": "ignored", "grid": None}
+    t = DepthPriorMsg(3, 0.1, payload).tensors()
+    assert sorted(t) == ["levels/0", "levels/1", "occupancy", "score"]
+    assert t["occupancy"].dtype == np.float32 and t["score"].shape == ()
+    assert payload_tensors(None) == {}
+
+
+def _rrd_summary(path: Path) -> str:
+    import rerun as rr
+
+    return str(rr.chunk.RrdReader(str(path)).stream().collect().summary())
+
+
+def test_rrd_is_written_and_readable(tmp_path):
+    rng = np.random.default_rng(3)
+    sink = RerunSink(tmp_path / "r.rrd", recording_id="test-run-1")
+    assert sink.recording_id == "test-run-1"
+    for i in range(3):
+        sink.log_frame(_frame(i, posed=i > 0))
+        sink.log_latency("pose", 1.0 + i, frame=i)
+    grid = VoxelGrid((0.0, 0.0, -0.2), 0.04, (96, 96, 96))
+    sink.log_fbv(0, grid, frame=2)
+    sink.log_voxels(0, "occupancy", rng.random((20, 3)), values=rng.random(20), frame=2)
+    sink.log_voxels(0, "semantic", rng.random((20, 3)), class_ids=np.full(20, 5), frame=2)
+    mesh = Mesh(rng.random((9, 3)), np.arange(9).reshape(3, 3), labels=np.full(9, 1))
+    sink.log_mesh(mesh, 0, frame=2)
+    sink.log_mesh(Mesh.empty(), 1)
+    sink.log_boxes(0, np.zeros((2, 3)), np.ones((2, 3)), class_ids=[5, 7], instance_ids=[1, 2])
+    sink.log_latency("recon", 250.0, fragment=0)
+    sink.log_summary("pose", {"scale_from": "camera height"})
+    sink.close()
+    sink.close()  # idempotent
+    text = _rrd_summary(tmp_path / "r.rrd")
+    for entity in (paths.CAMERA, paths.CAMERA_IMAGE, paths.FBV, paths.MESH, paths.BOXES,
+                   paths.voxel_entity("occupancy"), paths.perf_entity("pose"),
+                   paths.perf_entity("recon"), paths.summary_entity("pose")):
+        assert f"/{entity} " in text, entity
+    assert "AnnotationContext" in text and "Pinhole" in text and "Transform3D" in text
+    assert "log_time" not in text
+    if RERUN.exists():
+        proc = subprocess.run([str(RERUN), "rrd", "verify", str(tmp_path / "r.rrd")],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.skipif(not RERUN.exists(), reason="the rerun CLI is not installed")
+def test_sync_and_threaded_runs_record_the_same(tmp_path):
+    scene = fx.make_scannet(tmp_path, n=24)
+    runs = {}
+    for sync in (True, False):
+        out = tmp_path / ("sync" if sync else "threaded")
+        recorder = Recorder.open(out, recording_id=f"run-{sync}")
+        capture = CaptureStage(scene, recorder=recorder)
+        pose = make_pose_stage(capture, recorder=recorder)
+        keyframes = KeyframeStage(recorder=recorder, fragment_size=3)
+        result = Graph([capture, pose, keyframes], observer=recorder).run(sync=sync)
+        recorder.close()
+        runs[sync] = (out, result)
+    assert len(runs[True][1].outputs) == len(runs[False][1].outputs) >= 2
+    meta = read_metadata(runs[False][0] / "recording.mcap")
+    assert meta["capture"]["up_axis"] == "+z" and meta["pose"]["method"] == "dataset"
+    assert "24 frames read" in meta["capture_end"]["summary"]
+    # MCAP: the same tensors on every topic, in the same order per topic.
+    a = read_tensors(runs[True][0] / "recording.mcap")
+    b = read_tensors(runs[False][0] / "recording.mcap")
+    key = lambda r: (r.topic, r.index)  # noqa: E731
+    assert sorted(map(key, a)) == sorted(map(key, b))
+    b_by = {key(r): r for r in b}
+    for r in a:
+        other = b_by[key(r)]
+        assert all(np.array_equal(v, other.tensors[n]) for n, v in r.tensors.items())
+    # Rerun: equal once the timings are dropped and Rerun's time-based chunking evened out.
+    drop = [arg for stage in ("capture", "pose", "keyframes") for what in ("process_ms",
+            "wait_ms") for arg in ("--drop-entity", f"/{paths.perf_entity(stage, what)}")]
+    canon = []
+    for sync in (True, False):
+        src = runs[sync][0] / "recording.rrd"
+        filtered = src.with_name("filtered.rrd")
+        optimized = src.with_name("optimized.rrd")
+        subprocess.run([str(RERUN), "rrd", "filter", *drop, str(src), "-o", str(filtered)],
+                       check=True, capture_output=True, timeout=120)
+        subprocess.run([str(RERUN), "rrd", "optimize", str(filtered), "-o", str(optimized)],
+                       check=True, capture_output=True, timeout=120)
+        canon.append(optimized)
+    proc = subprocess.run([str(RERUN), "rrd", "compare", "--unordered", *map(str, canon)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_recorder_flushes_when_the_last_stage_finishes_a_fragment(tmp_path):
+    recorder = Recorder.open(tmp_path, rrd=False)
+    recorder.log_tensors("/eprecon/recon/out", 0, {"x": np.ones(3)})
+    recorder.on_fragment_done(0)
+    snapshot = tmp_path / "snap.mcap"
+    shutil.copy(tmp_path / "recording.mcap", snapshot)
+    assert [r.index for r in read_tensors(snapshot)] == [0]
+    recorder.close()
+    recorder.close()
+    assert Recorder().enabled is False
+    Recorder().log_frame(_frame(0))  # no sinks: a no-op
