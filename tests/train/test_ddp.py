@@ -54,12 +54,24 @@ for _ in range(2):
     opt.zero_grad()
 broadcast_buffers(net, info)
 mixed = {"hash": weights_sha256(net), "grad_none": unused, "prior_voxels": prior_voxels}
+with open(os.path.join(out, f"mixed{info.rank}.json"), "w") as f:
+    json.dump(mixed, f)
 shutdown(info)
+"""
 
+# train() in a process of its own: re-initialising a process group in the process that
+# just destroyed one can race on the rendezvous store's port and hang.
+_TRAIN_SCRIPT = """
+import json, os, sys
+import torch
+torch.set_num_threads(1)
+from eprecon.train.loop import TrainConfig, train
+
+out = sys.argv[2]
 cfg = TrainConfig.from_dict(json.loads(sys.argv[1]))
 r = train(cfg)
 with open(os.path.join(out, f"rank{r.rank}.json"), "w") as f:
-    json.dump({"mixed": mixed, "hash": r.weights_sha256, "rank": r.rank, "world": r.world_size,
+    json.dump({"hash": r.weights_sha256, "rank": r.rank, "world": r.world_size,
                "step": r.step, "stopped": r.stopped, "checkpoint": str(r.checkpoint),
                "final": str(r.final)}, f)
 """
@@ -75,18 +87,19 @@ def test_two_processes_keep_identical_replicas(data, tmp_path):
     run.mkdir()
     cfg = TrainConfig(str(data), str(run), preset="tiny", stage="all", max_steps=3,
                       warmup_steps=1, checkpoint_every_steps=1, progress=False, seed=0)
-    script = tmp_path / "ddp_script.py"
-    script.write_text(_SCRIPT)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
-         "2", str(script), json.dumps(cfg.to_dict()), str(run)],
-        env=env, cwd=REPO, capture_output=True, text=True, timeout=480)
-    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
+    for name, text in (("ddp_mixed.py", _SCRIPT), ("ddp_train.py", _TRAIN_SCRIPT)):
+        script = tmp_path / name
+        script.write_text(text)
+        proc = subprocess.run(
+            [sys.executable, "-m", "torch.distributed.run", "--standalone",
+             "--nproc_per_node", "2", str(script), json.dumps(cfg.to_dict()), str(run)],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, (name, proc.stdout[-3000:], proc.stderr[-3000:])
     ranks = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
 
     # (1) Parameters unused on one rank only still get the averaged gradient there.
-    m0, m1 = ranks[0]["mixed"], ranks[1]["mixed"]
+    m0, m1 = (json.loads((run / f"mixed{r}.json").read_text()) for r in (0, 1))
     assert m0["prior_voxels"] == 0 and m1["prior_voxels"] > 0
     assert m0["grad_none"] == m1["grad_none"]
     assert m0["hash"] == m1["hash"]
