@@ -30,11 +30,12 @@ def _configure_demo(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    # The demo needs the scene generator (data issue), the model with shipped weights
-    # (model issue) and the streaming runtime (pipeline issue); none has landed yet.
+    # The demo needs the shipped weights (model issue) and `eprecon run` (pipeline issue);
+    # the scene generator it will run on has landed.
     print(
-        "eprecon demo: not available yet: it needs the synthetic scene generator, the "
-        "trained weights and the streaming pipeline, which have not landed",
+        "eprecon demo: not available yet: it needs the shipped weights and `eprecon run`, "
+        "which have not landed (try `eprecon make-data --out out/data --scenes 1 "
+        "--preset tiny` meanwhile)",
         file=sys.stderr,
     )
     return 3
