@@ -267,6 +267,15 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-budget-s", default=None,
                         help="stop cleanly with a checkpoint before this many seconds")
     parser.add_argument("--seed", default="0", help="seed (default: 0)")
+    parser.add_argument("--warmup-steps", default="200",
+                        help="linear learning-rate warm-up (default: 200)")
+    parser.add_argument("--checkpoint-every", default="100",
+                        help="steps between periodic checkpoints (default: 100)")
+    parser.add_argument("--val-every", default="0",
+                        help="steps between validations (default 0: at each epoch's end "
+                             "and after the last step)")
+    parser.add_argument("--val-max-fragments", default=None,
+                        help="validate on at most this many fragments (default: all)")
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -292,6 +301,11 @@ def _run_train(args: argparse.Namespace) -> int:
     budget = (None if args.time_budget_s is None
               else _parse_positive_float("time-budget-s", args.time_budget_s))
     seed = _parse_int("seed", args.seed, 0)
+    warmup = _parse_int("warmup-steps", args.warmup_steps, 0)
+    ckpt_every = _parse_int("checkpoint-every", args.checkpoint_every, 1)
+    val_every = _parse_int("val-every", args.val_every, 0)
+    val_max = (None if args.val_max_fragments is None
+               else _parse_int("val-max-fragments", args.val_max_fragments, 1))
     if args.init is not None and not Path(args.init).is_file():
         raise UserError(f"--init {args.init} is not a file")
 
@@ -307,6 +321,8 @@ def _run_train(args: argparse.Namespace) -> int:
         config = TrainConfig(data_dir=str(data), out_dir=str(out), preset=args.preset,
                              stage=args.stage, init=args.init, epochs=epochs, max_steps=steps,
                              lr=lr, threads=threads, time_budget_s=budget, seed=seed,
+                             warmup_steps=warmup, checkpoint_every_steps=ckpt_every,
+                             val_every_steps=val_every, val_max_fragments=val_max,
                              progress=sys.stderr.isatty())
         result = train(config)
     except (DataError, CheckpointError, ValueError) as err:

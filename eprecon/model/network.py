@@ -181,7 +181,7 @@ class EPRecon(nn.Module):
         losses: dict[str, Tensor] = {"depth": l_d}
         total = w.depth * l_d
         if out.recon is not None:
-            rl = recon_losses(out.recon, targets)
+            rl = recon_losses(out.recon, targets, bands=self.config.recon.bands)
             losses.update(rl)
             total = total + w.occupancy * rl["occ"] + w.tsdf * rl["tsdf"]
         if out.panoptic is not None:

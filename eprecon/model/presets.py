@@ -8,8 +8,12 @@
   channels 48 / 24 / 16 (the fine level's sparse convs dominate inference); 40 queries
   and 3 decoder blocks, one per scale (a room fragment holds far fewer than 80 segments,
   and the fine-scale masked attention is the head's main cost); 16 similarity channels
-  and 2 deformable points in the depth prior (its budget is 15% of a fragment). The FBV
-  and voxel sizes are the paper's, so geometry and ground truth are shared.
+  and 2 deformable points in the depth prior (its budget is 15% of a fragment); occupancy
+  bands of 0.5 truncation at the coarse and medium levels (the finer level gets half the
+  voxels and still covers every fine voxel within ~8 cm of the surface) and training-time
+  caps of 24576 / 49152 voxels at the medium / fine levels (NeuralRecon's TRAIN_NUM_SAMPLE;
+  a step then takes ~2.6 s on 2 threads instead of 12-30 s). The FBV and voxel sizes are
+  the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
 
@@ -35,7 +39,8 @@ PRESETS: dict[str, ModelConfig] = {
         image_size=(240, 320),
         backbone=BackboneConfig(width_mult=1.0),
         depth_prior=DepthPriorConfig(channels=16, num_points=2, conv_channels=(16, 16)),
-        recon=ReconConfig(channels=(48, 24, 16)),
+        recon=ReconConfig(channels=(48, 24, 16), occupancy_band=(0.5, 0.5, 1.0),
+                          train_max_voxels=(None, 24576, 49152)),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32),
     ),

@@ -77,6 +77,19 @@ class ReconConfig:
         train_with_gt_occupancy: teacher forcing: in training mode and with targets
             given, the children of ground-truth occupied voxels go to the next level too.
             Never used at inference (no targets) nor in eval mode.
+        occupancy_band: per level, the |TSDF| (in that level's truncation) below which a
+            voxel counts as occupied, for the occupancy loss and teacher forcing; None:
+            1.0 at every level (NeuralRecon's band). A level's band decides how many
+            children the next level gets: a medium band of 0.5 (+-12 cm at 8 cm) still
+            covers every fine voxel within ~8 cm of the surface (a child's centre is at
+            most 3.5 cm from its parent's), and halves the fine level's voxels.
+        train_max_voxels: per level, a cap on the voxels that level works on in training
+            mode (None: no cap; NeuralRecon's TRAIN_NUM_SAMPLE). The parents are chosen
+            deterministically (no RNG in forward): up to a quarter of the budget goes to
+            predicted-occupied voxels that the ground truth says are free, highest logit
+            first (the hardest false positives), the rest to ground-truth occupied
+            voxels in an order hashed from their global coordinates (it changes with the
+            training augmentation). Never applied in eval mode: inference drops nothing.
     """
 
     level_factors: tuple[int, ...] = (4, 2, 1)
@@ -87,9 +100,21 @@ class ReconConfig:
     occ_threshold: float = 0.0
     max_depth_m: float = 3.0
     train_with_gt_occupancy: bool = True
+    occupancy_band: tuple[float, ...] | None = None
+    train_max_voxels: tuple[int | None, ...] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.level_factors)
+        if self.occupancy_band is not None and (
+                len(self.occupancy_band) != n
+                or any(not 0.0 < b <= 1.0 for b in self.occupancy_band)):
+            raise ValueError(f"occupancy_band needs one value in (0, 1] per level, got "
+                             f"{self.occupancy_band}")
+        if self.train_max_voxels is not None and (
+                len(self.train_max_voxels) != n
+                or any(c is not None and c < 1 for c in self.train_max_voxels)):
+            raise ValueError(f"train_max_voxels needs one positive cap (or None) per "
+                             f"level, got {self.train_max_voxels}")
         if n == 0 or len(self.feature_strides) != n or len(self.channels) != n:
             raise ValueError("level_factors, feature_strides and channels need one entry "
                              "per level")
@@ -108,6 +133,11 @@ class ReconConfig:
     @property
     def num_levels(self) -> int:
         return len(self.level_factors)
+
+    @property
+    def bands(self) -> tuple[float, ...]:
+        """The occupancy band of every level (see `occupancy_band`)."""
+        return self.occupancy_band or (1.0,) * self.num_levels
 
 
 # ----------------------------------------------------------------------------- functions
@@ -167,6 +197,47 @@ def select_children(coords: Tensor, keep: Tensor, factor: int, grid: VoxelGrid
     children, parent = child_coords(coords[rows], factor)
     inside = grid.contains(children)
     return children[inside], rows[parent[inside]]
+
+
+def _coord_hash(coords: Tensor) -> Tensor:
+    """(N,) int64 well-mixed hash of (N, 3) int64 coordinates (splitmix-style), for a
+    deterministic order that looks random."""
+    h = encode_coords(coords) * 0x9E3779B1 + 0x7F4A7C15
+    h = (h ^ (h >> 29)) * 0xBF58476D
+    h = h ^ (h >> 31)
+    return h & 0x7FFFFFFFFFFF
+
+
+def cap_parents(keep: Tensor, gt: Tensor, logits: Tensor, global_coords: Tensor,
+                max_parents: int) -> Tensor:
+    """Training-time cap on the parents whose children go to the next level.
+
+    Args:
+        keep: (N,) bool parents selected (predicted or ground-truth occupied).
+        gt: (N,) bool ground-truth occupied parents (a subset of `keep` under teacher
+            forcing; may be all False).
+        logits: (N,) float occupancy logits.
+        global_coords: (N, 3) int64 global voxel coordinates (for the hashed order).
+        max_parents: the most parents to keep.
+    Returns:
+        (N,) bool: `keep` itself when it holds at most `max_parents`, else a subset of
+        that many: up to a quarter false positives (kept, not `gt`) by descending logit,
+        then `gt` voxels in hashed order, then more false positives if `gt` runs out.
+    """
+    n = int(keep.sum())
+    if n <= max_parents:
+        return keep
+    fp = torch.nonzero(keep & ~gt).squeeze(1)
+    tp = torch.nonzero(keep & gt).squeeze(1)
+    fp = fp[torch.argsort(logits[fp].detach(), descending=True, stable=True)]
+    tp = tp[torch.argsort(_coord_hash(global_coords[tp]), stable=True)]
+    n_fp = min(fp.numel(), max_parents // 4)
+    n_tp = min(tp.numel(), max_parents - n_fp)
+    n_fp = min(fp.numel(), max_parents - n_tp)
+    out = torch.zeros_like(keep)
+    out[fp[:n_fp]] = True
+    out[tp[:n_tp]] = True
+    return out
 
 
 @dataclass(frozen=True)
@@ -277,7 +348,8 @@ def _signed_log(x: Tensor) -> Tensor:
 
 def recon_losses(output: ReconOutput, targets: list[LevelTargets],
                  pos_weight: float | None = None, *, pos_weight_scale: float = 1.5,
-                 pos_weight_range: tuple[float, float] = (1.0, 20.0)) -> dict[str, Tensor]:
+                 pos_weight_range: tuple[float, float] = (1.0, 5.0),
+                 bands: tuple[float, ...] | None = None) -> dict[str, Tensor]:
     """Occupancy BCE and log-L1 TSDF losses per level (EPRecon eq. 5-6), over the voxels
     each level worked on whose ground truth is observed.
 
@@ -287,13 +359,19 @@ def recon_losses(output: ReconOutput, targets: list[LevelTargets],
         pos_weight: BCE weight of occupied voxels; None: per level and batch,
             `pos_weight_scale * negatives / positives` clamped to `pos_weight_range`
             (computed without gradient; the voxel sets are mostly near the surface, yet
-            free space still outnumbers it).
+            free space still outnumbers it). The upper clamp is kept low: a large weight
+            makes an untrained net call everything occupied, and the next level's voxel
+            count (and step time) explodes.
+        bands: per level, |TSDF| below which the ground truth is occupied
+            (`ReconConfig.bands`); None: 1.0.
     Returns:
         `occ_l{i}`, `tsdf_l{i}` per level and their sums `occ`, `tsdf`: () float tensors;
         0 (with a gradient path to the outputs) for levels without observed voxels.
     """
     if len(targets) != len(output.levels):
         raise ValueError(f"{len(output.levels)} levels but {len(targets)} targets")
+    if bands is not None and len(bands) != len(targets):
+        raise ValueError(f"{len(bands)} occupancy bands for {len(targets)} levels")
     losses: dict[str, Tensor] = {}
     occ_total: Tensor | None = None
     tsdf_total: Tensor | None = None
@@ -309,7 +387,9 @@ def recon_losses(output: ReconOutput, targets: list[LevelTargets],
         if not bool(obs.any()):
             occ, tsd = zero, zero
         else:
-            gt_occ = tgt.occupied[c[:, 0], c[:, 1], c[:, 2]].to(logits.device)[obs].float()
+            band = 1.0 if bands is None else bands[i]
+            gt_occ = tgt.occupied_within(band)[c[:, 0], c[:, 1], c[:, 2]]
+            gt_occ = gt_occ.to(logits.device)[obs].float()
             gt_tsdf = tgt.tsdf[c[:, 0], c[:, 1], c[:, 2]].to(logits.device)[obs].float()
             with torch.no_grad():
                 if pos_weight is None:
@@ -505,14 +585,20 @@ class CoarseToFineRecon(nn.Module):
                 coords = clean_coords(init_coords.to(device), grid)
                 parent = None
             else:
+                factor = cfg.level_factors[i - 1] // cfg.level_factors[i]
                 with torch.no_grad():
                     keep = prev.occ_logits > cfg.occ_threshold
+                    c = prev.coords
+                    gt = torch.zeros_like(keep)
+                    if targets is not None and self.training:
+                        gt = targets[i - 1].occupied_within(cfg.bands[i - 1]).to(device)
+                        gt = gt[c[:, 0], c[:, 1], c[:, 2]]
                     if teacher:
-                        assert targets is not None
-                        occ = targets[i - 1].occupied.to(device)
-                        c = prev.coords
-                        keep = keep | occ[c[:, 0], c[:, 1], c[:, 2]]
-                factor = cfg.level_factors[i - 1] // cfg.level_factors[i]
+                        keep = keep | gt
+                    cap = cfg.train_max_voxels[i] if cfg.train_max_voxels else None
+                    if cap is not None and self.training:
+                        keep = cap_parents(keep, gt, prev.occ_logits, c + lattice_offset(
+                            prev.grid).to(device), max(1, cap // factor ** 3))
                 coords, rows = select_children(prev.coords, keep, factor, grid)
                 parent = torch.cat([prev.feats[rows], prev.tsdf[rows, None],
                                     prev.occ_logits[rows, None]], dim=1)

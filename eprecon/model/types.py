@@ -74,6 +74,11 @@ class LevelTargets:
         """(X, Y, Z) bool: observed voxels inside the truncation band (|tsdf| < 1)."""
         return self.observed & (self.tsdf.abs() < 1.0)
 
+    def occupied_within(self, band: float) -> Tensor:
+        """(X, Y, Z) bool: observed voxels with |tsdf| < `band` (in truncation units; 1.0
+        is `occupied`)."""
+        return self.observed & (self.tsdf.abs() < band)
+
 
 @dataclass
 class LevelOutput:

@@ -12,6 +12,7 @@ from eprecon.model.recon import (
     CoarseToFineRecon,
     ReconConfig,
     backproject_features,
+    cap_parents,
     gather_state,
     recon_losses,
     update_state,
@@ -311,3 +312,71 @@ def test_backprojected_mean_matches_masked_mean_var():
     assert 0 < int((count > 0).sum()) < coords.shape[0]  # some voxels seen, some not
     torch.testing.assert_close(got[:, :-1], mean)
     torch.testing.assert_close(got[:, -1], torch.log1p(count))
+
+
+def test_cap_parents_prefers_gt_then_hardest_false_positives():
+    n = 40
+    keep = torch.ones(n, dtype=torch.bool)
+    keep[:4] = False
+    gt = torch.zeros(n, dtype=torch.bool)
+    gt[:24] = True  # 20 kept gt (4..23), 16 false positives (24..39)
+    logits = torch.arange(n, dtype=torch.float32)
+    coords = torch.stack([torch.arange(n), torch.zeros(n, dtype=torch.long),
+                          torch.zeros(n, dtype=torch.long)], 1)
+    # Under the cap: unchanged.
+    assert torch.equal(cap_parents(keep, gt, logits, coords, 36), keep)
+    out = cap_parents(keep, gt, logits, coords, 12)
+    assert int(out.sum()) == 12 and not bool((out & ~keep).any())
+    # A quarter (3) of the budget: the false positives with the highest logits.
+    assert torch.nonzero(out & ~gt).squeeze(1).tolist() == [37, 38, 39]
+    assert int((out & gt).sum()) == 9
+    # Deterministic, and the gt choice follows the coordinates (augmentation moves them).
+    assert torch.equal(cap_parents(keep, gt, logits, coords, 12), out)
+    moved = cap_parents(keep, gt, logits, coords + torch.tensor([5, 3, 1]), 12)
+    assert not torch.equal(moved & gt, out & gt)
+    # Too few gt voxels: the budget goes to false positives.
+    few = torch.zeros(n, dtype=torch.bool)
+    few[4:6] = True
+    out = cap_parents(keep, few, logits, coords, 12)
+    assert int(out.sum()) == 12 and int((out & few).sum()) == 2
+
+
+def test_training_cap_and_band_limit_voxels_in_training_only():
+    tg = targets()
+    full = model(CFG).train()
+    force_occupancy(full, 10.0)
+    out, _ = full(fragment(), features(), INIT, ReconState(), tg)
+    assert [lvl.coords.shape[0] for lvl in out.levels] == [32, 256, 2048]
+    cfg = ReconConfig(channels=(8, 8, 8), train_max_voxels=(None, 80, 400))
+    m = model(cfg).train()
+    force_occupancy(m, 10.0)
+    out, _ = m(fragment(), features(), INIT, ReconState(), tg)
+    n = [lvl.coords.shape[0] for lvl in out.levels]
+    assert n[0] == 32 and 0 < n[1] <= 80 and 0 < n[2] <= 400
+    # Eval mode: never capped.
+    out, _ = m.eval()(fragment(), features(), INIT, ReconState(), tg)
+    assert [lvl.coords.shape[0] for lvl in out.levels] == [32, 256, 2048]
+    # A narrower band gives fewer teacher-forced children.
+    wide = model(CFG).train()
+    force_occupancy(wide, -10.0)
+    narrow = model(ReconConfig(channels=(8, 8, 8), occupancy_band=(0.3, 0.3, 1.0))).train()
+    force_occupancy(narrow, -10.0)
+    a, _ = wide(fragment(), features(), INIT, ReconState(), tg)
+    b, _ = narrow(fragment(), features(), INIT, ReconState(), tg)
+    assert 0 < b.levels[1].coords.shape[0] < a.levels[1].coords.shape[0]
+    with pytest.raises(ValueError):
+        ReconConfig(occupancy_band=(0.5, 0.5))
+    with pytest.raises(ValueError):
+        ReconConfig(train_max_voxels=(None, 0, 10))
+
+
+def test_losses_with_bands():
+    # Voxel tsdf 0.5: occupied with band 1.0, free with band 0.4.
+    out, tg = one_level([3.0, 3.0], [0.5, 0.1], [0.5, 0.1], [True, True])
+    wide = recon_losses(out, tg, pos_weight=1.0)
+    narrow = recon_losses(out, tg, pos_weight=1.0, bands=(0.4,))
+    assert wide["occ_l0"].item() == pytest.approx(math.log1p(math.exp(-3.0)), rel=1e-6)
+    assert narrow["occ_l0"].item() == pytest.approx(
+        (math.log1p(math.exp(3.0)) + math.log1p(math.exp(-3.0))) / 2, rel=1e-6)
+    with pytest.raises(ValueError):
+        recon_losses(out, tg, bands=(1.0, 1.0))
