@@ -276,6 +276,10 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
                              "and after the last step)")
     parser.add_argument("--val-max-fragments", default=None,
                         help="validate on at most this many fragments (default: all)")
+    parser.add_argument("--val-scenes", default="2",
+                        help="stage all: reconstruct this many whole validation scenes at "
+                             "each validation and log their eval metrics (F-score, mIoU, "
+                             "AP50, PQ) to val.csv; 0: losses only (default: 2)")
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -306,6 +310,7 @@ def _run_train(args: argparse.Namespace) -> int:
     val_every = _parse_int("val-every", args.val_every, 0)
     val_max = (None if args.val_max_fragments is None
                else _parse_int("val-max-fragments", args.val_max_fragments, 1))
+    val_scenes = _parse_int("val-scenes", args.val_scenes, 0)
     if args.init is not None and not Path(args.init).is_file():
         raise UserError(f"--init {args.init} is not a file")
 
@@ -324,7 +329,12 @@ def _run_train(args: argparse.Namespace) -> int:
                              warmup_steps=warmup, checkpoint_every_steps=ckpt_every,
                              val_every_steps=val_every, val_max_fragments=val_max,
                              progress=sys.stderr.isatty())
-        result = train(config)
+        hook = None
+        if config.stage == "all" and val_scenes > 0:
+            from eprecon.train.validate import scene_metrics
+
+            hook = scene_metrics(val_scenes)
+        result = train(config, hook)
     except (DataError, CheckpointError, ValueError) as err:
         raise UserError(str(err)) from None
     if result.rank == 0:

@@ -459,6 +459,10 @@ class FragmentDataset:
         """Scene names with at least one fragment, sorted as listed."""
         return [e.name for e in self._entries]
 
+    def scene_dir(self, name: str) -> Path:
+        """The folder of scene `name` (KeyError for a scene not in this dataset)."""
+        return self._by_name[name].scene_dir
+
     def scene_sequences(self) -> list[tuple[str, list[int]]]:
         """(scene, [fragment indices in order]) per scene, in listing order."""
         return [(e.name, [f.index for f in e.fragments]) for e in self._entries]

@@ -742,6 +742,7 @@ class _Trainer:
         row["fragments"] = int(vals.pop("fragments"))
         row.update(vals)
         if self.val_metrics_fn is not None:
+            self.module.eval()
             with torch.no_grad():
                 row.update({f"metric_{k}": float(v) for k, v in
                             self.val_metrics_fn(self.module, self.val, step).items()})

@@ -12,6 +12,7 @@ import sys
 import time
 
 import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -247,3 +248,18 @@ def test_cli_train(data, tmp_path, capsys):
         assert main(["train", *argv]) == 2, argv
         err = capsys.readouterr().err.strip()
         assert err.startswith("eprecon train: error: ") and "\n" not in err, err
+
+
+def test_validation_scene_metrics_logged(data, tmp_path):
+    from eprecon.train.validate import METRICS, scene_metrics
+
+    out = tmp_path / "valmetrics"
+    cfg = dict(RUN, max_steps=1, val_every_steps=1, accumulation_steps=1)
+    result = train(TrainConfig(str(data), str(out), **cfg), scene_metrics(1))
+    assert result.stopped == "done"
+    rows = _rows(out / "val.csv")
+    assert rows, "no validation row"
+    for key in METRICS:
+        value = float(rows[-1][f"metric_{key}"])
+        assert np.isfinite(value) and value >= 0.0, (key, value)
+    assert 0.0 <= float(rows[-1]["metric_fscore"]) <= 1.0

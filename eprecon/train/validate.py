@@ -1,0 +1,75 @@
+"""Validation metrics during training: whole validation scenes reconstructed by the model
+being trained and scored by `eprecon eval` (F-score, mIoU, AP50, PQ).
+
+    train(config, val_metrics_fn=scene_metrics(max_scenes=2))
+
+Each validation runs `eprecon.inference.reconstruct_sequence` on the raw frames of the
+first `max_scenes` validation scenes (no augmentation, eval mode), writes the prediction to
+a scratch folder and scores it against the scene's annotations. The ground truth's
+visibility (a render at every pose) is computed once per scene and kept by the closure.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eprecon.train.dataset import FragmentDataset
+
+# The figures logged per validation, from `SceneEvaluation.row` / `summarize`.
+METRICS = ("fscore", "precision", "recall", "miou", "ap50", "pq")
+
+
+def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
+                      fragment_size: int = 9) -> Path:
+    """Reconstruct one scene folder (any reader layout) and write its prediction folder."""
+    from eprecon.data.readers import open_sequence
+    from eprecon.eval.evaluate import save_prediction
+    from eprecon.fusion.scene import SceneConfig
+    from eprecon.inference import InferenceConfig, reconstruct_sequence, views_of_reader
+
+    reader = open_sequence(scene_dir, load_depth=False, load_labels=False)
+    views = views_of_reader(reader)
+    config = InferenceConfig(fragment_size=fragment_size,
+                             fbv_z_min_m=-0.2 if reader.up_axis == "+z" else None,
+                             scene=SceneConfig(voxel_size_m=model.config.voxel_size_m))
+    device = next(model.parameters()).device
+    out = reconstruct_sequence(model, views, config, device)
+    return save_prediction(out_dir / scene_dir.name, out.mesh, out.instances)
+
+
+def scene_metrics(max_scenes: int = 2):
+    """A `val_metrics_fn` for `eprecon.train.loop.train` (see the module docstring)."""
+    from eprecon.eval.evaluate import (
+        EvalConfig,
+        evaluate_prediction,
+        load_ground_truth,
+        load_prediction,
+        summarize,
+    )
+
+    config = EvalConfig()
+    cache: dict[str, Any] = {}
+
+    def fn(model: Any, dataset: FragmentDataset, step: int) -> dict[str, float]:
+        evals = []
+        with tempfile.TemporaryDirectory(prefix="eprecon_val_") as tmp:
+            for name in dataset.scenes[:max_scenes]:
+                scene_dir = dataset.scene_dir(name)
+                if name not in cache:
+                    cache[name] = load_ground_truth(scene_dir, config)
+                pred_dir = predict_scene_dir(model, scene_dir, Path(tmp))
+                evals.append(evaluate_prediction(load_prediction(pred_dir), cache[name],
+                                                 config))
+        summary = summarize(evals)
+        out = {}
+        for key in METRICS:
+            value = summary.get(key)
+            if isinstance(value, (int, float)) and np.isfinite(value):
+                out[key] = float(value)
+        return out
+
+    return fn
