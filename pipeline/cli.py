@@ -27,18 +27,108 @@ class Subcommand:
 
 def _configure_demo(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+    parser.add_argument("--checkpoint", default=None, metavar="F",
+                        help="weights (default: the shipped weights/eprecon_cpu.safetensors)")
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    # The demo needs the shipped weights (model issue) and `eprecon run` (pipeline issue);
-    # the scene generator it will run on has landed.
-    print(
-        "eprecon demo: not available yet: it needs the shipped weights and `eprecon run`, "
-        "which have not landed (try `eprecon make-data --out out/data --scenes 1 "
-        "--preset tiny` meanwhile)",
-        file=sys.stderr,
-    )
-    return 3
+    from pipeline.run import DemoConfig, RunError, demo, metrics_line
+
+    def say(line: str) -> None:
+        print(f"eprecon demo: {line}", file=sys.stderr)
+
+    try:
+        result = demo(DemoConfig(out_dir=args.out, checkpoint=args.checkpoint), say)
+    except RunError as err:
+        if err.kind == "stage":
+            print(f"eprecon demo: error: {err}", file=sys.stderr)
+            return 1
+        raise UserError(str(err)) from None
+    out = result.run.out_dir
+    for w in result.run.warnings:
+        say(f"warning: {w}")
+    s = result.run.summary
+    t = result.seconds
+    print(f"scene:   {result.scene_dir} ({s['frames']} frames, {s['keyframes']} keyframes, "
+          f"{s['fragments']} fragments)")
+    print(f"outputs: {out}/ (mesh.ply, instances.json, scannet/, poses.txt, summary.json, "
+          f"metrics.json, recording.rrd, recording.mcap)")
+    print(f"time:    scene {t['scene_s']:.0f} s, pipeline {t['run_s']:.0f} s "
+          f"({s['keyframes_per_s']:.2f} keyframes/s), evaluation {t['eval_s']:.0f} s")
+    print()
+    print(metrics_line(result.metrics))
+    print()
+    print(f"open the recording: rerun {out / 'recording.rrd'}")
+    return 130 if result.run.interrupted else 0
+
+
+def _configure_run(parser: argparse.ArgumentParser) -> None:
+    # Values are parsed in `_run_run`, as for make-data: every bad argument is one line.
+    parser.add_argument("input", nargs="?", default=None, metavar="INPUT",
+                        help="a video file, a dataset folder, or an MCAP recording of ours")
+    parser.add_argument("--out", default=None, metavar="DIR", help="output folder (required)")
+    parser.add_argument("--poses", default=None, metavar="F",
+                        help="poses: a text file with one camera-to-world 4x4 per line (16 "
+                             "numbers, row-major), a ScanNet pose folder, a .log, a TUM "
+                             "trajectory, a COLMAP model or a dataset (default: the input's "
+                             "own, else structure from motion)")
+    parser.add_argument("--intrinsics", default=None, metavar="F",
+                        help="a 3x3 or 4x4 matrix text file, or fx,fy,cx,cy (inputs without "
+                             "their own; default: a 60 deg field-of-view guess)")
+    parser.add_argument("--checkpoint", default=None, metavar="F",
+                        help="weights (default: the shipped weights/eprecon_cpu.safetensors)")
+    parser.add_argument("--camera-height", default="1.5", metavar="M",
+                        help="structure from motion: the cameras' height above the floor, "
+                             "which sets the scale (default: 1.5)")
+    parser.add_argument("--scale", default=None, metavar="S",
+                        help="metres per unit of the poses (replaces --camera-height)")
+    parser.add_argument("--sync", action="store_true",
+                        help="run the stages in order in one thread (debugging)")
+    parser.add_argument("--threads", default=None, metavar="N", help="torch threads")
+    parser.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
+    parser.add_argument("--no-mcap", action="store_true", help="do not write recording.mcap")
+    parser.add_argument("--bf16", action="store_true",
+                        help="run the network under bfloat16 autocast")
+
+
+def _run_run(args: argparse.Namespace) -> int:
+    if not args.input:
+        raise UserError("INPUT is required (a video file, a dataset folder or a recording)")
+    if not args.out:
+        raise UserError("--out is required")
+    camera_height = _parse_positive_float("camera-height", args.camera_height)
+    scale = None if args.scale is None else _parse_positive_float("scale", args.scale)
+    threads = None if args.threads is None else _parse_int("threads", args.threads, 1)
+
+    import os
+
+    from pipeline.run import RunConfig, RunError, run
+
+    # FFmpeg prints its own complaints about a broken video ("moov atom not found") on
+    # stderr, beside our one-line error; the reader reports skipped frames itself.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    config = RunConfig(input=args.input, out_dir=args.out, poses=args.poses,
+                       intrinsics=args.intrinsics, checkpoint=args.checkpoint,
+                       camera_height_m=camera_height, scale=scale, sync=args.sync,
+                       threads=threads, rrd=not args.no_rrd, mcap=not args.no_mcap,
+                       bf16=args.bf16)
+    try:
+        result = run(config)
+    except RunError as err:
+        if err.kind == "stage":
+            print(f"eprecon run: error: {err}", file=sys.stderr)
+            return 1
+        raise UserError(str(err)) from None
+    for w in result.warnings:
+        print(f"eprecon run: warning: {w}", file=sys.stderr)
+    s = result.summary
+    print(f"{s['frames']} frames ({s['skipped_frames']} skipped), {s['keyframes']} keyframes, "
+          f"{s['fragments']} fragments in {s['wall_s']:.1f} s ({s['keyframes_per_s']:.2f} "
+          f"keyframes/s, peak {s['peak_rss_mb']:.0f} MB); poses: {s['pose_source']}")
+    print(f"wrote {result.out_dir}/: " + ", ".join(sorted(result.files)))
+    if "recording.rrd" in result.files:
+        print(f"open the recording: rerun {result.files['recording.rrd']}")
+    return 130 if result.interrupted else 0
 
 
 def _configure_info(parser: argparse.ArgumentParser) -> None:
@@ -276,6 +366,9 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
                              "and after the last step)")
     parser.add_argument("--val-max-fragments", default=None,
                         help="validate on at most this many fragments (default: all)")
+    parser.add_argument("--no-depth-prior", action="store_true",
+                        help="stage all: start reconstruction from every in-view coarse "
+                             "voxel instead of the depth prior's selection")
     parser.add_argument("--val-scenes", default="2",
                         help="stage all: reconstruct this many whole validation scenes at "
                              "each validation and log their eval metrics (F-score, mIoU, "
@@ -328,6 +421,7 @@ def _run_train(args: argparse.Namespace) -> int:
                              lr=lr, threads=threads, time_budget_s=budget, seed=seed,
                              warmup_steps=warmup, checkpoint_every_steps=ckpt_every,
                              val_every_steps=val_every, val_max_fragments=val_max,
+                             use_depth_prior=False if args.no_depth_prior else None,
                              progress=sys.stderr.isatty())
         hook = None
         if config.stage == "all" and val_scenes > 0:
@@ -348,8 +442,10 @@ def _run_train(args: argparse.Namespace) -> int:
 
 
 _SUBCOMMANDS: tuple[Subcommand, ...] = (
-    Subcommand("demo", "run the whole pipeline on the embedded default scene", _configure_demo,
-               _run_demo),
+    Subcommand("demo", "run the whole pipeline on a generated room and score it",
+               _configure_demo, _run_demo),
+    Subcommand("run", "reconstruct a video, dataset folder or recording into a labelled mesh",
+               _configure_run, _run_run),
     Subcommand("info", "print versions, threads and devices", _configure_info, _run_info),
     Subcommand("make-data", "generate synthetic scenes in ScanNet's layout",
                _configure_make_data, _run_make_data),

@@ -128,6 +128,9 @@ class TrainConfig:
         val_max_fragments: cap on validation fragments (None: the whole val split).
         augment: training augmentation (None: none).
         image_size: (H, W) override of the preset's.
+        use_depth_prior: override of the preset's `use_depth_prior` (None: the preset's).
+            False trains reconstruction from every in-view coarse voxel (a superset of
+            any depth prior's selection, so a prior can prune the start at inference).
         freeze_depth_prior: stage "all" only; None = freeze when starting from `init`.
         freeze_backbone: stage "all" only: freeze the image backbone too.
         find_unused_parameters: DDP option (parts of the net may see no voxels on a
@@ -162,6 +165,7 @@ class TrainConfig:
     val_max_fragments: int | None = None
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
     image_size: tuple[int, int] | None = None
+    use_depth_prior: bool | None = None
     freeze_depth_prior: bool | None = None
     freeze_backbone: bool = False
     find_unused_parameters: bool = True
@@ -598,6 +602,8 @@ class _Trainer:
         mcfg = get_preset(cfg.preset)
         if cfg.image_size is not None:
             mcfg = dataclasses.replace(mcfg, image_size=tuple(cfg.image_size))
+        if cfg.use_depth_prior is not None:
+            mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(cfg.use_depth_prior))
         self.model_config: ModelConfig = mcfg
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
                                     cfg.seed, cfg.gt_root)

@@ -1,0 +1,88 @@
+"""Quality of a checkpoint on held-out scenes, scored by `eprecon eval`.
+
+Reconstructs every scene of a split (default: `test` of the dataset's splits.json, rooms
+never seen in training) with `eprecon.inference` and prints the metrics table; with
+`--ablations` also the inference-time Table V variants that need no retraining:
+
+- `no_depth_prior`: the coarse level starts from every coarse voxel a view sees (the
+  network's `use_depth_prior=False`), as NeuralRecon does, with the same weights.
+
+    python benchmarks/quality.py --data data/train --checkpoint weights/eprecon_cpu.safetensors
+    python benchmarks/quality.py --scenes data/heldout/scene0000_00 ... --out out/quality
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import torch
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", type=Path, default=Path("weights/eprecon_cpu.safetensors"))
+    parser.add_argument("--data", type=Path, help="dataset folder with splits.json")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--scenes", type=Path, nargs="*", default=[],
+                        help="scene folders (instead of --data/--split)")
+    parser.add_argument("--max-scenes", type=int, default=None)
+    parser.add_argument("--out", type=Path, default=Path("out/quality"))
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--ablations", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    from eprecon.eval.evaluate import EvalConfig, evaluate_many, write_metrics
+    from eprecon.eval.report import format_table
+    from eprecon.inference import load_model
+    from eprecon.train.dataset import read_splits
+    from eprecon.train.validate import predict_scene_dir
+
+    scenes = list(args.scenes)
+    if args.data is not None:
+        splits = read_splits(args.data / "splits.json")
+        scenes += [args.data / name for name in splits[args.split]]
+    if args.max_scenes:
+        scenes = scenes[:args.max_scenes]
+    if not scenes:
+        parser.error("no scenes: give --data or --scenes")
+    net = load_model(args.checkpoint)
+    variants = {"full": net}
+    if args.ablations:
+        cfg = dataclasses.replace(net.config, use_depth_prior=False)
+        from eprecon.model.network import EPRecon
+
+        ablated = EPRecon(cfg)
+        ablated.load_state_dict(net.state_dict())
+        variants["no_depth_prior"] = ablated.eval()
+    config = EvalConfig()
+    results = {}
+    for name, model in variants.items():
+        out = args.out / name
+        pairs = []
+        t0 = time.perf_counter()
+        for scene in scenes:
+            t = time.perf_counter()
+            pred = predict_scene_dir(model, scene, out)
+            print(f"[{name}] {scene.name}: reconstructed in {time.perf_counter() - t:.1f} s",
+                  flush=True)
+            pairs.append((pred, scene))
+        recon_s = time.perf_counter() - t0
+        evals, summary = evaluate_many(pairs, config)
+        print(f"== {name} ({len(scenes)} scenes, {recon_s:.0f} s reconstruction)")
+        print(format_table([e.row for e in evals], summary))
+        write_metrics(out / "metrics.json", evals, summary, config)
+        results[name] = {k: summary.get(k) for k in
+                         ("fscore", "precision", "recall", "acc_cm", "comp_cm", "miou",
+                          "ap50", "pq", "pq_things", "pq_stuff")}
+    print(json.dumps(results, indent=1, default=str))
+    (args.out / "summary.json").write_text(json.dumps(results, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,643 @@
+"""`eprecon run` and `eprecon demo`: the whole streaming pipeline on one input.
+
+    summary = run(RunConfig("walk.mp4", "out/walk", poses="poses.txt"))
+
+The graph is capture -> pose -> keyframes -> depth_prior -> recon -> panoptic -> fusion,
+one thread per stage (or all in order in the calling thread with `sync=True`; the outputs
+are the same). Every stage records to `recording.rrd` / `recording.mcap` unless turned off.
+
+Outputs in the output folder (`eprecon.eval` reads the first two):
+- `mesh.ply`: the scene mesh, world frame of the poses, metres, vertex `label` (NYU40)
+  and `instance`; `instances.json`: `[{"id", "label", "score"}]`;
+- `scannet/`: the ScanNet benchmark export (`eprecon.eval.scannet_export`), written when
+  the input is a ScanNet-layout folder with its `_vh_clean_2` mesh and its own poses
+  (the format labels *that* mesh's vertices, so nothing else can be exported);
+- `poses.txt`: one line per posed frame: the frame's index in the stream (the recording's
+  `frame` timeline), then its camera-to-world 4x4, 16 numbers, row-major;
+- `recording.rrd`, `recording.mcap`;
+- `summary.json`: counts (frames, keyframes, fragments, skipped_frames), how the poses
+  were got (pose_source, scale), wall_s, keyframes_per_s, peak_rss_mb, and per stage
+  the p50 / p95 / max of its per-message process times (`stages`).
+
+Nothing already in the folder is damaged by a failed run: inputs, poses and weights are
+checked before anything is written; outputs are written into a staging folder inside the
+output folder and moved into place (`os.replace`, atomic per file) only when the run has
+finished; the recordings are written as `recording.partial.*` and renamed at the end, so
+a failed or killed run leaves its partial recording beside the last good one. Ctrl-C
+drains the graph (the fragment in flight finishes) and then writes the scene so far.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import resource
+import secrets
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eprecon.data.frames import DataError
+from pipeline.graph import Graph, StageError, Timings
+from pipeline.messages import FrameMsg
+
+log = logging.getLogger(__name__)
+
+# The shipped weights, relative to the repository root (the parent of `pipeline/`).
+SHIPPED_CHECKPOINT = Path("weights") / "eprecon_cpu.safetensors"
+RECORDING_NAME = "recording"
+_PARTIAL = f"{RECORDING_NAME}.partial"
+
+# The demo: a generated room in ScanNet's layout at the size the `cpu` preset works at.
+DEMO_FRAMES = 120
+DEMO_SEED = 0
+DEMO_SIZE = (320, 240)
+
+
+def repo_root() -> Path:
+    """The folder holding the `pipeline` package (the repository root of a checkout)."""
+    return Path(__file__).resolve().parent.parent
+
+
+def shipped_checkpoint() -> Path:
+    """Where the shipped weights live: `weights/eprecon_cpu.safetensors` in the repo."""
+    return repo_root() / SHIPPED_CHECKPOINT
+
+
+class RunError(Exception):
+    """A run that could not be done or did not finish. `str()` is one line.
+
+    Attributes:
+        kind: "input" (bad input, weights or output folder: nothing was written) or
+            "stage" (a stage raised while running).
+    """
+
+    def __init__(self, message: str, kind: str = "input") -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One `eprecon run`.
+
+    Attributes:
+        input: a video file, a dataset folder (any supported layout) or an MCAP
+            recording of ours.
+        out_dir: the output folder (created).
+        poses: a pose file or folder (any format `load_poses` reads); None: the input's
+            own poses, else structure from motion.
+        intrinsics: for inputs without their own: a 3x3 / 4x4 matrix file or
+            "fx,fy,cx,cy".
+        checkpoint: the weights; None: the shipped ones (`shipped_checkpoint()`).
+        camera_height_m: SfM only: the cameras' median height above the floor.
+        scale: metres per unit of the poses (`--scale`); for SfM it replaces the height.
+        sync: run every stage in order in this thread.
+        threads: torch intra-op threads during the run (None: leave as is).
+        rrd, mcap: write the Rerun / MCAP recording.
+        bf16: run the network under bfloat16 autocast.
+        device: torch device of the network ("cpu", "cuda").
+        queue_size: capacity of the queues between stages.
+        progress: progress bars on stderr; None: when stderr is a terminal.
+        max_frames: read at most this many frames.
+        handle_sigint: Ctrl-C drains the graph (main thread only).
+    """
+
+    input: str | Path
+    out_dir: str | Path
+    poses: str | Path | None = None
+    intrinsics: str | None = None
+    checkpoint: str | Path | None = None
+    camera_height_m: float = 1.5
+    scale: float | None = None
+    sync: bool = False
+    threads: int | None = None
+    rrd: bool = True
+    mcap: bool = True
+    bf16: bool = False
+    device: str = "cpu"
+    queue_size: int = 4
+    progress: bool | None = None
+    max_frames: int | None = None
+    handle_sigint: bool = True
+
+
+@dataclass
+class RunSummary:
+    """What a run did.
+
+    Attributes:
+        out_dir: the output folder.
+        files: output name -> path of what was written.
+        summary: the contents of summary.json.
+        interrupted: drained by Ctrl-C before the input's end (the outputs hold the scene
+            so far).
+        warnings: one line each (skipped frames, guessed intrinsics, ...).
+    """
+
+    out_dir: Path
+    files: dict[str, Path]
+    summary: dict[str, Any]
+    interrupted: bool
+    warnings: list[str] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------- observer
+
+
+class _RunObserver:
+    """The graph's observer for a run: forwards to the recorder, keeps the poses used,
+    drives the progress bars. Each method is called from one stage's thread only."""
+
+    def __init__(self, recorder: Any, progress: bool, frames_total: int | None) -> None:
+        self.recorder = recorder
+        self.poses: list[tuple[int, np.ndarray]] = []
+        self.frames_bar = self.fragments_bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.frames_bar = tqdm(total=frames_total, desc="frames", unit="frame",
+                                   position=0, leave=True)
+            self.fragments_bar = tqdm(desc="fragments", unit="fragment", position=1,
+                                      leave=True)
+
+    def on_output(self, stage: str, msg: Any) -> None:
+        self.recorder.on_output(stage, msg)
+        if stage == "pose" and isinstance(msg, FrameMsg):
+            if msg.world_from_cam is not None:
+                self.poses.append((msg.index, msg.world_from_cam))
+            if self.frames_bar is not None:
+                self.frames_bar.update(1)
+        elif stage == "fusion" and self.fragments_bar is not None:
+            self.fragments_bar.update(1)
+
+    def on_timing(self, stage: str, msg: Any, process_ms: float, wait_ms: float) -> None:
+        self.recorder.on_timing(stage, msg, process_ms, wait_ms)
+
+    def on_fragment_done(self, fragment: int) -> None:
+        self.recorder.on_fragment_done(fragment)
+
+    def close(self) -> None:
+        for bar in (self.frames_bar, self.fragments_bar):
+            if bar is not None:
+                bar.close()
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def stage_percentiles(timings: Timings) -> dict[str, dict[str, float]]:
+    """Per stage: calls, p50 / p95 / max / mean of the per-message process ms, total s
+    and mean input wait ms (from the per-call lists `Timings` keeps)."""
+    out: dict[str, dict[str, float]] = {}
+    for t in timings:
+        ms = np.asarray(t.process_ms, dtype=np.float64)
+        if ms.size:
+            p50, p95 = (float(v) for v in np.percentile(ms, [50, 95]))
+        else:
+            p50 = p95 = 0.0
+        out[t.name] = {"calls": t.calls, "p50_ms": round(p50, 3), "p95_ms": round(p95, 3),
+                       "max_ms": round(t.max_ms, 3), "mean_ms": round(t.mean_ms, 3),
+                       "total_s": round(t.total_ms / 1000.0, 3),
+                       "mean_wait_ms": round(t.mean_wait_ms, 3)}
+    return out
+
+
+def peak_rss_mb() -> float:
+    """The process's peak resident memory so far, MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Linux reports KiB, macOS bytes.
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
+
+
+def _check_pose_numbers(path: Path) -> None:
+    """A NaN in a pose text file is corruption, not ScanNet's -inf "no pose" mark: refuse
+    it (the pose readers leave such a frame unposed, silently)."""
+    if not path.is_file():
+        return
+    from eprecon.data.readers.common import read_numbers
+
+    try:
+        rows = read_numbers(path)
+    except DataError:
+        return  # not a plain text file of numbers: the pose reader reports it
+    for line, values in rows:
+        if any(math.isnan(v) for v in values):
+            raise DataError(path, "a pose holds NaN (mark a frame without a pose with "
+                                  "-inf, as ScanNet does)", line=line)
+
+
+def _check_intrinsics_text(spec: str) -> None:
+    """"fx,fy,cx,cy" given on the command line: four finite numbers, positive focals."""
+    if Path(spec).exists():
+        return
+    try:
+        values = [float(v) for v in spec.replace(",", " ").split()]
+    except ValueError:
+        raise RunError(f"--intrinsics {spec!r}: expected a matrix file or 'fx,fy,cx,cy'"
+                       ) from None
+    if len(values) != 4:
+        raise RunError(f"--intrinsics {spec!r}: expected a matrix file or 'fx,fy,cx,cy' "
+                       f"(4 numbers), got {len(values)} numbers")
+    if not all(math.isfinite(v) for v in values):
+        raise RunError(f"--intrinsics {spec!r}: values must be finite")
+    if values[0] <= 0 or values[1] <= 0:
+        raise RunError(f"--intrinsics {spec!r}: focal lengths must be positive, got "
+                       f"fx={values[0]:g}, fy={values[1]:g}")
+
+
+def _check_out_dir(out: Path) -> None:
+    """Before anything is read: the output folder is a folder or can be made one."""
+    if out.exists() and not out.is_dir():
+        raise RunError(f"--out {out}: exists and is not a folder")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RunError(f"--out {out}: cannot be created ({parent} is not a folder)")
+
+
+def _prepare_out_dir(out: Path) -> Path:
+    """Create the output folder and a staging folder in it; a one-line error when the
+    folder cannot be written."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        staging = out / f".eprecon-run-{os.getpid()}-{secrets.token_hex(4)}"
+        staging.mkdir()
+        probe = staging / "probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise RunError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+    return staging
+
+
+def _load_net(config: RunConfig) -> tuple[Any, Path]:
+    from eprecon.inference import load_model
+    from eprecon.model.checkpoint import CheckpointError
+
+    if config.checkpoint is None:
+        path = shipped_checkpoint()
+        if not path.is_file():
+            raise RunError(f"{path}: the shipped weights are not available yet (not "
+                           f"trained or not installed); pass --checkpoint FILE")
+    else:
+        path = Path(config.checkpoint)
+    try:
+        net = load_model(path, config.device)
+    except CheckpointError as err:
+        raise RunError(str(err)) from None
+    return net, path
+
+
+def _write_text(path: Path, text: str) -> None:
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _poses_text(poses: Sequence[tuple[int, np.ndarray]]) -> str:
+    # repr() of a float is its shortest exact decimal: the file round-trips bit for bit.
+    lines = [f"{index} " + " ".join(repr(float(v)) for v in np.asarray(m).reshape(16))
+             for index, m in sorted(poses, key=lambda p: p[0])]
+    return "".join(line + "\n" for line in lines)
+
+
+def _scannet_export(staging: Path, input_path: Path, mesh: Any,
+                    instances: dict[int, tuple[int, float]]) -> Path | None:
+    """The benchmark files of a ScanNet-layout input (see the module docstring)."""
+    from eprecon.data.annotations import find_label_files
+    from eprecon.eval.scannet_export import write_scannet_submission
+    from eprecon.eval.transfer import mesh_vertex_normals, nearest_vertex
+    from eprecon.geometry.ply import PlyError, read_ply
+
+    labels_ply = find_label_files(input_path).labels_ply
+    if labels_ply is None:
+        return None
+    try:
+        gt = read_ply(labels_ply)
+    except PlyError as err:
+        log.warning("no ScanNet export: %s", err)
+        return None
+    n = gt.num_vertices
+    if mesh.num_vertices == 0 or n == 0:
+        sem, ins = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    else:
+        idx = nearest_vertex(mesh.vertices, gt.vertices, mesh_vertex_normals(mesh),
+                             mesh_vertex_normals(gt))
+        sem = mesh.labels.astype(np.int64)[idx]
+        ins = mesh.instances.astype(np.int64)[idx]
+        ins[~np.isin(ins, np.array(sorted(instances), dtype=np.int64))] = 0
+    folder = staging / "scannet"
+    write_scannet_submission(folder, input_path.name, sem, ins, instances)
+    return folder
+
+
+def _move_into_place(staging: Path, out: Path, names: Sequence[str]) -> dict[str, Path]:
+    """Move the staged outputs into `out`: files by `os.replace` (atomic each), folders
+    by renaming the old one aside first."""
+    placed = {}
+    for name in names:
+        src, dst = staging / name, out / name
+        if src.is_dir():
+            old = out / f".{name}.old-{secrets.token_hex(4)}"
+            if dst.exists():
+                dst.rename(old)
+            src.rename(dst)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(src, dst)
+        placed[name] = dst
+    return placed
+
+
+# --------------------------------------------------------------------------- run
+
+
+def run(config: RunConfig) -> RunSummary:
+    """Run the pipeline on one input and write its outputs (see the module docstring).
+
+    Raises:
+        RunError: bad input, weights or output folder (nothing written), a stage that
+            raised (the outputs are left as they were; the partial recording is kept as
+            `recording.partial.*`), or an input without a single fragment.
+        KeyboardInterrupt: a second Ctrl-C (nothing written but the partial recording).
+    """
+    import torch
+
+    from eprecon.eval.evaluate import save_prediction
+    from eprecon.fusion.scene import SceneConfig
+    from pipeline.record.tee import Recorder
+    from pipeline.stages.capture import CaptureStage
+    from pipeline.stages.fusion import FusionStage
+    from pipeline.stages.keyframes import KeyframeStage
+    from pipeline.stages.model import model_stages
+    from pipeline.stages.pose import make_pose_stage
+
+    t_start = time.perf_counter()
+    out = Path(config.out_dir)
+    _check_out_dir(out)
+    if config.intrinsics is not None:
+        _check_intrinsics_text(str(config.intrinsics))
+    try:
+        if config.poses is not None:
+            _check_pose_numbers(Path(config.poses))
+        capture = CaptureStage(config.input, intrinsics=config.intrinsics,
+                               max_frames=config.max_frames)
+        pose = make_pose_stage(capture, poses=config.poses, scale=config.scale,
+                               camera_height_m=config.camera_height_m)
+    except DataError as err:
+        raise RunError(str(err)) from None
+    net, checkpoint = _load_net(config)
+    mc = net.config
+    keyframes = KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,
+                              dims=tuple(mc.fbv_dims),
+                              fbv_z_min_m=-0.2 if getattr(pose, "z_up", False) else None)
+    fusion = FusionStage(SceneConfig(voxel_size_m=mc.voxel_size_m))
+
+    staging = _prepare_out_dir(out)
+    try:
+        recorder = (Recorder.open(out, rrd=config.rrd, mcap=config.mcap, name=_PARTIAL)
+                    if config.rrd or config.mcap else Recorder())
+    except OSError as err:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise RunError(f"--out {out}: cannot write the recording ({err})") from None
+    # Stages were built before the recorder so that bad input fails before anything is
+    # written; they log through their `recorder` attribute.
+    capture.recorder = pose.recorder = keyframes.recorder = fusion.recorder = recorder
+    models = model_stages(net, bf16=config.bf16, recorder=recorder)
+    stages = [capture, pose, keyframes, *models, fusion]
+
+    progress = sys.stderr.isatty() if config.progress is None else config.progress
+    observer = _RunObserver(recorder, progress, capture.frames_listed)
+    threads_before = torch.get_num_threads()
+    if config.threads is not None:
+        torch.set_num_threads(int(config.threads))
+    threads_used = torch.get_num_threads()
+    graph = Graph(stages, queue_size=config.queue_size, observer=observer,
+                  keep_outputs=False)
+    t_graph = time.perf_counter()
+    try:
+        result = graph.run(sync=config.sync, handle_sigint=config.handle_sigint)
+    except StageError as err:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise RunError(str(err), kind="stage") from err
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    finally:
+        graph_s = time.perf_counter() - t_graph
+        observer.close()
+        torch.set_num_threads(threads_before)
+        recorder.close()
+
+    cap_summary = capture.summary()
+    pose_summary = pose.summary()
+    scene = fusion.result()
+    if scene.fragments == 0:
+        shutil.rmtree(staging, ignore_errors=True)
+        if result.interrupted:
+            raise KeyboardInterrupt
+        raise RunError(
+            f"{config.input}: nothing to reconstruct: {cap_summary.frames_read} frames "
+            f"read, {pose_summary.posed} with a pose, {len(keyframes.keyframe_indices)} "
+            f"keyframes (a fragment needs {keyframes.min_fragment_size})")
+
+    warnings = []
+    if cap_summary.frames_skipped:
+        why = ", ".join(f"{n} {r}" for r, n in sorted(cap_summary.skipped.items()))
+        warnings.append(f"{config.input}: skipped {cap_summary.frames_skipped} unreadable "
+                        f"frame(s) ({why})")
+    unposed = sum(pose_summary.unposed.values())
+    if unposed:
+        warnings.append(f"{unposed} frame(s) without a pose were left out ("
+                        + ", ".join(f"{n} {r}" for r, n in sorted(
+                            pose_summary.unposed.items())) + ")")
+    warnings += [f"{config.input}: {n}" for n in cap_summary.notes]
+    if result.interrupted:
+        warnings.append(f"interrupted: the outputs hold the first {scene.fragments} "
+                        f"fragment(s)")
+
+    # -- outputs, staged then moved into place
+    try:
+        save_prediction(staging, scene.mesh, scene.instances)
+        _write_text(staging / "poses.txt", _poses_text(observer.poses))
+        names = ["mesh.ply", "instances.json", "poses.txt"]
+        exported = None
+        if capture.kind == "scannet" and pose_summary.method == "dataset":
+            exported = _scannet_export(staging, Path(config.input), scene.mesh,
+                                       scene.instances)
+            if exported is not None:
+                names.append("scannet")
+        kf = len(keyframes.keyframe_indices)
+        wall_s = time.perf_counter() - t_start
+        summary = {
+            "input": str(config.input),
+            "input_kind": capture.kind,
+            "out": str(out),
+            "checkpoint": str(checkpoint),
+            "model": mc.name,
+            "frames": cap_summary.frames_read,
+            "posed_frames": pose_summary.posed,
+            "keyframes": kf,
+            "fragments": scene.fragments,
+            "skipped_frames": cap_summary.frames_skipped,
+            "skipped": dict(cap_summary.skipped),
+            "pose_source": pose_summary.method,
+            "pose": pose_summary.as_dict(),
+            "scale": pose_summary.scale,
+            "scale_from": pose_summary.scale_from,
+            "interrupted": result.interrupted,
+            "wall_s": round(wall_s, 3),
+            "graph_s": round(graph_s, 3),
+            "keyframes_per_s": round(kf / wall_s, 3) if wall_s > 0 else 0.0,
+            "peak_rss_mb": round(peak_rss_mb(), 1),
+            "stages": stage_percentiles(result.timings),
+            "queue_high_water": result.queue_high_water,
+            "mesh": {"vertices": scene.mesh.num_vertices, "faces": scene.mesh.num_faces},
+            "instances": len(scene.instances),
+            "scene_voxels": scene.scene.num_voxels,
+            "scannet_export": "scannet" if exported is not None else None,
+            "mode": "sync" if config.sync else "threaded",
+            "threads": threads_used,
+            "bf16": config.bf16,
+            "device": config.device,
+            "notes": list(cap_summary.notes) + list(pose_summary.notes),
+        }
+        _write_text(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
+        names.append("summary.json")
+        files = _move_into_place(staging, out, names)
+    except OSError as err:
+        raise RunError(f"--out {out}: cannot write the outputs ({err})") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    for ext, enabled in (("rrd", config.rrd), ("mcap", config.mcap)):
+        partial = out / f"{_PARTIAL}.{ext}"
+        if enabled and partial.is_file():
+            final = out / f"{RECORDING_NAME}.{ext}"
+            os.replace(partial, final)
+            files[f"{RECORDING_NAME}.{ext}"] = final
+    return RunSummary(out, files, summary, result.interrupted, warnings)
+
+
+# --------------------------------------------------------------------------- demo
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """`eprecon demo`: a generated room, the whole pipeline, its metrics.
+
+    Attributes:
+        out_dir: outputs; the scene goes to `out_dir/scene/scene0000_00` (kept and
+            reused by later demos).
+        checkpoint: the weights; None: the shipped ones.
+        frames, seed, size: the generated walk (default 120 frames, seed 0, 320 x 240,
+            the `cpu` preset's input size).
+        progress: bars and step lines on stderr; None: when stderr is a terminal.
+    """
+
+    out_dir: str | Path = "out/demo"
+    checkpoint: str | Path | None = None
+    frames: int = DEMO_FRAMES
+    seed: int = DEMO_SEED
+    size: tuple[int, int] = DEMO_SIZE
+    progress: bool | None = None
+
+
+@dataclass
+class DemoResult:
+    """The demo's run, its scene and its metrics (a `metrics.json` row)."""
+
+    run: RunSummary
+    scene_dir: Path
+    metrics: dict[str, Any]
+    metrics_path: Path
+    seconds: dict[str, float]
+
+
+def demo_scene(root: Path, frames: int, seed: int, size: tuple[int, int]) -> Path:
+    """The demo's scene folder, generated unless it is already there (generation is
+    atomic, so a folder that exists is complete)."""
+    import dataclasses
+
+    from eprecon.data.synthetic import generate_scene, get_preset
+
+    scene = root / "scene0000_00"
+    if (scene / "scene.json").is_file():
+        return scene
+    preset = dataclasses.replace(get_preset("default"), width=size[0], height=size[1])
+    return generate_scene(root, 0, frames=frames, seed=seed, preset=preset)
+
+
+def demo(config: DemoConfig, say: Any = None) -> DemoResult:
+    """Generate (or reuse) the demo scene, run the pipeline on it, evaluate the result.
+
+    Args:
+        say: called with one line per step (e.g. `print`); None: quiet.
+    Raises:
+        RunError: see `run`; the weights are checked before the scene is generated.
+    """
+    from eprecon.eval.evaluate import EvalConfig, EvalInputError, evaluate_many, write_metrics
+    from eprecon.model.checkpoint import CheckpointError, read_checkpoint
+
+    say = say or (lambda line: None)
+    out = Path(config.out_dir)
+    _check_out_dir(out)
+    checkpoint = Path(config.checkpoint) if config.checkpoint is not None \
+        else shipped_checkpoint()
+    if config.checkpoint is None and not checkpoint.is_file():
+        raise RunError(f"{checkpoint}: the shipped weights are not available yet (not "
+                       f"trained or not installed); pass --checkpoint FILE")
+    try:
+        read_checkpoint(checkpoint)
+    except CheckpointError as err:
+        raise RunError(str(err)) from None
+    seconds = {}
+    t0 = time.perf_counter()
+    try:
+        (out / "scene").mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+    say(f"scene: {config.frames} frames at {config.size[0]}x{config.size[1]} in "
+        f"{out / 'scene'} (generated once, then reused)")
+    scene = demo_scene(out / "scene", config.frames, config.seed, config.size)
+    seconds["scene_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    say(f"running the pipeline with {checkpoint}")
+    summary = run(RunConfig(scene, out, checkpoint=checkpoint, progress=config.progress))
+    seconds["run_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    say("evaluating against the scene's ground truth")
+    eval_config = EvalConfig()
+    try:
+        evaluations, pooled = evaluate_many([(out, scene)], eval_config)
+    except EvalInputError as err:
+        raise RunError(str(err)) from None
+    metrics_path = write_metrics(out / "metrics.json", evaluations, pooled, eval_config)
+    seconds["eval_s"] = time.perf_counter() - t0
+    return DemoResult(summary, scene, evaluations[0].row, metrics_path, seconds)
+
+
+def metrics_line(row: dict[str, Any]) -> str:
+    """The demo's table: F-score, mIoU, AP50, PQ (and the geometry behind F)."""
+    def fmt(key: str, spec: str) -> str:
+        v = row.get(key)
+        return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) \
+            else spec.format(v)
+
+    cols = [("F-score", fmt("fscore", "{:.3f}")), ("Prec", fmt("precision", "{:.3f}")),
+            ("Rec", fmt("recall", "{:.3f}")), ("mIoU", fmt("miou", "{:.1f}")),
+            ("AP50", fmt("ap50", "{:.3f}")), ("PQ", fmt("pq", "{:.1f}"))]
+    widths = [max(len(h), len(v)) for h, v in cols]
+    head = "  ".join(h.rjust(w) for (h, _), w in zip(cols, widths))
+    body = "  ".join(v.rjust(w) for (_, v), w in zip(cols, widths))
+    return f"{head}\n{body}\n(mIoU, PQ in percent; F-score at 5 cm)"
