@@ -678,6 +678,20 @@ class _SparseConvBase(SparseModule):
         self.bias = nn.Parameter(torch.empty(out_channels, **factory)) if bias else None
         self.reset_parameters()
 
+    def _params_for(self, x: SparseVoxelTensor
+                    ) -> tuple[SparseVoxelTensor, Tensor, Tensor | None]:
+        """Inputs and parameters in one dtype. Under autocast (CPU or CUDA) that is the
+        autocast dtype, as for nn.Conv3d: the functional ops require matching dtypes, and
+        autocast cannot cast for them because they are not dispatcher ops."""
+        dev = x.feats.device.type
+        if dev in ("cpu", "cuda") and torch.is_autocast_enabled(dev):
+            dt = torch.get_autocast_dtype(dev)
+            if x.feats.dtype != dt:
+                x = x.replace_feats(x.feats.to(dt))
+            bias = None if self.bias is None else self.bias.to(dt)
+            return x, self.weight.to(dt), bias
+        return x, self.weight, self.bias
+
     def reset_parameters(self) -> None:
         # nn.Conv3d's default (kaiming_uniform with a = sqrt(5)): U(-1/sqrt(fan_in), ..).
         bound = 1.0 / math.sqrt(self.weight.shape[0] * self.in_channels)
@@ -711,7 +725,8 @@ class SubmanifoldConv3d(_SparseConvBase):
         self.dilation = _check_pos_int(dilation, "dilation")
 
     def forward(self, x: SparseVoxelTensor) -> SparseVoxelTensor:
-        return submanifold_conv3d(x, self.weight, self.bias, self.dilation)
+        x, weight, bias = self._params_for(x)
+        return submanifold_conv3d(x, weight, bias, self.dilation)
 
 
 class SparseConvDown3d(_SparseConvBase):
@@ -731,7 +746,8 @@ class SparseConvDown3d(_SparseConvBase):
         self.stride = _check_pos_int(stride, "stride")
 
     def forward(self, x: SparseVoxelTensor) -> SparseVoxelTensor:
-        return sparse_conv3d_down(x, self.weight, self.bias, self.kernel_size, self.stride)
+        x, weight, bias = self._params_for(x)
+        return sparse_conv3d_down(x, weight, bias, self.kernel_size, self.stride)
 
 
 class SparseConvTransposeUp3d(_SparseConvBase):
@@ -755,8 +771,9 @@ class SparseConvTransposeUp3d(_SparseConvBase):
         x: SparseVoxelTensor,
         out_coords: Tensor | SparseVoxelTensor | CoordinateCache | None = None,
     ) -> SparseVoxelTensor:
+        x, weight, bias = self._params_for(x)
         return sparse_conv_transpose3d_up(
-            x, self.weight, self.bias, self.kernel_size, self.stride, out_coords
+            x, weight, bias, self.kernel_size, self.stride, out_coords
         )
 
 

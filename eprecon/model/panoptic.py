@@ -536,7 +536,8 @@ class VoxelImageAttention(nn.Module):
             pts = views.grid[v, idx].to(query.dtype)[:, None, None, :] + off[idx]
             samples = sample_features(values[v], pts.transpose(0, 1))  # (H, M, P, d/H)
             mixed = (samples * attn[idx].transpose(0, 1).unsqueeze(-1)).sum(2)
-            out = out.index_add(0, idx, mixed.transpose(0, 1).reshape(idx.numel(), d))
+            out = out.index_add(0, idx, mixed.transpose(0, 1).reshape(idx.numel(), d)
+                                .to(out.dtype))
         count = views.valid.sum(0).clamp_min(1).to(query.dtype)
         return out / count.unsqueeze(-1)
 

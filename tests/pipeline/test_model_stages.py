@@ -217,9 +217,6 @@ def test_bfloat16_tensors_are_recorded_bit_for_bit(net, windows):
     assert torch.equal(back.prior.logits, p.prior.logits)
 
 
-@pytest.mark.xfail(raises=TypeError, strict=True,
-                   reason="eprecon's sparse convs refuse autocast's bfloat16 features "
-                          "against float32 weights (predict_fragment(bf16=True) fails too)")
 def test_bfloat16_autocast_runs_the_model_stages(net, windows):
     msgs = [windows[0]]
     for s in model_stages(net, bf16=True):
