@@ -26,11 +26,15 @@ def test_unknown_command_fails():
     assert exc.value.code == 2
 
 
-def test_demo_says_what_is_missing(capsys):
-    code = main(["demo"])
+def test_demo_without_weights_is_one_line(capsys, monkeypatch, tmp_path):
+    import pipeline.run
+
+    missing = tmp_path / "weights" / "eprecon_cpu.safetensors"
+    monkeypatch.setattr(pipeline.run, "shipped_checkpoint", lambda: missing)
+    code = main(["demo", "--out", str(tmp_path / "demo")])
     assert code != 0
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "not available yet" in err
+    assert err.count("\n") == 1 and str(missing) in err
 
 
 def test_info_runs(capsys):
