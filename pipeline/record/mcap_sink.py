@@ -38,7 +38,6 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
-from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
@@ -133,6 +132,66 @@ def quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _field(number: int, payload: bytes) -> bytes:
+    """One length-delimited protobuf field (wire type 2)."""
+    return _varint((number << 3) | 2) + _varint(len(payload)) + payload
+
+
+def _repeated_doubles(number: int, values: np.ndarray) -> bytes:
+    """A repeated message field whose messages hold only double fields 1..k (foxglove
+    Point3 / Color), all written, from (N, k) values; built with numpy, not per object."""
+    n, k = values.shape
+    body = 9 * k  # per double: tag byte + 8 bytes
+    dt = np.dtype([("tag", "u1"), ("len", "u1"),
+                   *[item for j in range(k) for item in ((f"k{j}", "u1"), (f"v{j}", "<f8"))]])
+    assert body < 128 and number < 16  # one-byte tags and lengths
+    rec = np.empty(n, dtype=dt)
+    rec["tag"] = (number << 3) | 2
+    rec["len"] = body
+    for j in range(k):
+        rec[f"k{j}"] = ((j + 1) << 3) | 1
+        rec[f"v{j}"] = values[:, j]
+    return rec.tobytes()
+
+
+def encode_mesh_update(entity: Any, vertices: np.ndarray, rgb: np.ndarray,
+                       faces: np.ndarray) -> bytes:
+    """Serialized `foxglove.SceneUpdate` with `entity` holding one triangle list.
+
+    Equal, once parsed, to building the TriangleListPrimitive from Point3 / Color objects,
+    but encoded with numpy: a 340k-vertex mesh takes ~0.1 s instead of ~2.5 s of Python
+    object construction while holding the GIL (which stalls the other stages).
+
+    Args:
+        entity: a SceneEntity without triangles (timestamp, frame_id, id set).
+        vertices: (N, 3) float, metres; rgb: (N, 3) uint8; faces: (F, 3) integer.
+    """
+    tri = TriangleListPrimitive.DESCRIPTOR.fields_by_name
+    ent = SceneEntity.DESCRIPTOR.fields_by_name
+    upd = SceneUpdate.DESCRIPTOR.fields_by_name
+    head = TriangleListPrimitive(pose=_identity_pose()).SerializeToString()
+    points = _repeated_doubles(tri["points"].number, np.asarray(vertices, np.float64))
+    rgba = np.concatenate([np.asarray(rgb, np.float64) / 255.0,
+                           np.ones((len(rgb), 1))], axis=1)
+    colors = _repeated_doubles(tri["colors"].number, rgba)
+    idx = np.ascontiguousarray(np.asarray(faces).reshape(-1), dtype="<u4").tobytes()
+    prim = head + points + colors + (_field(tri["indices"].number, idx) if idx else b"")
+    entity_bytes = entity.SerializeToString() + _field(ent["triangles"].number, prim)
+    return _field(upd["entities"].number, entity_bytes)
+
+
 def _identity_pose() -> Pose:
     return Pose(position=Vector3(x=0.0, y=0.0, z=0.0),
                 orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
@@ -171,14 +230,17 @@ class McapSink:
 
     # -- writing
 
-    def _write(self, topic: str, message: Any, timestamp_s: float) -> None:
-        """Write one protobuf message; the caller holds the lock."""
+    def _write(self, topic: str, message: Any, timestamp_s: float,
+               data: bytes | None = None) -> None:
+        """Write one protobuf message; the caller holds the lock. `message` is a message,
+        or its class when `data` holds its serialized bytes already."""
         if self._closed:
             raise RuntimeError(f"{self.path}: the MCAP recording is closed")
-        name = type(message).DESCRIPTOR.full_name
+        cls = message if isinstance(message, type) else type(message)
+        name = cls.DESCRIPTOR.full_name
         if topic not in self._channels:
             if name not in self._schemas:
-                self._schemas[name] = register_schema(self._writer, type(message))
+                self._schemas[name] = register_schema(self._writer, cls)
             channel = self._writer.register_channel(topic=topic, message_encoding="protobuf",
                                                     schema_id=self._schemas[name])
             self._channels[topic] = (channel, name)
@@ -188,7 +250,7 @@ class McapSink:
             raise TypeError(f"topic {topic} carries {expected}, not {name}")
         t = _ns(timestamp_s)
         self._writer.add_message(channel_id=channel, log_time=t, publish_time=t,
-                                 data=message.SerializeToString(),
+                                 data=message.SerializeToString() if data is None else data,
                                  sequence=self._sequence[topic])
         self._sequence[topic] += 1
 
@@ -303,18 +365,11 @@ class McapSink:
             rgb = mesh.colors
         else:
             rgb = np.full((mesh.num_vertices, 3), 180, dtype=np.uint8)
-        v = mesh.vertices.astype(np.float64)
-        rgbf = rgb.astype(np.float64) / 255.0
-        prim = TriangleListPrimitive(
-            pose=_identity_pose(),
-            points=[Point3(x=p[0], y=p[1], z=p[2]) for p in v.tolist()],
-            colors=[Color(r=c[0], g=c[1], b=c[2], a=1.0) for c in rgbf.tolist()],
-            indices=mesh.faces.reshape(-1).astype(np.int64).tolist())
         entity = SceneEntity(timestamp=_timestamp(timestamp_s),
-                             frame_id=paths.FOXGLOVE_WORLD_FRAME, id="mesh",
-                             triangles=[prim])
+                             frame_id=paths.FOXGLOVE_WORLD_FRAME, id="mesh")
+        data = encode_mesh_update(entity, mesh.vertices, rgb, mesh.faces)
         with self._lock:
-            self._write(paths.TOPIC_MESH, SceneUpdate(entities=[entity]), timestamp_s)
+            self._write(paths.TOPIC_MESH, SceneUpdate, timestamp_s, data=data)
 
     def log_fbv(self, fragment: int, grid: VoxelGrid, timestamp_s: float = 0.0) -> None:
         """The fragment bounding volume as a translucent cube."""

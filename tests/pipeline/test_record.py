@@ -304,3 +304,34 @@ def test_recorder_flushes_when_the_last_stage_finishes_a_fragment(tmp_path):
     recorder.close()
     assert Recorder().enabled is False
     Recorder().log_frame(_frame(0))  # no sinks: a no-op
+
+
+def test_numpy_encoded_mesh_update_equals_the_object_built_message():
+    from foxglove_schemas_protobuf.Color_pb2 import Color
+    from foxglove_schemas_protobuf.Point3_pb2 import Point3
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrimitive
+
+    from pipeline.record.mcap_sink import _identity_pose, _timestamp, encode_mesh_update
+
+    g = np.random.default_rng(0)
+    v = g.normal(size=(50, 3))
+    v[3] = 0.0  # zeros are omitted by protobuf's own encoder; both must parse the same
+    rgb = g.integers(0, 256, (50, 3)).astype(np.uint8)
+    faces = g.integers(0, 50, (30, 3))
+    entity = SceneEntity(timestamp=_timestamp(1.5), frame_id="world", id="mesh")
+    fast = SceneUpdate.FromString(encode_mesh_update(entity, v, rgb, faces))
+    rgbf = rgb.astype(np.float64) / 255.0
+    slow_entity = SceneEntity(timestamp=_timestamp(1.5), frame_id="world", id="mesh",
+                              triangles=[TriangleListPrimitive(
+                                  pose=_identity_pose(),
+                                  points=[Point3(x=a, y=b, z=c) for a, b, c in v.tolist()],
+                                  colors=[Color(r=r, g=gg, b=b, a=1.0)
+                                          for r, gg, b in rgbf.tolist()],
+                                  indices=faces.reshape(-1).tolist())])
+    assert fast == SceneUpdate(entities=[slow_entity])
+    empty = SceneUpdate.FromString(encode_mesh_update(entity, np.zeros((0, 3)),
+                                                      np.zeros((0, 3), np.uint8),
+                                                      np.zeros((0, 3), np.int64)))
+    assert len(empty.entities[0].triangles[0].points) == 0
