@@ -134,7 +134,17 @@ class EPRecon(nn.Module):
         return self.backbone(images)
 
     def prior(self, inp: FragmentInput, features: list[Tensor]) -> DepthPriorOutput:
-        """Depth prior of the fragment (or, without it, every coarse voxel in view)."""
+        """Depth prior of the fragment (or, without it, every coarse voxel in view).
+
+        Without the depth prior, in eval mode the prior is not computed at all (its
+        `coords` and `logits` are empty): nothing uses it, and it costs ~40% of the
+        backbone's time. In training mode it still runs, for its loss's report.
+        """
+        if not self.config.use_depth_prior and not self.training:
+            grid = inp.fbv.coarser(self.depth_prior.config.level_factor)
+            dev = inp.images.device
+            return DepthPriorOutput(grid, torch.zeros((0, 3), dtype=torch.int64, device=dev),
+                                    torch.zeros(0, device=dev), self._coarse_in_view(inp))
         out = self.depth_prior(features, inp.intrinsics, inp.world_from_cam, inp.fbv,
                                inp.image_size)
         if self.config.use_depth_prior:

@@ -82,6 +82,14 @@ def test_without_depth_prior_starts_from_every_voxel_in_view():
         prior = net.prior(fragment(), net.encode(fragment().images))
     assert prior.coarse_coords.shape[0] > 0
     assert (prior.coarse_coords < 4).all()
+    # Eval mode skips the unused prior; training mode runs it (same start voxels).
+    assert prior.coords.shape == (0, 3) and prior.logits.shape == (0,)
+    with torch.no_grad():
+        trained = net.train().prior(fragment(), net.encode(fragment().images))
+    assert trained.coords.shape[0] > 0
+    assert torch.equal(trained.coarse_coords, prior.coarse_coords)
+    out, _ = net.eval()(fragment(), ReconState())
+    assert out.recon is not None and out.panoptic is not None
 
 
 def test_config_json_round_trip():
