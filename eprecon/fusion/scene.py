@@ -26,7 +26,8 @@ is linear in A's voxels (times log of the scene size) and independent of how man
 the scene holds: no pairwise voxel-distance matrix, no loop over the map's instances (which
 is what the released code does, the inefficiency the paper names). IoU = |A n B| / |A u B|
 with |B| from the instance table, which `fuse` keeps up to date from the voxels it touches.
-A merges into its best same-class candidate above the threshold, else it becomes a new
+A merges into its best same-class candidate above the threshold (or, with
+`merge_containment`, one that holds most of A: see `SceneConfig`), else it becomes a new
 global instance. Stuff (wall, floor) carries instance 0 and never becomes an instance.
 
 IoU is counted on cells of `iou_factor` fine voxels per axis (1: the fine voxels; 2: 8 cm
@@ -79,6 +80,12 @@ class SceneConfig:
             `trunc_voxels * voxel_size_m` (as the fine level predicts it), in [-1, 1].
         merge_iou: a fragment instance merges into a scene instance of the same class when
             their IoU exceeds this (paper: 0.05).
+        merge_containment: ... or when at least this fraction of the fragment instance's
+            cells lie on the scene instance (None: the paper's IoU rule alone). A fragment
+            that sees only the edge of a large object predicts a sliver whose IoU with the
+            whole object is tiny although every voxel of it lies on the object; the
+            paper's rule makes it a new instance (6 of 24 objects split so in a benchmark
+            scene). Among the candidates that pass, the highest IoU wins.
         iou_factor: IoU is counted on cells of this many fine voxels per axis (1: fine).
         combine: "replace": the newest fragment's values replace the scene's at every voxel
             it predicts (occupied: set, free: removed). The fine level's GRU has already
@@ -96,6 +103,7 @@ class SceneConfig:
     voxel_size_m: float = 0.04
     trunc_voxels: float = 3.0
     merge_iou: float = 0.05
+    merge_containment: float | None = 0.5
     iou_factor: int = 1
     combine: Combine = "replace"
     max_weight: float = 64.0
@@ -110,6 +118,9 @@ class SceneConfig:
             raise ValueError(f"trunc_voxels must be positive, got {self.trunc_voxels}")
         if not 0.0 <= self.merge_iou < 1.0:
             raise ValueError(f"merge_iou must lie in [0, 1), got {self.merge_iou}")
+        if self.merge_containment is not None and not 0.0 < self.merge_containment <= 1.0:
+            raise ValueError(f"merge_containment must lie in (0, 1] or be None, got "
+                             f"{self.merge_containment}")
         if isinstance(self.iou_factor, bool) or not isinstance(self.iou_factor, int) \
                 or not 1 <= self.iou_factor <= 8:
             raise ValueError(f"iou_factor must be an int in [1, 8], got {self.iou_factor!r}")
@@ -590,7 +601,10 @@ def _match_instances(state: SceneState, keys: Tensor, local: Tensor, labels: Ten
     inter = inter.to(torch.float64)
     iou = inter / (size_a[cand_a].to(torch.float64) + size_b.to(torch.float64) - inter)
     same = state.instances.labels[rows] == labels[cand_a - 1]
-    iou_same = torch.where(same, iou, -1.0)
+    passes = iou > cfg.merge_iou
+    if cfg.merge_containment is not None:
+        passes = passes | (inter / size_a[cand_a].to(torch.float64) >= cfg.merge_containment)
+    iou_same = torch.where(same & passes, iou, -1.0)
     # Best same-class candidate per local id (ties: the smaller global id).
     best = torch.full((lut.numel(),), -1.0, dtype=torch.float64)
     best = best.scatter_reduce(0, cand_a, iou_same, reduce="amax")
@@ -600,7 +614,12 @@ def _match_instances(state: SceneState, keys: Tensor, local: Tensor, labels: Ten
     best_g = best_g.scatter_reduce(0, cand_a, torch.where(is_best, cand_g, big), reduce="amin")
 
     best_p, best_gp = best[present], best_g[present]
-    merged = best_p > cfg.merge_iou
+    merged = best_p >= 0.0  # some same-class candidate passed
+    if cfg.merge_containment is not None:
+        # Report the best same-class IoU even where no candidate passed (diagnostics).
+        any_best = torch.full((lut.numel(),), -1.0, dtype=torch.float64).scatter_reduce(
+            0, cand_a, torch.where(same, iou, -1.0), reduce="amax")
+        best_p = torch.where(merged, best_p, any_best[present])
     n_new = int((~merged).sum())
     next_id = state.next_instance_id + n_new
     glob = best_gp.clone()

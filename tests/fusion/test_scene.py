@@ -483,3 +483,27 @@ def test_the_largest_tensor_probe_sees_a_pairwise_matrix():
     with mode:
         torch.cdist(torch.zeros(300, 3), torch.zeros(200, 3))
     assert mode.largest == 60000
+
+
+def test_a_sliver_on_a_large_instance_merges_by_containment():
+    s, _ = fuse(empty_scene(), voxel_fragment(B_CUBE, CHAIR, 1, [CHAIR]))
+    sliver = box_voxels((20, 20, 20), (22, 25, 25))  # 50 voxels, all on B: IoU 0.05
+    _, d = fuse(s, voxel_fragment(sliver, CHAIR, 1, [CHAIR], index=1))
+    g, merged, iou = d.merges.as_dict()[1]
+    assert merged and g == 1 and iou == pytest.approx(50 / 1000)
+    # The paper's rule alone (IoU > 0.05) makes it a new instance.
+    paper = empty_scene(SceneConfig(merge_containment=None))
+    s, _ = fuse(paper, voxel_fragment(B_CUBE, CHAIR, 1, [CHAIR]))
+    _, d = fuse(s, voxel_fragment(sliver, CHAIR, 1, [CHAIR], index=1))
+    assert d.merges.as_dict()[1][:2] == (2, False)
+    # Another class never merges, however contained.
+    s, _ = fuse(empty_scene(), voxel_fragment(B_CUBE, CHAIR, 1, [CHAIR]))
+    _, d = fuse(s, voxel_fragment(sliver, TABLE, 1, [TABLE], index=1))
+    assert d.merges.as_dict()[1][1] is False
+    # Half of A on B: exactly the containment threshold (IoU 50 / 1050 < 0.05) merges.
+    half = box_voxels((28, 20, 20), (32, 25, 25))  # 100 voxels, 50 on B
+    _, d = fuse(fuse(empty_scene(), voxel_fragment(B_CUBE, CHAIR, 1, [CHAIR]))[0],
+                voxel_fragment(half, CHAIR, 1, [CHAIR], index=1))
+    assert d.merges.as_dict()[1][1] is True  # 50 / 100 = 0.5 >= 0.5
+    with pytest.raises(ValueError):
+        SceneConfig(merge_containment=0.0)
