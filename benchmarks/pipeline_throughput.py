@@ -25,15 +25,21 @@ TARGET_KEYFRAMES_PER_S = 6.0
 TARGET_PEAK_MB = 4096.0
 
 
-def make_scene(work: Path, frames: int, size: tuple[int, int], seed: int) -> Path:
-    """A generated room (default preset at `size`), reused when already there."""
+def make_scene(work: Path, frames: int, size: tuple[int, int], seed: int,
+               room_m: float | None = None) -> Path:
+    """A generated room (default preset at `size`; `room_m`: a square room of that side),
+    reused when already there."""
     from eprecon.data.synthetic import generate_scene, get_preset
 
-    root = work / f"data_{frames}f_{size[0]}x{size[1]}_s{seed}"
+    tag = f"_room{room_m:g}m" if room_m else ""
+    root = work / f"data_{frames}f_{size[0]}x{size[1]}_s{seed}{tag}"
     scene = root / "scene0000_00"
     if (scene / "scene.json").is_file():
         return scene
     preset = dataclasses.replace(get_preset("default"), width=size[0], height=size[1])
+    if room_m:
+        preset = dataclasses.replace(preset, layout=dataclasses.replace(
+            preset.layout, side_m=(room_m, room_m), l_shape_prob=0.0))
     t0 = time.perf_counter()
     scene = generate_scene(root, 0, frames=frames, seed=seed, preset=preset)
     print(f"generated {scene} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
@@ -48,6 +54,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=300, help="generated walk length")
     parser.add_argument("--size", default="640x480", help="generated image size WxH")
     parser.add_argument("--seed", type=int, default=0, help="generator seed")
+    parser.add_argument("--room-m", type=float, default=10.0,
+                        help="side of the generated square room, metres (default 10: the "
+                             "memory target's room)")
+    parser.add_argument("--generate-only", action="store_true",
+                        help="make the scene and stop")
     parser.add_argument("--work", type=Path, default=Path("/tmp/eprecon_bench"),
                         help="where the scene and the run's outputs go")
     parser.add_argument("--checkpoint", default=None, help="weights (default: the shipped)")
@@ -59,7 +70,10 @@ def main(argv: list[str] | None = None) -> int:
 
     w, h = (int(v) for v in args.size.lower().split("x"))
     args.work.mkdir(parents=True, exist_ok=True)
-    scene = args.scene or make_scene(args.work, args.frames, (w, h), args.seed)
+    scene = args.scene or make_scene(args.work, args.frames, (w, h), args.seed, args.room_m)
+    if args.generate_only:
+        print(scene)
+        return 0
     out = args.work / "out"
     cmd = [sys.executable, "-m", "pipeline.cli", "run", str(scene / "video.mp4"),
            "--poses", str(scene / "pose"),

@@ -46,6 +46,17 @@ class DepthPriorConfig:
             after one erosion; erosion is left out because with a recall-oriented
             threshold it removes thin structures).
         max_depth_m: views do not see voxels farther than this.
+        inputs: what the 3D convolutions see per voxel: "var" (the paper: the variance of
+            the views' similarity features) or "mean_var" (also their mean and log1p of
+            the view count). On our generated rooms the variance alone hardly separates
+            surface from free space (a linear probe's AUC 0.55; the raw RGB variance's
+            0.63: large textureless walls look alike from every view), so the prior
+            learns next to nothing from it.
+        loss: "log_l1" (eq. 3) or "bce" (binary cross-entropy of the logit against the
+            same soft target 1 - |TSDF|). Eq. 3 compares sigmoid outputs with an L1, whose
+            gradient vanishes with the sigmoid once a voxel's logit is very negative; as
+            most voxels are free, training drives the logits there and stalls (measured:
+            the loss plateaus after ~400 steps with every probability < 0.3).
     """
 
     channels: int = 32
@@ -58,6 +69,14 @@ class DepthPriorConfig:
     threshold: float = 0.3
     dilations: int = 1
     max_depth_m: float = 3.0
+    inputs: str = "var"
+    loss: str = "log_l1"
+
+    def __post_init__(self) -> None:
+        if self.inputs not in ("var", "mean_var"):
+            raise ValueError(f"inputs must be 'var' or 'mean_var', got {self.inputs!r}")
+        if self.loss not in ("log_l1", "bce"):
+            raise ValueError(f"loss must be 'log_l1' or 'bce', got {self.loss!r}")
 
 
 @dataclass
@@ -151,7 +170,7 @@ class DepthPrior(nn.Module):
         ])
         self.sampler = DeformableViewSampler(c, config.num_points, config.max_offset_px)
         layers: list[nn.Module] = []
-        c_in = c
+        c_in = c if config.inputs == "var" else 2 * c + 1
         for c_out in config.conv_channels:
             layers += [SubmanifoldConv3d(c_in, c_out, 3, bias=False), nn.BatchNorm1d(c_out),
                        nn.ReLU(inplace=True)]
@@ -191,7 +210,9 @@ class DepthPrior(nn.Module):
             return DepthPriorOutput(grid, empty, sim.new_zeros(0), empty)
         valid = views.valid[:, keep]
         per_view = self.sampler(sim, views.grid[:, keep], valid)
-        _, var, _ = masked_mean_var(per_view, valid)
+        mean, var, count = masked_mean_var(per_view, valid)
+        if cfg.inputs == "mean_var":
+            var = torch.cat([var, mean, torch.log1p(count).unsqueeze(1).to(var.dtype)], 1)
         x = self.convs(SparseVoxelTensor(coords, var))
         logits = self.head(x.feats).squeeze(-1)
         coarse = self.select(coords, logits, grid)
@@ -212,8 +233,10 @@ class DepthPrior(nn.Module):
         return torch.nonzero(occ[0, 0] > 0)
 
 
-def depth_prior_loss(logits: Tensor, target_tsdf: Tensor, observed: Tensor) -> Tensor:
-    """EPRecon eq. 3: |log(sigmoid(O) + 1) - log(2 - |T|)|, averaged over voxels.
+def depth_prior_loss(logits: Tensor, target_tsdf: Tensor, observed: Tensor,
+                     kind: str = "log_l1") -> Tensor:
+    """EPRecon eq. 3: |log(sigmoid(O) + 1) - log(2 - |T|)|, averaged over voxels; or, with
+    `kind="bce"`, the binary cross-entropy of O against 1 - |T| (see DepthPriorConfig).
 
     Args:
         logits: (N,) occupancy logits.
@@ -225,8 +248,14 @@ def depth_prior_loss(logits: Tensor, target_tsdf: Tensor, observed: Tensor) -> T
     """
     if logits.shape != target_tsdf.shape or logits.shape != observed.shape:
         raise ValueError("logits, target_tsdf and observed must have one shape")
-    p = torch.sigmoid(logits.float())
     t = target_tsdf.float().clamp(-1.0, 1.0)
-    err = (torch.log1p(p) - torch.log(2.0 - t.abs())).abs()
+    if kind == "bce":
+        err = F.binary_cross_entropy_with_logits(logits.float(), 1.0 - t.abs(),
+                                                 reduction="none")
+    elif kind == "log_l1":
+        p = torch.sigmoid(logits.float())
+        err = (torch.log1p(p) - torch.log(2.0 - t.abs())).abs()
+    else:
+        raise ValueError(f"kind must be 'log_l1' or 'bce', got {kind!r}")
     m = observed.float()
     return (err * m).sum() / m.sum().clamp_min(1.0)

@@ -187,7 +187,8 @@ class EPRecon(nn.Module):
         t = targets[prior_level]
         c = out.prior.coords
         l_d = depth_prior_loss(out.prior.logits, t.tsdf[c[:, 0], c[:, 1], c[:, 2]],
-                               t.observed[c[:, 0], c[:, 1], c[:, 2]])
+                               t.observed[c[:, 0], c[:, 1], c[:, 2]],
+                               self.config.depth_prior.loss)
         losses: dict[str, Tensor] = {"depth": l_d}
         total = w.depth * l_d
         if out.recon is not None:

@@ -105,3 +105,40 @@ def test_loss_known_answers():
     assert masked.item() == 0.0
     with pytest.raises(ValueError):
         depth_prior_loss(logits, t[:2], obs)
+
+
+def test_mean_var_inputs_train():
+    torch.manual_seed(0)
+    backbone = MnasNetFPN(BackboneConfig(width_mult=0.5, repeats=(1, 1, 1)))
+    cfg = DepthPriorConfig(channels=8, conv_channels=(8,), inputs="mean_var", loss="bce")
+    prior = DepthPrior(backbone.config.channels, coarse_factor=4, config=cfg)
+    assert prior.convs[0].in_channels == 17  # var 8 + mean 8 + view count
+    poses, ks = views()
+    out = prior(backbone(torch.rand(3, 3, 72, 96)), ks, poses, FBV, (72, 96))
+    n = out.logits.shape[0]
+    assert n > 0
+    target = torch.zeros(n)
+    depth_prior_loss(out.logits, target, torch.ones(n, dtype=torch.bool), "bce").backward()
+    assert prior.convs[0].weight.grad is not None
+    assert prior.convs[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError):
+        DepthPriorConfig(inputs="rgb")
+    with pytest.raises(ValueError):
+        DepthPriorConfig(loss="l2")
+
+
+def test_bce_loss_known_answer_and_no_saturation():
+    t = torch.tensor([0.0, 1.0, 0.5])
+    obs = torch.ones(3, dtype=torch.bool)
+    logits = torch.tensor([0.0, 0.0, 0.0])
+    # BCE with p = 0.5 is log 2 for any target in [0, 1].
+    assert depth_prior_loss(logits, t, obs, "bce").item() == pytest.approx(math.log(2.0))
+    # A surface voxel with a very negative logit keeps a gradient under BCE (not eq. 3).
+    lg = torch.tensor([-20.0], requires_grad=True)
+    depth_prior_loss(lg, torch.tensor([0.0]), obs[:1], "bce").backward()
+    assert lg.grad.abs().item() == pytest.approx(1.0, rel=1e-6)
+    lg2 = torch.tensor([-20.0], requires_grad=True)
+    depth_prior_loss(lg2, torch.tensor([0.0]), obs[:1]).backward()
+    assert lg2.grad.abs().item() < 1e-8
+    with pytest.raises(ValueError):
+        depth_prior_loss(logits, t, obs, "l2")
