@@ -109,6 +109,9 @@ class RunConfig:
         progress: progress bars on stderr; None: when stderr is a terminal.
         max_frames: read at most this many frames.
         handle_sigint: Ctrl-C drains the graph (main thread only).
+        torch_profile: also write `trace.json`, a Chrome trace (torch.profiler) of one
+            fragment (the second, else the only one) through the model stages, re-run
+            after the graph (`pipeline.profile.FragmentTrace`).
     """
 
     input: str | Path
@@ -128,6 +131,7 @@ class RunConfig:
     progress: bool | None = None
     max_frames: int | None = None
     handle_sigint: bool = True
+    torch_profile: bool = False
 
 
 @dataclass
@@ -157,8 +161,10 @@ class _RunObserver:
     """The graph's observer for a run: forwards to the recorder, keeps the poses used,
     drives the progress bars. Each method is called from one stage's thread only."""
 
-    def __init__(self, recorder: Any, progress: bool, frames_total: int | None) -> None:
+    def __init__(self, recorder: Any, progress: bool, frames_total: int | None,
+                 trace: Any = None) -> None:
         self.recorder = recorder
+        self.trace = trace
         self.poses: list[tuple[int, np.ndarray]] = []
         self.frames_bar = self.fragments_bar = None
         if progress:
@@ -171,6 +177,8 @@ class _RunObserver:
 
     def on_output(self, stage: str, msg: Any) -> None:
         self.recorder.on_output(stage, msg)
+        if self.trace is not None:
+            self.trace.observe(stage, msg)
         if stage == "pose" and isinstance(msg, FrameMsg):
             if msg.world_from_cam is not None:
                 self.poses.append((msg.index, msg.world_from_cam))
@@ -418,7 +426,12 @@ def run(config: RunConfig) -> RunSummary:
     stages = [capture, pose, keyframes, *models, fusion]
 
     progress = sys.stderr.isatty() if config.progress is None else config.progress
-    observer = _RunObserver(recorder, progress, capture.frames_listed)
+    trace = None
+    if config.torch_profile:
+        from pipeline.profile import FragmentTrace
+
+        trace = FragmentTrace()
+    observer = _RunObserver(recorder, progress, capture.frames_listed, trace)
     threads_before = torch.get_num_threads()
     if config.threads is not None:
         torch.set_num_threads(int(config.threads))
@@ -515,6 +528,10 @@ def run(config: RunConfig) -> RunSummary:
         }
         _write_text(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
         names.append("summary.json")
+        # After the summary: the traced re-run is not part of the run's timings.
+        if trace is not None and trace.write(net, staging / "trace.json", bf16=config.bf16,
+                                             threads=threads_used) is not None:
+            names.append("trace.json")
         files = _move_into_place(staging, out, names)
     except OSError as err:
         raise RunError(f"--out {out}: cannot write the outputs ({err})") from None
