@@ -47,7 +47,7 @@ import numpy as np
 
 from eprecon.data.frames import DataError
 from pipeline.graph import Graph, StageError, Timings
-from pipeline.messages import FrameMsg
+from pipeline.messages import FrameMsg, KeyframeWindowMsg
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +166,9 @@ class _RunObserver:
         self.recorder = recorder
         self.trace = trace
         self.poses: list[tuple[int, np.ndarray]] = []
+        # For the per-fragment run figures (perf/run/... on the fragment timeline).
+        self.t0 = time.monotonic()
+        self.keyframes = 0
         self.frames_bar = self.fragments_bar = None
         if progress:
             from tqdm import tqdm
@@ -184,6 +187,8 @@ class _RunObserver:
                 self.poses.append((msg.index, msg.world_from_cam))
             if self.frames_bar is not None:
                 self.frames_bar.update(1)
+        elif stage == "keyframes" and isinstance(msg, KeyframeWindowMsg):
+            self.keyframes += len(msg.frames)
         elif stage == "fusion" and self.fragments_bar is not None:
             self.fragments_bar.update(1)
 
@@ -192,6 +197,11 @@ class _RunObserver:
 
     def on_fragment_done(self, fragment: int) -> None:
         self.recorder.on_fragment_done(fragment)
+        # Throughput and memory so far, beside the stage latencies under perf/.
+        elapsed = time.monotonic() - self.t0
+        self.recorder.log_latency("run", self.keyframes / elapsed if elapsed > 0 else 0.0,
+                                  fragment=fragment, what="keyframes_per_s")
+        self.recorder.log_latency("run", peak_rss_mb(), fragment=fragment, what="peak_rss_mb")
 
     def close(self) -> None:
         for bar in (self.frames_bar, self.fragments_bar):
@@ -286,6 +296,16 @@ def _prepare_out_dir(out: Path) -> Path:
     except OSError as err:
         raise RunError(f"--out {out}: cannot write there ({err.strerror or err})") from None
     return staging
+
+
+def _file_sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _load_net(config: RunConfig) -> tuple[Any, Path]:
@@ -436,6 +456,11 @@ def run(config: RunConfig) -> RunSummary:
     if config.threads is not None:
         torch.set_num_threads(int(config.threads))
     threads_used = torch.get_num_threads()
+    # The recording says how it was made, so that a replay needs nothing beside it.
+    recorder.log_summary("run_config", {
+        "checkpoint": str(checkpoint), "checkpoint_sha256": _file_sha256(checkpoint),
+        "model": mc.name, "threads": threads_used, "bf16": bool(config.bf16),
+        "torch": torch.__version__, "input": str(config.input)})
     graph = Graph(stages, queue_size=config.queue_size, observer=observer,
                   keep_outputs=False)
     t_graph = time.perf_counter()
