@@ -837,9 +837,27 @@ def _replay_pose(r: _Replayer) -> list[RowDiff]:
                 lambda c=cap: FrameMsg.from_tensors(c.index, c.timestamp_s, c.tensors),
                 stage.process)
             got = out[0].tensors() if out else None
+            if got is not None and "image" not in ref.tensors:
+                got.pop("image", None)  # recorded on the capture topic only
             yield cap.index, ref.tensors, got, ms, err
 
     return [_frame_row("pose", pairs(), r.tol)]
+
+
+def _with_images(frames: Iterator[Any], captured: Iterator[Any]) -> Iterator[Any]:
+    """Frame records with their images: a pose record holds none (the capture topic does,
+    see `pipeline.record.tee.FRAME_IMAGE_STAGE`); both topics list every frame in order."""
+    for rec in frames:
+        if "image" not in rec.tensors:
+            cap = next(captured, None)
+            while cap is not None and cap.index < rec.index:
+                cap = next(captured, None)
+            if cap is None or cap.index != rec.index:
+                raise ReplayError(f"frame {rec.index}: its image is not on the capture "
+                                  f"topic")
+            rec = dataclasses.replace(rec, tensors={**rec.tensors,
+                                                    "image": cap.tensors["image"]})
+        yield rec
 
 
 def keyframe_stage_for(net: Any, metadata: dict[str, dict[str, str]]) -> Any:
@@ -871,7 +889,8 @@ def _replay_keyframes(r: _Replayer) -> list[RowDiff]:
     windows: list[tuple[Any, float, str]] = []
     ms = 0.0
     error = ""
-    for rec in r.rec.iter_stage("pose"):
+    for rec in _with_images(r.rec.iter_stage("pose"), r.rec.iter_stage("capture")
+                            if "capture" in r.rec.stages else iter(())):
         out, call_ms, err = r.call(
             lambda p=rec: FrameMsg.from_tensors(p.index, p.timestamp_s, p.tensors),
             stage.process)

@@ -21,6 +21,9 @@ from pipeline.record import paths
 from pipeline.record.mcap_sink import McapSink
 from pipeline.record.rerun_sink import RerunSink
 
+# The one stage whose frame outputs keep their images in the MCAP tensors.
+FRAME_IMAGE_STAGE = "capture"
+
 
 class Recorder:
     """Fan-out to an optional `RerunSink` and an optional `McapSink` (thread-safe: each
@@ -121,7 +124,13 @@ class Recorder:
         if tensors is None or position is None:
             return
         kind, index = position
-        self.mcap.log_tensors(paths.tensor_topic(stage), index, tensors(),
+        data = tensors()
+        if isinstance(msg, FrameMsg) and stage != FRAME_IMAGE_STAGE:
+            # Frame images are recorded once, on the capture topic: later frame topics
+            # (pose) would repeat them byte for byte (half of a run's recording). Readers
+            # join them back by frame index (`pipeline.replay`).
+            data = {k: v for k, v in data.items() if k != "image"}
+        self.mcap.log_tensors(paths.tensor_topic(stage), index, data,
                               timestamp_s=message_timestamp(msg), kind=kind)
 
     def log_summary(self, name: str, data: dict[str, object]) -> None:
