@@ -327,15 +327,10 @@ class _SceneFrames:
 
 def _resize(rgb: np.ndarray, k: Intrinsics, size: tuple[int, int]
             ) -> tuple[np.ndarray, Intrinsics]:
-    import cv2
+    # The same resize as inference, so the network sees training and test images alike.
+    from eprecon.inference import resize_view
 
-    h, w = size
-    if (rgb.shape[0], rgb.shape[1]) == (h, w):
-        return rgb, k
-    # INTER_AREA averages the source pixels under each target pixel (no aliasing when
-    # shrinking); it maps pixel edges to edges, as `Intrinsics.resized` assumes.
-    interp = cv2.INTER_AREA if h < rgb.shape[0] else cv2.INTER_LINEAR
-    return cv2.resize(rgb, (w, h), interpolation=interp), k.resized(w, h)
+    return resize_view(rgb, k, size)
 
 
 # --------------------------------------------------------------------------- dataset
