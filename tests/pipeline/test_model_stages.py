@@ -20,7 +20,6 @@ from eprecon.inference import (
 )
 from eprecon.model.checkpoint import save_checkpoint
 from eprecon.model.network import EPRecon
-from eprecon.model.presets import get_preset as model_preset
 from eprecon.model.types import ReconState
 from pipeline.graph import Graph
 from pipeline.messages import KeyframeWindowMsg
@@ -43,22 +42,12 @@ SCENE_FRAMES = 60
 
 
 def tiny_network() -> EPRecon:
-    """The tiny preset, randomly initialised but pushed to produce output everywhere:
-    every voxel occupied, TSDFs of both signs (so there is a surface), every query a
-    chair (so there are instances). Seed 2 gives both TSDF signs on the test scene."""
-    torch.manual_seed(2)
-    net = EPRecon(model_preset("tiny")).eval()
-    with torch.no_grad():
-        for level in net.recon.levels:
-            level.occ_head[-1].weight.zero_()
-            level.occ_head[-1].bias.fill_(2.0)
-            level.tsdf_head[-1].weight.normal_(0.0, 3.0)
-            level.tsdf_head[-1].bias.zero_()
-        net.depth_prior.head[-1].bias.fill_(10.0)
-        net.panoptic.class_head.weight.zero_()
-        net.panoptic.class_head.bias.zero_()
-        net.panoptic.class_head.bias[4] = 8.0  # ScanNet-20 training id 4: chair
-    return net
+    """The tiny preset, randomly initialised but pushed to produce output everywhere (the
+    golden recording's network, `pipeline.replay.golden_network`). Seed 2 gives both TSDF
+    signs on the test scene."""
+    from pipeline.replay import golden_network
+
+    return golden_network(2)
 
 
 def make_scene(root: Path) -> Path:
