@@ -66,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-record", action="store_true",
                         help="run without the .rrd and .mcap recordings")
     parser.add_argument("--sync", action="store_true", help="all stages in one thread")
+    parser.add_argument("--overlap-model", action="store_true",
+                        help="let the model stages compute at once (eprecon run's option)")
+    parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
     args = parser.parse_args(argv)
 
     w, h = (int(v) for v in args.size.lower().split("x"))
@@ -87,6 +90,10 @@ def main(argv: list[str] | None = None) -> int:
         cmd += ["--no-rrd", "--no-mcap"]
     if args.sync:
         cmd.append("--sync")
+    if args.overlap_model:
+        cmd.append("--overlap-model")
+    if args.bf16:
+        cmd.append("--bf16")
     print("$ " + " ".join(cmd), file=sys.stderr)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=Path(__file__).resolve().parent.parent)
@@ -99,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"input: {s['frames']} frames of {scene / 'video.mp4'}, given poses; "
           f"{s['keyframes']} keyframes, {s['fragments']} fragments; model {s['model']}, "
-          f"{s['mode']}, {s['threads']} torch threads, recording "
+          f"{s['mode']} (model stages {s.get('model_stages', '?')}), {s['threads']} torch "
+          f"threads, bf16 {s.get('bf16')}, recording "
           f"{'off' if args.no_record else 'on'}")
     print(f"end to end: {s['wall_s']:.1f} s ({elapsed:.1f} s with process start), "
           f"{s['keyframes_per_s']:.2f} keyframes/s (target >= {TARGET_KEYFRAMES_PER_S:g}), "

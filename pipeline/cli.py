@@ -89,6 +89,9 @@ def _configure_run(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-mcap", action="store_true", help="do not write recording.mcap")
     parser.add_argument("--bf16", action="store_true",
                         help="run the network under bfloat16 autocast")
+    parser.add_argument("--overlap-model", action="store_true",
+                        help="let the model stages of consecutive fragments compute at "
+                             "once (default: one at a time, each with every torch thread)")
     parser.add_argument("--torch-profile", action="store_true",
                         help="also write DIR/trace.json, a Chrome trace (torch.profiler) of "
                              "one fragment through the model stages")
@@ -114,7 +117,8 @@ def _run_run(args: argparse.Namespace) -> int:
                        intrinsics=args.intrinsics, checkpoint=args.checkpoint,
                        camera_height_m=camera_height, scale=scale, sync=args.sync,
                        threads=threads, rrd=not args.no_rrd, mcap=not args.no_mcap,
-                       bf16=args.bf16, torch_profile=args.torch_profile)
+                       bf16=args.bf16, torch_profile=args.torch_profile,
+                       overlap_model=args.overlap_model)
     try:
         result = run(config)
     except RunError as err:

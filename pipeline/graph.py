@@ -11,6 +11,11 @@ checks the run's stop flag, so nothing waits forever. Sync mode (`--sync`) runs 
 stages in the same order in the calling thread, depth first; its outputs are identical,
 which makes it the mode for tests and debugging.
 
+Gates: stages that share a `gate` (a lock, the `Stage.gate` attribute) take turns in
+threaded mode: a stage takes the gate after its input arrived and releases it before it
+sends its outputs on (the wait counts as input wait). The model stages share one, so that
+each computes with every torch thread instead of two of them halving each other.
+
 End of stream: after its last message the source's `finish()` outputs and then an
 `EndOfStream` go down the graph; each stage runs `finish()` (to emit what it still holds,
 e.g. a last partial fragment) before passing the sentinel on.
@@ -57,6 +62,11 @@ class Stage:
     """
 
     name: str = "stage"
+    # Stages that share a gate (a lock) never process at the same time in threaded mode:
+    # for compute-bound stages that each use every core (the model stages), where running
+    # two at once only makes both slower (thread oversubscription). The wait for the gate
+    # counts as input wait, not process time. None: no gate.
+    gate: threading.Lock | None = None
 
     def process(self, msg: Any) -> Iterable[Any] | None:
         """Handle one input message; returns the messages for the next stage."""
@@ -407,11 +417,33 @@ class Graph:
     def _process(self, state: _RunState, i: int, msg: Any, wait_ms: float,
                  send: Callable[[Any], None]) -> None:
         stage = self.stages[i]
-        t0 = time.perf_counter()
-        result = stage.process(msg)
-        seconds = time.perf_counter() - t0
+        gate = stage.gate if state.threaded else None
+        if gate is None:
+            t0 = time.perf_counter()
+            result = stage.process(msg)
+            seconds = time.perf_counter() - t0
+        else:
+            wait_ms += self._acquire(state, gate)
+            try:
+                t0 = time.perf_counter()
+                # Materialised under the gate: a generator would otherwise compute outside
+                # it. Sending happens after the release, so a stage blocked on a full
+                # queue never holds the gate another stage needs (no deadlock).
+                result = stage.process(msg)
+                result = list(result) if result is not None else None
+                seconds = time.perf_counter() - t0
+            finally:
+                gate.release()
         seconds += self._drive(state, i, result, send)
         self._after_process(state, i, msg, seconds, wait_ms)
+
+    def _acquire(self, state: _RunState, gate: threading.Lock) -> float:
+        """Take `gate`, polling the stop flag; returns the ms waited."""
+        t0 = time.perf_counter()
+        while not gate.acquire(timeout=_POLL_S):
+            if state.stop.is_set():
+                raise _Stopped
+        return (time.perf_counter() - t0) * 1000.0
 
     def _produce(self, state: _RunState, source_iter: Iterator[Any]) -> tuple[Any, bool]:
         """The source's next message, timed and reported; (None, False) at its end."""

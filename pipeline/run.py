@@ -104,6 +104,8 @@ class RunConfig:
         threads: torch intra-op threads during the run (None: leave as is).
         rrd, mcap: write the Rerun / MCAP recording.
         bf16: run the network under bfloat16 autocast.
+        overlap_model: let the model stages compute at the same time (threaded mode);
+            by default they share one gate and take turns (`model_stages`).
         device: torch device of the network ("cpu", "cuda").
         queue_size: capacity of the queues between stages.
         progress: progress bars on stderr; None: when stderr is a terminal.
@@ -126,6 +128,7 @@ class RunConfig:
     rrd: bool = True
     mcap: bool = True
     bf16: bool = False
+    overlap_model: bool = False
     device: str = "cpu"
     queue_size: int = 4
     progress: bool | None = None
@@ -442,7 +445,8 @@ def run(config: RunConfig) -> RunSummary:
     # Stages were built before the recorder so that bad input fails before anything is
     # written; they log through their `recorder` attribute.
     capture.recorder = pose.recorder = keyframes.recorder = fusion.recorder = recorder
-    models = model_stages(net, bf16=config.bf16, recorder=recorder)
+    models = model_stages(net, bf16=config.bf16, recorder=recorder,
+                          serialize=not config.overlap_model)
     stages = [capture, pose, keyframes, *models, fusion]
 
     progress = sys.stderr.isatty() if config.progress is None else config.progress
@@ -546,6 +550,7 @@ def run(config: RunConfig) -> RunSummary:
             "scene_voxels": scene.scene.num_voxels,
             "scannet_export": "scannet" if exported is not None else None,
             "mode": "sync" if config.sync else "threaded",
+            "model_stages": "overlapping" if config.overlap_model else "one at a time",
             "threads": threads_used,
             "bf16": config.bf16,
             "device": config.device,

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import secrets
 from dataclasses import dataclass, field
@@ -40,6 +41,8 @@ import torch
 from torch import Tensor, nn
 
 from eprecon.model.network import EPRecon, ModelConfig
+
+log = logging.getLogger(__name__)
 
 FORMAT = "eprecon-checkpoint"
 FORMAT_VERSION = "1"
@@ -232,12 +235,13 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
-def _load_state(model: nn.Module, weights: dict[str, Tensor], path: Path) -> None:
+def _load_state(model: nn.Module, weights: dict[str, Tensor], path: Path,
+                allow_missing: bool = False) -> list[str]:
     module = model.module if hasattr(model, "module") else model
     own = module.state_dict()
     missing = [k for k in own if k not in weights]
     unexpected = [k for k in weights if k not in own]
-    if missing or unexpected:
+    if (missing and not allow_missing) or unexpected:
         parts = []
         if missing:
             parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
@@ -245,15 +249,21 @@ def _load_state(model: nn.Module, weights: dict[str, Tensor], path: Path) -> Non
             parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
         raise CheckpointError(path, f"weights do not fit this model: {', '.join(parts)}")
     for k, v in own.items():
-        if tuple(weights[k].shape) != tuple(v.shape):
+        if k in weights and tuple(weights[k].shape) != tuple(v.shape):
             raise CheckpointError(path, f"shape mismatch for {k}: checkpoint "
                                         f"{tuple(weights[k].shape)}, model {tuple(v.shape)}")
-    module.load_state_dict(weights, strict=True)
+    module.load_state_dict(weights, strict=not missing)
+    return missing
 
 
-def load_weights(model: nn.Module, path: str | Path) -> ModelConfig:
+def load_weights(model: nn.Module, path: str | Path, allow_missing: bool = False
+                 ) -> ModelConfig:
     """Load a checkpoint's weights into `model` (in place).
 
+    Args:
+        allow_missing: parameters of `model` the file lacks keep their values (training
+            that starts from a model without a newer part, e.g. a semantic head); they
+            are logged. Unexpected keys and shape mismatches are still errors.
     Returns:
         The `ModelConfig` stored in the file (may differ from the model's in settings that
         do not change shapes, e.g. thresholds).
@@ -262,7 +272,10 @@ def load_weights(model: nn.Module, path: str | Path) -> ModelConfig:
             unexpected keys, a shape mismatch).
     """
     ckpt = read_checkpoint(path)
-    _load_state(model, ckpt.weights, ckpt.path)
+    missing = _load_state(model, ckpt.weights, ckpt.path, allow_missing)
+    if missing:
+        log.warning("%s has no values for %d parameters (e.g. %s): they keep their "
+                    "initial values", ckpt.path, len(missing), missing[0])
     return ckpt.config
 
 

@@ -192,7 +192,8 @@ class EPRecon(nn.Module):
         losses: dict[str, Tensor] = {"depth": l_d}
         total = w.depth * l_d
         if out.recon is not None:
-            rl = recon_losses(out.recon, targets, bands=self.config.recon.bands)
+            rl = recon_losses(out.recon, targets, bands=self.config.recon.bands,
+                              unobserved_as_empty=self.config.recon.unobserved_as_empty)
             losses.update(rl)
             total = total + w.occupancy * rl["occ"] + w.tsdf * rl["tsdf"]
         if out.panoptic is not None:
@@ -204,7 +205,8 @@ class EPRecon(nn.Module):
             losses.update({f"pan_{k}": v for k, v in pl.items()})
             # panoptic_loss weighs mask and class with the head's own weights; the network
             # applies the paper's lambda_M and lambda_C here so that one place holds them.
-            total = total + w.mask * pl["mask"] + w.cls * pl["cls"]
+            total = (total + w.mask * pl["mask"] + w.cls * pl["cls"]
+                     + self.config.panoptic.semantic_weight * pl["sem"])
         losses["total"] = total
         return losses
 

@@ -91,6 +91,16 @@ class PanopticConfig:
         class_weight: lambda_C of the classification loss, 0.24.
         no_object_weight: CE weight of the no-object class, 0.1.
         cost_bce, cost_class, cost_dice: Hungarian matching cost weights (0.8, 0.2, 0.8).
+        semantic_weight: weight of an auxiliary per-voxel semantic loss (cross-entropy
+            of a linear head on the fused fine voxel features); 0: no such head (the
+            paper). Why: the set loss gives the voxel features a weak, slow signal (one
+            Hungarian-matched mask per segment); measured, a head trained from scratch
+            still labels every voxel "wall" after 20 steps on ONE fragment. A dense
+            per-voxel loss trains the features every segment is built from.
+        semantic_from: "queries" (Mask2Former's inference: each voxel takes its query's
+            class) or "voxels" (each voxel takes the semantic head's class, instances
+            come from the thing queries and take the majority class of their voxels;
+            needs semantic_weight > 0).
     """
 
     num_queries: int = 80
@@ -115,8 +125,17 @@ class PanopticConfig:
     cost_bce: float = 0.8
     cost_class: float = 0.2
     cost_dice: float = 0.8
+    semantic_weight: float = 0.0
+    semantic_from: str = "queries"
 
     def __post_init__(self) -> None:
+        if self.semantic_from not in ("queries", "voxels"):
+            raise ValueError(f"semantic_from must be 'queries' or 'voxels', got "
+                             f"{self.semantic_from!r}")
+        if self.semantic_weight < 0 or (self.semantic_from == "voxels"
+                                        and self.semantic_weight <= 0):
+            raise ValueError("semantic_from='voxels' needs semantic_weight > 0 (a trained "
+                             "semantic head); semantic_weight must be >= 0")
         if self.features_from not in FEATURES_FROM:
             raise ValueError(f"features_from must be one of {FEATURES_FROM}, "
                              f"got {self.features_from!r}")
@@ -421,6 +440,52 @@ def panoptic_inference(class_logits: Tensor, mask_logits: Tensor, config: Panopt
     return semantic, instance, seg_nyu[order], score[ids[order]].float()
 
 
+@torch.no_grad()
+def voxel_semantic_panoptic(semantic_logits: Tensor, instance: Tensor,
+                            instance_scores: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Panoptic labels whose classes come from the per-voxel semantic head.
+
+    Every voxel takes the head's most likely class. The query instances (from
+    `panoptic_inference`) keep only their voxels the head calls a thing class; each
+    surviving instance takes the majority class of those voxels, and its voxels take that
+    class (a segment has one class). Instances left without voxels are dropped; the rest
+    keep their order (decreasing score) and are renumbered 1..I'.
+
+    Args:
+        semantic_logits: (N, C) float, C = 20 ScanNet-20 training classes.
+        instance: (N,) int64 instance ids from the queries (0 = none), 1..I.
+        instance_scores: (I,) float scores of instances 1..I.
+    Returns:
+        semantic (N,) int64 NYU40, instance (N,) int64, instance_labels (I',) int64 NYU40,
+        instance_scores (I',) float32.
+    """
+    n, c = semantic_logits.shape
+    dev = semantic_logits.device
+    if instance.shape != (n,):
+        raise ValueError(f"instance must be ({n},), got {tuple(instance.shape)}")
+    _, train_to_nyu = _nyu_lut(dev)
+    train = semantic_logits.float().argmax(-1) if n else torch.zeros(0, dtype=torch.int64,
+                                                                      device=dev)
+    semantic = train_to_nyu[train]
+    thing = ~torch.isin(semantic, torch.tensor(STUFF_IDS, device=dev))
+    inst = torch.where(thing, instance, 0)
+    num = int(instance_scores.numel())
+    if num == 0 or n == 0:
+        return (semantic, torch.zeros_like(instance), torch.zeros(0, dtype=torch.int64,
+                device=dev), torch.zeros(0, dtype=torch.float32, device=dev))
+    sel = inst > 0
+    counts = torch.bincount((inst[sel] - 1) * c + train[sel], minlength=num * c)
+    counts = counts.reshape(num, c)
+    alive = counts.sum(1) > 0
+    majority = counts.argmax(1)
+    new_id = torch.zeros(num + 1, dtype=torch.int64, device=dev)
+    new_id[1:][alive] = torch.arange(1, int(alive.sum()) + 1, device=dev)
+    inst = new_id[inst]
+    labels = train_to_nyu[majority[alive]]
+    semantic = torch.where(inst > 0, labels[(inst - 1).clamp_min(0)], semantic)
+    return semantic, inst, labels, instance_scores[alive].float()
+
+
 def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance: Tensor,
                   config: PanopticConfig) -> dict[str, Tensor]:
     """Mask2Former's set loss, averaged over every decoder output (auxiliary losses).
@@ -437,9 +502,13 @@ def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance:
         target_semantic: (N,) int64 NYU40 ids at `out.coords`.
         target_instance: (N,) int64 instance ids at `out.coords`.
         config: loss weights and matching costs.
+    With a semantic head (`out.semantic_logits`), "sem" is its cross-entropy over the
+    voxels with a benchmark class (0 without).
+
     Returns:
-        {"bce", "dice", "mask" (= bce + dice), "cls", "panoptic"
-        (= mask_weight * mask + class_weight * cls)}, each a () tensor.
+        {"bce", "dice", "mask" (= bce + dice), "cls", "sem", "panoptic"
+        (= mask_weight * mask + class_weight * cls + semantic_weight * sem)}, each a ()
+        tensor.
     """
     if not out.class_logits or len(out.class_logits) != len(out.mask_logits):
         raise ValueError("the output carries no decoder predictions to train on")
@@ -475,8 +544,16 @@ def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance:
     count = float(len(out.class_logits))
     bce_m, dice_m, cls_m = bce_total / count, dice_total / count, cls_total / count
     mask = bce_m + dice_m
-    return {"bce": bce_m, "dice": dice_m, "mask": mask, "cls": cls_m,
-            "panoptic": config.mask_weight * mask + config.class_weight * cls_m}
+    if out.semantic_logits is not None:
+        train = nyu40_to_train_tensor(target_semantic.long())
+        has = train >= 0
+        sem = (F.cross_entropy(out.semantic_logits[has].float(), train[has])
+               if bool(has.any()) else out.semantic_logits.sum() * 0.0)
+    else:
+        sem = cls_m * 0.0
+    return {"bce": bce_m, "dice": dice_m, "mask": mask, "cls": cls_m, "sem": sem,
+            "panoptic": config.mask_weight * mask + config.class_weight * cls_m
+            + config.semantic_weight * sem}
 
 
 # --------------------------------------------------------------------------------------
@@ -659,6 +736,8 @@ class PanopticHead(nn.Module):
         self.blocks = nn.ModuleList([DecoderBlock(d, cfg.heads, cfg.ffn)
                                      for _ in range(cfg.num_blocks)])
         self.mask_features = nn.Linear(d, d)
+        self.semantic_head = (nn.Linear(d, cfg.num_classes) if cfg.semantic_weight > 0
+                              else None)
         self.decoder_norm = nn.LayerNorm(d)
         self.class_head = nn.Linear(d, cfg.num_classes + 1)
         self.mask_embed = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True),
@@ -738,5 +817,10 @@ class PanopticHead(nn.Module):
             class_logits.append(cls)
             mask_logits.append(masks)
         semantic, instance, labels, scores = panoptic_inference(cls, masks, cfg)
+        sem_logits = (self.semantic_head(scales[2].feats) if self.semantic_head is not None
+                      else None)
+        if cfg.semantic_from == "voxels" and sem_logits is not None:
+            semantic, instance, labels, scores = voxel_semantic_panoptic(
+                sem_logits, instance, scores)
         return PanopticOutput(coords_f, semantic, instance, labels, scores,
-                              class_logits, mask_logits)
+                              class_logits, mask_logits, sem_logits)

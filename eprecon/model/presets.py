@@ -12,7 +12,11 @@
   bands of 0.5 truncation at the coarse and medium levels (the finer level gets half the
   voxels and still covers every fine voxel within ~8 cm of the surface) and training-time
   caps of 24576 / 49152 voxels at the medium / fine levels (NeuralRecon's TRAIN_NUM_SAMPLE;
-  a step then takes ~2.6 s on 2 threads instead of 12-30 s). The FBV and voxel sizes are
+  a step then takes ~2.6 s on 2 threads instead of 12-30 s); occupancy also trained on
+  unobserved voxels, as empty (`ReconConfig.unobserved_as_empty`: fewer voxels behind
+  walls, so fewer children); an auxiliary per-voxel semantic head whose classes label the
+  voxels (`PanopticConfig.semantic_weight` / `semantic_from`: the set loss alone trains
+  the voxel features too slowly for a session's training). The FBV and voxel sizes are
   the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
@@ -40,9 +44,9 @@ PRESETS: dict[str, ModelConfig] = {
         backbone=BackboneConfig(width_mult=1.0),
         depth_prior=DepthPriorConfig(channels=16, num_points=2, conv_channels=(16, 16)),
         recon=ReconConfig(channels=(48, 24, 16), occupancy_band=(0.5, 0.5, 1.0),
-                          train_max_voxels=(None, 24576, 49152)),
+                          train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
-                                pe_dims=32),
+                                pe_dims=32, semantic_weight=0.5, semantic_from="voxels"),
     ),
     "tiny": ModelConfig(
         name="tiny",

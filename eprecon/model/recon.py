@@ -90,6 +90,12 @@ class ReconConfig:
             first (the hardest false positives), the rest to ground-truth occupied
             voxels in an order hashed from their global coordinates (it changes with the
             training augmentation). Never applied in eval mode: inference drops nothing.
+        unobserved_as_empty: train occupancy on the voxels no ground-truth camera
+            observed too, as empty (NeuralRecon and the paper train on observed voxels
+            only). Those are behind walls and furniture; trained on observed voxels only,
+            an undertrained net keeps most of them (measured on held-out rooms: 4.2k of
+            5.2k coarse voxels kept, 1.2k in the surface band, 2.2k unobserved), and every
+            kept voxel costs the finer levels and the panoptic head 8 or 64 children.
     """
 
     level_factors: tuple[int, ...] = (4, 2, 1)
@@ -102,6 +108,7 @@ class ReconConfig:
     train_with_gt_occupancy: bool = True
     occupancy_band: tuple[float, ...] | None = None
     train_max_voxels: tuple[int | None, ...] | None = None
+    unobserved_as_empty: bool = False
 
     def __post_init__(self) -> None:
         n = len(self.level_factors)
@@ -349,7 +356,8 @@ def _signed_log(x: Tensor) -> Tensor:
 def recon_losses(output: ReconOutput, targets: list[LevelTargets],
                  pos_weight: float | None = None, *, pos_weight_scale: float = 1.5,
                  pos_weight_range: tuple[float, float] = (1.0, 5.0),
-                 bands: tuple[float, ...] | None = None) -> dict[str, Tensor]:
+                 bands: tuple[float, ...] | None = None,
+                 unobserved_as_empty: bool = False) -> dict[str, Tensor]:
     """Occupancy BCE and log-L1 TSDF losses per level (EPRecon eq. 5-6), over the voxels
     each level worked on whose ground truth is observed.
 
@@ -364,6 +372,10 @@ def recon_losses(output: ReconOutput, targets: list[LevelTargets],
             count (and step time) explodes.
         bands: per level, |TSDF| below which the ground truth is occupied
             (`ReconConfig.bands`); None: 1.0.
+        unobserved_as_empty: the occupancy BCE also covers the voxels whose ground truth
+            is unobserved, as empty (`ReconConfig.unobserved_as_empty`); the positive
+            weight is still computed over the observed ones. The TSDF loss stays on the
+            observed voxels.
     Returns:
         `occ_l{i}`, `tsdf_l{i}` per level and their sums `occ`, `tsdf`: () float tensors;
         0 (with a gradient path to the outputs) for levels without observed voxels.
@@ -398,7 +410,12 @@ def recon_losses(output: ReconOutput, targets: list[LevelTargets],
                     w = w.clamp(*pos_weight_range).reshape(1)
                 else:
                     w = torch.tensor([float(pos_weight)], device=logits.device)
-            occ = F.binary_cross_entropy_with_logits(logits[obs], gt_occ, pos_weight=w)
+            if unobserved_as_empty:
+                full = torch.zeros_like(logits)
+                full[obs] = gt_occ
+                occ = F.binary_cross_entropy_with_logits(logits, full, pos_weight=w)
+            else:
+                occ = F.binary_cross_entropy_with_logits(logits[obs], gt_occ, pos_weight=w)
             tsd = (_signed_log(tsdf[obs]) - _signed_log(gt_tsdf.clamp(-1.0, 1.0))).abs().mean()
         losses[f"occ_l{i}"] = occ
         losses[f"tsdf_l{i}"] = tsd

@@ -159,6 +159,8 @@ class PanopticOutput:
         class_logits: per decoder output (initial queries + each block), (K, classes + 1)
             logits; the last entry is the final prediction. For the loss.
         mask_logits: per decoder output, (K, N) mask logits over `coords`. For the loss.
+        semantic_logits: (N, classes) logits of the per-voxel semantic head, or None
+            when the head has none (`PanopticConfig.semantic_weight`).
     """
 
     coords: Tensor
@@ -168,3 +170,4 @@ class PanopticOutput:
     instance_scores: Tensor
     class_logits: list[Tensor] = field(default_factory=list)
     mask_logits: list[Tensor] = field(default_factory=list)
+    semantic_logits: Tensor | None = None

@@ -581,7 +581,7 @@ class _StopSignals:
 
 _STEP_COLUMNS = ("step", "epoch", "position", "lr", "grad_norm", "seconds", "total")
 _VAL_COLUMNS = ("step", "epoch", "fragments", "total")
-_CURVE_KEYS = ("depth", "occ", "tsdf", "pan_mask", "pan_cls")
+_CURVE_KEYS = ("depth", "occ", "tsdf", "pan_mask", "pan_cls", "pan_sem")
 
 
 class _Trainer:
@@ -626,7 +626,9 @@ class _Trainer:
             self._check_resumable(self.ckpt)
             load_weights(self.module, last)
         elif cfg.init is not None:
-            stored = load_weights(self.module, cfg.init)
+            # A new part (e.g. a head the init file predates) starts from its initial
+            # values; anything that exists in both must fit exactly.
+            stored = load_weights(self.module, cfg.init, allow_missing=True)
             if stored != mcfg:
                 log.warning("%s was made with another model config (%s); shapes match, "
                             "training with preset %s", cfg.init, stored.name, cfg.preset)

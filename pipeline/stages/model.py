@@ -1,5 +1,8 @@
 """The model stages: depth prior, reconstruction, panoptic segmentation, one thread each.
 
+(By default `model_stages` gives the three one gate: in threaded mode they overlap the
+other stages but not each other; see `model_stages`.)
+
     DepthPriorStage(net)   KeyframeWindowMsg -> DepthPriorMsg   backbone + depth prior
     ReconStage(net)        DepthPriorMsg     -> VolumeMsg       coarse-to-fine TSDF, GRU state
     PanopticStage(net)     VolumeMsg         -> PanopticMsg     mask-transformer head
@@ -38,6 +41,7 @@ the depth prior's kept voxels (occupancy probability), each level's occupied vox
 from __future__ import annotations
 
 import contextlib
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -315,8 +319,10 @@ class _ModelStage(Stage):
     """Shared set-up: the network (eval mode), its device, autocast, the recorder."""
 
     def __init__(self, net: EPRecon, *, bf16: bool = False,
-                 recorder: Recorder | None = None) -> None:
+                 recorder: Recorder | None = None,
+                 gate: threading.Lock | None = None) -> None:
         _check_eval(net)
+        self.gate = gate
         self.net = net
         self.device = _net_device(net)
         self.bf16 = bool(bf16)
@@ -380,8 +386,9 @@ class ReconStage(_ModelStage):
     name = "recon"
 
     def __init__(self, net: EPRecon, *, bf16: bool = False,
-                 recorder: Recorder | None = None) -> None:
-        super().__init__(net, bf16=bf16, recorder=recorder)
+                 recorder: Recorder | None = None,
+                 gate: threading.Lock | None = None) -> None:
+        super().__init__(net, bf16=bf16, recorder=recorder, gate=gate)
         self.state = ReconState()
 
     def process(self, msg: DepthPriorMsg) -> list[VolumeMsg]:
@@ -425,9 +432,18 @@ class PanopticStage(_ModelStage):
         return [PanopticMsg(msg.fragment, msg.timestamp_s, payload, msg.window)]
 
 
-def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None = None
-                 ) -> list[Stage]:
-    """The three model stages over one network, in dataflow order."""
-    return [DepthPriorStage(net, bf16=bf16, recorder=recorder),
-            ReconStage(net, bf16=bf16, recorder=recorder),
-            PanopticStage(net, bf16=bf16, recorder=recorder)]
+def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None = None,
+                 serialize: bool = True) -> list[Stage]:
+    """The three model stages over one network, in dataflow order.
+
+    serialize: the three share one gate, so that in threaded mode only one of them
+        computes at a time, with all of torch's threads. Each is compute-bound and uses
+        every intra-op thread; on a 2-core machine two of them at once (fragment k's
+        panoptic beside fragment k+1's reconstruction) oversubscribe the cores and each
+        takes about twice as long, for no gain. Decode, pose, keyframes, fusion and the
+        recorders still overlap the model. False: no gate (every stage free-running).
+    """
+    gate = threading.Lock() if serialize else None
+    return [DepthPriorStage(net, bf16=bf16, recorder=recorder, gate=gate),
+            ReconStage(net, bf16=bf16, recorder=recorder, gate=gate),
+            PanopticStage(net, bf16=bf16, recorder=recorder, gate=gate)]

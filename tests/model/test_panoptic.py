@@ -402,3 +402,69 @@ def test_overfit_one_instance_and_one_stuff_segment():
     assert torch.equal(out.semantic, sem)
     assert (out.instance[:100] == 0).all() and (out.instance[100:] == 1).all()
     assert out.instance_labels.tolist() == [CHAIR]
+
+
+def test_semantic_loss_known_answer_and_gradient():
+    # Equal logits over 20 classes: CE = log(20) over the voxels with a benchmark class.
+    cfg = dataclasses.replace(SMALL, semantic_weight=0.5)
+    n = 6
+    sem_logits = torch.zeros(n, 20, requires_grad=True)
+    out = dataclasses.replace(_output(torch.zeros(4, 21), torch.zeros(4, n)),
+                              semantic_logits=sem_logits)
+    sem = torch.tensor([FLOOR, FLOOR, 0, 0, CHAIR, 1])  # 0: no benchmark class
+    loss = panoptic_loss(out, sem, torch.tensor([0, 0, 0, 0, 3, 0]), cfg)
+    torch.testing.assert_close(loss["sem"], torch.tensor(math.log(20.0)))
+    torch.testing.assert_close(loss["panoptic"] - 0.5 * loss["sem"],
+                               0.6 * loss["mask"] + 0.24 * loss["cls"])
+    loss["sem"].backward()
+    assert sem_logits.grad[2:4].abs().sum() == 0      # ignored voxels get no gradient
+    assert sem_logits.grad[0].abs().sum() > 0
+    # Without a head the term is 0.
+    plain = panoptic_loss(_output(torch.zeros(4, 21), torch.zeros(4, n)), sem,
+                          torch.zeros(n, dtype=torch.long), SMALL)
+    assert plain["sem"].item() == 0.0
+
+
+def test_voxel_semantic_panoptic_known_answer():
+    from eprecon.model.panoptic import voxel_semantic_panoptic
+
+    # Train ids: 0 wall (stuff), 1 floor (stuff), 4 chair (NYU 5), 6 table (NYU 7).
+    train = torch.tensor([0, 1, 4, 4, 6, 4, 0, 6])
+    logits = torch.nn.functional.one_hot(train, 20).float()
+    # Query instances: 1 over voxels 2-4 (chair, chair, table), 2 over voxels 0 and 6
+    # (only walls: dropped), 3 over voxel 7 (table).
+    instance = torch.tensor([2, 0, 1, 1, 1, 0, 2, 3])
+    scores = torch.tensor([0.9, 0.8, 0.7])
+    semantic, inst, labels, kept = voxel_semantic_panoptic(logits, instance, scores)
+    assert semantic.tolist() == [1, 2, 5, 5, 5, 5, 1, 7]   # voxel 4 takes its instance's class
+    assert inst.tolist() == [0, 0, 1, 1, 1, 0, 0, 2]
+    assert labels.tolist() == [5, 7]
+    torch.testing.assert_close(kept, torch.tensor([0.9, 0.7]))
+    # No instances: classes only.
+    semantic, inst, labels, kept = voxel_semantic_panoptic(logits, torch.zeros(8, dtype=torch.long),
+                                                           torch.zeros(0))
+    assert semantic.tolist() == [1, 2, 5, 5, 7, 5, 1, 7] and inst.sum() == 0
+    assert labels.numel() == 0 and kept.numel() == 0
+    with pytest.raises(ValueError):
+        voxel_semantic_panoptic(logits, torch.zeros(3, dtype=torch.long), scores)
+
+
+def test_semantic_head_config_checks_and_forward():
+    with pytest.raises(ValueError, match="semantic_weight"):
+        PanopticConfig(semantic_from="voxels")
+    with pytest.raises(ValueError, match="semantic_from"):
+        PanopticConfig(semantic_from="both")
+    cfg = dataclasses.replace(SMALL, semantic_weight=1.0, semantic_from="voxels")
+    head = PanopticHead(VOXEL_CH, IMAGE_CH, cfg)
+    assert PanopticHead(VOXEL_CH, IMAGE_CH, SMALL).semantic_head is None
+    coords, _, _ = scene()
+    out = head(fragment_input(), image_features(), recon_output(coords))
+    n = out.coords.shape[0]
+    assert out.semantic_logits.shape == (n, 20)
+    # Labels are the head's classes (wall / floor stuff voxels keep instance 0).
+    from eprecon.model.panoptic import _nyu_lut
+
+    _, train_to_nyu = _nyu_lut(torch.device("cpu"))
+    head_nyu = train_to_nyu[out.semantic_logits.argmax(-1)]
+    thing_free = out.instance == 0
+    assert torch.equal(out.semantic[thing_free], head_nyu[thing_free])

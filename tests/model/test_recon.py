@@ -380,3 +380,16 @@ def test_losses_with_bands():
         (math.log1p(math.exp(3.0)) + math.log1p(math.exp(-3.0))) / 2, rel=1e-6)
     with pytest.raises(ValueError):
         recon_losses(out, tg, bands=(1.0, 1.0))
+
+
+def test_losses_with_unobserved_as_empty():
+    # Voxel 2 unobserved: ignored by default, an empty target (BCE at logit 5) when asked;
+    # the TSDF loss stays on the observed voxels.
+    out, tg = one_level([0.0, 2.0, 5.0], [0.3, -1.0, 0.0], [0.3, -1.0, 0.9],
+                        [True, True, False])
+    plain = recon_losses(out, tg, pos_weight=2.0)
+    full = recon_losses(out, tg, pos_weight=2.0, unobserved_as_empty=True)
+    expect = (2.0 * math.log(2.0) + math.log1p(math.exp(2.0)) + math.log1p(math.exp(5.0))) / 3
+    assert full["occ_l0"].item() == pytest.approx(expect, rel=1e-6)
+    assert full["occ_l0"].item() > plain["occ_l0"].item()
+    assert full["tsdf_l0"].item() == plain["tsdf_l0"].item()

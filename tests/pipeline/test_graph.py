@@ -409,3 +409,57 @@ def test_a_failing_observer_stops_the_run_like_a_stage(sync):
 
     with pytest.raises(StageError, match=r"stage 'source' failed on frame 2: OSError"):
         Graph([Counter(5), Collect()], observer=Full()).run(sync=sync)
+
+
+class Busy(Stage):
+    """Sleeps in `process` and records how many gated stages were busy at once."""
+
+    def __init__(self, name: str, active: list[int], peak: list[int],
+                 lock: threading.Lock, gate: threading.Lock | None,
+                 lazy: bool = False) -> None:
+        self.name = name
+        self.active, self.peak, self.lock = active, peak, lock
+        self.gate = gate
+        self.lazy = lazy
+
+    def _work(self, msg):
+        with self.lock:
+            self.active[0] += 1
+            self.peak[0] = max(self.peak[0], self.active[0])
+        time.sleep(0.01)
+        with self.lock:
+            self.active[0] -= 1
+        yield msg
+
+    def process(self, msg):
+        # lazy: a generator, whose work happens only when the graph pulls it.
+        return self._work(msg) if self.lazy else list(self._work(msg))
+
+
+@pytest.mark.parametrize("lazy", [False, True])
+def test_stages_sharing_a_gate_never_process_at_once(lazy):
+    def run(gate):
+        active, peak, lock = [0], [0], threading.Lock()
+        stages = [Busy(f"s{k}", active, peak, lock, gate, lazy) for k in range(3)]
+        result = Graph([Counter(20), *stages, Collect()], queue_size=2).run()
+        assert [m.value for m in result.outputs] == list(range(20))
+        return peak[0], result
+
+    peak, result = run(threading.Lock())
+    assert peak == 1
+    # The time spent waiting for the gate is input wait, not process time.
+    assert all(ms < 1000 for ms in result.timings["s1"].process_ms)
+    peak_free, _ = run(None)
+    assert peak_free > 1   # without the gate the three do overlap (the test can fail)
+
+
+def test_a_stop_while_waiting_for_a_gate_does_not_hang():
+    gate = threading.Lock()
+    gate.acquire()  # held forever: the gated stage can never start
+    active, peak, lock = [0], [0], threading.Lock()
+    stages = [Boom(at=3), Busy("gated", active, peak, lock, gate)]
+    t0 = time.monotonic()
+    with pytest.raises(StageError, match="stage 'boom'"):
+        Graph([Counter(10), *stages], queue_size=2).run()
+    assert time.monotonic() - t0 < 5.0
+    assert peak[0] == 0

@@ -145,3 +145,25 @@ def test_shape_or_key_mismatch_names_the_file(tmp_path):
     opt = torch.optim.AdamW(tiny.parameters())
     with pytest.raises(CheckpointError, match="no optimizer state"):
         load_optimizer_state(opt, read_checkpoint(path))
+
+
+def test_init_from_a_file_without_a_new_head(tmp_path):
+    # A checkpoint saved before the semantic head existed: strict loading refuses it,
+    # allow_missing keeps the head's initial values and loads everything else.
+    tiny_cfg = get_preset("tiny")
+    old = EPRecon(tiny_cfg)
+    path = save_checkpoint(tmp_path / "old.safetensors", old, old.config)
+    new_cfg = dataclasses.replace(tiny_cfg, panoptic=dataclasses.replace(
+        tiny_cfg.panoptic, semantic_weight=0.5))
+    new = EPRecon(new_cfg)
+    head = new.panoptic.semantic_head.weight.detach().clone()
+    with pytest.raises(CheckpointError, match="missing"):
+        load_weights(new, path)
+    load_weights(new, path, allow_missing=True)
+    assert torch.equal(new.panoptic.semantic_head.weight, head)
+    for k, v in old.state_dict().items():
+        assert torch.equal(new.state_dict()[k], v), k
+    # Extra keys in the file are still an error.
+    with pytest.raises(CheckpointError, match="unexpected"):
+        load_weights(old, save_checkpoint(tmp_path / "new.safetensors", new, new.config),
+                     allow_missing=True)
