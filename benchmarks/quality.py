@@ -4,8 +4,16 @@ Reconstructs every scene of a split (default: `test` of the dataset's splits.jso
 never seen in training) with `eprecon.inference` and prints the metrics table; with
 `--ablations` also the inference-time Table V variants that need no retraining:
 
-- `no_depth_prior`: the coarse level starts from every coarse voxel a view sees (the
-  network's `use_depth_prior=False`), as NeuralRecon does, with the same weights.
+- `no_depth_prior` / `with_depth_prior`: the other setting of the network's
+  `use_depth_prior` with the same weights (`no_depth_prior`: the coarse level starts from
+  every coarse voxel a view sees, as NeuralRecon does; `with_depth_prior`: from the depth
+  prior's voxels above its threshold);
+- `classes_from_queries`: for a model with a per-voxel semantic head, voxels take their
+  query's class (Mask2Former's inference) instead of the head's.
+
+The Table V variants "voxel features only" / "image features only" change the network
+(`PanopticConfig.features_from`) and need a model trained that way: pass such a
+checkpoint as --checkpoint.
 
     python benchmarks/quality.py --data data/train --checkpoint weights/eprecon_cpu.safetensors
     python benchmarks/quality.py --scenes data/heldout/scene0000_00 ... --out out/quality
@@ -53,12 +61,20 @@ def main(argv: list[str] | None = None) -> int:
     net = load_model(args.checkpoint)
     variants = {"full": net}
     if args.ablations:
-        cfg = dataclasses.replace(net.config, use_depth_prior=False)
         from eprecon.model.network import EPRecon
 
-        ablated = EPRecon(cfg)
-        ablated.load_state_dict(net.state_dict())
-        variants["no_depth_prior"] = ablated.eval()
+        def variant(cfg):
+            model = EPRecon(cfg)
+            model.load_state_dict(net.state_dict())
+            return model.eval()
+
+        name = "with_depth_prior" if not net.config.use_depth_prior else "no_depth_prior"
+        variants[name] = variant(dataclasses.replace(
+            net.config, use_depth_prior=not net.config.use_depth_prior))
+        if net.config.panoptic.semantic_from == "voxels":
+            variants["classes_from_queries"] = variant(dataclasses.replace(
+                net.config, panoptic=dataclasses.replace(net.config.panoptic,
+                                                         semantic_from="queries")))
     config = EvalConfig()
     results = {}
     for name, model in variants.items():
