@@ -202,6 +202,16 @@ def _color(rgb: tuple[int, int, int] | np.ndarray, alpha: float = 1.0) -> Color:
                  a=float(alpha))
 
 
+def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
+    """JPEG bytes of an (H, W, 3) uint8 RGB image (OpenCV's encoder; one encode serves
+    both recordings)."""
+    ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(image[..., ::-1]),
+                            [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError(f"cannot encode an image of shape {image.shape} as JPEG")
+    return jpeg.tobytes()
+
+
 class McapSink:
     """Writes a run to an MCAP file (thread-safe).
 
@@ -278,16 +288,16 @@ class McapSink:
         with self._lock:
             self._write(topic, msg, timestamp_s)
 
-    def log_frame(self, frame: FrameMsg) -> None:
-        """Camera image (jpeg), calibration, and world -> camera transform when posed."""
+    def log_frame(self, frame: FrameMsg, jpeg: bytes | None = None) -> None:
+        """Camera image (jpeg), calibration, and world -> camera transform when posed.
+
+        jpeg: the image already encoded (`encode_jpeg`); None: encoded here."""
         k = frame.intrinsics
-        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(frame.image[..., ::-1]),
-                                [cv2.IMWRITE_JPEG_QUALITY, self.image_jpeg_quality])
-        if not ok:
-            raise RuntimeError(f"cannot encode frame {frame.index} as JPEG")
+        if jpeg is None:
+            jpeg = encode_jpeg(frame.image, self.image_jpeg_quality)
         ts = _timestamp(frame.timestamp_s)
         image = CompressedImage(timestamp=ts, frame_id=paths.FOXGLOVE_CAMERA_FRAME,
-                                data=jpeg.tobytes(), format="jpeg")
+                                data=jpeg, format="jpeg")
         # Foxglove's (ROS's) pixel convention is OpenCV's, as eprecon's: no shift.
         kmat = [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0]
         calib = CameraCalibration(

@@ -123,16 +123,22 @@ class RerunSink:
 
     # -- per frame
 
-    def log_frame(self, frame: FrameMsg) -> None:
+    def log_frame(self, frame: FrameMsg, jpeg: bytes | None = None) -> None:
         """The camera at `frame.index`: Pinhole, its image, and its pose when known (an
-        unposed frame leaves the camera where the last pose put it)."""
+        unposed frame leaves the camera where the last pose put it).
+
+        jpeg: the image already JPEG-encoded (the recorder encodes once for both sinks);
+            None: encoded here when `image_jpeg_quality` is set, else logged raw."""
         k = frame.intrinsics
         # Rerun's image origin is the top-left corner of the top-left pixel; eprecon's is
         # that pixel's centre, so the principal point moves by half a pixel.
         matrix = np.array([[k.fx, 0.0, k.cx + 0.5], [0.0, k.fy, k.cy + 0.5], [0.0, 0.0, 1.0]])
-        image = rr.Image(frame.image)
-        if self.image_jpeg_quality is not None:
-            image = image.compress(jpeg_quality=int(self.image_jpeg_quality))
+        if jpeg is not None:
+            image = rr.EncodedImage(contents=jpeg, media_type="image/jpeg")
+        else:
+            image = rr.Image(frame.image)
+            if self.image_jpeg_quality is not None:
+                image = image.compress(jpeg_quality=int(self.image_jpeg_quality))
         with self._lock:
             self._set_time(frame=frame.index)
             self.stream.log(paths.CAMERA, rr.Pinhole(

@@ -18,7 +18,7 @@ from eprecon.geometry.mesh import Mesh
 from eprecon.geometry.volume import VoxelGrid
 from pipeline.messages import FrameMsg, message_index, message_timestamp
 from pipeline.record import paths
-from pipeline.record.mcap_sink import McapSink
+from pipeline.record.mcap_sink import McapSink, encode_jpeg
 from pipeline.record.rerun_sink import RerunSink
 
 # The one stage whose frame outputs keep their images in the MCAP tensors.
@@ -61,10 +61,17 @@ class Recorder:
     # -- what stages log
 
     def log_frame(self, frame: FrameMsg) -> None:
+        # One JPEG encode for both sinks (Rerun's own encoder takes ~4 ms a 640x480
+        # frame here, OpenCV's < 1 ms).
+        jpeg = None
+        if self.rerun is not None and self.rerun.image_jpeg_quality is not None:
+            jpeg = encode_jpeg(frame.image, self.rerun.image_jpeg_quality)
         if self.rerun is not None:
-            self.rerun.log_frame(frame)
+            self.rerun.log_frame(frame, jpeg)
         if self.mcap is not None:
-            self.mcap.log_frame(frame)
+            same = self.rerun is not None and \
+                self.rerun.image_jpeg_quality == self.mcap.image_jpeg_quality
+            self.mcap.log_frame(frame, jpeg if same else None)
 
     def log_fbv(self, fragment: int, grid: VoxelGrid, *, frame: int | None = None,
                 timestamp_s: float = 0.0) -> None:
