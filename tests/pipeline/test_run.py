@@ -78,6 +78,7 @@ def test_sync_and_threaded_runs_give_identical_outputs(runs):
                 "mesh", "instances", "scene_voxels", "pose_source", "scale"):
         assert sa[key] == sb[key], key
     assert sa["mode"] == "threaded" and sb["mode"] == "sync"
+    assert sa["model_stages"] == "one at a time"   # the shared gate is the default
     for f in sorted((a / "scannet").rglob("*.txt")):
         assert f.read_bytes() == (b / f.relative_to(a)).read_bytes(), f
     # The recordings hold the same exact tensors (timings live only in the .rrd); threads
