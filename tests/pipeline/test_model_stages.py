@@ -289,3 +289,12 @@ def test_stages_check_their_input(net, windows):
                                                                      dims=(32, 32, 32)))
     with pytest.raises(ValueError, match="the model takes"):
         DepthPriorStage(net).process(wrong)
+
+
+def test_model_stages_share_one_gate_by_default(net):
+    stages = model_stages(net)
+    assert stages[0].gate is not None
+    assert all(s.gate is stages[0].gate for s in stages)
+    assert all(s.gate is None for s in model_stages(net, serialize=False))
+    # Two calls (two runs) never share a gate.
+    assert model_stages(net)[0].gate is not stages[0].gate
