@@ -30,6 +30,7 @@ a sort of the whole scene (an unsorted state from elsewhere is sorted once).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -73,6 +74,12 @@ class ReconConfig:
         unet: add one strided down / transposed up stage per level (receptive field x2).
         occ_threshold: a voxel's children go to the next level where its occupancy logit
             exceeds this (0: probability 0.5).
+        child_thresholds: per level but the last (coarse first), the logit above which a
+            voxel's children go to the next level; None: `occ_threshold` at every level.
+            A voxel a coarse level drops loses all its children, so a lower (more
+            recall) threshold at the coarse levels trades time for completeness; the
+            fine level's own occupancy (logit > 0) still decides the surface. Shapes do
+            not depend on it: it can be changed on trained weights.
         max_depth_m: views do not see voxels farther than this (paper: 3 m).
         train_with_gt_occupancy: teacher forcing: in training mode and with targets
             given, the children of ground-truth occupied voxels go to the next level too.
@@ -104,6 +111,7 @@ class ReconConfig:
     num_blocks: int = 1
     unet: bool = True
     occ_threshold: float = 0.0
+    child_thresholds: tuple[float, ...] | None = None
     max_depth_m: float = 3.0
     train_with_gt_occupancy: bool = True
     occupancy_band: tuple[float, ...] | None = None
@@ -117,6 +125,11 @@ class ReconConfig:
                 or any(not 0.0 < b <= 1.0 for b in self.occupancy_band)):
             raise ValueError(f"occupancy_band needs one value in (0, 1] per level, got "
                              f"{self.occupancy_band}")
+        if self.child_thresholds is not None and (
+                len(self.child_thresholds) != n - 1
+                or not all(math.isfinite(t) for t in self.child_thresholds)):
+            raise ValueError(f"child_thresholds needs one finite logit per level but the "
+                             f"last ({n - 1}), got {self.child_thresholds}")
         if self.train_max_voxels is not None and (
                 len(self.train_max_voxels) != n
                 or any(c is not None and c < 1 for c in self.train_max_voxels)):
@@ -604,7 +617,9 @@ class CoarseToFineRecon(nn.Module):
             else:
                 factor = cfg.level_factors[i - 1] // cfg.level_factors[i]
                 with torch.no_grad():
-                    keep = prev.occ_logits > cfg.occ_threshold
+                    threshold = (cfg.child_thresholds[i - 1] if cfg.child_thresholds
+                                 else cfg.occ_threshold)
+                    keep = prev.occ_logits > threshold
                     c = prev.coords
                     gt = torch.zeros_like(keep)
                     if targets is not None and self.training:

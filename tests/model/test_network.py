@@ -100,3 +100,30 @@ def test_config_json_round_trip():
         ModelConfig.from_dict({"name": "x", "bogus": 1})
     with pytest.raises(ValueError, match="unknown model preset"):
         get_preset("huge")
+
+
+def test_child_thresholds_decide_what_the_finer_levels_get():
+    from eprecon.model.recon import ReconConfig
+
+    with pytest.raises(ValueError, match="child_thresholds"):
+        ReconConfig(child_thresholds=(0.0,))
+    with pytest.raises(ValueError, match="child_thresholds"):
+        ReconConfig(child_thresholds=(0.0, float("nan")))
+    base = dataclasses.replace(get_preset("tiny"), use_depth_prior=False)
+    torch.manual_seed(0)
+    ref = EPRecon(base).eval()
+
+    def counts(thresholds):
+        cfg = dataclasses.replace(base, recon=dataclasses.replace(
+            base.recon, child_thresholds=thresholds))
+        net = EPRecon(cfg).eval()
+        net.load_state_dict(ref.state_dict())  # same weights: only the thresholds differ
+        with torch.no_grad():
+            out, _ = net(fragment(), ReconState())
+        return [lv.coords.shape[0] for lv in out.recon.levels]
+
+    default, everything, nothing = counts(None), counts((-1e4, -1e4)), counts((1e4, 1e4))
+    assert default[0] == everything[0] == nothing[0] > 0
+    assert nothing[1:] == [0, 0]
+    assert everything[1] >= default[1] and everything[2] >= default[2]
+    assert everything[1] > 0

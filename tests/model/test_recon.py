@@ -393,3 +393,4 @@ def test_losses_with_unobserved_as_empty():
     assert full["occ_l0"].item() == pytest.approx(expect, rel=1e-6)
     assert full["occ_l0"].item() > plain["occ_l0"].item()
     assert full["tsdf_l0"].item() == plain["tsdf_l0"].item()
+
