@@ -21,7 +21,13 @@ reconstruction, the medium and fine levels take the children of ground-truth occ
 voxels (teacher forcing without gradients), and every fine voxel goes to the panoptic
 head.
 
+`--oracle` runs every preset that way, the shipped one too: the time a fragment takes
+at the voxel counts of a model whose occupancy matches the ground truth, whatever the
+shipped weights predict (their voxel counts follow their own occupancy, see the model
+card).
+
     python benchmarks/fragment_latency.py --data data/train --fragments 4
+    python benchmarks/fragment_latency.py --data data/train --oracle --presets cpu paper
 """
 
 from __future__ import annotations
@@ -150,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fragments", type=int, default=4)
     parser.add_argument("--checkpoint", type=Path, default=Path("weights/eprecon_cpu.safetensors"))
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
+    parser.add_argument("--oracle", action="store_true",
+                        help="occupancy oracle for every preset (ground-truth voxel counts)")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
     args = parser.parse_args(argv)
@@ -174,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     table = []
     for name in args.presets:
         cfg = get_preset(name)
-        oracle = trained is None or trained[1].name != name
+        oracle = args.oracle or trained is None or trained[1].name != name
         ds = FragmentDataset(args.data, split=None, image_size=cfg.image_size, augment=None,
                              scenes=[scene])
         samples = [ds.load(scene, i) for i in ds.scene_sequences()[0][1][:args.fragments]]

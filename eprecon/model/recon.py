@@ -80,6 +80,12 @@ class ReconConfig:
             recall) threshold at the coarse levels trades time for completeness; the
             fine level's own occupancy (logit > 0) still decides the surface. Shapes do
             not depend on it: it can be changed on trained weights.
+        fine_occ_threshold: in eval mode, the last level's occupancy logits are reported
+            minus this, so that its voxels count as occupied (`LevelOutput.occupied`:
+            logit > 0, what the panoptic head segments and the scene fuses) where the
+            head's logit exceeds it. 0: as trained. Like `child_thresholds`, a knob for
+            trained weights (a net trained with many negatives is conservative); training
+            mode never shifts (the loss sees the head's logits).
         max_depth_m: views do not see voxels farther than this (paper: 3 m).
         train_with_gt_occupancy: teacher forcing: in training mode and with targets
             given, the children of ground-truth occupied voxels go to the next level too.
@@ -112,6 +118,7 @@ class ReconConfig:
     unet: bool = True
     occ_threshold: float = 0.0
     child_thresholds: tuple[float, ...] | None = None
+    fine_occ_threshold: float = 0.0
     max_depth_m: float = 3.0
     train_with_gt_occupancy: bool = True
     occupancy_band: tuple[float, ...] | None = None
@@ -125,6 +132,9 @@ class ReconConfig:
                 or any(not 0.0 < b <= 1.0 for b in self.occupancy_band)):
             raise ValueError(f"occupancy_band needs one value in (0, 1] per level, got "
                              f"{self.occupancy_band}")
+        if not math.isfinite(self.fine_occ_threshold):
+            raise ValueError(f"fine_occ_threshold must be finite, got "
+                             f"{self.fine_occ_threshold}")
         if self.child_thresholds is not None and (
                 len(self.child_thresholds) != n - 1
                 or not all(math.isfinite(t) for t in self.child_thresholds)):
@@ -651,6 +661,8 @@ class CoarseToFineRecon(nn.Module):
                 hidden, _ = indexed.gather(global_coords)
                 h, logits, tsdf = level(global_coords, img, parent, hidden)
                 new_levels.append(indexed.merge(global_coords, h))
+            if i == len(self.levels) - 1 and cfg.fine_occ_threshold and not self.training:
+                logits = logits - cfg.fine_occ_threshold
             prev = LevelOutput(grid, coords, h, logits, tsdf)
             outputs.append(prev)
         return ReconOutput(outputs), ReconState(tuple(new_levels))
