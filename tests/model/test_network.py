@@ -127,3 +127,33 @@ def test_child_thresholds_decide_what_the_finer_levels_get():
     assert nothing[1:] == [0, 0]
     assert everything[1] >= default[1] and everything[2] >= default[2]
     assert everything[1] > 0
+
+
+def test_fine_occ_threshold_shifts_only_the_fine_logits_in_eval():
+    from eprecon.model.recon import ReconConfig
+
+    with pytest.raises(ValueError, match="fine_occ_threshold"):
+        ReconConfig(fine_occ_threshold=float("inf"))
+    base = dataclasses.replace(get_preset("tiny"), use_depth_prior=False)
+    torch.manual_seed(0)
+    ref = EPRecon(base).eval()
+    cfg = dataclasses.replace(base, recon=dataclasses.replace(base.recon,
+                                                              fine_occ_threshold=-2.5))
+    net = EPRecon(cfg).eval()
+    net.load_state_dict(ref.state_dict())
+    with torch.no_grad():
+        a, _ = ref(fragment(), ReconState())
+        b, _ = net(fragment(), ReconState())
+    for la, lb in zip(a.recon.levels[:-1], b.recon.levels[:-1]):
+        assert torch.equal(la.occ_logits, lb.occ_logits)   # coarse levels untouched
+    fa, fb = a.recon.levels[-1], b.recon.levels[-1]
+    assert torch.equal(fa.coords, fb.coords)
+    torch.testing.assert_close(fb.occ_logits, fa.occ_logits + 2.5)
+    assert int(fb.occupied.sum()) >= int(fa.occupied.sum())
+    assert b.panoptic.coords.shape[0] == int(fb.occupied.sum())
+    # Training mode never shifts: the loss sees the head's logits.
+    net.train(), ref.train()
+    with torch.no_grad():
+        ta, _ = ref(fragment(), ReconState())
+        tb, _ = net(fragment(), ReconState())
+    torch.testing.assert_close(tb.recon.levels[-1].occ_logits, ta.recon.levels[-1].occ_logits)
