@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 
+from eprecon.data.groundtruth.store import atomic_write_bytes
 from pipeline.record import paths
 from pipeline.replay import RUN_STAGES, ReplayConfig, ReplayError, replay
 
@@ -392,9 +393,8 @@ def profile(input_path: str | Path, out_dir: str | Path | None = None,
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    text = json.dumps(data, indent=1) + "\n"
+    atomic_write_bytes(path, lambda f: f.write(text.encode("utf-8")))
     return path
 
 
@@ -472,10 +472,10 @@ def plot_stacked(path: str | Path, result: ProfileResult, size: tuple[int, int] 
         y = top + 10 + 20 * len(series) + 6
         cv2.putText(img, "(median ms)", (x0, y + 11), font, 0.4, (90, 90, 90), 1, cv2.LINE_AA)
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"{path}: could not write the plot")
-    tmp.replace(path)
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError(f"{path}: could not encode the plot")
+    atomic_write_bytes(path, lambda f: f.write(png.tobytes()))
     return path
 
 

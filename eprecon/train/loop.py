@@ -64,6 +64,7 @@ import torch
 from torch import Tensor, nn
 
 from eprecon.data.frames import DataError
+from eprecon.data.groundtruth.store import atomic_write_bytes
 from eprecon.model.checkpoint import (
     CheckpointError,
     load_optimizer_state,
@@ -535,10 +536,10 @@ def plot_curves(path: str | Path, series: Sequence[tuple[str, Sequence[float],
             cv2.line(img, (x0 + 6, yy - 4), (x0 + 30, yy - 4), color, 2, cv2.LINE_AA)
             cv2.putText(img, name, (x0 + 36, yy), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"{path}: could not write the plot")
-    tmp.replace(path)
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError(f"{path}: could not encode the plot")
+    atomic_write_bytes(path, lambda f: f.write(png.tobytes()))
     return path
 
 
