@@ -93,6 +93,8 @@ def run_preset(net, samples, oracle: bool, bf16: bool, threads: int) -> dict:
     timer = _Timer()
     for i, level in enumerate(net.recon.levels):
         timer.attach(level, f"level {i}")
+    if net.depth_head is not None:
+        timer.attach(net.depth_head, "depth cue")
     if oracle:
         net.train()
         net.config = dataclasses.replace(net.config, recon=dataclasses.replace(
@@ -123,7 +125,8 @@ def run_preset(net, samples, oracle: bool, bf16: bool, threads: int) -> dict:
             t = time.perf_counter()
             pan = net.segment(inp, feats, recon)
             row["panoptic"] = (time.perf_counter() - t) * 1e3
-        levels = {k: v for k, v in timer.ms.items() if k.startswith("level")}
+        levels = {k: v for k, v in timer.ms.items()
+                  if k.startswith("level") or k == "depth cue"}
         row.update(levels)
         row["recon other"] = recon_ms - sum(levels.values())
         t = time.perf_counter()
@@ -207,12 +210,16 @@ def main(argv: list[str] | None = None) -> int:
                       f"{ms['depth prior'] / ms['total'] * 100:.0f}%, "
                       f"{flops / 1e9:.1f} GFLOP, {pct:.1f}% of peak; voxels per fragment "
                       f"(coarse, medium, fine, panoptic) {res['voxels']}", flush=True)
-    keys = list(table[0][3])
+    keys: list[str] = []  # every module any preset has ("depth cue" only some)
+    for row in table:
+        keys += [k for k in row[3] if k not in keys]
+    keys = [k for k in keys if k != "total"] + ["total"]
     print()
     print("| preset | prec | thr | " + " | ".join(keys) + " | GFLOP | % peak |")
     print("|" + "---|" * (len(keys) + 5))
     for name, prec, threads, ms, flops, pct, _ in table:
-        print(f"| {name} | {prec} | {threads} | " + " | ".join(f"{ms[k]:.0f}" for k in keys)
+        print(f"| {name} | {prec} | {threads} | "
+              + " | ".join(f"{ms[k]:.0f}" if k in ms else "-" for k in keys)
               + f" | {flops / 1e9:.1f} | {pct:.1f} |")
     return 0
 

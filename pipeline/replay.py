@@ -1270,13 +1270,25 @@ def golden_network(seed: int = GOLDEN_NET_SEED) -> Any:
     pushed to produce output everywhere (every voxel occupied, TSDFs of both signs so
     there is a surface, every query a chair so there are instances), as the tests'
     `tiny_network`."""
+    import dataclasses
+
     import torch
 
     from eprecon.model.network import EPRecon
     from eprecon.model.presets import get_preset
 
+    tiny = get_preset("tiny")
+    # Drawn without the depth cue, then widened for it (zero cue inputs, see
+    # `EPRecon.widen_weights`): the levels' random weights, and so the golden's surfaces,
+    # do not depend on whether the preset has a cue; its head still runs and is recorded.
+    plain = dataclasses.replace(tiny, recon=dataclasses.replace(tiny.recon, depth_cue=False))
     torch.manual_seed(seed)
-    net = EPRecon(get_preset("tiny")).eval()
+    net = EPRecon(plain).eval()
+    if tiny.recon.depth_cue:
+        with torch.random.fork_rng():  # the draws below stay those of `seed`
+            widened = EPRecon(tiny).eval()
+        widened.load_state_dict(widened.widen_weights(net.state_dict(), plain), strict=False)
+        net = widened
     with torch.no_grad():
         for level in net.recon.levels:
             level.occ_head[-1].weight.zero_()

@@ -263,7 +263,9 @@ def load_weights(model: nn.Module, path: str | Path, allow_missing: bool = False
     Args:
         allow_missing: parameters of `model` the file lacks keep their values (training
             that starts from a model without a newer part, e.g. a semantic head); they
-            are logged. Unexpected keys and shape mismatches are still errors.
+            are logged. Weights of a model without the depth cue are widened for one
+            (`EPRecon.widen_weights`). Unexpected keys and other shape mismatches are
+            still errors.
     Returns:
         The `ModelConfig` stored in the file (may differ from the model's in settings that
         do not change shapes, e.g. thresholds).
@@ -272,7 +274,11 @@ def load_weights(model: nn.Module, path: str | Path, allow_missing: bool = False
             unexpected keys, a shape mismatch).
     """
     ckpt = read_checkpoint(path)
-    missing = _load_state(model, ckpt.weights, ckpt.path, allow_missing)
+    weights = ckpt.weights
+    module = model.module if hasattr(model, "module") else model
+    if allow_missing and isinstance(module, EPRecon):
+        weights = module.widen_weights(weights, ckpt.config)
+    missing = _load_state(model, weights, ckpt.path, allow_missing)
     if missing:
         log.warning("%s has no values for %d parameters (e.g. %s): they keep their "
                     "initial values", ckpt.path, len(missing), missing[0])

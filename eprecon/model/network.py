@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.model.backbone import BackboneConfig, MnasNetFPN
+from eprecon.model.depth_cue import DepthHead, depth_loss
 from eprecon.model.depth_prior import (
     DepthPrior,
     DepthPriorConfig,
@@ -47,6 +48,8 @@ class LossWeights:
     tsdf: float = 1.0
     mask: float = 0.6
     cls: float = 0.24
+    # Not in the paper: the per-view depth of the depth cue (`ReconConfig.depth_cue`).
+    depth_cue: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -113,6 +116,8 @@ class NetworkOutput:
     prior: DepthPriorOutput
     recon: ReconOutput | None
     panoptic: PanopticOutput | None
+    # (V, 1, h, w) per-view depth of the depth cue, metres; None without one.
+    depth_m: Tensor | None = None
 
 
 class EPRecon(nn.Module):
@@ -126,6 +131,8 @@ class EPRecon(nn.Module):
         coarse_factor = config.recon.level_factors[0]
         self.depth_prior = DepthPrior(channels, coarse_factor, config.depth_prior)
         self.recon = CoarseToFineRecon(channels, config.recon)
+        # Built only with the cue, so that weights without one load unchanged.
+        self.depth_head = DepthHead(channels[0]) if config.recon.depth_cue else None
         self.panoptic = PanopticHead(tuple(config.recon.channels), channels, config.panoptic)
 
     # -- the parts, in dataflow order ---------------------------------------------------
@@ -153,9 +160,17 @@ class EPRecon(nn.Module):
 
     def reconstruct(self, inp: FragmentInput, features: list[Tensor],
                     prior: DepthPriorOutput, state: ReconState,
-                    targets: list[LevelTargets] | None = None
-                    ) -> tuple[ReconOutput, ReconState]:
-        return self.recon(inp, features, prior.coarse_coords, state, targets)
+                    targets: list[LevelTargets] | None = None,
+                    depth_m: Tensor | None = None) -> tuple[ReconOutput, ReconState]:
+        """`depth_m`: the views' depth (`view_depth`), computed here when not given."""
+        if depth_m is None:
+            depth_m = self.view_depth(features)
+        return self.recon(inp, features, prior.coarse_coords, state, targets, depth_m)
+
+    def view_depth(self, features: list[Tensor]) -> Tensor | None:
+        """(V, 1, h, w) per-view depth (metres) at stride 4 for the depth cue, or None when
+        the model has no cue."""
+        return None if self.depth_head is None else self.depth_head(features[0])
 
     def segment(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput
                 ) -> PanopticOutput:
@@ -164,23 +179,29 @@ class EPRecon(nn.Module):
     def forward(self, inp: FragmentInput, state: ReconState,
                 targets: list[LevelTargets] | None = None, stage: str = "all"
                 ) -> tuple[NetworkOutput, ReconState]:
-        """One fragment. `stage="depth_prior"` runs the backbone and depth prior only (the
-        paper's first training stage); "all" runs everything."""
+        """One fragment. `stage="depth_prior"` runs the backbone, the depth prior and the
+        depth cue's head only (the paper's first training stage, both geometry priors);
+        "all" runs everything."""
         if stage not in ("all", "depth_prior"):
             raise ValueError(f"stage must be 'all' or 'depth_prior', got {stage!r}")
         features = self.encode(inp.images)
         prior = self.prior(inp, features)
+        depth_m = self.view_depth(features)
         if stage == "depth_prior":
-            return NetworkOutput(prior, None, None), state
-        recon, state = self.reconstruct(inp, features, prior, state, targets)
+            return NetworkOutput(prior, None, None, depth_m), state
+        recon, state = self.reconstruct(inp, features, prior, state, targets, depth_m)
         panoptic = self.segment(inp, features, recon)
-        return NetworkOutput(prior, recon, panoptic), state
+        return NetworkOutput(prior, recon, panoptic, depth_m), state
 
-    def losses(self, out: NetworkOutput, targets: list[LevelTargets]) -> dict[str, Tensor]:
-        """All losses of one fragment and their weighted `total` (paper eq. 7).
+    def losses(self, out: NetworkOutput, targets: list[LevelTargets],
+               view_depth_m: Tensor | None = None) -> dict[str, Tensor]:
+        """All losses of one fragment and their weighted `total` (paper eq. 7, plus the
+        depth cue's `depth_cue` when the model has one and `view_depth_m` is given).
 
         Args:
             targets: coarse, medium, fine `LevelTargets` over the fragment's FBV.
+            view_depth_m: (V, 1, h, w) float ground-truth depth of the views, metres, 0
+                where unknown; None: no depth-cue loss.
         """
         w = self.config.loss
         prior_level = self._prior_level()
@@ -191,6 +212,9 @@ class EPRecon(nn.Module):
                                self.config.depth_prior.loss)
         losses: dict[str, Tensor] = {"depth": l_d}
         total = w.depth * l_d
+        if out.depth_m is not None and view_depth_m is not None:
+            losses["depth_cue"] = depth_loss(out.depth_m, view_depth_m)
+            total = total + w.depth_cue * losses["depth_cue"]
         if out.recon is not None:
             rl = recon_losses(out.recon, targets, bands=self.config.recon.bands,
                               unobserved_as_empty=self.config.recon.unobserved_as_empty)
@@ -209,6 +233,29 @@ class EPRecon(nn.Module):
                      + self.config.panoptic.semantic_weight * pl["sem"])
         losses["total"] = total
         return losses
+
+    def widen_weights(self, weights: dict[str, Tensor], stored: ModelConfig
+                      ) -> dict[str, Tensor]:
+        """Weights of a model without the depth cue, fitted to this one with it: every
+        recon level's input layer gets zero columns for the cue's channels, so the widened
+        network computes what the stored one did (the new depth head is left to its
+        initial values, see `load_weights(allow_missing=True)`). Anything else unchanged.
+        """
+        if stored.recon.depth_cue or not self.config.recon.depth_cue:
+            return weights
+        out = dict(weights)
+        for i, level in enumerate(self.recon.levels):
+            key = f"recon.levels.{i}.inp.weight"
+            if key not in out:
+                continue
+            w = out[key]
+            cue = level.inp.in_features - w.shape[1]
+            parent = level.parent_channels + 2 if level.parent_channels else 0
+            at = w.shape[1] - parent  # the cue goes after the image features and count
+            if cue <= 0:
+                continue
+            out[key] = torch.cat([w[:, :at], w.new_zeros(w.shape[0], cue), w[:, at:]], 1)
+        return out
 
     # -- helpers ------------------------------------------------------------------------
     def _prior_level(self) -> int:

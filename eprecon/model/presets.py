@@ -16,7 +16,11 @@
   unobserved voxels, as empty (`ReconConfig.unobserved_as_empty`: fewer voxels behind
   walls, so fewer children); an auxiliary per-voxel semantic head whose classes label the
   voxels (`PanopticConfig.semantic_weight` / `semantic_from`: the set loss alone trains
-  the voxel features too slowly for a session's training). The FBV and voxel sizes are
+  the voxel features too slowly for a session's training); a depth cue, beyond the paper
+  (`ReconConfig.depth_cue`, `eprecon.model.depth_cue`: per-view depth from a small head on
+  the stride-4 features, supervised by the training set's depth images, gives each voxel
+  the TSDF the views' depths imply; a backbone trained from scratch in a session does not
+  learn geometry from the 3D losses alone). The FBV and voxel sizes are
   the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
@@ -44,7 +48,8 @@ PRESETS: dict[str, ModelConfig] = {
         backbone=BackboneConfig(width_mult=1.0),
         depth_prior=DepthPriorConfig(channels=16, num_points=2, conv_channels=(16, 16)),
         recon=ReconConfig(channels=(48, 24, 16), occupancy_band=(0.5, 0.5, 1.0),
-                          train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True),
+                          train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True,
+                          depth_cue=True),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32, semantic_weight=0.5, semantic_from="voxels"),
     ),
@@ -54,7 +59,7 @@ PRESETS: dict[str, ModelConfig] = {
         fbv_dims=(16, 16, 16),
         backbone=BackboneConfig(width_mult=0.5, repeats=(1, 1, 1)),
         depth_prior=DepthPriorConfig(channels=8, num_points=2, conv_channels=(8,)),
-        recon=ReconConfig(channels=(16, 8, 8)),
+        recon=ReconConfig(channels=(16, 8, 8), depth_cue=True),
         panoptic=PanopticConfig(num_queries=8, num_blocks=3, hidden=16, heads=2, ffn=32,
                                 pe_dims=16),
     ),

@@ -45,6 +45,7 @@ from eprecon.geometry.sparse_conv import (
     SubmanifoldConv3d,
 )
 from eprecon.geometry.volume import VoxelGrid, child_coords, level_grids
+from eprecon.model.depth_cue import CUE_CHANNELS, depth_cue_features
 from eprecon.model.projection import project_to_views, sample_features
 from eprecon.model.types import (
     FragmentInput,
@@ -109,6 +110,11 @@ class ReconConfig:
             an undertrained net keeps most of them (measured on held-out rooms: 4.2k of
             5.2k coarse voxels kept, 1.2k in the surface band, 2.2k unobserved), and every
             kept voxel costs the finer levels and the panoptic head 8 or 64 children.
+        depth_cue: every level also takes the TSDF that per-view predicted depth maps
+            imply (`eprecon.model.depth_cue`; the forward then needs `depth_m`). Not in
+            the paper; off in the `paper` preset.
+        depth_cue_trunc_voxels: the cue's truncation in each level's voxels (the ground
+            truth's `trunc_voxels`, so the cue and the TSDF target share units).
     """
 
     level_factors: tuple[int, ...] = (4, 2, 1)
@@ -124,9 +130,14 @@ class ReconConfig:
     occupancy_band: tuple[float, ...] | None = None
     train_max_voxels: tuple[int | None, ...] | None = None
     unobserved_as_empty: bool = False
+    depth_cue: bool = False
+    depth_cue_trunc_voxels: float = 3.0
 
     def __post_init__(self) -> None:
         n = len(self.level_factors)
+        if not self.depth_cue_trunc_voxels > 0:
+            raise ValueError(f"depth_cue_trunc_voxels must be positive, got "
+                             f"{self.depth_cue_trunc_voxels}")
         if self.occupancy_band is not None and (
                 len(self.occupancy_band) != n
                 or any(not 0.0 < b <= 1.0 for b in self.occupancy_band)):
@@ -175,8 +186,10 @@ class ReconConfig:
 
 def backproject_features(grid: VoxelGrid, coords: Tensor, feats: Tensor,
                          world_from_cam: Tensor, intrinsics: Tensor, stride: int,
-                         max_depth_m: float | None) -> Tensor:
-    """Mean image features of voxels over the views that see them, and the view count.
+                         max_depth_m: float | None, depth_m: Tensor | None = None,
+                         trunc_m: float = 0.0) -> Tensor:
+    """Mean image features of voxels over the views that see them, and the view count
+    (and, with `depth_m`, the depth cue).
 
     Args:
         grid: the level's grid; coords: (N, 3) int64 local voxel indices of it.
@@ -185,9 +198,12 @@ def backproject_features(grid: VoxelGrid, coords: Tensor, feats: Tensor,
         intrinsics: (V, 3, 3) float matrices of the full-resolution images.
         stride: image pixels per feature pixel.
         max_depth_m: views do not see voxels farther than this along +z (None: no limit).
+        depth_m: (V, 1, h', w') float per-view depth maps, metres (`DepthHead`), or None.
+        trunc_m: the level's truncation, metres (with `depth_m`).
     Returns:
         (N, C + 1) float: the masked mean over views (0 where no view sees the voxel),
-        then log1p(number of views that see it).
+        then log1p(number of views that see it); with `depth_m`, (N, C + 3): then the
+        `depth_cue_features` (mean and spread of the TSDF the views' depths imply).
     """
     centres = grid.centers(coords).to(device=feats.device, dtype=feats.dtype)
     views = project_to_views(centres, world_from_cam, intrinsics, tuple(feats.shape[-2:]),
@@ -198,7 +214,10 @@ def backproject_features(grid: VoxelGrid, coords: Tensor, feats: Tensor,
     count = m.sum(0)
     mean = (sample_features(feats, views.grid) * m.unsqueeze(-1)).sum(0)
     mean = mean / count.clamp_min(1.0).unsqueeze(1)
-    return torch.cat([mean, torch.log1p(count).unsqueeze(1)], dim=1)
+    out = [mean, torch.log1p(count).unsqueeze(1)]
+    if depth_m is not None:
+        out.append(depth_cue_features(depth_m.to(feats.dtype), views, trunc_m))
+    return torch.cat(out, dim=1)
 
 
 def clean_coords(coords: Tensor, grid: VoxelGrid) -> Tensor:
@@ -533,17 +552,18 @@ class ReconLevel(nn.Module):
     forward(coords, image_feats, parent, hidden) -> (feats h', occ_logits, tsdf)
         coords: (N, 3) int64 global voxels (global, so that the U-Net's stride-2 cells
             are the same world cells in every fragment, whatever the FBV's origin).
-        image_feats: (N, C_img + 1) from `backproject_features`.
+        image_feats: (N, C_img + 1 [+ cue]) from `backproject_features`.
         parent: (N, C_prev + 2) the parent's features, tsdf and logit; None at level 0.
         hidden: (N, C) the scene state at the voxels (zeros where it has none).
     """
 
     def __init__(self, image_channels: int, parent_channels: int, channels: int,
-                 num_blocks: int, unet: bool) -> None:
+                 num_blocks: int, unet: bool, cue_channels: int = 0) -> None:
         super().__init__()
         self.channels = channels
         self.parent_channels = parent_channels
-        in_ch = image_channels + 1 + (parent_channels + 2 if parent_channels else 0)
+        in_ch = (image_channels + 1 + cue_channels
+                 + (parent_channels + 2 if parent_channels else 0))
         self.inp = nn.Linear(in_ch, channels)
         self.inp_bn = VoxelBatchNorm(channels)
         self.blocks = nn.ModuleList(SparseResBlock(channels) for _ in range(num_blocks))
@@ -581,6 +601,8 @@ class CoarseToFineRecon(nn.Module):
         state: the scene state from earlier fragments; `ReconState()` for a new scene.
         targets: one `LevelTargets` per level, only for teacher forcing (see
             `ReconConfig.train_with_gt_occupancy`); the losses are `recon_losses`.
+        depth_m: (V, 1, h, w) per-view depth maps, metres, when `ReconConfig.depth_cue`
+            (ignored otherwise).
 
     Pure: neither `state` nor the module is changed (BatchNorm's running statistics aside,
     in training mode). Deterministic. A level without voxels gives empty outputs (N = 0)
@@ -599,13 +621,19 @@ class CoarseToFineRecon(nn.Module):
         for i, (s, c) in enumerate(zip(config.feature_strides, config.channels)):
             c_img = in_channels[BACKBONE_STRIDES.index(s)]
             c_prev = config.channels[i - 1] if i else 0
-            levels.append(ReconLevel(c_img, c_prev, c, config.num_blocks, config.unet))
+            levels.append(ReconLevel(c_img, c_prev, c, config.num_blocks, config.unet,
+                                     CUE_CHANNELS if config.depth_cue else 0))
         self.levels = nn.ModuleList(levels)
 
     def forward(self, inp: FragmentInput, features: list[Tensor], init_coords: Tensor,
-                state: ReconState, targets: list[LevelTargets] | None = None
-                ) -> tuple[ReconOutput, ReconState]:
+                state: ReconState, targets: list[LevelTargets] | None = None,
+                depth_m: Tensor | None = None) -> tuple[ReconOutput, ReconState]:
         cfg = self.config
+        if cfg.depth_cue and depth_m is None:
+            raise ValueError("this reconstruction takes a depth cue (ReconConfig.depth_cue): "
+                             "pass depth_m")
+        if not cfg.depth_cue:
+            depth_m = None
         if len(features) != len(BACKBONE_STRIDES):
             raise ValueError(f"expected features at strides {BACKBONE_STRIDES}, got "
                              f"{len(features)} maps")
@@ -646,7 +674,8 @@ class CoarseToFineRecon(nn.Module):
                                     prev.occ_logits[rows, None]], dim=1)
             fmap = features[BACKBONE_STRIDES.index(cfg.feature_strides[i])]
             img = backproject_features(grid, coords, fmap, inp.world_from_cam, inp.intrinsics,
-                                       cfg.feature_strides[i], cfg.max_depth_m)
+                                       cfg.feature_strides[i], cfg.max_depth_m, depth_m,
+                                       cfg.depth_cue_trunc_voxels * grid.voxel_size_m)
             old = (state.levels[i] if state.levels
                    else SparseState.empty(level.channels, device, fmap.dtype))
             if old.feats.shape[1] != level.channels:
@@ -665,4 +694,4 @@ class CoarseToFineRecon(nn.Module):
                 logits = logits - cfg.fine_occ_threshold
             prev = LevelOutput(grid, coords, h, logits, tsdf)
             outputs.append(prev)
-        return ReconOutput(outputs), ReconState(tuple(new_levels))
+        return ReconOutput(outputs, depth_m), ReconState(tuple(new_levels))

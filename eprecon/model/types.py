@@ -137,9 +137,16 @@ class ReconState:
 
 @dataclass
 class ReconOutput:
-    """All levels of one fragment, coarse first."""
+    """All levels of one fragment, coarse first.
+
+    Attributes:
+        levels: one `LevelOutput` per level.
+        depth_m: (V, 1, h, w) float per-view depth maps (metres) the depth cue used, or
+            None without one (`ReconConfig.depth_cue`).
+    """
 
     levels: list[LevelOutput]
+    depth_m: Tensor | None = None
 
     @property
     def fine(self) -> LevelOutput:

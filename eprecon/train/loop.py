@@ -300,7 +300,8 @@ def sample_to(sample: FragmentSample, device: torch.device) -> FragmentSample:
                           inp.world_from_cam.to(device), inp.fbv, inp.fragment_index)
     targets = [LevelTargets(t.tsdf.to(device), t.observed.to(device), t.semantic.to(device),
                             t.instance.to(device)) for t in sample.targets]
-    return dataclasses.replace(sample, input=moved, targets=targets)
+    depth = None if sample.view_depth_m is None else sample.view_depth_m.to(device)
+    return dataclasses.replace(sample, input=moved, targets=targets, view_depth_m=depth)
 
 
 def _rng_state() -> dict[str, Any]:
@@ -356,7 +357,7 @@ def validation_losses(model: EPRecon, dataset: FragmentDataset, stage: str = "al
                     break
                 sample = sample_to(dataset.load(scene, index), device)
                 out, state = model(sample.input, state, sample.targets, stage=stage)
-                for k, v in model.losses(out, sample.targets).items():
+                for k, v in model.losses(out, sample.targets, sample.view_depth_m).items():
                     sums[k] = sums.get(k, 0.0) + float(v)
                 n += 1
     if was:
@@ -606,8 +607,10 @@ class _Trainer:
         if cfg.use_depth_prior is not None:
             mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(cfg.use_depth_prior))
         self.model_config: ModelConfig = mcfg
+        # Depth images only when the model has a depth cue to supervise.
+        depth = mcfg.recon.depth_cue
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
-                                    cfg.seed, cfg.gt_root)
+                                    cfg.seed, cfg.gt_root, load_depth=depth)
         if len(self.data) == 0:
             raise DataError(cfg.data_dir, "no training fragments (train split empty?)")
         if self.data.levels != tuple(mcfg.recon.level_factors):
@@ -616,7 +619,7 @@ class _Trainer:
         self.val = None
         if info.is_main:
             val = FragmentDataset(cfg.data_dir, "val", mcfg.image_size, None, cfg.seed,
-                                  cfg.gt_root)
+                                  cfg.gt_root, load_depth=depth)
             self.val = val if len(val) else None
         torch.manual_seed(cfg.seed)
         self.module = EPRecon(mcfg).to(self.device)
@@ -919,7 +922,7 @@ class _Trainer:
             ctx = contextlib.nullcontext() if sync else self.net.no_sync()  # type: ignore
             with ctx:
                 out, state = self.net(sample.input, self.state, sample.targets, stage=cfg.stage)
-                loss = self.module.losses(out, sample.targets)
+                loss = self.module.losses(out, sample.targets, sample.view_depth_m)
                 (loss["total"] / n).backward()
             self.state = state.detached()
             prev_scene = scene

@@ -227,9 +227,12 @@ class ReconPayload:
     state_in: ReconState
 
     def tensors(self) -> dict[str, np.ndarray]:
-        """levels/<i>/{coords, feats, occ_logits, tsdf, grid/*} and
-        state_in/<i>/{coords (S, 3) int64 global, feats (S, C)}."""
+        """levels/<i>/{coords, feats, occ_logits, tsdf, grid/*},
+        state_in/<i>/{coords (S, 3) int64 global, feats (S, C)} and, with a depth cue,
+        depth_m (V, 1, h, w) the views' predicted depth, metres."""
         out: dict[str, np.ndarray] = {}
+        if self.recon.depth_m is not None:
+            _put(out, "depth_m", self.recon.depth_m)
         for i, level in enumerate(self.recon.levels):
             p = f"levels/{i}"
             _put(out, f"{p}/coords", level.coords)
@@ -263,7 +266,10 @@ class ReconPayload:
             states.append(SparseState(_get(tensors, f"state_in/{i}/coords", device),
                                       _get(tensors, f"state_in/{i}/feats", device)))
             i += 1
-        return cls(prior.input, prior.features, ReconOutput(levels), ReconState(tuple(states)))
+        has_depth = "depth_m" in tensors or "depth_m" + _BF16_SUFFIX in tensors
+        depth = _get(tensors, "depth_m", device) if has_depth else None
+        return cls(prior.input, prior.features, ReconOutput(levels, depth),
+                   ReconState(tuple(states)))
 
 
 @dataclass(frozen=True, eq=False)

@@ -45,10 +45,15 @@ def test_every_preset_trains_one_step(name):
     net = EPRecon(cfg).train()
     inp = fragment()
     out, state = net(inp, ReconState(), targets=plane_targets(FBV))
-    losses = net.losses(out, plane_targets(FBV))
+    h, w = inp.image_size
+    view_depth = torch.full((inp.images.shape[0], 1, h // 4, w // 4), 1.5)
+    losses = net.losses(out, plane_targets(FBV), view_depth)
     assert torch.isfinite(losses["total"])
+    assert ("depth_cue" in losses) == cfg.recon.depth_cue
     losses["total"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.backbone.parameters())
+    if net.depth_head is not None:
+        assert all(p.grad is not None for p in net.depth_head.parameters())
     assert len(state.levels) == 3
 
 

@@ -167,3 +167,32 @@ def test_init_from_a_file_without_a_new_head(tmp_path):
     with pytest.raises(CheckpointError, match="unexpected"):
         load_weights(old, save_checkpoint(tmp_path / "new.safetensors", new, new.config),
                      allow_missing=True)
+
+
+def test_init_from_a_file_without_the_depth_cue_computes_what_it_did(tmp_path):
+    # Weights trained without the depth cue start a cue model: the input layers get zero
+    # columns for the cue, so the reconstruction is the stored model's, whatever the
+    # (untrained) depth head says.
+    from eprecon.model.types import ReconState
+    from tests.model.test_network import fragment
+
+    tiny_cfg = get_preset("tiny")
+    plain_cfg = dataclasses.replace(tiny_cfg, recon=dataclasses.replace(
+        tiny_cfg.recon, depth_cue=False))
+    torch.manual_seed(0)
+    old = EPRecon(plain_cfg).eval()
+    path = save_checkpoint(tmp_path / "plain.safetensors", old, plain_cfg)
+    new = EPRecon(tiny_cfg)
+    with pytest.raises(CheckpointError, match=r"shape mismatch|missing"):
+        load_weights(new, path)
+    load_weights(new, path, allow_missing=True)
+    new.eval()
+    inp = fragment()
+    with torch.no_grad():
+        a, _ = old(inp, ReconState())
+        b, _ = new(inp, ReconState())
+    assert b.depth_m is not None and a.depth_m is None
+    assert a.recon.levels[0].coords.shape[0] > 0  # a comparison of something
+    for la, lb in zip(a.recon.levels, b.recon.levels):
+        assert torch.equal(la.coords, lb.coords)
+        torch.testing.assert_close(la.occ_logits, lb.occ_logits, rtol=1e-4, atol=1e-5)

@@ -198,3 +198,64 @@ def test_missing_ground_truth_or_splits_is_a_data_error(data, tmp_path):
     with pytest.raises(DataError, match="make-gt"):
         FragmentDataset(tmp_path, "train", SIZE)
     assert len(FragmentDataset(tmp_path, "val", SIZE)) == 0
+
+
+def test_view_depth_is_loaded_only_when_asked_and_matches_the_depth_images(data):
+    plain = FragmentDataset(data, "train", SIZE, AugmentConfig())
+    ds = FragmentDataset(data, "train", SIZE, AugmentConfig(), load_depth=True)
+    scene, frags = ds.scene_sequences()[0]
+    assert plain.load(scene, frags[0]).view_depth_m is None
+    s = ds.load(scene, frags[0], epoch=1)  # augmented: per-camera depth is unchanged
+    v = len(s.frame_ids)
+    assert s.view_depth_m is not None
+    assert s.view_depth_m.shape == (v, 1, SIZE[0] // 4, SIZE[1] // 4)
+    assert s.view_depth_m.dtype == torch.float32
+    d = read_depth(data / scene / "depth" / f"{s.frame_ids[0]}.png", 1000.0)
+    # Nearest-neighbour resize: every value is one of the image's values (no blending
+    # across depth edges), in metres.
+    vals = s.view_depth_m[0, 0].numpy()
+    assert np.isin(vals, d).all() and vals.max() > 0.1
+
+
+def test_unreadable_depth_image_is_a_data_error(data, tmp_path):
+    import shutil
+
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    ds = FragmentDataset(copy, "train", SIZE, None, load_depth=True)
+    scene, frags = ds.scene_sequences()[0]
+    fid = ds.load(scene, frags[0]).frame_ids[0]
+    (copy / scene / "depth" / f"{fid}.png").write_bytes(b"not a png")
+    ds = FragmentDataset(copy, "train", SIZE, None, load_depth=True)
+    with pytest.raises(DataError, match="depth"):
+        ds.load(scene, frags[0])
+
+
+def test_view_depth_from_a_depth_camera_of_another_field_of_view(data, tmp_path):
+    """Depth stored with its own intrinsics (ScanNet's 640 x 480 depth camera beside its
+    1296 x 968 colour camera) lands on the colour camera's grid: here a depth image with
+    a 12-pixel border more on every side, which a plain resize would squeeze."""
+    import shutil
+
+    import cv2
+
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    ds0 = FragmentDataset(data, "train", SIZE, None, load_depth=True)
+    scene, frags = ds0.scene_sequences()[0]
+    want = ds0.load(scene, frags[0]).view_depth_m
+    pad = 12
+    k_path = copy / scene / "intrinsic" / "intrinsic_depth.txt"
+    k = np.loadtxt(k_path)
+    k[0, 2] += pad
+    k[1, 2] += pad
+    np.savetxt(k_path, k)
+    for png in (copy / scene / "depth").glob("*.png"):
+        d = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(png), cv2.copyMakeBorder(d, pad, pad, pad, pad, cv2.BORDER_CONSTANT,
+                                                 value=0))
+    got = FragmentDataset(copy, "train", SIZE, None, load_depth=True).load(
+        scene, frags[0]).view_depth_m
+    assert got.shape == want.shape
+    close = (got - want).abs() < 0.05
+    assert close.float().mean() > 0.9  # the same depths, up to pixels at depth edges
