@@ -49,10 +49,12 @@ import torch
 from torch import Tensor
 
 from eprecon.fusion.scene import FragmentResult
+from eprecon.geometry.camera import backproject_depth
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.inference import View, fragment_input
 from eprecon.model.depth_prior import DepthPriorOutput
 from eprecon.model.network import EPRecon
+from eprecon.model.projection import intrinsics_at_stride
 from eprecon.model.types import (
     FragmentInput,
     LevelOutput,
@@ -386,7 +388,8 @@ class ReconStage(_ModelStage):
 
     `state` is the scene's `ReconState`, carried from fragment to fragment; it starts
     empty and is never reset (one instance per run). Logs each level's occupied voxels
-    with their TSDF as "tsdf_<size>cm".
+    with their TSDF as "tsdf_<size>cm", and, with a depth cue, the views' predicted depth
+    as world points ("depth_cue").
     """
 
     name = "recon"
@@ -411,7 +414,26 @@ class ReconStage(_ModelStage):
             size_cm = round(level.grid.voxel_size_m * 100)
             self._log_voxels(msg.fragment, f"tsdf_{size_cm}cm", level.grid,
                              level.coords[occ], msg.window, values=level.tsdf[occ])
+        if recon.depth_m is not None:
+            self._log_depth_cue(msg, recon.depth_m)
         return [VolumeMsg(msg.fragment, msg.timestamp_s, payload, msg.window)]
+
+    def _log_depth_cue(self, msg: DepthPriorMsg, depth_m: Tensor) -> None:
+        """The views' predicted depth as world points ("depth_cue", coloured by depth),
+        every second pixel of the stride-4 maps: what the depth cue tells the levels."""
+        if self.recorder is None or not self.recorder.enabled:
+            return
+        inp = msg.payload.input
+        d = depth_m.detach().float().cpu()[:, 0, ::2, ::2]
+        # Pixel i of the subsampled map is pixel 2i of the stride-4 map: halve its matrix.
+        k = intrinsics_at_stride(inp.intrinsics.float().cpu(), 4)
+        k[:, :2] = k[:, :2] / 2.0
+        pts, valid = backproject_depth(d, k, inp.world_from_cam.float().cpu())
+        frame = int(msg.window.frames[-1].index) if msg.window is not None else None
+        ts = msg.window.timestamp_s if msg.window is not None else 0.0
+        self.recorder.log_voxels(msg.fragment, "depth_cue", pts[valid].numpy(),
+                                 d[valid].numpy(), None, radius_m=0.01, frame=frame,
+                                 timestamp_s=ts)
 
 
 class PanopticStage(_ModelStage):

@@ -247,7 +247,20 @@ def test_voxels_mesh_and_boxes_are_logged_in_world_coordinates(net, windows):
             msgs = [o for m in msgs for o in s.process(m)]
     stages[-1].finish()
     assert set(log.voxels) == {"depth_prior", "tsdf_16cm", "tsdf_8cm", "tsdf_4cm", "panoptic",
-                               "panoptic_instance"}
+                               "panoptic_instance", "depth_cue"}
+    # The depth cue's points: every second pixel of each view's stride-4 depth map, at
+    # the logged depth along that view's axis.
+    cue = log.voxels.pop("depth_cue")
+    assert [e[0] for e in cue] == [0, 1]
+    for fragment, pts, depth, _ in cue:
+        frames = windows[fragment].frames
+        h, w = net.config.image_size
+        per_view = ((h // 4 + 1) // 2) * ((w // 4 + 1) // 2)
+        assert pts.shape == (len(frames) * per_view, 3)
+        assert depth.shape == (len(frames) * per_view,)
+        cam = np.linalg.inv(np.asarray(frames[0].world_from_cam, dtype=np.float64))
+        z = (pts[:per_view].astype(np.float64) @ cam[:3, :3].T + cam[:3, 3])[:, 2]
+        assert np.allclose(z, depth[:per_view], rtol=1e-4, atol=1e-4)
     for name, entries in log.voxels.items():
         assert [e[0] for e in entries] == [0, 1], name
         for fragment, coords, _, _ in entries:
