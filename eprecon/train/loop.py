@@ -624,6 +624,7 @@ class _Trainer:
         torch.manual_seed(cfg.seed)
         self.module = EPRecon(mcfg).to(self.device)
         self.frozen = self._freeze()
+        self.no_depth_scenes: set[str] = set()
         last = self.out / LAST
         self.ckpt = read_checkpoint(last) if cfg.resume and last.is_file() else None
         if self.ckpt is not None:
@@ -918,6 +919,11 @@ class _Trainer:
             if scene != prev_scene:
                 self.state = ReconState()
             sample = sample_to(self.data.load(scene, index, epoch), self.device)
+            if (sample.view_depth_m is None and self.module.depth_head is not None
+                    and scene not in self.no_depth_scenes):
+                self.no_depth_scenes.add(scene)
+                log.warning("%s has no depth images: the depth cue's head gets no loss on "
+                            "its fragments", scene)
             sync = j == n - 1 or not self.info.distributed
             ctx = contextlib.nullcontext() if sync else self.net.no_sync()  # type: ignore
             with ctx:
