@@ -49,8 +49,12 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import (
+    CRCValidationError,
+    StreamReader,
+    breakup_chunk,
+)
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
@@ -480,46 +484,62 @@ def _decode_tensor_set(path: Path, topic: str, msg: Any) -> TensorRecord:
 
 def _iter_raw(path: Path, topics: set[str] | None
               ) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    """Messages in file order; the index when the file has one, else a linear scan that
-    stops at the first incomplete record (a killed run's file)."""
+    """Messages in file order, by a linear scan with every chunk's CRC checked, that
+    stops at the first incomplete record (a killed run's file).
+
+    Never through the file's index: the seeking reader trusts the message-index records
+    between chunks, and a damaged index (no CRC covers it) silently yields the wrong bytes
+    as messages. Every caller reads most of the file anyway."""
     with open(path, "rb") as f:
-        try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-        except InvalidMagic:
-            raise DataError(path, "not an MCAP file") from None
-        except (McapError, struct.error, ValueError, EOFError, OSError):
-            summary = None
-        if summary is not None and summary.chunk_indexes:
-            yield from reader.iter_messages(topics=None if topics is None else sorted(topics),
-                                            log_time_order=False)
-            return
-        f.seek(0)
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
-        records = StreamReader(f, validate_crcs=True).records
+        records = StreamReader(f, emit_chunks=True, validate_crcs=True).records
         while True:
             try:
                 record = next(records)
+                if isinstance(record, Chunk):
+                    # A zero CRC means "none" to MCAP, so a damaged chunk header (CRC and
+                    # compression zeroed) would pass unchecked and its compressed bytes
+                    # be parsed as records: ours always carry a CRC.
+                    if record.uncompressed_crc == 0:
+                        raise DataError(path, f"corrupt recording: a chunk without a "
+                                              f"checksum before byte {f.tell()}")
+                    try:
+                        inner = breakup_chunk(record, validate_crc=True)
+                    except CRCValidationError:
+                        raise
+                    except Exception as err:  # the decompressor's or the record parser's
+                        # A whole chunk was read (a cut file ends before that), so any
+                        # failure inside it is damage.
+                        raise DataError(path, f"corrupt recording: a chunk before byte "
+                                              f"{f.tell()} does not decode "
+                                              f"({type(err).__name__})") from None
+                else:
+                    inner = [record]
             except StopIteration:
                 return
             except InvalidMagic:
                 raise DataError(path, "not an MCAP file") from None
             except CRCValidationError as err:
                 raise DataError(path, f"corrupt recording: {err}") from None
-            except (EndOfFile, struct.error):
+            except (EndOfFile, struct.error, ValueError):
                 # The cut of a killed run: a record (usually the chunk being written)
-                # ends early. Everything before it is complete.
+                # ends early. Everything before it is complete. A file that still ends
+                # with its footer was not cut: its middle is damaged.
+                if recording_is_complete(path):
+                    raise DataError(path, f"corrupt recording: unreadable records after "
+                                          f"byte {f.tell()}") from None
                 return
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is None or (topics is not None and channel.topic not in topics):
-                    continue
-                yield schemas.get(channel.schema_id), channel, record
+            for rec in inner:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    channel = channels.get(rec.channel_id)
+                    if channel is None or (topics is not None and channel.topic not in topics):
+                        continue
+                    yield schemas.get(channel.schema_id), channel, rec
 
 
 def iter_tensors(path: str | Path, topic: str | Iterable[str] | None = None

@@ -335,3 +335,44 @@ def test_numpy_encoded_mesh_update_equals_the_object_built_message():
                                                       np.zeros((0, 3), np.uint8),
                                                       np.zeros((0, 3), np.int64)))
     assert len(empty.entities[0].triangles[0].points) == 0
+
+
+def _chunk_offsets(path: Path) -> list[int]:
+    """Byte offsets of the chunk records of an MCAP file (a scan of the record headers)."""
+    import struct
+
+    data = path.read_bytes()
+    pos, out = 8, []  # after the magic
+    while pos + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06:  # Chunk
+            out.append(pos)
+        if opcode == 0x02:  # Footer
+            break
+        pos += 9 + length
+    return out
+
+
+@pytest.mark.parametrize("damage", ["header zeroed", "data flipped"])
+def test_a_damaged_chunk_is_a_corrupt_recording_not_a_short_one(tmp_path, damage):
+    rng = np.random.default_rng(2)
+    path = tmp_path / "run.mcap"
+    sink = McapSink(path, chunk_size=1 << 30)
+    for fragment in range(3):
+        sink.log_tensors("/eprecon/recon/out", fragment,
+                         {"tsdf": rng.normal(size=(8, 8, 8)).astype(np.float32)})
+        sink.flush()
+    sink.close()
+    assert [r.index for r in read_tensors(path)] == [0, 1, 2]
+    data = bytearray(path.read_bytes())
+    second = _chunk_offsets(path)[1]
+    if damage == "header zeroed":
+        # Times, sizes, CRC and the compression name: MCAP reads a zero CRC as "none" and
+        # an empty compression as "stored", so the zstd bytes would parse as records.
+        data[second + 9:second + 9 + 40] = b"\x00" * 40
+    else:
+        data[second + 80] ^= 0xFF  # inside the compressed records
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(DataError, match="corrupt recording"):
+        read_tensors(bad)
