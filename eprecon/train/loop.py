@@ -24,6 +24,9 @@ Files in `out_dir`:
                         started again with the same out_dir resumes from it, and goes on
                         exactly as if it had never stopped (bit for bit on one thread)
     final.safetensors   weights and config only, when the run completes
+    best.safetensors    weights and config of the best validation so far (highest eval
+                        F-score when scenes are scored, else lowest validation loss;
+                        `best_score` in its metadata), kept across resumes
     config.json         the model's config; train_config.json: this TrainConfig
     train.csv           per step: step, epoch, position, lr, grad_norm, seconds, losses
     val.csv             per validation (every `val_every_steps`, at each epoch's end and
@@ -91,6 +94,9 @@ STAGES = ("depth_prior", "all")
 SCHEDULES = ("cosine", "step", "constant")
 LAST = "last.safetensors"
 FINAL = "final.safetensors"
+# Weights of the best validation so far (highest eval F-score when scenes are scored,
+# else lowest validation loss): a run can end worse than it was mid-way.
+BEST = "best.safetensors"
 TRAIN_CSV = "train.csv"
 VAL_CSV = "val.csv"
 CURVES_PNG = "curves.png"
@@ -625,6 +631,7 @@ class _Trainer:
         self.module = EPRecon(mcfg).to(self.device)
         self.frozen = self._freeze()
         self.no_depth_scenes: set[str] = set()
+        self.best_score: float | None = None
         last = self.out / LAST
         self.ckpt = read_checkpoint(last) if cfg.resume and last.is_file() else None
         if self.ckpt is not None:
@@ -762,8 +769,31 @@ class _Trainer:
         self._train_mode()
         self.val_csv.append(row)
         self.last_val = {k: float(v) for k, v in row.items()}
+        self._keep_best(step, epoch)
         self.val_seconds = time.monotonic() - t
         self._plot()
+
+    def _best_score(self) -> float | None:
+        """The score `_keep_best` ranks the last validation by (higher is better)."""
+        v = self.last_val or {}
+        score = v.get("metric_fscore", -v["total"] if "total" in v else None)
+        return score if score is not None and math.isfinite(score) else None
+
+    def _keep_best(self, step: int, epoch: int) -> None:
+        score = self._best_score()
+        if score is None:
+            return
+        if self.best_score is None and (self.out / BEST).is_file() and self.ckpt is not None:
+            # A resumed run: the best so far is the file's (kept in its metadata).
+            prev = read_checkpoint(self.out / BEST).extra.get("best_score")
+            self.best_score = float(prev) if prev is not None else None
+        if self.best_score is not None and score <= self.best_score:
+            return
+        self.best_score = score
+        save_checkpoint(self.out / BEST, self.module, self.model_config, None,
+                        {"train": {"step": step, "epoch": epoch, "stage": self.cfg.stage,
+                                   "complete": False},
+                         "val": self.last_val, "best_score": score})
 
     def _plot(self) -> None:
         if not self.info.is_main:

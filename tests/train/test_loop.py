@@ -267,3 +267,37 @@ def test_validation_scene_metrics_logged(data, tmp_path):
         value = float(rows[-1][f"metric_{key}"])
         assert np.isfinite(value) and value >= 0.0, (key, value)
     assert 0.0 <= float(rows[-1]["metric_fscore"]) <= 1.0
+
+
+def test_best_validation_weights_are_kept_across_a_resume(data, tmp_path):
+    # Validation at steps 2, 3, 4, 5 with scripted F-scores: the best is step 3's, and a
+    # resumed run (stopped after step 3) keeps it against the later, worse ones.
+    scores = {2: 0.2, 3: 0.5, 4: 0.3, 5: 0.4}
+
+    def metrics(model, dataset, step):
+        return {"fscore": scores[step]}
+
+    def stop_after_3(model, dataset, step):
+        if step == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return metrics(model, dataset, step)
+
+    out = tmp_path / "run"
+    first = train(TrainConfig(str(data), str(out), **RUN), stop_after_3)
+    assert first.stopped != "done"
+    best = read_checkpoint(out / "best.safetensors")
+    assert best.extra["train"]["step"] == 3 and best.extra["best_score"] == 0.5
+    step3 = load_checkpoint(out / "best.safetensors")[0].state_dict()
+    result = train(TrainConfig(str(data), str(out), **RUN), metrics)
+    assert result.stopped == "done" and result.step == 5
+    best = read_checkpoint(out / "best.safetensors")
+    assert best.extra["train"]["step"] == 3
+    kept = load_checkpoint(out / "best.safetensors")[0].state_dict()
+    assert all(torch.equal(kept[k], v) for k, v in step3.items())
+    # Without scored scenes the lowest validation loss wins.
+    plain = train(TrainConfig(str(data), str(tmp_path / "plain"), **dict(RUN, max_steps=2,
+                                                                           val_every_steps=1)))
+    rows = _rows(plain.out_dir / "val.csv")
+    lowest = min(rows, key=lambda r: float(r["total"]))
+    best = read_checkpoint(plain.out_dir / "best.safetensors")
+    assert best.extra["train"]["step"] == int(lowest["step"])
