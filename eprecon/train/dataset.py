@@ -305,7 +305,7 @@ class _SceneFrames:
 
         from eprecon.data.readers.common import read_depth
 
-        files = self.depth if self.color is not None else None
+        files = self.depth  # set for ScanNet layouts only
         if not files or any(int(i) not in files for i in frame_ids):
             return None
         units = float(getattr(self.reader, "depth_units_per_m", 1000.0))

@@ -487,9 +487,10 @@ def _iter_raw(path: Path, topics: set[str] | None
     """Messages in file order, by a linear scan with every chunk's CRC checked, that
     stops at the first incomplete record (a killed run's file).
 
-    Never through the file's index: the seeking reader trusts the message-index records
-    between chunks, and a damaged index (no CRC covers it) silently yields the wrong bytes
-    as messages. Every caller reads most of the file anyway."""
+    Never through the file's index: measured on the golden with 64 bytes of a chunk
+    header zeroed, the indexed reader (even with `validate_crcs`) read every message
+    without an error and the replay then saw wrong tensors. Every caller reads most of
+    the file anyway."""
     with open(path, "rb") as f:
         schemas: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
