@@ -342,6 +342,11 @@ _SIGINT_SCRIPT = textwrap.dedent("""
     from dataclasses import dataclass
     from pipeline.graph import Graph, Source, Stage
 
+    # A process started in the background by a non-interactive shell (nohup ... &, some
+    # CI runners) inherits SIGINT ignored, and Python then installs no handler: start
+    # from the interactive default, which the graph must restore.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
     @dataclass(frozen=True)
     class Msg:
         index: int
