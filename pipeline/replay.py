@@ -1278,13 +1278,17 @@ def golden_network(seed: int = GOLDEN_NET_SEED) -> Any:
     from eprecon.model.presets import get_preset
 
     tiny = get_preset("tiny")
-    # Drawn without the depth cue, then widened for it (zero cue inputs, see
-    # `EPRecon.widen_weights`): the levels' random weights, and so the golden's surfaces,
-    # do not depend on whether the preset has a cue; its head still runs and is recorded.
-    plain = dataclasses.replace(tiny, recon=dataclasses.replace(tiny.recon, depth_cue=False))
+    # Drawn without the cues and the voxel semantic head, then widened for them (zero
+    # depth-cue inputs, see `EPRecon.widen_weights`; the semantic heads drawn apart): the
+    # levels' and queries' random weights, and so the golden's surfaces and instances, do
+    # not depend on whether the preset has them; their heads still run.
+    plain = dataclasses.replace(
+        tiny, recon=dataclasses.replace(tiny.recon, depth_cue=False),
+        panoptic=dataclasses.replace(tiny.panoptic, semantic_weight=0.0, semantic_cue=False,
+                                     semantic_from="queries"))
     torch.manual_seed(seed)
     net = EPRecon(plain).eval()
-    if tiny.recon.depth_cue:
+    if plain != tiny:
         with torch.random.fork_rng():  # the draws below stay those of `seed`
             widened = EPRecon(tiny).eval()
         widened.load_state_dict(widened.widen_weights(net.state_dict(), plain), strict=False)

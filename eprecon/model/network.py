@@ -30,6 +30,7 @@ from eprecon.model.depth_prior import (
 from eprecon.model.panoptic import PanopticConfig, PanopticHead, panoptic_loss
 from eprecon.model.projection import project_to_views
 from eprecon.model.recon import CoarseToFineRecon, ReconConfig, recon_losses
+from eprecon.model.semantic_cue import semantic_loss_2d
 from eprecon.model.types import (
     FragmentInput,
     LevelTargets,
@@ -50,6 +51,9 @@ class LossWeights:
     cls: float = 0.24
     # Not in the paper: the per-view depth of the depth cue (`ReconConfig.depth_cue`).
     depth_cue: float = 1.0
+    # Not in the paper: the per-pixel classes of the semantic cue
+    # (`PanopticConfig.semantic_cue`).
+    semantic_cue: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -118,6 +122,8 @@ class NetworkOutput:
     panoptic: PanopticOutput | None
     # (V, 1, h, w) per-view depth of the depth cue, metres; None without one.
     depth_m: Tensor | None = None
+    # (V, 20, h, w) per-pixel class logits of the semantic cue; None without one.
+    view_semantic_logits: Tensor | None = None
 
 
 class EPRecon(nn.Module):
@@ -172,36 +178,48 @@ class EPRecon(nn.Module):
         the model has no cue."""
         return None if self.depth_head is None else self.depth_head(features[0])
 
-    def segment(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput
-                ) -> PanopticOutput:
-        return self.panoptic(inp, features, recon)
+    def view_semantics(self, features: list[Tensor]) -> Tensor | None:
+        """(V, 20, h, w) per-pixel class logits at stride 4 for the semantic cue, or None
+        when the model has no cue."""
+        return self.panoptic.view_semantics(features)
+
+    def segment(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput,
+                view_logits: Tensor | None = None) -> PanopticOutput:
+        """`view_logits`: the views' class logits (`view_semantics`), computed when needed
+        and not given."""
+        return self.panoptic(inp, features, recon, view_logits)
 
     def forward(self, inp: FragmentInput, state: ReconState,
                 targets: list[LevelTargets] | None = None, stage: str = "all"
                 ) -> tuple[NetworkOutput, ReconState]:
         """One fragment. `stage="depth_prior"` runs the backbone, the depth prior and the
-        depth cue's head only (the paper's first training stage, both geometry priors);
-        "all" runs everything."""
+        cues' image heads only (the paper's first training stage, plus the per-view depth
+        and classes); "all" runs everything."""
         if stage not in ("all", "depth_prior"):
             raise ValueError(f"stage must be 'all' or 'depth_prior', got {stage!r}")
         features = self.encode(inp.images)
         prior = self.prior(inp, features)
         depth_m = self.view_depth(features)
+        view_sem = self.view_semantics(features)
         if stage == "depth_prior":
-            return NetworkOutput(prior, None, None, depth_m), state
+            return NetworkOutput(prior, None, None, depth_m, view_sem), state
         recon, state = self.reconstruct(inp, features, prior, state, targets, depth_m)
-        panoptic = self.segment(inp, features, recon)
-        return NetworkOutput(prior, recon, panoptic, depth_m), state
+        panoptic = self.segment(inp, features, recon, view_sem)
+        return NetworkOutput(prior, recon, panoptic, depth_m, view_sem), state
 
     def losses(self, out: NetworkOutput, targets: list[LevelTargets],
-               view_depth_m: Tensor | None = None) -> dict[str, Tensor]:
+               view_depth_m: Tensor | None = None,
+               view_semantic: Tensor | None = None) -> dict[str, Tensor]:
         """All losses of one fragment and their weighted `total` (paper eq. 7, plus the
-        depth cue's `depth_cue` when the model has one and `view_depth_m` is given).
+        depth cue's `depth_cue` when the model has one and `view_depth_m` is given, and
+        the semantic cue's `semantic_cue` likewise with `view_semantic`).
 
         Args:
             targets: coarse, medium, fine `LevelTargets` over the fragment's FBV.
             view_depth_m: (V, 1, h, w) float ground-truth depth of the views, metres, 0
                 where unknown; None: no depth-cue loss.
+            view_semantic: (V, h, w) int64 ScanNet-20 training ids of the views' pixels,
+                -1 where no benchmark class; None: no semantic-cue loss.
         """
         w = self.config.loss
         prior_level = self._prior_level()
@@ -215,6 +233,9 @@ class EPRecon(nn.Module):
         if out.depth_m is not None and view_depth_m is not None:
             losses["depth_cue"] = depth_loss(out.depth_m, view_depth_m)
             total = total + w.depth_cue * losses["depth_cue"]
+        if out.view_semantic_logits is not None and view_semantic is not None:
+            losses["semantic_cue"] = semantic_loss_2d(out.view_semantic_logits, view_semantic)
+            total = total + w.semantic_cue * losses["semantic_cue"]
         if out.recon is not None:
             rl = recon_losses(out.recon, targets, bands=self.config.recon.bands,
                               unobserved_as_empty=self.config.recon.unobserved_as_empty)

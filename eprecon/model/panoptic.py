@@ -52,6 +52,7 @@ from eprecon.data.labels import SCANNET20_IDS, STUFF_IDS
 from eprecon.geometry.volume import VoxelGrid, parent_coords
 from eprecon.model.matcher import hungarian_match, match_cost
 from eprecon.model.projection import project_to_views, sample_features
+from eprecon.model.semantic_cue import SemanticHead2D, semantic_cue_probs
 from eprecon.model.types import FragmentInput, LevelOutput, PanopticOutput, ReconOutput
 
 FEATURES_FROM = ("both", "voxels", "images")
@@ -101,6 +102,15 @@ class PanopticConfig:
             class) or "voxels" (each voxel takes the semantic head's class, instances
             come from the thing queries and take the majority class of their voxels;
             needs semantic_weight > 0).
+        semantic_cue: a per-pixel semantic head on the stride-4 image features whose
+            class distributions, averaged over the views that see a voxel, add their log
+            to the voxel semantic head's logits (`eprecon.model.semantic_cue`; beyond the
+            paper). Needs semantic_weight > 0; not built when features_from is "voxels"
+            (it reads the images).
+        component_min_voxels: with semantic_from "voxels", thing voxels no query claims
+            are grouped into instances by connected components of one class
+            (`component_instances`) of at least this many fine voxels; 0: off (the
+            paper: instances from queries only).
     """
 
     num_queries: int = 80
@@ -127,8 +137,16 @@ class PanopticConfig:
     cost_dice: float = 0.8
     semantic_weight: float = 0.0
     semantic_from: str = "queries"
+    semantic_cue: bool = False
+    component_min_voxels: int = 0
 
     def __post_init__(self) -> None:
+        if self.component_min_voxels < 0:
+            raise ValueError(f"component_min_voxels must be >= 0, got "
+                             f"{self.component_min_voxels}")
+        if self.semantic_cue and self.semantic_weight <= 0:
+            raise ValueError("semantic_cue needs semantic_weight > 0 (the voxel semantic head "
+                             "it adds to)")
         if self.semantic_from not in ("queries", "voxels"):
             raise ValueError(f"semantic_from must be 'queries' or 'voxels', got "
                              f"{self.semantic_from!r}")
@@ -486,6 +504,80 @@ def voxel_semantic_panoptic(semantic_logits: Tensor, instance: Tensor,
     return semantic, inst, labels, instance_scores[alive].float()
 
 
+@torch.no_grad()
+def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
+                        instance_labels: Tensor, instance_scores: Tensor,
+                        class_scores: Tensor, min_voxels: int
+                        ) -> tuple[Tensor, Tensor, Tensor]:
+    """Instances for the thing voxels no query claimed: 26-connected components of voxels
+    of one thing class.
+
+    Why: the Hungarian-matched queries of a head trained in a CPU session rarely reach
+    the score threshold (measured: no instance at all on held-out rooms), while the
+    per-voxel classes are dense; a class's connected voxels are the classic stand-in for
+    an object (as bottom-up 3D instance methods start from). Query instances keep
+    priority: only their unclaimed voxels are grouped.
+
+    Args:
+        coords: (N, 3) int64 fine voxel indices. semantic: (N,) int64 NYU40 ids.
+        instance: (N,) int64 query instance ids 1..I (0 = none); instance_labels (I,)
+            int64 NYU40 ids, instance_scores (I,) float.
+        class_scores: (N,) float in [0, 1], each voxel's confidence in its class; an
+            instance's score is the mean over its voxels.
+        min_voxels: components with fewer voxels stay without an instance.
+    Returns:
+        instance (N,) int64 (the query ids, then I+1.. for the components in order of
+        decreasing score), instance_labels, instance_scores extended likewise.
+    """
+    import numpy as np
+    from scipy import ndimage
+
+    n = coords.shape[0]
+    thing = ~torch.isin(semantic, torch.tensor(STUFF_IDS, device=semantic.device))
+    free = thing & (instance == 0) & (semantic > 0)
+    if n == 0 or not bool(free.any()):
+        return instance, instance_labels, instance_scores
+    c = coords[free].cpu().numpy()
+    cls = semantic[free].cpu().numpy()
+    conf = class_scores[free].float().cpu().numpy()
+    lo = c.min(0)
+    c = c - lo
+    dims = tuple(int(d) for d in c.max(0) + 1)
+    # One dense grid per class over the unclaimed voxels' box: components never join
+    # two classes.
+    comp = np.zeros(len(c), dtype=np.int64)
+    found = 0
+    structure = np.ones((3, 3, 3), dtype=bool)
+    for k in np.unique(cls):
+        sel = cls == k
+        grid = np.zeros(dims, dtype=bool)
+        grid[c[sel, 0], c[sel, 1], c[sel, 2]] = True
+        labels, num = ndimage.label(grid, structure=structure)
+        ids = labels[c[sel, 0], c[sel, 1], c[sel, 2]]
+        comp[sel] = np.where(ids > 0, ids + found, 0)
+        found += num
+    sizes = np.bincount(comp, minlength=found + 1)
+    keep = np.nonzero(sizes[1:] >= max(1, int(min_voxels)))[0] + 1
+    if keep.size == 0:
+        return instance, instance_labels, instance_scores
+    score = np.bincount(comp, weights=conf, minlength=found + 1)[keep] / sizes[keep]
+    order = keep[np.argsort(-score, kind="stable")]
+    new_id = np.zeros(found + 1, dtype=np.int64)
+    first = int(instance_scores.numel()) + 1
+    new_id[order] = np.arange(first, first + order.size)
+    label_of = np.zeros(found + 1, dtype=np.int64)
+    label_of[comp] = cls
+    dev = instance.device
+    out = instance.clone()
+    out[free] = torch.from_numpy(new_id[comp]).to(dev)
+    labels = torch.cat([instance_labels.to(dev),
+                        torch.from_numpy(label_of[order]).to(dev, instance_labels.dtype)])
+    ranked = score[np.argsort(-score, kind="stable")]
+    scores = torch.cat([instance_scores.float().to(dev),
+                        torch.from_numpy(ranked.copy()).float().to(dev)])
+    return out, labels, scores
+
+
 def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance: Tensor,
                   config: PanopticConfig) -> dict[str, Tensor]:
     """Mask2Former's set loss, averaged over every decoder output (auxiliary losses).
@@ -738,6 +830,12 @@ class PanopticHead(nn.Module):
         self.mask_features = nn.Linear(d, d)
         self.semantic_head = (nn.Linear(d, cfg.num_classes) if cfg.semantic_weight > 0
                               else None)
+        self.view_head: SemanticHead2D | None = None
+        if cfg.semantic_cue and self.use_images:
+            self.view_head = SemanticHead2D(image_channels[0], cfg.num_classes)
+            # Weight of the views' log-probabilities in the voxel logits; starts at 1 so
+            # that a head trained on images alone (stage 1) labels voxels by itself.
+            self.cue_gain = nn.Parameter(torch.ones(()))
         self.decoder_norm = nn.LayerNorm(d)
         self.class_head = nn.Linear(d, cfg.num_classes + 1)
         self.mask_embed = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True),
@@ -777,8 +875,13 @@ class PanopticHead(nn.Module):
         return self.class_head(h), self.mask_embed(h) @ mask_feats.T
 
     # -- forward --------------------------------------------------------------------------
-    def forward(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput
-                ) -> PanopticOutput:
+    def view_semantics(self, features: list[Tensor]) -> Tensor | None:
+        """(V, C, h, w) per-pixel class logits at stride 4, or None without the cue."""
+        return None if self.view_head is None else self.view_head(features[0])
+
+    def forward(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput,
+                view_logits: Tensor | None = None) -> PanopticOutput:
+        """`view_logits`: `view_semantics(features)`, computed here when not given."""
         cfg = self.config
         if len(recon.levels) != 3:
             raise ValueError(f"the panoptic head needs 3 levels, got {len(recon.levels)}")
@@ -819,8 +922,23 @@ class PanopticHead(nn.Module):
         semantic, instance, labels, scores = panoptic_inference(cls, masks, cfg)
         sem_logits = (self.semantic_head(scales[2].feats) if self.semantic_head is not None
                       else None)
+        if sem_logits is not None and self.view_head is not None:
+            if view_logits is None:
+                view_logits = self.view_semantics(features)
+            assert view_logits is not None
+            views = project_to_views(fine.grid.centers(coords_f).to(view_logits.device),
+                                     inp.world_from_cam, inp.intrinsics,
+                                     tuple(view_logits.shape[-2:]), _BACKBONE_STRIDES[0],
+                                     cfg.max_depth_m)
+            probs = semantic_cue_probs(view_logits, views, recon.depth_m)
+            sem_logits = sem_logits + self.cue_gain * torch.log(probs + 1e-4)
         if cfg.semantic_from == "voxels" and sem_logits is not None:
             semantic, instance, labels, scores = voxel_semantic_panoptic(
                 sem_logits, instance, scores)
+            if cfg.component_min_voxels > 0:
+                conf = torch.softmax(sem_logits.detach().float(), -1).amax(-1)
+                instance, labels, scores = component_instances(
+                    coords_f, semantic, instance, labels, scores, conf,
+                    cfg.component_min_voxels)
         return PanopticOutput(coords_f, semantic, instance, labels, scores,
                               class_logits, mask_logits, sem_logits)

@@ -20,7 +20,15 @@
   (`ReconConfig.depth_cue`, `eprecon.model.depth_cue`: per-view depth from a small head on
   the stride-4 features, supervised by the training set's depth images, gives each voxel
   the TSDF the views' depths imply; a backbone trained from scratch in a session does not
-  learn geometry from the 3D losses alone). The FBV and voxel sizes are
+  learn geometry from the 3D losses alone); a semantic cue, beyond the paper
+  (`PanopticConfig.semantic_cue`, `eprecon.model.semantic_cue`: per-pixel classes from a
+  small head on the stride-4 features, supervised by the training set's label images,
+  averaged over the views that see a voxel and added as log-probabilities to the voxel
+  semantic head's logits: with the 3D losses alone the head labelled almost every voxel
+  wall or floor, mIoU 1.6 on held-out rooms); instances also from connected components
+  of one thing class among the voxels no query claims (`component_min_voxels`: the
+  queries, trained in a session, gave no instance at all on held-out rooms). The FBV
+  and voxel sizes are
   the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
@@ -51,7 +59,8 @@ PRESETS: dict[str, ModelConfig] = {
                           train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True,
                           depth_cue=True),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
-                                pe_dims=32, semantic_weight=0.5, semantic_from="voxels"),
+                                pe_dims=32, semantic_weight=0.5, semantic_from="voxels",
+                                semantic_cue=True, component_min_voxels=40),
     ),
     "tiny": ModelConfig(
         name="tiny",
@@ -61,7 +70,7 @@ PRESETS: dict[str, ModelConfig] = {
         depth_prior=DepthPriorConfig(channels=8, num_points=2, conv_channels=(8,)),
         recon=ReconConfig(channels=(16, 8, 8), depth_cue=True),
         panoptic=PanopticConfig(num_queries=8, num_blocks=3, hidden=16, heads=2, ffn=32,
-                                pe_dims=16),
+                                pe_dims=16, semantic_weight=0.5, semantic_cue=True),
     ),
 }
 

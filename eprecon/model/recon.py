@@ -416,7 +416,7 @@ def recon_losses(output: ReconOutput, targets: list[LevelTargets],
             (`ReconConfig.bands`); None: 1.0.
         unobserved_as_empty: the occupancy BCE also covers the voxels whose ground truth
             is unobserved, as empty (`ReconConfig.unobserved_as_empty`); the positive
-            weight is still computed over the observed ones. The TSDF loss stays on the
+            weight then counts them among the negatives. The TSDF loss stays on the
             observed voxels.
     Returns:
         `occ_l{i}`, `tsdf_l{i}` per level and their sums `occ`, `tsdf`: () float tensors;
@@ -448,7 +448,11 @@ def recon_losses(output: ReconOutput, targets: list[LevelTargets],
             with torch.no_grad():
                 if pos_weight is None:
                     pos = gt_occ.sum()
-                    w = (pos_weight_scale * (gt_occ.numel() - pos) / pos.clamp_min(1.0))
+                    # The negatives the BCE sees: with unobserved voxels as empty, those
+                    # too (counting only the observed ones under-weighted the occupied
+                    # voxels, and trained nets ended conservative: val recall 0.05).
+                    seen = logits.numel() if unobserved_as_empty else gt_occ.numel()
+                    w = (pos_weight_scale * (seen - pos) / pos.clamp_min(1.0))
                     w = w.clamp(*pos_weight_range).reshape(1)
                 else:
                     w = torch.tensor([float(pos_weight)], device=logits.device)

@@ -256,6 +256,9 @@ class FragmentSample:
         view_depth_m: (V, 1, H / 4, W / 4) float32 depth of the views, metres, 0 where
             unknown (the depth cue's target; per-camera depth is unchanged by the
             augmentation); None unless the dataset loads depth and the scene has it.
+        view_semantic: (V, H / 4, W / 4) int64 ScanNet-20 training ids of the views'
+            pixels, -1 where no benchmark class (the semantic cue's target); None unless
+            the dataset loads labels and the scene has label images.
     """
 
     input: FragmentInput
@@ -265,6 +268,7 @@ class FragmentSample:
     frame_ids: np.ndarray
     transform: np.ndarray = field(default_factory=lambda: np.eye(4))
     view_depth_m: Tensor | None = None
+    view_semantic: Tensor | None = None
 
 
 class _SceneFrames:
@@ -274,64 +278,103 @@ class _SceneFrames:
     other layouts go through their reader, which decodes frames in order until the
     wanted ids are found (slower, but any layout the ground truth accepts works)."""
 
-    def __init__(self, scene_dir: Path, load_depth: bool = False) -> None:
+    def __init__(self, scene_dir: Path, load_depth: bool = False,
+                 load_labels: bool = False) -> None:
         from eprecon.data.readers import open_sequence
 
         self.scene_dir = scene_dir
-        self.reader = open_sequence(scene_dir, load_depth=load_depth, load_labels=False)
+        # The reader with labels on maps label images to NYU40 ids (ScanNet's table).
+        self.reader = open_sequence(scene_dir, load_depth=load_depth or load_labels,
+                                    load_labels=load_labels)
         self.color: dict[int, Path] | None = None
         self.pose: dict[int, Path] | None = None
         self.depth: dict[int, Path] | None = None
+        self.semantic: dict[int, Path] | None = None
         if self.reader.format_name == "scannet":
             from eprecon.data.readers.scannet import find_role_files
 
             self.color, _ = find_role_files(scene_dir, "color")
             self.pose, _ = find_role_files(scene_dir, "pose")
             self.depth, _ = find_role_files(scene_dir, "depth")
+            if load_labels:
+                self.semantic, _ = find_role_files(scene_dir, "semantic")
+
+    def _on_colour_grid(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """A depth-camera image (depth or labels) on the colour camera's pixel grid
+        resized to `size` = (h, w), nearest neighbour, 0 outside it. Where the depth
+        camera's intrinsics differ from the colour camera's (ScanNet's 640 x 480 depth
+        beside 1296 x 968 colour), each target pixel's ray is looked up in the image
+        through both matrices (the two cameras taken as co-located, as ScanNet's tools
+        do)."""
+        import cv2
+
+        h, w = size
+        kc = self.reader.intrinsics
+        kd = self.reader.depth_intrinsics
+        if kc is None or kd is None:
+            return cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST)
+        k = kc.resized(w, h)
+        dk = kd.resized(image.shape[1], image.shape[0])  # the file's own size
+        # Target pixel -> normalised ray -> depth pixel, separable per axis.
+        u = (np.arange(w) - k.cx) / k.fx * dk.fx + dk.cx
+        v = (np.arange(h) - k.cy) / k.fy * dk.fy + dk.cy
+        cols, rows = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+        ok_c = (cols >= 0) & (cols < image.shape[1])
+        ok_r = (rows >= 0) & (rows < image.shape[0])
+        m = image[np.clip(rows, 0, image.shape[0] - 1)][:, np.clip(cols, 0, image.shape[1] - 1)]
+        m[~ok_r] = 0
+        m[:, ~ok_c] = 0
+        return m
 
     def depths(self, frame_ids: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
         """(V, h, w) float32 metres of the keyframes' depth images on the colour camera's
-        pixel grid resized to `size` = (h, w), nearest neighbour (0 = unknown), or None
-        when the scene has no depth (only ScanNet layouts are read here). Where the depth
-        camera's intrinsics differ from the colour camera's (ScanNet's 640 x 480 depth
-        beside 1296 x 968 colour), each target pixel's ray is looked up in the depth image
-        through both matrices (the two cameras taken as co-located, as ScanNet's
-        tools do).
+        pixel grid resized to `size` = (h, w) (`_on_colour_grid`; 0 = unknown), or None
+        when the scene has no depth (only ScanNet layouts are read here).
 
         Raises:
             DataError: a depth image that is listed but unreadable.
         """
-        import cv2
-
         from eprecon.data.readers.common import read_depth
 
         files = self.depth  # set for ScanNet layouts only
         if not files or any(int(i) not in files for i in frame_ids):
             return None
         units = float(getattr(self.reader, "depth_units_per_m", 1000.0))
-        h, w = size
-        kc = self.reader.intrinsics
-        kd = self.reader.depth_intrinsics
         out = []
         for i in frame_ids:
             d = read_depth(files[int(i)], units)
             if d is None:
                 raise DataError(files[int(i)], "unreadable depth image (expected uint16)")
-            if kc is None or kd is None:
-                out.append(cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST))
-                continue
-            k = kc.resized(w, h)
-            dk = kd.resized(d.shape[1], d.shape[0])  # the depth file's own size
-            # Target pixel -> normalised ray -> depth pixel, separable per axis.
-            u = (np.arange(w) - k.cx) / k.fx * dk.fx + dk.cx
-            v = (np.arange(h) - k.cy) / k.fy * dk.fy + dk.cy
-            cols, rows = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
-            ok_c = (cols >= 0) & (cols < d.shape[1])
-            ok_r = (rows >= 0) & (rows < d.shape[0])
-            m = d[np.clip(rows, 0, d.shape[0] - 1)][:, np.clip(cols, 0, d.shape[1] - 1)]
-            m[~ok_r] = 0.0
-            m[:, ~ok_c] = 0.0
-            out.append(m.astype(np.float32))
+            out.append(self._on_colour_grid(d, size).astype(np.float32))
+        return np.stack(out)
+
+    def semantics(self, frame_ids: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
+        """(V, h, w) int64 ScanNet-20 training ids (0..19; -1 for unlabelled pixels and
+        classes outside the benchmark) of the keyframes' label images on the colour
+        camera's grid resized to `size` (`_on_colour_grid`), or None when the scene has
+        no label images (only ScanNet layouts are read here).
+
+        Raises:
+            DataError: a label image that is listed but unreadable.
+        """
+        import cv2
+
+        from eprecon.data.labels import SCANNET20_IDS
+        from eprecon.data.readers.common import decode_image
+
+        files = self.semantic
+        if not files or any(int(i) not in files for i in frame_ids):
+            return None
+        lut = np.full(65536, -1, dtype=np.int64)
+        lut[list(SCANNET20_IDS)] = np.arange(len(SCANNET20_IDS))
+        out = []
+        for i in frame_ids:
+            raw = decode_image(files[int(i)], cv2.IMREAD_UNCHANGED)
+            if raw is None or raw.ndim != 2 or raw.dtype not in (np.uint8, np.uint16):
+                raise DataError(files[int(i)], "unreadable label image (expected 8 or 16 bit "
+                                               "single channel)")
+            nyu = self.reader.nyu40_ids(raw)
+            out.append(lut[self._on_colour_grid(nyu, size).astype(np.int64)])
         return np.stack(out)
 
     def frames(self, frame_ids: np.ndarray) -> list[tuple[np.ndarray, Intrinsics, np.ndarray]]:
@@ -434,6 +477,8 @@ class FragmentDataset:
         scenes: use exactly these scene names instead of a split.
         load_depth: also read each keyframe's depth image (`FragmentSample.view_depth_m`,
             the depth cue's target; ScanNet layouts).
+        load_labels: also read each keyframe's label image (`FragmentSample.view_semantic`,
+            the semantic cue's target; ScanNet layouts).
 
     Raises:
         DataError: missing folders, splits or ground truth, or ground truth whose levels
@@ -443,9 +488,11 @@ class FragmentDataset:
     def __init__(self, data_dir: str | Path, split: str | None = "train",
                  image_size: tuple[int, int] = (240, 320), augment: AugmentConfig | None = None,
                  seed: int = 0, gt_root: str | Path | None = None, shuffle: bool | None = None,
-                 scenes: list[str] | None = None, load_depth: bool = False) -> None:
+                 scenes: list[str] | None = None, load_depth: bool = False,
+                 load_labels: bool = False) -> None:
         self.data_dir = Path(data_dir)
         self.load_depth = bool(load_depth)
+        self.load_labels = bool(load_labels)
         self.gt_root = Path(gt_root) if gt_root is not None else None
         if not self.data_dir.is_dir():
             raise DataError(self.data_dir, "not a folder")
@@ -569,7 +616,7 @@ class FragmentDataset:
             self._cache = None
             e = self._by_name[name]
             self._cache = (name, load_scene_gt(e.gt_dir),
-                           _SceneFrames(e.scene_dir, self.load_depth))
+                           _SceneFrames(e.scene_dir, self.load_depth, self.load_labels))
         return self._cache[1], self._cache[2]
 
     def scene_transform(self, scene: str, epoch: int) -> SceneTransform:
@@ -624,10 +671,14 @@ class FragmentDataset:
                 torch.from_numpy(transform.apply_volume(t["instance"]).astype(np.int64))))
         inp = FragmentInput(imgs.contiguous(), torch.stack(ks),
                             torch.from_numpy(world_from_cam).float(), fbv, fragment_index)
-        depth = None
+        depth = labels = None
+        h, w = self.image_size
+        quarter = (max(1, h // 4), max(1, w // 4))
         if self.load_depth:
-            h, w = self.image_size
-            d = frames.depths(frag.frame_ids, (max(1, h // 4), max(1, w // 4)))
+            d = frames.depths(frag.frame_ids, quarter)
             depth = None if d is None else torch.from_numpy(d).unsqueeze(1)
+        if self.load_labels:
+            sem = frames.semantics(frag.frame_ids, quarter)
+            labels = None if sem is None else torch.from_numpy(sem)
         return FragmentSample(inp, targets, scene, int(fragment_index),
-                              frag.frame_ids.copy(), transform.matrix(), depth)
+                              frag.frame_ids.copy(), transform.matrix(), depth, labels)

@@ -5,8 +5,9 @@
     result = train(TrainConfig(data_dir="data/train", out_dir="runs/all", stage="all",
                                init="runs/prior/final.safetensors", max_steps=20000))
 
-Stages (EPRecon sec. IV): "depth_prior" trains the backbone and the depth prior alone
-(the recon and panoptic parts are not run and get no gradient); "all" trains the rest
+Stages (EPRecon sec. IV): "depth_prior" trains the backbone and the depth prior alone,
+with the image heads of the depth and semantic cues where the model has them (the recon
+and the rest of the panoptic head are not run and get no gradient); "all" trains the rest
 with the depth prior frozen (requires_grad False AND eval mode, so its BatchNorm
 statistics stay those of stage 1). By default the depth prior is frozen in stage "all"
 when it starts from `init` (stage 1's checkpoint); the backbone keeps training (its
@@ -307,7 +308,9 @@ def sample_to(sample: FragmentSample, device: torch.device) -> FragmentSample:
     targets = [LevelTargets(t.tsdf.to(device), t.observed.to(device), t.semantic.to(device),
                             t.instance.to(device)) for t in sample.targets]
     depth = None if sample.view_depth_m is None else sample.view_depth_m.to(device)
-    return dataclasses.replace(sample, input=moved, targets=targets, view_depth_m=depth)
+    labels = None if sample.view_semantic is None else sample.view_semantic.to(device)
+    return dataclasses.replace(sample, input=moved, targets=targets, view_depth_m=depth,
+                               view_semantic=labels)
 
 
 def _rng_state() -> dict[str, Any]:
@@ -363,7 +366,8 @@ def validation_losses(model: EPRecon, dataset: FragmentDataset, stage: str = "al
                     break
                 sample = sample_to(dataset.load(scene, index), device)
                 out, state = model(sample.input, state, sample.targets, stage=stage)
-                for k, v in model.losses(out, sample.targets, sample.view_depth_m).items():
+                for k, v in model.losses(out, sample.targets, sample.view_depth_m,
+                                         sample.view_semantic).items():
                     sums[k] = sums.get(k, 0.0) + float(v)
                 n += 1
     if was:
@@ -589,7 +593,8 @@ class _StopSignals:
 
 _STEP_COLUMNS = ("step", "epoch", "position", "lr", "grad_norm", "seconds", "total")
 _VAL_COLUMNS = ("step", "epoch", "fragments", "total")
-_CURVE_KEYS = ("depth", "occ", "tsdf", "pan_mask", "pan_cls", "pan_sem")
+_CURVE_KEYS = ("depth", "depth_cue", "semantic_cue", "occ", "tsdf", "pan_mask", "pan_cls",
+               "pan_sem")
 
 
 class _Trainer:
@@ -613,10 +618,12 @@ class _Trainer:
         if cfg.use_depth_prior is not None:
             mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(cfg.use_depth_prior))
         self.model_config: ModelConfig = mcfg
-        # Depth images only when the model has a depth cue to supervise.
+        # Depth / label images only when the model has a depth / semantic cue to supervise.
         depth = mcfg.recon.depth_cue
+        labels = mcfg.panoptic.semantic_cue
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
-                                    cfg.seed, cfg.gt_root, load_depth=depth)
+                                    cfg.seed, cfg.gt_root, load_depth=depth,
+                                    load_labels=labels)
         if len(self.data) == 0:
             raise DataError(cfg.data_dir, "no training fragments (train split empty?)")
         if self.data.levels != tuple(mcfg.recon.level_factors):
@@ -625,12 +632,13 @@ class _Trainer:
         self.val = None
         if info.is_main:
             val = FragmentDataset(cfg.data_dir, "val", mcfg.image_size, None, cfg.seed,
-                                  cfg.gt_root, load_depth=depth)
+                                  cfg.gt_root, load_depth=depth, load_labels=labels)
             self.val = val if len(val) else None
         torch.manual_seed(cfg.seed)
         self.module = EPRecon(mcfg).to(self.device)
         self.frozen = self._freeze()
         self.no_depth_scenes: set[str] = set()
+        self.no_label_scenes: set[str] = set()
         self.best_score: float | None = None
         last = self.out / LAST
         self.ckpt = read_checkpoint(last) if cfg.resume and last.is_file() else None
@@ -670,6 +678,9 @@ class _Trainer:
             # Not run in this stage: no gradient, not in the optimizer, ignored by DDP.
             for part in (m.recon, m.panoptic):
                 part.requires_grad_(False)
+            if m.panoptic.view_head is not None:
+                # The semantic cue's image head trains here with the backbone.
+                m.panoptic.view_head.requires_grad_(True)
             return []
         frozen = []
         freeze_prior = cfg.freeze_depth_prior
@@ -954,11 +965,17 @@ class _Trainer:
                 self.no_depth_scenes.add(scene)
                 log.warning("%s has no depth images: the depth cue's head gets no loss on "
                             "its fragments", scene)
+            if (sample.view_semantic is None and self.module.panoptic.view_head is not None
+                    and scene not in self.no_label_scenes):
+                self.no_label_scenes.add(scene)
+                log.warning("%s has no label images: the semantic cue's head gets no loss "
+                            "on its fragments", scene)
             sync = j == n - 1 or not self.info.distributed
             ctx = contextlib.nullcontext() if sync else self.net.no_sync()  # type: ignore
             with ctx:
                 out, state = self.net(sample.input, self.state, sample.targets, stage=cfg.stage)
-                loss = self.module.losses(out, sample.targets, sample.view_depth_m)
+                loss = self.module.losses(out, sample.targets, sample.view_depth_m,
+                                          sample.view_semantic)
                 (loss["total"] / n).backward()
             self.state = state.detached()
             prev_scene = scene

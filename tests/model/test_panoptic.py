@@ -468,3 +468,38 @@ def test_semantic_head_config_checks_and_forward():
     head_nyu = train_to_nyu[out.semantic_logits.argmax(-1)]
     thing_free = out.instance == 0
     assert torch.equal(out.semantic[thing_free], head_nyu[thing_free])
+
+
+def test_component_instances_known_answer():
+    from eprecon.model.panoptic import component_instances
+
+    # Two chairs (NYU 5) apart, one touching a table (NYU 7) diagonally, a wall (stuff),
+    # and a chair voxel a query already claims.
+    coords = torch.tensor([[0, 0, 0], [0, 0, 1], [0, 1, 1],        # chair A, 3 voxels
+                           [5, 5, 5], [5, 5, 6],                   # chair B, 2 voxels
+                           [1, 2, 2], [1, 2, 3], [1, 2, 4],        # table, touches A
+                           [9, 9, 9], [9, 9, 8],                   # wall
+                           [0, 0, 2]])                              # claimed by query 1
+    semantic = torch.tensor([5, 5, 5, 5, 5, 7, 7, 7, 1, 1, 5])
+    instance = torch.tensor([0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1])
+    conf = torch.tensor([0.9, 0.9, 0.9, 0.5, 0.5, 0.7, 0.7, 0.7, 1.0, 1.0, 1.0])
+    inst, labels, scores = component_instances(coords, semantic, instance,
+                                               torch.tensor([5]), torch.tensor([0.8]),
+                                               conf, min_voxels=2)
+    # Query instance 1 first, then by decreasing mean confidence: chair A, table, chair B.
+    assert inst.tolist() == [2, 2, 2, 4, 4, 3, 3, 3, 0, 0, 1]
+    assert labels.tolist() == [5, 5, 7, 5]
+    torch.testing.assert_close(scores, torch.tensor([0.8, 0.9, 0.7, 0.5]))
+    # Components below the size stay without an instance.
+    inst, labels, scores = component_instances(coords, semantic, instance,
+                                               torch.tensor([5]), torch.tensor([0.8]),
+                                               conf, min_voxels=3)
+    assert inst.tolist() == [2, 2, 2, 0, 0, 3, 3, 3, 0, 0, 1]
+    assert labels.tolist() == [5, 5, 7]
+    # Nothing to group: unchanged.
+    empty = torch.zeros((0, 3), dtype=torch.int64)
+    e = torch.zeros(0, dtype=torch.int64)
+    inst, labels, scores = component_instances(empty, e, e, e, torch.zeros(0), torch.zeros(0), 2)
+    assert inst.numel() == 0 and labels.numel() == 0
+    with pytest.raises(ValueError, match="component_min_voxels"):
+        PanopticConfig(component_min_voxels=-1)

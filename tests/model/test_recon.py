@@ -394,3 +394,16 @@ def test_losses_with_unobserved_as_empty():
     assert full["occ_l0"].item() > plain["occ_l0"].item()
     assert full["tsdf_l0"].item() == plain["tsdf_l0"].item()
 
+
+
+def test_automatic_positive_weight_counts_the_negatives_the_loss_sees():
+    # One occupied voxel, one observed free voxel, two unobserved: the automatic weight is
+    # 1.5 * negatives / positives, the unobserved voxels negatives only when the BCE
+    # covers them (1.5 * 3 = 4.5, against 1.5 * 1 = 1.5 over the observed ones).
+    out, tg = one_level([0.0, 0.0, 0.0, 0.0], [0.3, -1.0, 0.0, 0.0], [0.3, -1.0, 0.9, 0.9],
+                        [True, True, False, False])
+    ln2 = math.log(2.0)
+    plain = recon_losses(out, tg)
+    assert plain["occ_l0"].item() == pytest.approx((1.5 * ln2 + ln2) / 2, rel=1e-6)
+    full = recon_losses(out, tg, unobserved_as_empty=True)
+    assert full["occ_l0"].item() == pytest.approx((4.5 * ln2 + 3 * ln2) / 4, rel=1e-6)

@@ -237,9 +237,20 @@ def _grid():
 
 
 def _corrupt(tmp_path: Path) -> Path:
-    """The golden with a run of bytes inside its chunks overwritten."""
+    """The golden with a run of bytes inside one of its chunks overwritten (the middle of
+    the first chunk record past a third of the file: a fixed offset can land in a
+    message index, which no reader of ours depends on)."""
+    import struct
+
     data = bytearray(REC.read_bytes())
-    mid = len(data) // 3
+    pos, mid = 8, None  # records after the 8-byte magic: opcode, u64 length, content
+    while pos + 9 <= len(data):
+        op, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        if op == 0x06 and pos >= len(data) // 3:  # a Chunk
+            mid = pos + 9 + length // 2
+            break
+        pos += 9 + length
+    assert mid is not None, "the golden has no chunk past a third of its bytes"
     data[mid:mid + 64] = b"\x00" * 64
     path = tmp_path / "corrupt.mcap"
     path.write_bytes(bytes(data))

@@ -148,19 +148,23 @@ def test_shape_or_key_mismatch_names_the_file(tmp_path):
 
 
 def test_init_from_a_file_without_a_new_head(tmp_path):
-    # A checkpoint saved before the semantic head existed: strict loading refuses it,
-    # allow_missing keeps the head's initial values and loads everything else.
+    # A checkpoint saved before the semantic heads existed (the voxel one and the semantic
+    # cue's image head): strict loading refuses it, allow_missing keeps the heads'
+    # initial values and loads everything else.
     tiny_cfg = get_preset("tiny")
-    old = EPRecon(tiny_cfg)
+    assert tiny_cfg.panoptic.semantic_cue
+    old_cfg = dataclasses.replace(tiny_cfg, panoptic=dataclasses.replace(
+        tiny_cfg.panoptic, semantic_weight=0.0, semantic_cue=False))
+    old = EPRecon(old_cfg)
     path = save_checkpoint(tmp_path / "old.safetensors", old, old.config)
-    new_cfg = dataclasses.replace(tiny_cfg, panoptic=dataclasses.replace(
-        tiny_cfg.panoptic, semantic_weight=0.5))
-    new = EPRecon(new_cfg)
+    new = EPRecon(tiny_cfg)
     head = new.panoptic.semantic_head.weight.detach().clone()
+    view_head = new.panoptic.view_head.net[0].weight.detach().clone()
     with pytest.raises(CheckpointError, match="missing"):
         load_weights(new, path)
     load_weights(new, path, allow_missing=True)
     assert torch.equal(new.panoptic.semantic_head.weight, head)
+    assert torch.equal(new.panoptic.view_head.net[0].weight, view_head)
     for k, v in old.state_dict().items():
         assert torch.equal(new.state_dict()[k], v), k
     # Extra keys in the file are still an error.

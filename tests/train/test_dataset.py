@@ -259,3 +259,44 @@ def test_view_depth_from_a_depth_camera_of_another_field_of_view(data, tmp_path)
     assert got.shape == want.shape
     close = (got - want).abs() < 0.05
     assert close.float().mean() > 0.9  # the same depths, up to pixels at depth edges
+
+
+def test_view_semantic_is_loaded_only_when_asked_and_matches_the_label_images(data):
+    import cv2
+
+    from eprecon.data.labels import SCANNET20_IDS
+
+    plain = FragmentDataset(data, "train", SIZE, AugmentConfig())
+    ds = FragmentDataset(data, "train", SIZE, AugmentConfig(), load_labels=True)
+    scene, frags = ds.scene_sequences()[0]
+    assert plain.load(scene, frags[0]).view_semantic is None
+    s = ds.load(scene, frags[0], epoch=1)  # augmented: per-camera labels are unchanged
+    v = len(s.frame_ids)
+    assert s.view_semantic is not None and s.view_depth_m is None
+    assert s.view_semantic.shape == (v, SIZE[0] // 4, SIZE[1] // 4)
+    assert s.view_semantic.dtype == torch.int64
+    sem = s.view_semantic.numpy()
+    assert sem.min() >= -1 and sem.max() < len(SCANNET20_IDS)
+    assert (sem >= 0).mean() > 0.3  # walls, floor and furniture have benchmark classes
+    # The label image (NYU40 ids in generated scenes), nearest-resized, through the
+    # benchmark's ids: the same training ids.
+    raw = cv2.imread(str(data / scene / "label" / f"{s.frame_ids[0]}.png"),
+                     cv2.IMREAD_UNCHANGED)
+    small = cv2.resize(raw, (SIZE[1] // 4, SIZE[0] // 4), interpolation=cv2.INTER_NEAREST)
+    lut = np.full(65536, -1)
+    lut[list(SCANNET20_IDS)] = np.arange(len(SCANNET20_IDS))
+    assert (lut[small] == sem[0]).mean() > 0.9  # up to pixels at label edges
+
+
+def test_unreadable_label_image_is_a_data_error(data, tmp_path):
+    import shutil
+
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    ds = FragmentDataset(copy, "train", SIZE, None, load_labels=True)
+    scene, frags = ds.scene_sequences()[0]
+    fid = ds.load(scene, frags[0]).frame_ids[0]
+    (copy / scene / "label" / f"{fid}.png").write_bytes(b"not a png")
+    ds = FragmentDataset(copy, "train", SIZE, None, load_labels=True)
+    with pytest.raises(DataError, match="label"):
+        ds.load(scene, frags[0])

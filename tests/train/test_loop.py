@@ -109,9 +109,9 @@ def test_two_stages_freeze_the_depth_prior(data, tmp_path):
                            stage="depth_prior", max_steps=3, warmup_steps=1, threads=1,
                            progress=False))
     assert s1.stopped == "done" and s1.final is not None
-    # The depth prior's loss and the depth cue's (the tiny preset has one; the tiny
-    # dataset has depth images).
-    assert set(s1.last_losses) == {"depth", "depth_cue", "total"}
+    # The depth prior's loss and the two cues' (the tiny preset has both; the tiny
+    # dataset has depth and label images).
+    assert set(s1.last_losses) == {"depth", "depth_cue", "semantic_cue", "total"}
     for name in ("train.csv", "val.csv", "curves.png", "config.json", "train_config.json",
                  "last.safetensors", "final.safetensors"):
         assert (tmp_path / "s1" / name).is_file(), name
@@ -121,10 +121,13 @@ def test_two_stages_freeze_the_depth_prior(data, tmp_path):
     stage1, _, _ = load_checkpoint(s1.final)
     torch.manual_seed(0)
     untrained = EPRecon(get_preset("tiny"))
-    # Stage 1 trains the backbone and depth prior only.
+    # Stage 1 trains the backbone, the depth prior and the cues' image heads only.
     sd1, sd0 = stage1.state_dict(), untrained.state_dict()
+    view_head = "panoptic.view_head."
     assert all(torch.equal(sd1[k], sd0[k]) for k in sd0 if k.startswith(("recon.",
-                                                                          "panoptic.")))
+                                                                          "panoptic."))
+               and not k.startswith(view_head))
+    assert not all(torch.equal(sd1[k], sd0[k]) for k in sd0 if k.startswith(view_head))
     assert not all(torch.equal(sd1[k], sd0[k]) for k in sd0 if k.startswith("depth_prior."))
     assert not all(torch.equal(sd1[k], sd0[k]) for k in sd0 if k.startswith("depth_head."))
 
@@ -132,7 +135,7 @@ def test_two_stages_freeze_the_depth_prior(data, tmp_path):
                            init=str(s1.final), max_steps=2, warmup_steps=1, threads=1,
                            progress=False))
     assert "occ" in s2.last_losses and "pan_mask" in s2.last_losses
-    assert "depth_cue" in s2.last_losses
+    assert "depth_cue" in s2.last_losses and "semantic_cue" in s2.last_losses
     stage2, _, _ = load_checkpoint(s2.final)
     sd2 = stage2.state_dict()
     prior = [k for k in sd1 if k.startswith("depth_prior.")]

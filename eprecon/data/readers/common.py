@@ -298,6 +298,11 @@ class SequenceReader:
         """(H, W) uint16 semantic ids of a label image; identity unless overridden."""
         return raw.astype(np.uint16)
 
+    def nyu40_ids(self, raw: np.ndarray) -> np.ndarray:
+        """(H, W) uint16 NYU40 ids of a raw label image of this sequence (the layout's
+        own ids mapped, e.g. through ScanNet's label table)."""
+        return self._map_semantic(raw)
+
 
 # --------------------------------------------------------------------------- images
 
