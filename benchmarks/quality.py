@@ -9,7 +9,11 @@ never seen in training) with `eprecon.inference` and prints the metrics table; w
   every coarse voxel a view sees, as NeuralRecon does; `with_depth_prior`: from the depth
   prior's voxels above its threshold);
 - `classes_from_queries`: for a model with a per-voxel semantic head, voxels take their
-  query's class (Mask2Former's inference) instead of the head's.
+  query's class (Mask2Former's inference) instead of the head's;
+- `no_semantic_cue`: for a model with a semantic cue, the voxel semantic head alone (the
+  views' classes not added);
+- `no_component_instances`: for a model that groups unclaimed thing voxels into
+  instances, the query instances only (the paper's).
 
 The Table V variants "voxel features only" / "image features only" change the network
 (`PanopticConfig.features_from`) and need a model trained that way: pass such a
@@ -41,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("out/quality"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--ablations", action="store_true")
+    parser.add_argument("--only", default=None,
+                        help="comma-separated variant names to run (default: all)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -65,16 +71,33 @@ def main(argv: list[str] | None = None) -> int:
 
         def variant(cfg):
             model = EPRecon(cfg)
-            model.load_state_dict(net.state_dict())
+            state = net.state_dict()
+            # A variant without a head (the semantic cue's) leaves its weights out.
+            model.load_state_dict({k: v for k, v in state.items()
+                                   if k in model.state_dict()})
             return model.eval()
+
+        pan = net.config.panoptic
 
         name = "with_depth_prior" if not net.config.use_depth_prior else "no_depth_prior"
         variants[name] = variant(dataclasses.replace(
             net.config, use_depth_prior=not net.config.use_depth_prior))
         if net.config.panoptic.semantic_from == "voxels":
             variants["classes_from_queries"] = variant(dataclasses.replace(
-                net.config, panoptic=dataclasses.replace(net.config.panoptic,
-                                                         semantic_from="queries")))
+                net.config, panoptic=dataclasses.replace(pan, semantic_from="queries")))
+        if pan.semantic_cue:
+            variants["no_semantic_cue"] = variant(dataclasses.replace(
+                net.config, panoptic=dataclasses.replace(pan, semantic_cue=False)))
+        if pan.component_min_voxels > 0 and pan.semantic_from == "voxels":
+            variants["no_component_instances"] = variant(dataclasses.replace(
+                net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))
+    if args.only:
+        wanted = [v.strip() for v in args.only.split(",") if v.strip()]
+        unknown = sorted(set(wanted) - set(variants))
+        if unknown:
+            parser.error(f"--only: unknown variants {unknown}; this checkpoint has "
+                         f"{sorted(variants)}")
+        variants = {k: v for k, v in variants.items() if k in wanted}
     config = EvalConfig()
     results = {}
     for name, model in variants.items():

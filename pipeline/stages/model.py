@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from eprecon.data.labels import SCANNET20_IDS
 from eprecon.fusion.scene import FragmentResult
 from eprecon.geometry.camera import backproject_depth
 from eprecon.geometry.volume import VoxelGrid
@@ -440,7 +441,8 @@ class PanopticStage(_ModelStage):
     """VolumeMsg -> PanopticMsg: the panoptic head on the fine level's occupied voxels.
 
     Logs the labelled voxels twice: "panoptic" coloured by class, "panoptic_instance"
-    with the fragment-local instance ids as values (0 = stuff / none).
+    with the fragment-local instance ids as values (0 = stuff / none); with a semantic and
+    a depth cue, the views' per-pixel classes at their predicted depth ("semantic_cue").
     """
 
     name = "panoptic"
@@ -450,14 +452,38 @@ class PanopticStage(_ModelStage):
             raise TypeError(f"the panoptic stage takes VolumeMsg, got {type(msg).__name__}")
         p: ReconPayload = msg.payload
         with _inference(self.device, self.bf16):
-            pan = self.net.segment(p.input, list(p.features), p.recon)
+            view_logits = self.net.view_semantics(list(p.features))
+            pan = self.net.segment(p.input, list(p.features), p.recon, view_logits)
         fine = p.recon.fine
         payload = PanopticPayload(p.input.fbv, fine, pan, p.input.fragment_index)
         self._log_voxels(msg.fragment, "panoptic", fine.grid, pan.coords, msg.window,
                          class_ids=pan.semantic)
         self._log_voxels(msg.fragment, "panoptic_instance", fine.grid, pan.coords,
                          msg.window, values=pan.instance)
+        if view_logits is not None and p.recon.depth_m is not None:
+            self._log_semantic_cue(msg, view_logits, p.recon.depth_m)
         return [PanopticMsg(msg.fragment, msg.timestamp_s, payload, msg.window)]
+
+    def _log_semantic_cue(self, msg: VolumeMsg, view_logits: Tensor, depth_m: Tensor) -> None:
+        """The views' per-pixel classes at the depth cue's world points ("semantic_cue",
+        coloured by class), every second pixel of the stride-4 maps: what the semantic
+        cue tells the voxel semantic head."""
+        if self.recorder is None or not self.recorder.enabled:
+            return
+        inp = msg.payload.input
+        d = depth_m.detach().float().cpu()[:, 0, ::2, ::2]
+        cls = view_logits.detach().float().cpu().argmax(1)[:, ::2, ::2]
+        if cls.shape != d.shape:
+            return  # maps of other resolutions: nothing to pair pixel for pixel
+        k = intrinsics_at_stride(inp.intrinsics.float().cpu(), 4)
+        k[:, :2] = k[:, :2] / 2.0
+        pts, valid = backproject_depth(d, k, inp.world_from_cam.float().cpu())
+        nyu = torch.tensor(SCANNET20_IDS, dtype=torch.int64)[cls]
+        frame = int(msg.window.frames[-1].index) if msg.window is not None else None
+        ts = msg.window.timestamp_s if msg.window is not None else 0.0
+        self.recorder.log_voxels(msg.fragment, "semantic_cue", pts[valid].numpy(), None,
+                                 nyu[valid].numpy(), radius_m=0.01, frame=frame,
+                                 timestamp_s=ts)
 
 
 def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None = None,

@@ -247,7 +247,15 @@ def test_voxels_mesh_and_boxes_are_logged_in_world_coordinates(net, windows):
             msgs = [o for m in msgs for o in s.process(m)]
     stages[-1].finish()
     assert set(log.voxels) == {"depth_prior", "tsdf_16cm", "tsdf_8cm", "tsdf_4cm", "panoptic",
-                               "panoptic_instance", "depth_cue"}
+                               "panoptic_instance", "depth_cue", "semantic_cue"}
+    # The semantic cue's points: the depth cue's, with a benchmark class each.
+    from eprecon.data.labels import SCANNET20_IDS
+
+    sem = log.voxels.pop("semantic_cue")
+    assert [e[0] for e in sem] == [0, 1]
+    for (_, pts, _, classes), (_, cue_pts, _, _) in zip(sem, log.voxels["depth_cue"]):
+        assert np.array_equal(pts, cue_pts)
+        assert classes.shape == (len(pts),) and np.isin(classes, SCANNET20_IDS).all()
     # The depth cue's points: every second pixel of each view's stride-4 depth map, at
     # the logged depth along that view's axis.
     cue = log.voxels.pop("depth_cue")
