@@ -234,7 +234,8 @@ class EPRecon(nn.Module):
             losses["depth_cue"] = depth_loss(out.depth_m, view_depth_m)
             total = total + w.depth_cue * losses["depth_cue"]
         if out.view_semantic_logits is not None and view_semantic is not None:
-            losses["semantic_cue"] = semantic_loss_2d(out.view_semantic_logits, view_semantic)
+            losses["semantic_cue"] = semantic_loss_2d(out.view_semantic_logits, view_semantic,
+                                                      self.config.panoptic.semantic_balance)
             total = total + w.semantic_cue * losses["semantic_cue"]
         if out.recon is not None:
             rl = recon_losses(out.recon, targets, bands=self.config.recon.bands,

@@ -52,7 +52,11 @@ from eprecon.data.labels import SCANNET20_IDS, STUFF_IDS
 from eprecon.geometry.volume import VoxelGrid, parent_coords
 from eprecon.model.matcher import hungarian_match, match_cost
 from eprecon.model.projection import project_to_views, sample_features
-from eprecon.model.semantic_cue import SemanticHead2D, semantic_cue_probs
+from eprecon.model.semantic_cue import (
+    SemanticHead2D,
+    balanced_cross_entropy,
+    semantic_cue_probs,
+)
 from eprecon.model.types import FragmentInput, LevelOutput, PanopticOutput, ReconOutput
 
 FEATURES_FROM = ("both", "voxels", "images")
@@ -107,6 +111,9 @@ class PanopticConfig:
             to the voxel semantic head's logits (`eprecon.model.semantic_cue`; beyond the
             paper). Needs semantic_weight > 0; not built when features_from is "voxels"
             (it reads the images).
+        semantic_balance: class balancing of the semantic losses (the voxel head's and
+            the semantic cue's): each class weighted by its count in the batch to the
+            power -semantic_balance (`balanced_cross_entropy`); 0: plain cross-entropy.
         component_min_voxels: with semantic_from "voxels", thing voxels no query claims
             are grouped into instances by connected components of one class
             (`component_instances`) of at least this many fine voxels; 0: off (the
@@ -139,8 +146,12 @@ class PanopticConfig:
     semantic_from: str = "queries"
     semantic_cue: bool = False
     component_min_voxels: int = 0
+    semantic_balance: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.semantic_balance <= 1.0:
+            raise ValueError(f"semantic_balance must be in [0, 1], got "
+                             f"{self.semantic_balance}")
         if self.component_min_voxels < 0:
             raise ValueError(f"component_min_voxels must be >= 0, got "
                              f"{self.component_min_voxels}")
@@ -639,8 +650,8 @@ def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance:
     if out.semantic_logits is not None:
         train = nyu40_to_train_tensor(target_semantic.long())
         has = train >= 0
-        sem = (F.cross_entropy(out.semantic_logits[has].float(), train[has])
-               if bool(has.any()) else out.semantic_logits.sum() * 0.0)
+        sem = balanced_cross_entropy(out.semantic_logits, torch.where(has, train, -1),
+                                     config.semantic_balance)
     else:
         sem = cls_m * 0.0
     return {"bce": bce_m, "dice": dice_m, "mask": mask, "cls": cls_m, "sem": sem,

@@ -27,7 +27,9 @@
   semantic head's logits: with the 3D losses alone the head labelled almost every voxel
   wall or floor, mIoU 1.6 on held-out rooms); instances also from connected components
   of one thing class among the voxels no query claims (`component_min_voxels`: the
-  queries, trained in a session, gave no instance at all on held-out rooms). The FBV
+  queries, trained in a session, gave no instance at all on held-out rooms); both
+  semantic losses class-balanced (`semantic_balance` 0.5: with plain cross-entropy the
+  heads learn walls and floor only). The FBV
   and voxel sizes are
   the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
@@ -60,7 +62,8 @@ PRESETS: dict[str, ModelConfig] = {
                           depth_cue=True),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32, semantic_weight=0.5, semantic_from="voxels",
-                                semantic_cue=True, component_min_voxels=40),
+                                semantic_cue=True, component_min_voxels=40,
+                                semantic_balance=0.5),
     ),
     "tiny": ModelConfig(
         name="tiny",

@@ -104,13 +104,41 @@ def semantic_cue_probs(logits: Tensor, views: ViewSamples,
     return torch.where(total > 0, mean, torch.full_like(mean, 1.0 / c))
 
 
-def semantic_loss_2d(logits: Tensor, target: Tensor) -> Tensor:
+def balanced_cross_entropy(logits: Tensor, target: Tensor, power: float = 0.5,
+                           ignore_index: int = IGNORE_INDEX) -> Tensor:
+    """Cross-entropy with each class weighted by (its count in `target`) ** -power.
+
+    Why: walls and floor cover most pixels and voxels of a room; with plain cross-entropy
+    a head trained in a session predicts only those two (measured: the semantic cue's
+    head after 620 steps, IoU 0 for every other class on validation rooms), and mIoU
+    averages over classes. power 0 is plain cross-entropy, 1 equalises the classes.
+
+    Args:
+        logits: (N, C) or (V, C, h, w) float. target: (N,) or (V, h, w) int64 in
+            [0, C) or `ignore_index`.
+    Returns:
+        () float, the weighted mean (weights computed without gradient); 0 with a
+        gradient path when no target is valid.
+    """
+    c = logits.shape[1]
+    valid = target != ignore_index
+    if not bool(valid.any()):
+        return logits.sum() * 0.0
+    with torch.no_grad():
+        counts = torch.bincount(target[valid].reshape(-1), minlength=c).float()
+        weight = counts.clamp_min(1.0).pow(-float(power))
+    return F.cross_entropy(logits.float(), target, weight=weight.to(logits.device),
+                           ignore_index=ignore_index)
+
+
+def semantic_loss_2d(logits: Tensor, target: Tensor, power: float = 0.5) -> Tensor:
     """Cross-entropy of per-pixel logits over the pixels with a benchmark class.
 
     Args:
         logits: (V, C, h, w) float.
         target: (V, h', w') int64 training ids 0..C-1, IGNORE_INDEX elsewhere; resized to
             the logits' size (nearest) when the sizes differ.
+        power: class balancing (`balanced_cross_entropy`); 0: plain cross-entropy.
     Returns:
         () float; 0 with a gradient path when no pixel has a class.
     """
@@ -124,6 +152,4 @@ def semantic_loss_2d(logits: Tensor, target: Tensor) -> Tensor:
     target = target.long()
     bad = (target < 0) | (target >= logits.shape[1])
     target = torch.where(bad, torch.full_like(target, IGNORE_INDEX), target)
-    if not bool((target != IGNORE_INDEX).any()):
-        return logits.sum() * 0.0
-    return F.cross_entropy(logits.float(), target, ignore_index=IGNORE_INDEX)
+    return balanced_cross_entropy(logits, target, power)

@@ -186,3 +186,32 @@ def test_semantic_cue_needs_a_voxel_semantic_head():
         num_queries=4, num_blocks=3, hidden=8, heads=2, ffn=16, pe_dims=8,
         semantic_weight=0.5, semantic_cue=True, features_from="voxels"))
     assert head.view_head is None
+
+
+def test_balanced_cross_entropy_known_answer():
+    from eprecon.model.semantic_cue import balanced_cross_entropy
+
+    # One pixel of class 0, four of class 1, one ignored; logits give log-probabilities
+    # l0 at the class-0 pixel and l1 at the others.
+    logits = torch.tensor([[2.0, 0.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0],
+                           [5.0, 0.0]])
+    target = torch.tensor([0, 1, 1, 1, 1, IGNORE_INDEX])
+    ce = torch.nn.functional.cross_entropy(logits[:5], target[:5], reduction="none")
+    # power 0.5: weights 1 and 4 ** -0.5 = 0.5, a weighted mean.
+    expect = (1.0 * ce[0] + 0.5 * ce[1:].sum()) / (1.0 + 0.5 * 4)
+    got = balanced_cross_entropy(logits, target, 0.5)
+    assert got.item() == pytest.approx(expect.item(), rel=1e-6)
+    assert balanced_cross_entropy(logits, target, 0.0).item() == pytest.approx(
+        ce.mean().item(), rel=1e-6)
+    # (V, C, h, w) maps work alike; nothing valid is a zero with a gradient path.
+    maps = logits[:5].T.reshape(1, 2, 1, 5)
+    assert balanced_cross_entropy(maps, target[:5].reshape(1, 1, 5), 0.5).item() == \
+        pytest.approx(expect.item(), rel=1e-6)
+    x = torch.zeros(3, 4, requires_grad=True)
+    z = balanced_cross_entropy(x, torch.full((3,), IGNORE_INDEX))
+    assert z.item() == 0.0
+    z.backward()
+    from eprecon.model.panoptic import PanopticConfig
+
+    with pytest.raises(ValueError, match="semantic_balance"):
+        PanopticConfig(semantic_balance=1.5)
