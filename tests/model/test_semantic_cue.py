@@ -6,7 +6,6 @@ import math
 import pytest
 import torch
 
-from eprecon.geometry.camera import Intrinsics, look_at
 from eprecon.model.network import EPRecon
 from eprecon.model.presets import get_preset
 from eprecon.model.projection import project_to_views
@@ -18,14 +17,7 @@ from eprecon.model.semantic_cue import (
     view_weights,
 )
 from eprecon.model.types import ReconState
-
-K = Intrinsics(80.0, 80.0, 47.5, 35.5, 96, 72)
-
-
-def cameras_facing_wall(n: int = 3) -> torch.Tensor:
-    """(n, 4, 4) cameras on y = 0 looking along +y (a wall at y = 2 m is 2 m deep)."""
-    return torch.stack([look_at([0.2 * i, 0.0, 1.0], [0.2 * i, 2.0, 1.0])
-                        for i in range(n)]).float()
+from tests.model.test_depth_cue import K, cameras_facing_wall
 
 
 def one_hot_maps(classes: list[int], c: int = 5, size=(18, 24), scale: float = 20.0

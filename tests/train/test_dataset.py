@@ -217,17 +217,19 @@ def test_view_depth_is_loaded_only_when_asked_and_matches_the_depth_images(data)
     assert np.isin(vals, d).all() and vals.max() > 0.1
 
 
-def test_unreadable_depth_image_is_a_data_error(data, tmp_path):
+@pytest.mark.parametrize("folder", ["depth", "label"])
+def test_unreadable_depth_or_label_image_is_a_data_error(data, tmp_path, folder):
     import shutil
 
+    load = {"load_depth": True} if folder == "depth" else {"load_labels": True}
     copy = tmp_path / "data"
     shutil.copytree(data, copy)
-    ds = FragmentDataset(copy, "train", SIZE, None, load_depth=True)
+    ds = FragmentDataset(copy, "train", SIZE, None, **load)
     scene, frags = ds.scene_sequences()[0]
     fid = ds.load(scene, frags[0]).frame_ids[0]
-    (copy / scene / "depth" / f"{fid}.png").write_bytes(b"not a png")
-    ds = FragmentDataset(copy, "train", SIZE, None, load_depth=True)
-    with pytest.raises(DataError, match="depth"):
+    (copy / scene / folder / f"{fid}.png").write_bytes(b"not a png")
+    ds = FragmentDataset(copy, "train", SIZE, None, **load)
+    with pytest.raises(DataError, match=folder):
         ds.load(scene, frags[0])
 
 
@@ -286,17 +288,3 @@ def test_view_semantic_is_loaded_only_when_asked_and_matches_the_label_images(da
     lut = np.full(65536, -1)
     lut[list(SCANNET20_IDS)] = np.arange(len(SCANNET20_IDS))
     assert (lut[small] == sem[0]).mean() > 0.9  # up to pixels at label edges
-
-
-def test_unreadable_label_image_is_a_data_error(data, tmp_path):
-    import shutil
-
-    copy = tmp_path / "data"
-    shutil.copytree(data, copy)
-    ds = FragmentDataset(copy, "train", SIZE, None, load_labels=True)
-    scene, frags = ds.scene_sequences()[0]
-    fid = ds.load(scene, frags[0]).frame_ids[0]
-    (copy / scene / "label" / f"{fid}.png").write_bytes(b"not a png")
-    ds = FragmentDataset(copy, "train", SIZE, None, load_labels=True)
-    with pytest.raises(DataError, match="label"):
-        ds.load(scene, frags[0])
