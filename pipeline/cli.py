@@ -233,6 +233,20 @@ def _parse_positive_float(name: str, text: str) -> float:
     return value
 
 
+def _parse_float_list(name: str, text: str) -> tuple[float, ...]:
+    """"0,-2,-4" -> (0.0, -2.0, -4.0); a UserError naming the flag otherwise."""
+    import math
+
+    parts = [p.strip() for p in str(text).split(",") if p.strip()]
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise UserError(f"--{name} must be comma-separated numbers, got {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise UserError(f"--{name} must be comma-separated finite numbers, got {text!r}")
+    return values
+
+
 def _run_make_gt(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -380,6 +394,11 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
                         help="stage all: reconstruct this many whole validation scenes at "
                              "each validation and log their eval metrics (F-score, mIoU, "
                              "AP50, PQ) to val.csv; 0: losses only (default: 2)")
+    parser.add_argument("--val-fine-thresholds", default="0",
+                        help="stage all: comma-separated fine occupancy thresholds the "
+                             "validation scenes are reconstructed at; the best F-score's "
+                             "figures and threshold are logged, and best.safetensors keeps "
+                             "that threshold (default: 0)")
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -411,6 +430,7 @@ def _run_train(args: argparse.Namespace) -> int:
     val_max = (None if args.val_max_fragments is None
                else _parse_int("val-max-fragments", args.val_max_fragments, 1))
     val_scenes = _parse_int("val-scenes", args.val_scenes, 0)
+    val_thresholds = _parse_float_list("val-fine-thresholds", args.val_fine_thresholds)
     if args.init is not None and not Path(args.init).is_file():
         raise UserError(f"--init {args.init} is not a file")
 
@@ -434,7 +454,7 @@ def _run_train(args: argparse.Namespace) -> int:
         if config.stage == "all" and val_scenes > 0:
             from eprecon.train.validate import scene_metrics
 
-            hook = scene_metrics(val_scenes)
+            hook = scene_metrics(val_scenes, val_thresholds)
         result = train(config, hook)
     except (DataError, CheckpointError, ValueError) as err:
         raise UserError(str(err)) from None

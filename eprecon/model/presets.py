@@ -29,7 +29,12 @@
   of one thing class among the voxels no query claims (`component_min_voxels`: the
   queries, trained in a session, gave no instance at all on held-out rooms); both
   semantic losses class-balanced (`semantic_balance` 0.5: with plain cross-entropy the
-  heads learn walls and floor only). The FBV
+  heads learn walls and floor only); a voxel passes children only where its own predicted
+  |TSDF| is below 0.54 (coarse) / 0.6 (medium) of its truncation
+  (`ReconConfig.child_max_abs_tsdf`: a coarse voxel whose TSDF puts the surface more than
+  26 cm away cannot hold the medium level's 12 cm band, nor a medium one 14 cm away the
+  fine level's; on session 5's weights it halved the fine voxels a fragment, 3.1 s ->
+  1.6-1.8 s, at the same validation F-score). The FBV
   and voxel sizes are
   the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
@@ -59,7 +64,7 @@ PRESETS: dict[str, ModelConfig] = {
         depth_prior=DepthPriorConfig(channels=16, num_points=2, conv_channels=(16, 16)),
         recon=ReconConfig(channels=(48, 24, 16), occupancy_band=(0.5, 0.5, 1.0),
                           train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True,
-                          depth_cue=True),
+                          depth_cue=True, child_max_abs_tsdf=(0.54, 0.6)),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32, semantic_weight=0.5, semantic_from="voxels",
                                 semantic_cue=True, component_min_voxels=40,

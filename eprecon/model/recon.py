@@ -81,6 +81,15 @@ class ReconConfig:
             recall) threshold at the coarse levels trades time for completeness; the
             fine level's own occupancy (logit > 0) still decides the surface. Shapes do
             not depend on it: it can be changed on trained weights.
+        child_max_abs_tsdf: per level but the last (coarse first), the predicted |TSDF|
+            (in that level's truncation) at or above which a voxel passes no children,
+            whatever its occupancy logit; None (or a None entry): no such limit. A voxel
+            whose own TSDF puts the surface at least `limit * trunc` away cannot hold the
+            finer level's surface band when `limit * trunc` exceeds the finer band plus
+            half the voxel's diagonal; an occupancy head that calls many voxels occupied
+            (trained for recall) then passes far fewer children for the same surfaces.
+            Applies to the predicted keep only (teacher forcing still adds the ground
+            truth's); like `child_thresholds`, a knob for trained weights.
         fine_occ_threshold: in eval mode, the last level's occupancy logits are reported
             minus this, so that its voxels count as occupied (`LevelOutput.occupied`:
             logit > 0, what the panoptic head segments and the scene fuses) where the
@@ -124,6 +133,7 @@ class ReconConfig:
     unet: bool = True
     occ_threshold: float = 0.0
     child_thresholds: tuple[float, ...] | None = None
+    child_max_abs_tsdf: tuple[float | None, ...] | None = None
     fine_occ_threshold: float = 0.0
     max_depth_m: float = 3.0
     train_with_gt_occupancy: bool = True
@@ -151,6 +161,11 @@ class ReconConfig:
                 or not all(math.isfinite(t) for t in self.child_thresholds)):
             raise ValueError(f"child_thresholds needs one finite logit per level but the "
                              f"last ({n - 1}), got {self.child_thresholds}")
+        if self.child_max_abs_tsdf is not None and (
+                len(self.child_max_abs_tsdf) != n - 1
+                or any(t is not None and not (0 < t <= 1) for t in self.child_max_abs_tsdf)):
+            raise ValueError(f"child_max_abs_tsdf needs one limit in (0, 1] (or None) per "
+                             f"level but the last ({n - 1}), got {self.child_max_abs_tsdf}")
         if self.train_max_voxels is not None and (
                 len(self.train_max_voxels) != n
                 or any(c is not None and c < 1 for c in self.train_max_voxels)):
@@ -662,6 +677,10 @@ class CoarseToFineRecon(nn.Module):
                     threshold = (cfg.child_thresholds[i - 1] if cfg.child_thresholds
                                  else cfg.occ_threshold)
                     keep = prev.occ_logits > threshold
+                    limit = (cfg.child_max_abs_tsdf[i - 1] if cfg.child_max_abs_tsdf
+                             else None)
+                    if limit is not None:
+                        keep = keep & (prev.tsdf.abs() < limit)
                     c = prev.coords
                     gt = torch.zeros_like(keep)
                     if targets is not None and self.training:

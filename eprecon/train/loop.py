@@ -27,7 +27,8 @@ Files in `out_dir`:
     final.safetensors   weights and config only, when the run completes
     best.safetensors    weights and config of the best validation so far (highest eval
                         F-score when scenes are scored, else lowest validation loss;
-                        `best_score` in its metadata), kept across resumes
+                        `best_score` in its metadata), kept across resumes; its
+                        config has the fine threshold the validation chose, if it did
     config.json         the model's config; train_config.json: this TrainConfig
     train.csv           per step: step, epoch, position, lr, grad_norm, seconds, losses
     val.csv             per validation (every `val_every_steps`, at each epoch's end and
@@ -801,7 +802,14 @@ class _Trainer:
         if self.best_score is not None and score <= self.best_score:
             return
         self.best_score = score
-        save_checkpoint(self.out / BEST, self.module, self.model_config, None,
+        # A validation that chose a fine threshold (`scene_metrics` over several) leaves
+        # the best file with it, so that the file is deployable as it scored.
+        config = self.model_config
+        chosen = (self.last_val or {}).get("metric_fine_threshold")
+        if chosen is not None and math.isfinite(chosen):
+            config = dataclasses.replace(config, recon=dataclasses.replace(
+                config.recon, fine_occ_threshold=float(chosen)))
+        save_checkpoint(self.out / BEST, self.module, config, None,
                         {"train": {"step": step, "epoch": epoch, "stage": self.cfg.stage,
                                    "complete": False},
                          "val": self.last_val, "best_score": score})

@@ -7,11 +7,22 @@ Each validation runs `eprecon.inference.reconstruct_sequence` on the raw frames 
 first `max_scenes` validation scenes (no augmentation, eval mode), writes the prediction to
 a scratch folder and scores it against the scene's annotations. The ground truth's
 visibility (a render at every pose) is computed once per scene and kept by the closure.
+
+With several `fine_thresholds` the scenes are reconstructed once per threshold (the fine
+level's `fine_occ_threshold`, a knob on trained weights) and the figures of the threshold
+with the best mean F-score are returned, with that threshold as `fine_threshold`: a
+network trained with many negatives calls too little occupied at threshold 0 (session 5's:
+F 0.009 at 0, 0.23 at -4 on a validation room), so a validation at 0 alone ranks
+checkpoints by noise. The trainer stores the chosen threshold in the best checkpoint's
+config.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +52,31 @@ def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
     return save_prediction(out_dir / scene_dir.name, out.mesh, out.instances)
 
 
-def scene_metrics(max_scenes: int = 2):
-    """A `val_metrics_fn` for `eprecon.train.loop.train` (see the module docstring)."""
+def with_fine_threshold(model: Any, threshold: float) -> Any:
+    """`model` itself if its fine threshold is `threshold`, else an eval-mode copy (same
+    weights, shared by value) whose config has `fine_occ_threshold = threshold`."""
+    from eprecon.model.network import EPRecon
+
+    cfg = model.config
+    if cfg.recon.fine_occ_threshold == threshold:
+        return model
+    variant = EPRecon(dataclasses.replace(cfg, recon=dataclasses.replace(
+        cfg.recon, fine_occ_threshold=float(threshold))))
+    variant.load_state_dict(model.state_dict())
+    return variant.to(next(model.parameters()).device).eval()
+
+
+def scene_metrics(max_scenes: int = 2, fine_thresholds: Sequence[float] = (0.0,)):
+    """A `val_metrics_fn` for `eprecon.train.loop.train` (see the module docstring).
+
+    Raises:
+        ValueError: `max_scenes` < 1, or `fine_thresholds` empty or not finite.
+    """
+    thresholds = tuple(float(t) for t in fine_thresholds)
+    if max_scenes < 1:
+        raise ValueError(f"max_scenes must be >= 1, got {max_scenes}")
+    if not thresholds or not all(math.isfinite(t) for t in thresholds):
+        raise ValueError(f"fine_thresholds must be finite numbers, got {fine_thresholds}")
     from eprecon.eval.evaluate import (
         EvalConfig,
         evaluate_prediction,
@@ -54,7 +88,7 @@ def scene_metrics(max_scenes: int = 2):
     config = EvalConfig()
     cache: dict[str, Any] = {}
 
-    def fn(model: Any, dataset: FragmentDataset, step: int) -> dict[str, float]:
+    def one(model: Any, dataset: FragmentDataset) -> dict[str, float]:
         evals = []
         with tempfile.TemporaryDirectory(prefix="eprecon_val_") as tmp:
             for name in dataset.scenes[:max_scenes]:
@@ -71,5 +105,16 @@ def scene_metrics(max_scenes: int = 2):
             if isinstance(value, (int, float)) and np.isfinite(value):
                 out[key] = float(value)
         return out
+
+    def fn(model: Any, dataset: FragmentDataset, step: int) -> dict[str, float]:
+        if len(thresholds) == 1 and thresholds[0] == model.config.recon.fine_occ_threshold:
+            return one(model, dataset)
+        best: dict[str, float] | None = None
+        for t in thresholds:
+            row = {**one(with_fine_threshold(model, t), dataset), "fine_threshold": t}
+            if best is None or row.get("fscore", -1.0) > best.get("fscore", -1.0):
+                best = row
+        assert best is not None
+        return best
 
     return fn

@@ -134,6 +134,40 @@ def test_child_thresholds_decide_what_the_finer_levels_get():
     assert everything[1] > 0
 
 
+def test_child_max_abs_tsdf_keeps_only_voxels_near_their_predicted_surface():
+    from eprecon.model.recon import ReconConfig
+
+    for bad in ((0.5,), (0.0, 0.5), (0.5, 1.5), (float("nan"), None)):
+        with pytest.raises(ValueError, match="child_max_abs_tsdf"):
+            ReconConfig(child_max_abs_tsdf=bad)
+    base = dataclasses.replace(get_preset("tiny"), use_depth_prior=False)
+    torch.manual_seed(0)
+    ref = EPRecon(base).eval()
+
+    def run(limits):
+        # Every occupancy logit passes, so only the TSDF limit decides the children.
+        cfg = dataclasses.replace(base, recon=dataclasses.replace(
+            base.recon, child_thresholds=(-1e4, -1e4), child_max_abs_tsdf=limits))
+        net = EPRecon(cfg).eval()
+        net.load_state_dict(ref.state_dict())
+        with torch.no_grad():
+            out, _ = net(fragment(), ReconState())
+        return out.recon.levels
+
+    free = run(None)
+    coarse_t = free[0].tsdf.abs()
+    limit = float(coarse_t.median())  # about half of the coarse voxels pass
+    levels = run((limit, None))
+    # The FBV's dims are multiples of 4: every child of a kept voxel lies inside it.
+    assert levels[1].coords.shape[0] == 8 * int((coarse_t < limit).sum()) > 0
+    assert levels[1].coords.shape[0] < free[1].coords.shape[0]
+    medium_t = levels[1].tsdf.abs()
+    limit2 = float(medium_t.median())
+    both = run((limit, limit2))
+    assert both[2].coords.shape[0] == 8 * int((medium_t < limit2).sum()) > 0
+    assert run((None, None))[2].coords.shape[0] == free[2].coords.shape[0]
+
+
 def test_fine_occ_threshold_shifts_only_the_fine_logits_in_eval():
     from eprecon.model.recon import ReconConfig
 

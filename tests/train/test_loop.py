@@ -248,6 +248,10 @@ def test_cli_train(data, tmp_path, capsys):
                  ["--data", str(data), "--out", str(out), "--steps", "1", "--preset", "x"],
                  ["--data", str(data), "--out", str(out), "--steps", "1", "--lr", "-1"],
                  ["--data", str(data), "--out", str(out), "--steps", "1", "--init", "nope"],
+                 ["--data", str(data), "--out", str(out), "--steps", "1",
+                  "--val-fine-thresholds", "0,x"],
+                 ["--data", str(data), "--out", str(out), "--steps", "1",
+                  "--val-fine-thresholds", ","],
                  ["--data", str(tmp_path / "none"), "--out", str(out), "--steps", "1"],
                  # the folder holds a stage 1 run:
                  ["--data", str(data), "--out", str(out), "--steps", "3", "--threads", "1",
@@ -270,6 +274,67 @@ def test_validation_scene_metrics_logged(data, tmp_path):
         value = float(rows[-1][f"metric_{key}"])
         assert np.isfinite(value) and value >= 0.0, (key, value)
     assert 0.0 <= float(rows[-1]["metric_fscore"]) <= 1.0
+
+
+def test_validation_over_fine_thresholds_reports_the_best(data, tmp_path):
+    from eprecon.train.dataset import FragmentDataset
+    from eprecon.train.validate import scene_metrics, with_fine_threshold
+
+    for bad in ((), (float("nan"),)):
+        with pytest.raises(ValueError, match="fine_thresholds"):
+            scene_metrics(1, bad)
+    net = EPRecon(get_preset("tiny")).eval()
+    copy = with_fine_threshold(net, -3.0)
+    assert copy is not net and copy.config.recon.fine_occ_threshold == -3.0
+    assert not copy.training
+    assert all(torch.equal(copy.state_dict()[k], v) for k, v in net.state_dict().items())
+    assert with_fine_threshold(net, 0.0) is net
+    ds = FragmentDataset(data, split="val", image_size=get_preset("tiny").image_size)
+    # A real sweep: the figures are one threshold's, exactly as a single-threshold run.
+    per = {t: scene_metrics(1, (t,))(net, ds, 0) for t in (1e4, -1e4)}
+    swept = scene_metrics(1, (1e4, -1e4))(net, ds, 0)
+    assert all(per[t]["fine_threshold"] == t for t in per)
+    assert swept["fine_threshold"] in per and swept == per[swept["fine_threshold"]]
+
+
+def test_validation_sweep_picks_the_threshold_with_the_best_fscore(data, monkeypatch):
+    import eprecon.eval.evaluate as evaluate
+    import eprecon.train.validate as validate
+    from eprecon.train.dataset import FragmentDataset
+
+    # Scripted scoring: the F-score is a function of the threshold the model ran at.
+    fscore = {0.0: 0.1, -2.0: 0.4, -4.0: 0.3}
+    monkeypatch.setattr(validate, "predict_scene_dir",
+                        lambda model, scene_dir, out: model.config.recon.fine_occ_threshold)
+    monkeypatch.setattr(evaluate, "load_ground_truth", lambda scene_dir, config: None)
+    monkeypatch.setattr(evaluate, "load_prediction", lambda t: t)
+    monkeypatch.setattr(evaluate, "evaluate_prediction", lambda t, gt, config: t)
+    monkeypatch.setattr(evaluate, "summarize",
+                        lambda evals: {"fscore": fscore[evals[0]], "miou": -evals[0]})
+    net = EPRecon(get_preset("tiny")).eval()
+    ds = FragmentDataset(data, split="val", image_size=get_preset("tiny").image_size)
+    out = validate.scene_metrics(1, (0.0, -2.0, -4.0))(net, ds, 0)
+    assert out == {"fscore": 0.4, "miou": 2.0, "fine_threshold": -2.0}
+    # One threshold, the model's own: no copy, no `fine_threshold` key.
+    assert validate.scene_metrics(1)(net, ds, 0) == {"fscore": 0.1, "miou": 0.0}
+
+
+def test_best_checkpoint_keeps_the_validation_threshold(data, tmp_path):
+    scores = {1: (0.2, -1.0), 2: (0.5, -2.5)}
+
+    def metrics(model, dataset, step):
+        f, t = scores[step]
+        return {"fscore": f, "fine_threshold": t}
+
+    out = tmp_path / "thr"
+    train(TrainConfig(str(data), str(out), **dict(RUN, max_steps=2, val_every_steps=1)),
+          metrics)
+    best = read_checkpoint(out / "best.safetensors")
+    assert best.extra["train"]["step"] == 2
+    assert best.config.recon.fine_occ_threshold == -2.5
+    # The run's own config (and its last checkpoint) are unchanged: training shifts nothing.
+    assert read_checkpoint(out / "last.safetensors").config.recon.fine_occ_threshold == 0.0
+    assert float(_rows(out / "val.csv")[-1]["metric_fine_threshold"]) == -2.5
 
 
 def test_best_validation_weights_are_kept_across_a_resume(data, tmp_path):
