@@ -32,9 +32,10 @@
   heads learn walls and floor only); a voxel passes children only where its own predicted
   |TSDF| is below 0.54 (coarse) / 0.6 (medium) of its truncation
   (`ReconConfig.child_max_abs_tsdf`: a coarse voxel whose TSDF puts the surface more than
-  26 cm away cannot hold the medium level's 12 cm band, nor a medium one 14 cm away the
-  fine level's; on session 5's weights it halved the fine voxels a fragment, 3.1 s ->
-  1.6-1.8 s, at the same validation F-score). The FBV
+  26 cm away cannot hold the medium level's 12 cm band; the medium limit is tighter than
+  its geometric bound, 0.79, chosen on a validation room at the same F-score; on session
+  5's weights the fine voxels a fragment fell from ~64k to 31-45k, 3.1 s -> 1.6-1.8 s).
+  The FBV
   and voxel sizes are
   the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
