@@ -366,7 +366,9 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
                              "(required)")
     parser.add_argument("--preset", default="cpu", help="model preset (default: cpu)")
     parser.add_argument("--stage", default="all",
-                        help="depth_prior (stage 1) or all (stage 2; default)")
+                        help="depth_prior (stage 1), all (stage 2; default), or "
+                             "semantic_cue (the semantic cue's image head alone, the rest "
+                             "of --init frozen)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="start from these weights (stage 2: stage 1's "
                              "final.safetensors; the depth prior is then frozen)")
@@ -413,8 +415,9 @@ def _run_train(args: argparse.Namespace) -> int:
         raise UserError(f"--data {data} is not a folder")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
-    if args.stage not in ("depth_prior", "all"):
-        raise UserError(f"--stage must be depth_prior or all, got {args.stage!r}")
+    if args.stage not in ("depth_prior", "all", "semantic_cue"):
+        raise UserError(f"--stage must be depth_prior, all or semantic_cue, got "
+                        f"{args.stage!r}")
     steps = None if args.steps is None else _parse_int("steps", args.steps, 1)
     epochs = None if args.epochs is None else _parse_int("epochs", args.epochs, 1)
     if steps is None and epochs is None:

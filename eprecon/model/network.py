@@ -117,7 +117,7 @@ def _from_dict(cls: type, data: dict[str, Any]) -> Any:
 class NetworkOutput:
     """One fragment through the network (parts are None when not run)."""
 
-    prior: DepthPriorOutput
+    prior: DepthPriorOutput | None  # None in stage "semantic_cue" only
     recon: ReconOutput | None
     panoptic: PanopticOutput | None
     # (V, 1, h, w) per-view depth of the depth cue, metres; None without one.
@@ -194,9 +194,18 @@ class EPRecon(nn.Module):
                 ) -> tuple[NetworkOutput, ReconState]:
         """One fragment. `stage="depth_prior"` runs the backbone, the depth prior and the
         cues' image heads only (the paper's first training stage, plus the per-view depth
-        and classes); "all" runs everything."""
-        if stage not in ("all", "depth_prior"):
-            raise ValueError(f"stage must be 'all' or 'depth_prior', got {stage!r}")
+        and classes); "semantic_cue" runs the backbone without autograd and the semantic
+        cue's image head (training that head alone on a trained network); "all" runs
+        everything."""
+        if stage not in ("all", "depth_prior", "semantic_cue"):
+            raise ValueError(f"stage must be 'all', 'depth_prior' or 'semantic_cue', got "
+                             f"{stage!r}")
+        if stage == "semantic_cue":
+            if self.panoptic.view_head is None:
+                raise ValueError("stage 'semantic_cue' needs a model with the semantic cue")
+            with torch.no_grad():
+                features = self.encode(inp.images)
+            return NetworkOutput(None, None, None, None, self.view_semantics(features)), state
         features = self.encode(inp.images)
         prior = self.prior(inp, features)
         depth_m = self.view_depth(features)
@@ -222,14 +231,16 @@ class EPRecon(nn.Module):
                 -1 where no benchmark class; None: no semantic-cue loss.
         """
         w = self.config.loss
-        prior_level = self._prior_level()
-        t = targets[prior_level]
-        c = out.prior.coords
-        l_d = depth_prior_loss(out.prior.logits, t.tsdf[c[:, 0], c[:, 1], c[:, 2]],
-                               t.observed[c[:, 0], c[:, 1], c[:, 2]],
-                               self.config.depth_prior.loss)
-        losses: dict[str, Tensor] = {"depth": l_d}
-        total = w.depth * l_d
+        losses: dict[str, Tensor] = {}
+        total: Tensor | float = 0.0
+        if out.prior is not None:
+            t = targets[self._prior_level()]
+            c = out.prior.coords
+            l_d = depth_prior_loss(out.prior.logits, t.tsdf[c[:, 0], c[:, 1], c[:, 2]],
+                                   t.observed[c[:, 0], c[:, 1], c[:, 2]],
+                                   self.config.depth_prior.loss)
+            losses["depth"] = l_d
+            total = w.depth * l_d
         if out.depth_m is not None and view_depth_m is not None:
             losses["depth_cue"] = depth_loss(out.depth_m, view_depth_m)
             total = total + w.depth_cue * losses["depth_cue"]
@@ -253,6 +264,9 @@ class EPRecon(nn.Module):
             # applies the paper's lambda_M and lambda_C here so that one place holds them.
             total = (total + w.mask * pl["mask"] + w.cls * pl["cls"]
                      + self.config.panoptic.semantic_weight * pl["sem"])
+        if not isinstance(total, Tensor):  # stage semantic_cue without label images
+            total = out.view_semantic_logits.sum() * 0.0 if (
+                out.view_semantic_logits is not None) else torch.zeros(())
         losses["total"] = total
         return losses
 

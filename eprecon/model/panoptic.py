@@ -111,6 +111,11 @@ class PanopticConfig:
             to the voxel semantic head's logits (`eprecon.model.semantic_cue`; beyond the
             paper). Needs semantic_weight > 0; not built when features_from is "voxels"
             (it reads the images).
+        semantic_cue_context: the semantic cue's image head also reads the stride-16
+            features (a 1x1 projection, upsampled and added to its first layer), whose
+            receptive field covers furniture-sized context the stride-4 map alone lacks.
+            Its projection starts at zero, so weights without it load and compute what
+            they did (`SemanticHead2D`).
         semantic_balance: class balancing of the semantic losses (the voxel head's and
             the semantic cue's): each class weighted by its count in the batch to the
             power -semantic_balance (`balanced_cross_entropy`); 0: plain cross-entropy.
@@ -145,6 +150,7 @@ class PanopticConfig:
     semantic_weight: float = 0.0
     semantic_from: str = "queries"
     semantic_cue: bool = False
+    semantic_cue_context: bool = False
     component_min_voxels: int = 0
     semantic_balance: float = 0.0
 
@@ -843,7 +849,9 @@ class PanopticHead(nn.Module):
                               else None)
         self.view_head: SemanticHead2D | None = None
         if cfg.semantic_cue and self.use_images:
-            self.view_head = SemanticHead2D(image_channels[0], cfg.num_classes)
+            self.view_head = SemanticHead2D(
+                image_channels[0], cfg.num_classes,
+                context_channels=image_channels[2] if cfg.semantic_cue_context else 0)
             # Weight of the views' log-probabilities in the voxel logits; starts at 1 so
             # that a head trained on images alone (stage 1) labels voxels by itself.
             self.cue_gain = nn.Parameter(torch.ones(()))
@@ -888,7 +896,9 @@ class PanopticHead(nn.Module):
     # -- forward --------------------------------------------------------------------------
     def view_semantics(self, features: list[Tensor]) -> Tensor | None:
         """(V, C, h, w) per-pixel class logits at stride 4, or None without the cue."""
-        return None if self.view_head is None else self.view_head(features[0])
+        if self.view_head is None:
+            return None
+        return self.view_head(features[0], features[2] if self.view_head.context else None)
 
     def forward(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput,
                 view_logits: Tensor | None = None) -> PanopticOutput:

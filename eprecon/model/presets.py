@@ -29,7 +29,9 @@
   of one thing class among the voxels no query claims (`component_min_voxels`: the
   queries, trained in a session, gave no instance at all on held-out rooms); both
   semantic losses class-balanced (`semantic_balance` 0.5: with plain cross-entropy the
-  heads learn walls and floor only); a voxel passes children only where its own predicted
+  heads learn walls and floor only); the semantic cue's image head also reads the
+  stride-16 features (`semantic_cue_context`: the stride-4 map's receptive field is
+  smaller than a chair); a voxel passes children only where its own predicted
   |TSDF| is below 0.54 (coarse) / 0.6 (medium) of its truncation
   (`ReconConfig.child_max_abs_tsdf`: a coarse voxel whose TSDF puts the surface more than
   26 cm away cannot hold the medium level's 12 cm band; the medium limit is tighter than
@@ -68,8 +70,8 @@ PRESETS: dict[str, ModelConfig] = {
                           depth_cue=True, child_max_abs_tsdf=(0.54, 0.6)),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32, semantic_weight=0.5, semantic_from="voxels",
-                                semantic_cue=True, component_min_voxels=40,
-                                semantic_balance=0.5),
+                                semantic_cue=True, semantic_cue_context=True,
+                                component_min_voxels=40, semantic_balance=0.5),
     ),
     "tiny": ModelConfig(
         name="tiny",

@@ -36,25 +36,51 @@ OCCLUSION_ABS_M = 0.1
 
 
 class SemanticHead2D(nn.Module):
-    """Per-pixel class logits from the stride-4 features.
+    """Per-pixel class logits from the stride-4 features, optionally with context from
+    the stride-16 ones.
 
-    forward(feats: (V, C, h, w) float) -> (V, num_classes, h, w) float logits.
+    forward(feats: (V, C, h, w) float, context: (V, C16, h', w') float or None)
+        -> (V, num_classes, h, w) float logits.
+
+    With `context_channels` > 0 a 1x1 projection of the context map is upsampled
+    (bilinear) to the stride-4 grid and added to the first layer's output. It starts at
+    zero: a head without context (weights without `context.*`) computes the same logits
+    when loaded into one with it, and training grows the context from there.
     """
 
-    def __init__(self, in_channels: int, num_classes: int = 20, hidden: int = 32) -> None:
+    def __init__(self, in_channels: int, num_classes: int = 20, hidden: int = 32,
+                 context_channels: int = 0) -> None:
         super().__init__()
-        if in_channels < 1 or hidden < 1 or num_classes < 2:
-            raise ValueError("in_channels and hidden must be positive, num_classes >= 2")
+        if in_channels < 1 or hidden < 1 or num_classes < 2 or context_channels < 0:
+            raise ValueError("in_channels and hidden must be positive, num_classes >= 2, "
+                             "context_channels >= 0")
         self.num_classes = num_classes
         self.net = nn.Sequential(
             nn.Conv2d(in_channels, hidden, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(hidden, hidden, 3, padding=2, dilation=2), nn.ReLU(inplace=True),
             nn.Conv2d(hidden, num_classes, 1))
+        self.context: nn.Conv2d | None = None
+        if context_channels:
+            self.context = nn.Conv2d(context_channels, hidden, 1)
+            nn.init.zeros_(self.context.weight)
+            nn.init.zeros_(self.context.bias)
 
-    def forward(self, feats: Tensor) -> Tensor:
+    def forward(self, feats: Tensor, context: Tensor | None = None) -> Tensor:
         if feats.dim() != 4:
             raise ValueError(f"feats must be (V, C, h, w), got {tuple(feats.shape)}")
-        return self.net(feats)
+        if self.context is None:
+            if context is not None:
+                raise ValueError("this head was built without context_channels")
+            return self.net(feats)
+        if context is None or context.dim() != 4 or context.shape[0] != feats.shape[0]:
+            raise ValueError(f"context must be ({feats.shape[0]}, C, h, w), got "
+                             f"{None if context is None else tuple(context.shape)}")
+        x = self.net[0](feats)
+        x = x + F.interpolate(self.context(context), size=feats.shape[-2:], mode="bilinear",
+                              align_corners=False)
+        for layer in self.net[1:]:
+            x = layer(x)
+        return x
 
 
 def view_weights(views: ViewSamples, depth_m: Tensor | None) -> Tensor:

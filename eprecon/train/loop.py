@@ -92,7 +92,7 @@ from eprecon.train.ddp import (
 
 log = logging.getLogger(__name__)
 
-STAGES = ("depth_prior", "all")
+STAGES = ("depth_prior", "all", "semantic_cue")
 SCHEDULES = ("cosine", "step", "constant")
 LAST = "last.safetensors"
 FINAL = "final.safetensors"
@@ -115,7 +115,9 @@ class TrainConfig:
         data_dir: dataset folder (scene folders with ground truth, splits.json).
         out_dir: where checkpoints and logs go; a run there is resumed.
         preset: model preset (`eprecon.model.presets`).
-        stage: "depth_prior" (stage 1) or "all" (stage 2).
+        stage: "depth_prior" (stage 1), "all" (stage 2), or "semantic_cue" (the semantic
+            cue's image head alone, everything else frozen, from `init`: a head trained
+            on the features of a finished network, at ~1/10 of a stage-2 step's cost).
         init: weights to start from (stage 2: stage 1's final.safetensors); ignored when
             resuming (the run's own checkpoint wins).
         gt_root: ground-truth root when made with `make-gt --out` (else SCENE/gt).
@@ -620,7 +622,7 @@ class _Trainer:
             mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(cfg.use_depth_prior))
         self.model_config: ModelConfig = mcfg
         # Depth / label images only when the model has a depth / semantic cue to supervise.
-        depth = mcfg.recon.depth_cue
+        depth = mcfg.recon.depth_cue and cfg.stage != "semantic_cue"
         labels = mcfg.panoptic.semantic_cue
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
                                     cfg.seed, cfg.gt_root, load_depth=depth,
@@ -683,6 +685,17 @@ class _Trainer:
                 # The semantic cue's image head trains here with the backbone.
                 m.panoptic.view_head.requires_grad_(True)
             return []
+        if cfg.stage == "semantic_cue":
+            # The semantic cue's image head alone, on the features of a trained network
+            # (which the forward computes without autograd): nothing else changes, so
+            # the rest of the file stays what it was.
+            m.requires_grad_(False)
+            if m.panoptic.view_head is None:
+                raise ValueError(f"stage semantic_cue needs a model with the semantic cue; "
+                                 f"preset {cfg.preset} has none")
+            m.panoptic.view_head.requires_grad_(True)
+            return [part for part in (m.backbone, m.depth_prior, m.recon, m.depth_head)
+                    if part is not None]
         frozen = []
         freeze_prior = cfg.freeze_depth_prior
         if freeze_prior is None:

@@ -40,6 +40,59 @@ def test_head_shapes_and_bad_input():
         head(torch.zeros(8, 5, 5))
 
 
+def test_head_context_starts_at_zero_and_trains():
+    torch.manual_seed(0)
+    plain = SemanticHead2D(8, num_classes=5, hidden=4)
+    ctx = SemanticHead2D(8, num_classes=5, hidden=4, context_channels=6)
+    missing, unexpected = ctx.load_state_dict(plain.state_dict(), strict=False)
+    assert sorted(missing) == ["context.bias", "context.weight"] and not unexpected
+    feats, context = torch.randn(2, 8, 12, 16), torch.randn(2, 6, 3, 4).requires_grad_()
+    # Zero-initialised: the same logits as the head without context, whatever it reads.
+    out = ctx(feats, context)
+    assert torch.allclose(out, plain(feats))
+    out.square().sum().backward()
+    assert ctx.context.weight.grad.abs().sum() > 0  # ...and it learns from there
+    with torch.no_grad():
+        ctx.context.weight.fill_(0.1)
+    assert not torch.allclose(ctx(feats, context), plain(feats))
+    with pytest.raises(ValueError, match="context must be"):
+        ctx(feats)
+    with pytest.raises(ValueError, match="context must be"):
+        ctx(feats, torch.randn(3, 6, 3, 4))
+    with pytest.raises(ValueError, match="without context_channels"):
+        plain(feats, context)
+    with pytest.raises(ValueError, match="context_channels"):
+        SemanticHead2D(8, context_channels=-1)
+
+
+def test_stage_semantic_cue_runs_the_image_head_alone():
+    import dataclasses
+
+    from tests.model.test_network import fragment
+
+    base = get_preset("tiny")
+    cfg = dataclasses.replace(base, panoptic=dataclasses.replace(
+        base.panoptic, semantic_cue_context=True))
+    net = EPRecon(cfg).train()
+    assert net.panoptic.view_head.context is not None
+    out, _ = net(fragment(), ReconState(), stage="semantic_cue")
+    assert out.prior is None and out.recon is None and out.panoptic is None
+    logits = out.view_semantic_logits
+    assert logits.shape[:2] == (3, 20)
+    target = torch.randint(-1, 20, (3, *logits.shape[-2:]))
+    losses = net.losses(out, [], view_semantic=target)
+    assert set(losses) == {"semantic_cue", "total"}
+    losses["total"].backward()
+    assert all(p.grad is None for p in net.backbone.parameters())
+    assert net.panoptic.view_head.net[0].weight.grad.abs().sum() > 0
+    no_cue = EPRecon(dataclasses.replace(base, panoptic=dataclasses.replace(
+        base.panoptic, semantic_cue=False)))
+    with pytest.raises(ValueError, match="semantic_cue"):
+        no_cue(fragment(), ReconState(), stage="semantic_cue")
+    with pytest.raises(ValueError, match="stage"):
+        net(fragment(), ReconState(), stage="bogus")
+
+
 def test_probs_known_answer_mean_over_views():
     poses = cameras_facing_wall(2)
     k = K.matrix().expand(2, 3, 3)

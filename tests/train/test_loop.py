@@ -143,6 +143,15 @@ def test_two_stages_freeze_the_depth_prior(data, tmp_path):
     assert any("running_mean" in k for k in prior)
     assert all(torch.equal(sd2[k], sd1[k]) for k in prior)
     assert not all(torch.equal(sd2[k], sd1[k]) for k in sd1 if k.startswith("backbone."))
+
+    # The semantic cue's head alone, from stage 2's file: nothing else moves.
+    s3 = train(TrainConfig(str(data), str(tmp_path / "s3"), preset="tiny",
+                           stage="semantic_cue", init=str(s2.final), max_steps=2,
+                           warmup_steps=1, threads=1, progress=False))
+    assert set(s3.last_losses) == {"semantic_cue", "total"}
+    sd3 = load_checkpoint(s3.final)[0].state_dict()
+    assert all(torch.equal(sd3[k], sd2[k]) for k in sd2 if not k.startswith(view_head))
+    assert not all(torch.equal(sd3[k], sd2[k]) for k in sd2 if k.startswith(view_head))
     assert not all(torch.equal(sd2[k], sd1[k]) for k in sd1 if k.startswith("recon."))
     # A stage-1 run folder cannot be resumed as stage 2.
     with pytest.raises(CheckpointError, match="stage"):
