@@ -982,7 +982,7 @@ class _Trainer:
                 self.state = ReconState()
             sample = sample_to(self.data.load(scene, index, epoch), self.device)
             if (sample.view_depth_m is None and self.module.depth_head is not None
-                    and scene not in self.no_depth_scenes):
+                    and cfg.stage != "semantic_cue" and scene not in self.no_depth_scenes):
                 self.no_depth_scenes.add(scene)
                 log.warning("%s has no depth images: the depth cue's head gets no loss on "
                             "its fragments", scene)
