@@ -88,8 +88,9 @@ class ReconConfig:
             finer level's surface band when `limit * trunc` exceeds the finer band plus
             half the voxel's diagonal; an occupancy head that calls many voxels occupied
             (trained for recall) then passes far fewer children for the same surfaces.
-            Applies to the predicted keep only (teacher forcing still adds the ground
-            truth's); like `child_thresholds`, a knob for trained weights.
+            Eval mode only, like `fine_occ_threshold`: a knob for trained weights (a
+            stage-2 run that applied it in training too lost its fine TSDF: validation
+            F 0.16 -> 0.05 in 400 steps).
         fine_occ_threshold: in eval mode, the last level's occupancy logits are reported
             minus this, so that its voxels count as occupied (`LevelOutput.occupied`:
             logit > 0, what the panoptic head segments and the scene fuses) where the
@@ -679,7 +680,7 @@ class CoarseToFineRecon(nn.Module):
                     keep = prev.occ_logits > threshold
                     limit = (cfg.child_max_abs_tsdf[i - 1] if cfg.child_max_abs_tsdf
                              else None)
-                    if limit is not None:
+                    if limit is not None and not self.training:
                         keep = keep & (prev.tsdf.abs() < limit)
                     c = prev.coords
                     gt = torch.zeros_like(keep)

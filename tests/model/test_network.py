@@ -166,6 +166,14 @@ def test_child_max_abs_tsdf_keeps_only_voxels_near_their_predicted_surface():
     both = run((limit, limit2))
     assert both[2].coords.shape[0] == 8 * int((medium_t < limit2).sum()) > 0
     assert run((None, None))[2].coords.shape[0] == free[2].coords.shape[0]
+    # Training mode ignores it (as it does fine_occ_threshold).
+    cfg = dataclasses.replace(base, recon=dataclasses.replace(
+        base.recon, child_thresholds=(-1e4, -1e4), child_max_abs_tsdf=(1e-6, 1e-6)))
+    net = EPRecon(cfg).train()
+    net.load_state_dict(ref.state_dict())
+    with torch.no_grad():
+        out, _ = net(fragment(), ReconState())
+    assert out.recon.levels[1].coords.shape[0] == 8 * out.recon.levels[0].coords.shape[0]
 
 
 def test_fine_occ_threshold_shifts_only_the_fine_logits_in_eval():
