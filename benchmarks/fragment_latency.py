@@ -11,8 +11,8 @@ fragment is reported.
 FLOPs: multiply-adds x 2 of the matrix products and convolutions, counted with
 `torch.utils.flop_counter` on one fragment (the sparse convolutions are gathers + matrix
 products, so they are counted too; grid sampling and gathers are not). The machine's
-peak is measured as the best of a few 2048^3 `torch.mm` in the same precision and thread
-count; "% peak" is FLOPs / time / peak.
+peak is measured as the best of a few square `torch.mm` (up to 2048^3, smaller where one
+takes long: bf16 without native support) in the same precision and thread count; "% peak" is FLOPs / time / peak.
 
 Weights: the `--checkpoint` for its preset (the shipped `cpu` model). A preset without
 trained weights (e.g. `paper`) runs with random weights and an occupancy oracle, so that
@@ -42,16 +42,28 @@ from pathlib import Path
 import torch
 
 
-def matmul_peak_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 4) -> float:
-    a = torch.randn(n, n).to(dtype)
-    b = torch.randn(n, n).to(dtype)
-    torch.mm(a, b)
+def matmul_peak_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 4,
+                       max_seconds: float = 0.25) -> float:
+    """Best GFLOP/s of square `torch.mm` in `dtype`. The size grows from 256 up to `n`
+    while one product takes under `max_seconds`: a CPU without native bf16 runs bf16
+    matmuls ~100x slower than fp32 (here a 2048^3 one took over a minute), and the peak
+    is a rate, which a smaller product measures as well."""
+    size = 256
+    while True:
+        a = torch.randn(size, size).to(dtype)
+        b = torch.randn(size, size).to(dtype)
+        t = time.perf_counter()
+        torch.mm(a, b)
+        once = time.perf_counter() - t
+        if size >= n or once * 8 > max_seconds:
+            break
+        size *= 2
     best = float("inf")
     for _ in range(repeats):
         t = time.perf_counter()
         torch.mm(a, b)
         best = min(best, time.perf_counter() - t)
-    return 2 * n ** 3 / best / 1e9
+    return 2 * size ** 3 / best / 1e9
 
 
 class _Timer:
