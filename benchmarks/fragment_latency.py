@@ -12,7 +12,8 @@ FLOPs: multiply-adds x 2 of the matrix products and convolutions, counted with
 `torch.utils.flop_counter` on one fragment (the sparse convolutions are gathers + matrix
 products, so they are counted too; grid sampling and gathers are not). The machine's
 peak is measured as the best of a few square `torch.mm` (up to 2048^3, smaller where one
-takes long: bf16 without native support) in the same precision and thread count; "% peak" is FLOPs / time / peak.
+takes long: bf16 without native support) in the same precision and thread count;
+"% peak" is FLOPs / time / peak.
 
 Weights: the `--checkpoint` for its preset (the shipped `cpu` model). A preset without
 trained weights (e.g. `paper`) runs with random weights and an occupancy oracle, so that
