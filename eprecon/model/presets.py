@@ -30,8 +30,9 @@
   queries, trained in a session, gave no instance at all on held-out rooms); both
   semantic losses class-balanced (`semantic_balance` 0.5: with plain cross-entropy the
   heads learn walls and floor only); the semantic cue's image head also reads the
-  stride-16 features (`semantic_cue_context`: the stride-4 map's receptive field is
-  smaller than a chair); at inference a voxel passes children only where its own predicted
+  stride-16 features (`semantic_cue_context`, zero-initialised: the stride-4 map's
+  receptive field is smaller than a chair; no gain measured yet: session 6's head-only
+  run, 600 steps on frozen features, val 2D mIoU 5.9 -> 6.9, 3D mIoU unchanged); at inference a voxel passes children only where its own predicted
   |TSDF| is below 0.54 (coarse) / 0.6 (medium) of its truncation
   (`ReconConfig.child_max_abs_tsdf`: a coarse voxel whose TSDF puts the surface more than
   26 cm away cannot hold the medium level's 12 cm band; the medium limit is tighter than

@@ -117,7 +117,8 @@ class TrainConfig:
         preset: model preset (`eprecon.model.presets`).
         stage: "depth_prior" (stage 1), "all" (stage 2), or "semantic_cue" (the semantic
             cue's image head alone, everything else frozen, from `init`: a head trained
-            on the features of a finished network, at ~1/10 of a stage-2 step's cost).
+            on the features of a finished network; ~1 s a step on 1 thread here,
+            against ~6 s for a stage-2 step on 2).
         init: weights to start from (stage 2: stage 1's final.safetensors); ignored when
             resuming (the run's own checkpoint wins).
         gt_root: ground-truth root when made with `make-gt --out` (else SCENE/gt).
