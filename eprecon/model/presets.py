@@ -32,15 +32,14 @@
   heads learn walls and floor only); the semantic cue's image head also reads the
   stride-16 features (`semantic_cue_context`, zero-initialised: the stride-4 map's
   receptive field is smaller than a chair; no gain measured yet: session 6's head-only
-  run, 600 steps on frozen features, val 2D mIoU 5.9 -> 6.9, 3D mIoU unchanged); at inference a voxel passes children only where its own predicted
-  |TSDF| is below 0.54 (coarse) / 0.6 (medium) of its truncation
-  (`ReconConfig.child_max_abs_tsdf`: a coarse voxel whose TSDF puts the surface more than
-  26 cm away cannot hold the medium level's 12 cm band; the medium limit is tighter than
-  its geometric bound, 0.79, chosen on a validation room at the same F-score; on session
-  5's weights the fine voxels a fragment fell from ~64k to 31-45k, 3.1 s -> 1.6-1.8 s).
-  The FBV
-  and voxel sizes are
-  the paper's, so geometry and ground truth are shared.
+  run, 600 steps on frozen features, val 2D mIoU 5.9 -> 6.9, 3D mIoU unchanged); at
+  inference a voxel passes children only where its own predicted |TSDF| is below 0.54
+  (coarse) / 0.6 (medium) of its truncation (`ReconConfig.child_max_abs_tsdf`: a coarse
+  voxel whose TSDF puts the surface more than 26 cm away cannot hold the medium level's
+  12 cm band; the medium limit is tighter than its geometric bound, 0.79, chosen on a
+  validation room at the same F-score; on session 5's weights the fine voxels a fragment
+  fell from ~64k to 31-45k, 3.1 s -> 1.6-1.8 s). The FBV and voxel sizes are the
+  paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
 
