@@ -27,6 +27,7 @@ from eprecon.model.depth_prior import (
     DepthPriorOutput,
     depth_prior_loss,
 )
+from eprecon.model.mono import MonoConfig, MonoNet
 from eprecon.model.panoptic import PanopticConfig, PanopticHead, panoptic_loss
 from eprecon.model.projection import project_to_views
 from eprecon.model.recon import CoarseToFineRecon, ReconConfig, recon_losses
@@ -67,6 +68,12 @@ class ModelConfig:
         max_depth_m: views see voxels up to this depth.
         use_depth_prior: False is the Table V ablation "without depth prior": the coarse
             level starts from every coarse voxel some view sees (NeuralRecon's start).
+        mono: the cue network (`eprecon.model.mono`, beyond the paper), or None. With it,
+            the depth cue's per-view depth (`ReconConfig.depth_cue`) and, with
+            `PanopticConfig.semantic_cue` and `MonoConfig.semantic`, the semantic cue's
+            per-view classes come from it instead of heads on the backbone (which are
+            then not built). It trains in its own stage on 2D targets (`eprecon train
+            --stage mono`) and is frozen in the others.
     """
 
     name: str = "custom"
@@ -80,6 +87,17 @@ class ModelConfig:
     recon: ReconConfig = field(default_factory=ReconConfig)
     panoptic: PanopticConfig = field(default_factory=PanopticConfig)
     loss: LossWeights = field(default_factory=LossWeights)
+    mono: MonoConfig | None = None
+
+    def __post_init__(self) -> None:
+        if self.mono is not None and not isinstance(self.mono, MonoConfig):
+            raise ValueError(f"mono must be a MonoConfig or None, got {type(self.mono).__name__}")
+
+    @property
+    def mono_semantics(self) -> bool:
+        """Whether the semantic cue's view logits come from the cue network."""
+        return bool(self.mono is not None and self.mono.semantic and self.panoptic.semantic_cue
+                    and self.panoptic.features_from in ("both", "images"))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -91,6 +109,17 @@ class ModelConfig:
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         """Inverse of `to_dict`; unknown keys are an error (a config from elsewhere)."""
         return _from_dict(cls, data)
+
+
+def _resize_map(x: Tensor, size: tuple[int, int]) -> Tensor:
+    """(V, C, h, w) maps bilinearly resized to `size` (unchanged when already that size)."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+# Config fields that hold a part's config or None (JSON: an object or null).
+_OPTIONAL_PARTS: dict[str, type] = {"mono": MonoConfig}
 
 
 def _from_dict(cls: type, data: dict[str, Any]) -> Any:
@@ -106,6 +135,8 @@ def _from_dict(cls: type, data: dict[str, Any]) -> Any:
             dataclasses.MISSING else None
         if ftype is not None and dataclasses.is_dataclass(ftype):
             kwargs[name] = _from_dict(ftype, value)
+        elif name in _OPTIONAL_PARTS and isinstance(value, dict):
+            kwargs[name] = _from_dict(_OPTIONAL_PARTS[name], value)
         elif isinstance(value, list):
             kwargs[name] = tuple(value)
         else:
@@ -137,9 +168,13 @@ class EPRecon(nn.Module):
         coarse_factor = config.recon.level_factors[0]
         self.depth_prior = DepthPrior(channels, coarse_factor, config.depth_prior)
         self.recon = CoarseToFineRecon(channels, config.recon)
-        # Built only with the cue, so that weights without one load unchanged.
-        self.depth_head = DepthHead(channels[0]) if config.recon.depth_cue else None
-        self.panoptic = PanopticHead(tuple(config.recon.channels), channels, config.panoptic)
+        self.mono = MonoNet(config.mono) if config.mono is not None else None
+        # Built only with the cue (and without the cue network, which gives the depth
+        # then), so that weights without one load unchanged.
+        self.depth_head = (DepthHead(channels[0])
+                           if config.recon.depth_cue and self.mono is None else None)
+        self.panoptic = PanopticHead(tuple(config.recon.channels), channels, config.panoptic,
+                                     external_view_logits=config.mono_semantics)
 
     # -- the parts, in dataflow order ---------------------------------------------------
     def encode(self, images: Tensor) -> list[Tensor]:
@@ -168,25 +203,70 @@ class EPRecon(nn.Module):
                     prior: DepthPriorOutput, state: ReconState,
                     targets: list[LevelTargets] | None = None,
                     depth_m: Tensor | None = None) -> tuple[ReconOutput, ReconState]:
-        """`depth_m`: the views' depth (`view_depth`), computed here when not given."""
+        """`depth_m`: the views' depth (`view_depth`), computed here when not given (with
+        the cue network, its class logits too, kept in `ReconOutput.view_logits` for
+        `segment`: the cue network runs once a fragment)."""
+        view_logits = None
         if depth_m is None:
-            depth_m = self.view_depth(features)
-        return self.recon(inp, features, prior.coarse_coords, state, targets, depth_m)
+            if self.mono is not None:
+                depth_m, view_logits = self.view_cues(inp.images, features)
+            else:
+                depth_m = self.view_depth(features)
+        recon, state = self.recon(inp, features, prior.coarse_coords, state, targets, depth_m)
+        if view_logits is not None:
+            recon = dataclasses.replace(recon, view_logits=view_logits)
+        return recon, state
 
-    def view_depth(self, features: list[Tensor]) -> Tensor | None:
+    def view_cues(self, images: Tensor, features: list[Tensor]
+                  ) -> tuple[Tensor | None, Tensor | None]:
+        """The per-view cues: (V, 1, H/4, W/4) depth (metres) for the depth cue and
+        (V, 20, H/4, W/4) class logits for the semantic cue, each None when the model
+        has no such cue; from the cue network when there is one (its outputs resized to
+        stride 4 of `images`, so every consumer sees one grid), else from the heads on
+        the backbone's `features`."""
+        depth_m = logits = None
+        if self.mono is not None:
+            h, w = features[0].shape[-2:]
+            m_depth, m_logits = self.mono(images)
+            if self.config.recon.depth_cue:
+                depth_m = _resize_map(m_depth, (h, w))
+            if self.config.mono_semantics and m_logits is not None:
+                logits = _resize_map(m_logits, (h, w))
+        if depth_m is None and self.depth_head is not None:
+            depth_m = self.depth_head(features[0])
+        if logits is None and not self.config.mono_semantics:
+            logits = self.panoptic.view_semantics(features)
+        return depth_m, logits
+
+    def view_depth(self, features: list[Tensor], images: Tensor | None = None
+                   ) -> Tensor | None:
         """(V, 1, h, w) per-view depth (metres) at stride 4 for the depth cue, or None when
-        the model has no cue."""
+        the model has no cue; a model with the cue network needs `images`."""
+        if self.mono is not None:
+            if images is None:
+                raise ValueError("this model's depth cue comes from its cue network: pass "
+                                 "the images")
+            return self.view_cues(images, features)[0]
         return None if self.depth_head is None else self.depth_head(features[0])
 
-    def view_semantics(self, features: list[Tensor]) -> Tensor | None:
+    def view_semantics(self, features: list[Tensor], images: Tensor | None = None
+                       ) -> Tensor | None:
         """(V, 20, h, w) per-pixel class logits at stride 4 for the semantic cue, or None
-        when the model has no cue."""
+        when the model has no cue; a model whose cue network gives them needs `images`."""
+        if self.config.mono_semantics:
+            if images is None:
+                raise ValueError("this model's semantic cue comes from its cue network: "
+                                 "pass the images")
+            return self.view_cues(images, features)[1]
         return self.panoptic.view_semantics(features)
 
     def segment(self, inp: FragmentInput, features: list[Tensor], recon: ReconOutput,
                 view_logits: Tensor | None = None) -> PanopticOutput:
         """`view_logits`: the views' class logits (`view_semantics`), computed when needed
         and not given."""
+        if view_logits is None and self.config.mono_semantics:
+            view_logits = (recon.view_logits if recon.view_logits is not None
+                           else self.view_semantics(features, inp.images))
         return self.panoptic(inp, features, recon, view_logits)
 
     def forward(self, inp: FragmentInput, state: ReconState,
@@ -208,8 +288,12 @@ class EPRecon(nn.Module):
             return NetworkOutput(None, None, None, None, self.view_semantics(features)), state
         features = self.encode(inp.images)
         prior = self.prior(inp, features)
-        depth_m = self.view_depth(features)
-        view_sem = self.view_semantics(features)
+        if self.mono is not None:
+            # Trained in its own stage (`mono`), frozen in every other one.
+            with torch.no_grad():
+                depth_m, view_sem = self.view_cues(inp.images, features)
+        else:
+            depth_m, view_sem = self.view_cues(inp.images, features)
         if stage == "depth_prior":
             return NetworkOutput(prior, None, None, depth_m, view_sem), state
         recon, state = self.reconstruct(inp, features, prior, state, targets, depth_m)
@@ -275,8 +359,18 @@ class EPRecon(nn.Module):
         """Weights of a model without the depth cue, fitted to this one with it: every
         recon level's input layer gets zero columns for the cue's channels, so the widened
         network computes what the stored one did (the new depth head is left to its
-        initial values, see `load_weights(allow_missing=True)`). Anything else unchanged.
+        initial values, see `load_weights(allow_missing=True)`). With the cue network
+        (`ModelConfig.mono`), the heads it replaces (`depth_head.*`, and
+        `panoptic.view_head.*` when it gives the classes) are dropped. Anything else
+        unchanged.
         """
+        own = self.state_dict()
+        replaced = [p for p, gone in (("depth_head.", self.depth_head is None),
+                                      ("panoptic.view_head.", self.panoptic.view_head is None))
+                    if gone and self.mono is not None]
+        if replaced:
+            weights = {k: v for k, v in weights.items()
+                       if not (k.startswith(tuple(replaced)) and k not in own)}
         if stored.recon.depth_cue or not self.config.recon.depth_cue:
             return weights
         out = dict(weights)

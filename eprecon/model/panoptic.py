@@ -806,7 +806,11 @@ class PanopticHead(nn.Module):
 
     def __init__(self, voxel_channels: tuple[int, int, int],
                  image_channels: tuple[int, int, int],
-                 config: PanopticConfig = PanopticConfig()) -> None:
+                 config: PanopticConfig = PanopticConfig(),
+                 external_view_logits: bool = False) -> None:
+        """`external_view_logits`: the semantic cue's per-view logits come from outside
+        (the cue network, `eprecon.model.mono`), given to `forward`; no image head of
+        its own is built."""
         super().__init__()
         if len(voxel_channels) != 3 or len(image_channels) != 3:
             raise ValueError("voxel_channels and image_channels need 3 entries each")
@@ -848,10 +852,13 @@ class PanopticHead(nn.Module):
         self.semantic_head = (nn.Linear(d, cfg.num_classes) if cfg.semantic_weight > 0
                               else None)
         self.view_head: SemanticHead2D | None = None
-        if cfg.semantic_cue and self.use_images:
-            self.view_head = SemanticHead2D(
-                image_channels[0], cfg.num_classes,
-                context_channels=image_channels[2] if cfg.semantic_cue_context else 0)
+        self.external_view_logits = bool(external_view_logits)
+        self.uses_semantic_cue = bool(cfg.semantic_cue and self.use_images)
+        if self.uses_semantic_cue:
+            if not self.external_view_logits:
+                self.view_head = SemanticHead2D(
+                    image_channels[0], cfg.num_classes,
+                    context_channels=image_channels[2] if cfg.semantic_cue_context else 0)
             # Weight of the views' log-probabilities in the voxel logits; starts at 1 so
             # that a head trained on images alone (stage 1) labels voxels by itself.
             self.cue_gain = nn.Parameter(torch.ones(()))
@@ -943,8 +950,11 @@ class PanopticHead(nn.Module):
         semantic, instance, labels, scores = panoptic_inference(cls, masks, cfg)
         sem_logits = (self.semantic_head(scales[2].feats) if self.semantic_head is not None
                       else None)
-        if sem_logits is not None and self.view_head is not None:
+        if sem_logits is not None and self.uses_semantic_cue:
             if view_logits is None:
+                if self.external_view_logits:
+                    raise ValueError("this head's semantic cue takes the views' logits from "
+                                     "the cue network: pass view_logits")
                 view_logits = self.view_semantics(features)
             assert view_logits is not None
             views = project_to_views(fine.grid.centers(coords_f).to(view_logits.device),

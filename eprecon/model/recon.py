@@ -125,6 +125,12 @@ class ReconConfig:
             the paper; off in the `paper` preset.
         depth_cue_trunc_voxels: the cue's truncation in each level's voxels (the ground
             truth's `trunc_voxels`, so the cue and the TSDF target share units).
+        cue_prior_gain: per level (coarse first), with the depth cue: `gain * (band -
+            |m|)` is added to the occupancy logit of every voxel some view sees, m being
+            the cue's mean TSDF there (`depth_cue_features`) and band the level's
+            occupancy band: the cue's own vote, occupied where the views' depths put the
+            surface within the band. None (or 0): none. Not a weight: a knob chosen on
+            validation rooms, as the thresholds are (its measured effect: README).
     """
 
     level_factors: tuple[int, ...] = (4, 2, 1)
@@ -143,9 +149,17 @@ class ReconConfig:
     unobserved_as_empty: bool = False
     depth_cue: bool = False
     depth_cue_trunc_voxels: float = 3.0
+    cue_prior_gain: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.level_factors)
+        if self.cue_prior_gain is not None and (
+                len(self.cue_prior_gain) != n
+                or any(not (math.isfinite(g) and g >= 0) for g in self.cue_prior_gain)):
+            raise ValueError(f"cue_prior_gain needs one finite gain >= 0 per level, got "
+                             f"{self.cue_prior_gain}")
+        if self.cue_prior_gain is not None and any(self.cue_prior_gain) and not self.depth_cue:
+            raise ValueError("cue_prior_gain needs the depth cue (depth_cue=True)")
         if not self.depth_cue_trunc_voxels > 0:
             raise ValueError(f"depth_cue_trunc_voxels must be positive, got "
                              f"{self.depth_cue_trunc_voxels}")
@@ -234,6 +248,25 @@ def backproject_features(grid: VoxelGrid, coords: Tensor, feats: Tensor,
     if depth_m is not None:
         out.append(depth_cue_features(depth_m.to(feats.dtype), views, trunc_m))
     return torch.cat(out, dim=1)
+
+
+def cue_vote(image_feats: Tensor, band: float) -> Tensor:
+    """The depth cue's occupancy vote: band - |m| where some view sees the voxel, else 0.
+
+    Args:
+        image_feats: (N, C + 1 + CUE_CHANNELS) `backproject_features` with a depth cue
+            (the view count's log1p, then the cue's mean and spread, are its last three
+            columns).
+        band: the level's occupancy band, in its truncation.
+    Returns:
+        (N,) float in [band - 1, band].
+    """
+    if image_feats.dim() != 2 or image_feats.shape[1] < 1 + CUE_CHANNELS:
+        raise ValueError(f"image_feats must be (N, C + 3) with the depth cue, got "
+                         f"{tuple(image_feats.shape)}")
+    seen = image_feats[:, -1 - CUE_CHANNELS] > 0
+    mean = image_feats[:, -CUE_CHANNELS]
+    return torch.where(seen, band - mean.abs(), torch.zeros_like(mean))
 
 
 def clean_coords(coords: Tensor, grid: VoxelGrid) -> Tensor:
@@ -706,6 +739,7 @@ class CoarseToFineRecon(nn.Module):
                 raise ValueError(f"state level {i} has {old.feats.shape[1]} channels, the "
                                  f"model {level.channels}")
             global_coords = coords + lattice_offset(grid).to(device)
+            gain = cfg.cue_prior_gain[i] if cfg.cue_prior_gain else 0.0
             if coords.shape[0] == 0:
                 h, logits, tsdf = level(global_coords, img, parent, old.feats[:0])
                 new_levels.append(old)
@@ -714,6 +748,8 @@ class CoarseToFineRecon(nn.Module):
                 hidden, _ = indexed.gather(global_coords)
                 h, logits, tsdf = level(global_coords, img, parent, hidden)
                 new_levels.append(indexed.merge(global_coords, h))
+                if gain:
+                    logits = logits + gain * cue_vote(img, cfg.bands[i])
             if i == len(self.levels) - 1 and cfg.fine_occ_threshold and not self.training:
                 logits = logits - cfg.fine_occ_threshold
             prev = LevelOutput(grid, coords, h, logits, tsdf)

@@ -143,10 +143,14 @@ class ReconOutput:
         levels: one `LevelOutput` per level.
         depth_m: (V, 1, h, w) float per-view depth maps (metres) the depth cue used, or
             None without one (`ReconConfig.depth_cue`).
+        view_logits: (V, C, h, w) float per-view class logits of the semantic cue when the
+            cue network computed them with the depth (`ModelConfig.mono`), so that the
+            panoptic head reuses them; None otherwise.
     """
 
     levels: list[LevelOutput]
     depth_m: Tensor | None = None
+    view_logits: Tensor | None = None
 
     @property
     def fine(self) -> LevelOutput:

@@ -1,0 +1,93 @@
+"""A separate small image network for the per-view cues: depth (and classes) of every view.
+
+Beyond the paper (`ModelConfig.mono`, off in the `paper` preset). The depth cue
+(`eprecon.model.depth_cue`) and the semantic cue (`eprecon.model.semantic_cue`) began as
+small heads on the main backbone's stride-4 features. Measured on a validation room
+(session 7): the reconstruction's occupancy AUC is 0.71 / 0.60 / 0.78 at the three levels,
+and the TSDF that ground-truth depth implies separates occupied from free voxels with AUC
+0.91 / 0.88 / 0.90, but the head's depth (log-depth L1 0.21) only with 0.62 / 0.53 / 0.55.
+The cue is where the geometry is, and its quality is the depth map's. Trained from
+scratch, the main backbone is shaped by the 3D losses as well as the cues' (and a
+change to it is a change to everything the 3D network learnt); a network of its own is
+trained on dense 2D targets alone, with large batches of single images, at a fraction of
+a 3D step's cost, and swapped in without touching the rest.
+
+    net = MonoNet(MonoConfig())
+    depth_m, class_logits = net(images)   # (V, 1, H/4, W/4) metres, (V, 20, H/4, W/4)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from eprecon.model.backbone import BackboneConfig, MnasNetFPN
+from eprecon.model.depth_cue import DepthHead
+from eprecon.model.semantic_cue import SemanticHead2D
+
+
+@dataclass(frozen=True)
+class MonoConfig:
+    """Sizes of the cue network.
+
+    Attributes:
+        image_size: (h, w) the views are resized to first (area / bilinear, antialiased);
+            its outputs are at a quarter of it. Smaller than the main network's: measured
+            on 2 threads, 9 views take 54 ms at 180 x 240 and 163 ms at 240 x 320.
+        width_mult, repeats: its MnasNet FPN (`BackboneConfig`); smaller than the main
+            backbone (it runs on every view of every fragment, inside the latency budget).
+        hidden: channels of its heads.
+        semantic: also a per-pixel class head (`SemanticHead2D`, with stride-16 context).
+        num_classes: classes of that head (ScanNet-20).
+    """
+
+    image_size: tuple[int, int] = (180, 240)
+    width_mult: float = 0.5
+    repeats: tuple[int, int, int] = (2, 2, 2)
+    hidden: int = 32
+    semantic: bool = True
+    num_classes: int = 20
+
+    def __post_init__(self) -> None:
+        if not self.width_mult > 0 or any(r < 1 for r in self.repeats) or self.hidden < 1:
+            raise ValueError(f"MonoConfig needs width_mult > 0, repeats >= 1 and hidden >= 1, "
+                             f"got {self.width_mult}, {self.repeats}, {self.hidden}")
+        if len(self.image_size) != 2 or min(self.image_size) < 16:
+            raise ValueError(f"image_size must be (h, w) of at least 16, got {self.image_size}")
+        if self.num_classes < 2:
+            raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
+
+
+class MonoNet(nn.Module):
+    """Per-view depth and class logits from the images alone.
+
+    forward(images: (V, 3, H, W) float RGB in [0, 1], any H, W) ->
+        depth_m: (V, 1, h/4, w/4) float metres (`DepthHead`'s range),
+        logits: (V, num_classes, h/4, w/4) float, or None without the semantic head,
+        with (h, w) = `config.image_size`.
+    """
+
+    def __init__(self, config: MonoConfig = MonoConfig()) -> None:
+        super().__init__()
+        self.config = config
+        # Batch norm: eval-time cost is a scale and shift (group norm measured 20% of the
+        # net's time), and the 2D training batches are large enough for its statistics.
+        bb = BackboneConfig(width_mult=config.width_mult, repeats=config.repeats, norm="batch")
+        self.backbone = MnasNetFPN(bb)
+        c4, _, c16 = bb.channels
+        self.depth = DepthHead(c4, config.hidden)
+        self.semantic = (SemanticHead2D(c4, config.num_classes, config.hidden,
+                                        context_channels=c16)
+                         if config.semantic else None)
+
+    def forward(self, images: Tensor) -> tuple[Tensor, Tensor | None]:
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (V, 3, H, W), got {tuple(images.shape)}")
+        if tuple(images.shape[-2:]) != self.config.image_size:
+            images = F.interpolate(images, size=self.config.image_size, mode="bilinear",
+                                   align_corners=False, antialias=True)
+        f4, _, f16 = self.backbone(images)
+        logits = None if self.semantic is None else self.semantic(f4, f16)
+        return self.depth(f4), logits

@@ -1,0 +1,421 @@
+"""Training of the cue network (`eprecon.model.mono`) on 2D targets: `eprecon train --stage
+mono`.
+
+The cue network learns each view's depth (L1 of log depth against the depth images) and
+classes (class-balanced cross-entropy against the label images) from single images, in
+random batches drawn from every training scene: dense targets, so that it learns in
+minutes what the 3D losses teach in hours. Only `model.mono` trains; every other weight of
+the model (from `init`) is written back unchanged, so the result is a whole network that
+`eprecon eval` and stage `all` take as they are.
+
+    result = train_mono(MonoTrainConfig(data_dir="data/train", out_dir="runs/mono",
+                                        init="weights/eprecon_cpu.safetensors", max_steps=4000))
+
+Images are resized exactly as a fragment's are (`eprecon.inference.resize_view` to the
+model's image size; the cue network resizes on from there itself), and held in memory as
+uint8 (~230 KB a view at 240 x 320). Resumes from `out_dir/last.safetensors` (weights,
+optimizer, step and the batch generator's state); `train.csv` and `val.csv` log every
+`log_every` steps and every validation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from eprecon.data.frames import DataError
+from eprecon.model.checkpoint import (
+    CheckpointError,
+    load_optimizer_state,
+    load_weights,
+    read_checkpoint,
+    save_checkpoint,
+)
+from eprecon.model.depth_cue import MIN_DEPTH_M, depth_loss
+from eprecon.model.mono import MonoConfig
+from eprecon.model.network import EPRecon, ModelConfig
+from eprecon.model.presets import get_preset
+from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
+
+log = logging.getLogger(__name__)
+
+LAST = "last.safetensors"
+FINAL = "final.safetensors"
+TRAIN_CSV = "train.csv"
+VAL_CSV = "val.csv"
+
+
+@dataclass(frozen=True)
+class MonoTrainConfig:
+    """One run of the cue network's stage.
+
+    Attributes:
+        data_dir: dataset folder (ScanNet-layout scenes with depth / label images and a
+            `splits.json`); out_dir: checkpoints and logs (a run there is resumed).
+        init: the whole network to start from (its other weights are kept as they are);
+            None: the preset's initial values. Its stored config is kept, with the
+            preset's cue network added when it has none.
+        preset: where the cue network's config comes from (and the model's without init).
+        max_steps: optimizer steps; batch_size: views per step.
+        lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
+            and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
+        semantic_weight: weight of the class loss against the depth loss (1).
+        semantic_balance: class balancing of that loss (`semantic_loss_2d`).
+        flip: random horizontal flips; jitter: brightness / contrast factors drawn in
+            1 +- jitter per view.
+        val_every, log_every, checkpoint_every: in steps (val_every 0: at the end only).
+        val_frame_stride: validate on every this-many-th frame of the val scenes.
+        time_budget_s: stop cleanly, with a checkpoint, before this many seconds.
+        threads: torch threads (None: leave torch's); seed: batch order and flips.
+    """
+
+    data_dir: str
+    out_dir: str
+    init: str | None = None
+    preset: str = "cpu"
+    max_steps: int = 4000
+    batch_size: int = 12
+    lr: float = 2e-3
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.005
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    semantic_weight: float = 0.5
+    semantic_balance: float = 0.5
+    flip: bool = True
+    jitter: float = 0.2
+    val_every: int = 500
+    log_every: int = 50
+    checkpoint_every: int = 250
+    val_frame_stride: int = 4
+    time_budget_s: float | None = None
+    threads: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("max_steps", "batch_size", "log_every", "checkpoint_every",
+                     "val_frame_stride"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.val_every < 0 or self.warmup_steps < 0:
+            raise ValueError("val_every and warmup_steps must be >= 0")
+        if not self.lr > 0 or not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"lr must be > 0 and min_lr_ratio in [0, 1], got {self.lr}, "
+                             f"{self.min_lr_ratio}")
+        if self.semantic_weight < 0 or not 0 <= self.jitter < 1:
+            raise ValueError("semantic_weight must be >= 0 and jitter in [0, 1)")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
+
+
+@dataclass(frozen=True)
+class ViewSet:
+    """Single views with their 2D targets, in memory.
+
+    Attributes:
+        images: (N, 3, H, W) uint8 RGB at the model's image size.
+        depth_m: (N, h, w) float32 metres at the cue network's output size, 0 = unknown.
+        labels: (N, h, w) int64 ScanNet-20 training ids there, IGNORE_INDEX = unknown.
+    """
+
+    images: Tensor
+    depth_m: Tensor
+    labels: Tensor
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+
+def load_views(data_dir: Path, scenes: list[str], image_size: tuple[int, int],
+               target_size: tuple[int, int], frame_stride: int = 1) -> ViewSet:
+    """Every `frame_stride`-th frame of the scenes, resized as fragments are.
+
+    Raises:
+        DataError: a scene that is not a ScanNet layout with colour and pose files, or an
+            unreadable image.
+    """
+    from eprecon.inference import resize_view
+    from eprecon.train.dataset import _SceneFrames
+
+    images, depths, labels = [], [], []
+    for name in scenes:
+        scene_dir = data_dir / name
+        frames = _SceneFrames(scene_dir, load_depth=True, load_labels=True)
+        if frames.color is None:
+            raise DataError(scene_dir, "the cue network trains on ScanNet layouts (colour, "
+                                       "depth and label files); this scene is not one")
+        ids = np.array(sorted(frames.color))[::frame_stride]
+        if ids.size == 0:
+            continue
+        for rgb, k, _ in frames.frames(ids):
+            img, _ = resize_view(rgb, k, image_size)
+            images.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))
+        d = frames.depths(ids, target_size)
+        s = frames.semantics(ids, target_size)
+        n = len(ids)
+        depths.append(torch.from_numpy(d) if d is not None
+                      else torch.zeros((n, *target_size), dtype=torch.float32))
+        labels.append(torch.from_numpy(s) if s is not None
+                      else torch.full((n, *target_size), IGNORE_INDEX, dtype=torch.int64))
+    if not images:
+        raise DataError(data_dir, f"no frames in scenes {scenes[:3]}")
+    return ViewSet(torch.stack(images), torch.cat(depths).float(), torch.cat(labels).long())
+
+
+def mono_metrics(model: EPRecon, views: ViewSet, batch_size: int = 16) -> dict[str, float]:
+    """Depth and class quality of the cue network on `views` (eval mode, no autograd).
+
+    Returns:
+        `depth_log_l1` (mean over valid pixels), `depth_d125` (fraction within 25 %),
+        `miou_2d` (percent, over the classes present in targets or predictions) and the
+        losses `depth`, `semantic` of `mono_losses`.
+    """
+    mono = model.mono
+    assert mono is not None
+    was = mono.training
+    mono.eval()
+    err_sum, n_valid, n_good = 0.0, 0, 0
+    num_classes = mono.config.num_classes
+    inter = torch.zeros(num_classes, dtype=torch.float64)
+    union = torch.zeros(num_classes, dtype=torch.float64)
+    loss_d, loss_s, batches = 0.0, 0.0, 0
+    with torch.no_grad():
+        for i in range(0, len(views), batch_size):
+            x = views.images[i:i + batch_size].float() / 255.0
+            d_gt = views.depth_m[i:i + batch_size].unsqueeze(1)
+            lab = views.labels[i:i + batch_size]
+            depth, logits = mono(x)
+            valid = (d_gt > MIN_DEPTH_M) & (d_gt < 10.0)
+            if bool(valid.any()):
+                e = (depth.log() - d_gt.clamp_min(MIN_DEPTH_M).log()).abs()[valid]
+                err_sum += float(e.sum())
+                n_valid += int(e.numel())
+                n_good += int((e < math.log(1.25)).sum())
+            losses = mono_losses(depth, logits, d_gt, lab, 0.0)
+            loss_d += float(losses["depth"])
+            loss_s += float(losses.get("semantic", 0.0))
+            batches += 1
+            if logits is not None:
+                pred = logits.argmax(1)
+                known = lab != IGNORE_INDEX
+                for c in range(num_classes):
+                    p, t = (pred == c) & known, lab == c
+                    inter[c] += float((p & t).sum())
+                    union[c] += float((p | t).sum())
+    mono.train(was)
+    present = union > 0
+    return {"depth_log_l1": err_sum / max(n_valid, 1),
+            "depth_d125": n_good / max(n_valid, 1),
+            "miou_2d": float((inter[present] / union[present]).mean() * 100)
+            if bool(present.any()) else 0.0,
+            "depth": loss_d / max(batches, 1), "semantic": loss_s / max(batches, 1)}
+
+
+def mono_losses(depth_m: Tensor, logits: Tensor | None, depth_gt: Tensor, labels: Tensor,
+                semantic_balance: float) -> dict[str, Tensor]:
+    """The cue network's losses: `depth` (`depth_loss`) and, with logits, `semantic`
+    (`semantic_loss_2d`). depth_m: (V, 1, h, w); logits: (V, C, h, w); depth_gt: (V, 1,
+    h', w') metres; labels: (V, h', w') int64."""
+    out = {"depth": depth_loss(depth_m, depth_gt)}
+    if logits is not None:
+        out["semantic"] = semantic_loss_2d(logits, labels, semantic_balance)
+    return out
+
+
+def _lr(step: int, cfg: MonoTrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    span = max(1, cfg.max_steps - cfg.warmup_steps)
+    t = min(1.0, (step - cfg.warmup_steps) / span)
+    low = cfg.lr * cfg.min_lr_ratio
+    return low + 0.5 * (cfg.lr - low) * (1.0 + math.cos(math.pi * t))
+
+
+def _model_config(cfg: MonoTrainConfig) -> ModelConfig:
+    preset = get_preset(cfg.preset)
+    base = preset if cfg.init is None else read_checkpoint(cfg.init).config
+    mono = base.mono or preset.mono or MonoConfig()
+    return dataclasses.replace(base, mono=mono)
+
+
+def _append_csv(path: Path, row: dict[str, float | int]) -> None:
+    new = not path.exists()
+    with open(path, "a", encoding="utf-8") as f:
+        if new:
+            f.write(",".join(row) + "\n")
+        f.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v)
+                         for v in row.values()) + "\n")
+
+
+def _truncate_csv(path: Path, upto_step: int) -> None:
+    """Drop rows past the resumed step (written after the last checkpoint)."""
+    if not path.exists():
+        return
+    lines = path.read_text(encoding="utf-8").splitlines()
+    keep = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= upto_step]
+    path.write_text("\n".join(keep) + "\n", encoding="utf-8")
+
+
+@dataclass(frozen=True)
+class MonoTrainResult:
+    step: int
+    steps_run: int
+    seconds: float
+    checkpoint: Path
+    final: Path | None
+    val: dict[str, float]
+
+
+def train_mono(cfg: MonoTrainConfig,
+               progress: Callable[[str], None] | None = None) -> MonoTrainResult:
+    """Train the cue network; see the module docstring.
+
+    Raises:
+        DataError: unusable data; CheckpointError: an unusable init or resume file;
+        ValueError: a preset without a backbone-compatible config.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    data_dir, out = Path(cfg.data_dir), Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    splits_path = data_dir / "splits.json"
+    try:
+        splits = json.loads(splits_path.read_text(encoding="utf-8"))
+        train_scenes, val_scenes = list(splits["train"]), list(splits.get("val", []))
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise DataError(splits_path, f"unreadable splits ({err})") from None
+    last = out / LAST
+    resume = last.is_file()
+    mcfg = read_checkpoint(last).config if resume else _model_config(cfg)
+    if mcfg.mono is None:
+        raise CheckpointError(last, "holds a model without a cue network")
+    torch.manual_seed(cfg.seed)
+    model = EPRecon(mcfg)
+    if resume:
+        load_weights(model, last)
+    elif cfg.init is not None:
+        load_weights(model, cfg.init, allow_missing=True)
+    assert model.mono is not None
+    model.eval()
+    model.mono.train()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    params = list(model.mono.parameters())
+    for p in params:
+        p.requires_grad_(True)
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step = 0
+    if resume:
+        ckpt = read_checkpoint(last)
+        load_optimizer_state(opt, ckpt)
+        meta = ckpt.extra.get("train", {})
+        if meta.get("stage") != "mono":
+            raise CheckpointError(last, f"holds a stage {meta.get('stage')!r} run, not "
+                                        "'mono': use another out_dir")
+        step = int(meta.get("step", 0))
+        if "rng" in ckpt.extra_tensors:
+            gen.set_state(ckpt.extra_tensors["rng"])
+        for name in (TRAIN_CSV, VAL_CSV):
+            _truncate_csv(out / name, step)
+    say = progress or (lambda msg: log.info("%s", msg))
+    h, w = mcfg.image_size
+    mh, mw = mcfg.mono.image_size
+    target = (mh // 4, mw // 4)
+    t0 = time.perf_counter()
+    train_views = load_views(data_dir, train_scenes, (h, w), target)
+    val_views = (load_views(data_dir, val_scenes, (h, w), target, cfg.val_frame_stride)
+                 if val_scenes else None)
+    say(f"{len(train_views)} training views, {0 if val_views is None else len(val_views)} "
+        f"validation views ({time.perf_counter() - t0:.0f} s to load)")
+
+    def checkpoint(path: Path) -> Path:
+        return save_checkpoint(path, model, mcfg, opt,
+                               extra={"train": {"stage": "mono", "step": step,
+                                                "config": dataclasses.asdict(cfg)}},
+                               extra_tensors={"rng": gen.get_state()})
+
+    def validate() -> dict[str, float]:
+        if val_views is None:
+            return {}
+        m = mono_metrics(model, val_views)
+        _append_csv(out / VAL_CSV, {"step": step, **m})
+        say(f"step {step}: val depth log-L1 {m['depth_log_l1']:.3f}, within 25 % "
+            f"{m['depth_d125']:.3f}, 2D mIoU {m['miou_2d']:.1f}")
+        return m
+
+    start, steps_run, window = time.perf_counter(), 0, []
+    val: dict[str, float] = {}
+    while step < cfg.max_steps:
+        if cfg.time_budget_s is not None and time.perf_counter() - start > cfg.time_budget_s:
+            break
+        idx = torch.randint(0, len(train_views), (cfg.batch_size,), generator=gen)
+        x = train_views.images[idx].float() / 255.0
+        d_gt = train_views.depth_m[idx].unsqueeze(1)
+        lab = train_views.labels[idx]
+        u = torch.rand(cfg.batch_size, 3, generator=gen)
+        if cfg.jitter:
+            bright = 1.0 + cfg.jitter * (2 * u[:, 0] - 1)
+            contrast = 1.0 + cfg.jitter * (2 * u[:, 1] - 1)
+            mean = x.mean((1, 2, 3), keepdim=True)
+            x = ((x - mean) * contrast.view(-1, 1, 1, 1) + mean) * bright.view(-1, 1, 1, 1)
+            x = x.clamp(0.0, 1.0)
+        if cfg.flip:
+            f = u[:, 2] < 0.5
+            x = torch.where(f.view(-1, 1, 1, 1), x.flip(-1), x)
+            d_gt = torch.where(f.view(-1, 1, 1, 1), d_gt.flip(-1), d_gt)
+            lab = torch.where(f.view(-1, 1, 1), lab.flip(-1), lab)
+        for g in opt.param_groups:
+            g["lr"] = _lr(step, cfg)
+        depth, logits = model.mono(x)
+        losses = mono_losses(depth, logits, d_gt, lab, cfg.semantic_balance)
+        total = losses["depth"] + cfg.semantic_weight * losses.get(
+            "semantic", torch.zeros(()))
+        if not torch.isfinite(total):
+            raise ValueError(f"non-finite loss at step {step}: {float(total)}")
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        step += 1
+        steps_run += 1
+        window.append([float(total), float(losses["depth"]),
+                       float(losses.get("semantic", 0.0))])
+        if step % cfg.log_every == 0 or step == cfg.max_steps:
+            mean = np.mean(window, axis=0)
+            _append_csv(out / TRAIN_CSV, {
+                "step": step, "lr": _lr(step - 1, cfg), "total": float(mean[0]),
+                "depth": float(mean[1]), "semantic": float(mean[2]),
+                "s_per_step": (time.perf_counter() - start) / steps_run})
+            say(f"step {step}/{cfg.max_steps}: loss {mean[0]:.4f} (depth {mean[1]:.4f}, "
+                f"classes {mean[2]:.4f})")
+            window = []
+        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.max_steps:
+            val = validate()
+        if step % cfg.checkpoint_every == 0:
+            checkpoint(last)
+    ckpt_path = checkpoint(last)
+    final = None
+    if step >= cfg.max_steps:
+        val = validate()
+        model.eval()
+        final = save_checkpoint(out / FINAL, model, mcfg,
+                                extra={"train": {"stage": "mono", "step": step,
+                                                 "complete": True, "val": val}})
+    return MonoTrainResult(step, steps_run, time.perf_counter() - start, ckpt_path, final,
+                           val)

@@ -1,0 +1,165 @@
+"""The cue network and its place in the model: shapes, bad input, gradients, loading, and
+the depth cue's vote in the occupancy logits."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from eprecon.model.checkpoint import load_weights, save_checkpoint
+from eprecon.model.depth_cue import CUE_CHANNELS, MAX_DEPTH_M, MIN_DEPTH_M
+from eprecon.model.mono import MonoConfig, MonoNet
+from eprecon.model.network import EPRecon, ModelConfig
+from eprecon.model.presets import get_preset
+from eprecon.model.recon import ReconConfig, cue_vote
+from eprecon.model.types import ReconState
+from tests.model.test_network import fragment
+
+TINY_MONO = MonoConfig(image_size=(24, 32), width_mult=0.25, repeats=(1, 1, 1), hidden=8)
+
+
+def _tiny(mono: MonoConfig | None = TINY_MONO, **panoptic) -> ModelConfig:
+    cfg = get_preset("tiny")
+    pan = dataclasses.replace(cfg.panoptic, **panoptic)
+    return dataclasses.replace(cfg, mono=mono, panoptic=pan)
+
+
+def test_mono_shapes_range_and_any_input_size():
+    torch.manual_seed(0)
+    net = MonoNet(TINY_MONO).eval()
+    for size in ((24, 32), (48, 64), (37, 53)):
+        depth, logits = net(torch.rand(2, 3, *size))
+        assert depth.shape == (2, 1, 6, 8)
+        assert logits is not None and logits.shape == (2, 20, 6, 8)
+        assert bool(((depth >= MIN_DEPTH_M) & (depth <= MAX_DEPTH_M)).all())
+    depth, logits = MonoNet(dataclasses.replace(TINY_MONO, semantic=False))(
+        torch.rand(1, 3, 24, 32))
+    assert logits is None and depth.shape == (1, 1, 6, 8)
+
+
+def test_mono_bad_config_and_input():
+    for bad in (dict(width_mult=0), dict(repeats=(1, 0, 1)), dict(hidden=0),
+                dict(num_classes=1), dict(image_size=(8, 32))):
+        with pytest.raises(ValueError):
+            MonoConfig(**bad)
+    with pytest.raises(ValueError, match="V, 3, H, W"):
+        MonoNet(TINY_MONO)(torch.rand(3, 24, 32))
+
+
+def test_mono_gradients_reach_the_first_layer():
+    net = MonoNet(TINY_MONO)
+    depth, logits = net(torch.rand(2, 3, 24, 32))
+    (depth.log().mean() + logits.mean()).backward()
+    g = net.backbone.stem[0].weight.grad
+    assert g is not None and bool(torch.isfinite(g).all()) and float(g.abs().sum()) > 0
+
+
+def test_model_takes_both_cues_from_the_cue_network():
+    torch.manual_seed(0)
+    net = EPRecon(_tiny(semantic_cue=True)).eval()
+    assert net.depth_head is None and net.panoptic.view_head is None
+    inp = fragment()
+    with torch.no_grad():
+        feats = net.encode(inp.images)
+        depth, logits = net.view_cues(inp.images, feats)
+        m_depth, _ = net.mono(inp.images)
+        out, _ = net(inp, ReconState())
+        recon, _ = net.reconstruct(inp, feats, net.prior(inp, feats), ReconState())
+    h, w = feats[0].shape[-2:]
+    assert depth.shape == (inp.images.shape[0], 1, h, w) and logits.shape[-2:] == (h, w)
+    # Resized from the cue network's own grid (bilinear): the same range of values.
+    assert float(depth.min()) >= float(m_depth.min()) - 1e-6
+    assert float(depth.max()) <= float(m_depth.max()) + 1e-6
+    assert torch.equal(out.depth_m, depth) and torch.equal(out.view_semantic_logits, logits)
+    # The staged path (reconstruct, then segment) runs the cue network once: reconstruct
+    # keeps its class logits for the panoptic head.
+    assert torch.equal(recon.view_logits, logits) and torch.equal(recon.depth_m, depth)
+    with pytest.raises(ValueError, match="pass the images"):
+        net.view_depth(feats)
+
+
+def test_model_without_semantic_cue_keeps_no_view_logits():
+    net = EPRecon(_tiny(semantic_cue=False)).eval()
+    inp = fragment()
+    with torch.no_grad():
+        out, _ = net(inp, ReconState())
+    assert out.depth_m is not None and out.view_semantic_logits is None
+
+
+def test_cue_network_is_frozen_outside_its_stage():
+    torch.manual_seed(0)
+    net = EPRecon(_tiny(semantic_cue=True)).train()
+    inp = fragment()
+    out, _ = net(inp, ReconState())
+    loss = out.recon.fine.occ_logits.sum() + out.depth_m.sum()
+    loss.backward()
+    assert all(p.grad is None for p in net.mono.parameters())
+    assert any(p.grad is not None for p in net.recon.parameters())
+
+
+def test_config_json_round_trip_with_and_without_the_cue_network():
+    for cfg in (_tiny(), _tiny(mono=None)):
+        assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+        assert ModelConfig.from_dict(__import__("json").loads(cfg.to_json())) == cfg
+    with pytest.raises(ValueError, match="mono"):
+        dataclasses.replace(_tiny(), mono={"width_mult": 0.5})
+
+
+def test_init_from_a_model_with_heads_drops_what_the_cue_network_replaces(tmp_path):
+    torch.manual_seed(0)
+    old_cfg = _tiny(mono=None, semantic_cue=True)
+    old = EPRecon(old_cfg).eval()
+    path = save_checkpoint(tmp_path / "old.safetensors", old, old_cfg)
+    new = EPRecon(_tiny(semantic_cue=True))
+    load_weights(new, path, allow_missing=True)
+    for k, v in old.state_dict().items():
+        if not k.startswith(("depth_head.", "panoptic.view_head.")):
+            assert torch.equal(new.state_dict()[k], v), k
+    # Without allow_missing (a model file of its own) the replaced heads are an error.
+    from eprecon.model.checkpoint import CheckpointError
+    with pytest.raises(CheckpointError):
+        load_weights(EPRecon(_tiny(semantic_cue=True)), path)
+
+
+def test_cue_vote_known_answer_and_bad_input():
+    feats = torch.zeros(4, 5 + 1 + CUE_CHANNELS)
+    feats[:, 5] = torch.tensor([0.0, 0.7, 0.7, 1.1])  # log1p(views): unseen, then seen
+    feats[:, 6] = torch.tensor([0.0, 0.0, -0.8, 0.3])  # the cue's mean TSDF
+    assert torch.allclose(cue_vote(feats, 0.5), torch.tensor([0.0, 0.5, -0.3, 0.2]))
+    with pytest.raises(ValueError):
+        cue_vote(torch.zeros(4, 2), 0.5)
+
+
+def test_cue_prior_config_is_checked():
+    for bad in ((1.0, 1.0), (1.0, -1.0, 0.0), (float("nan"), 0.0, 0.0)):
+        with pytest.raises(ValueError, match="cue_prior_gain"):
+            ReconConfig(depth_cue=True, cue_prior_gain=bad)
+    with pytest.raises(ValueError, match="depth cue"):
+        ReconConfig(depth_cue=False, cue_prior_gain=(1.0, 0.0, 0.0))
+    ReconConfig(depth_cue=False, cue_prior_gain=(0.0, 0.0, 0.0))
+
+
+def test_cue_prior_adds_its_vote_to_the_coarse_logits():
+    torch.manual_seed(0)
+    base = _tiny(mono=None)
+    net = EPRecon(base).eval()
+    inp = fragment()
+    with torch.no_grad():
+        feats = net.encode(inp.images)
+        prior = net.prior(inp, feats)
+        depth = net.view_depth(feats)
+        plain, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
+        net.recon.config = dataclasses.replace(base.recon, cue_prior_gain=(3.0, 0.0, 0.0))
+        voted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
+        from eprecon.model.recon import backproject_features
+        lvl = plain.levels[0]
+        cfg = base.recon
+        img = backproject_features(lvl.grid, lvl.coords, feats[2], inp.world_from_cam,
+                                   inp.intrinsics, cfg.feature_strides[0], cfg.max_depth_m,
+                                   depth, cfg.depth_cue_trunc_voxels * lvl.grid.voxel_size_m)
+    expected = plain.levels[0].occ_logits + 3.0 * cue_vote(img, cfg.bands[0])
+    assert torch.equal(voted.levels[0].coords, plain.levels[0].coords)
+    assert torch.allclose(voted.levels[0].occ_logits, expected, atol=1e-5)
+    assert not torch.allclose(voted.levels[0].occ_logits, plain.levels[0].occ_logits)
