@@ -66,6 +66,8 @@ class MonoTrainConfig:
             None: the preset's initial values. Its stored config is kept, with the
             preset's cue network added when it has none.
         preset: where the cue network's config comes from (and the model's without init).
+        mono: the cue network's config instead of the preset's (None: the preset's, else
+            `MonoConfig()`); ignored when the init file has one.
         max_steps: optimizer steps; batch_size: views per step.
         lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
             and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
@@ -83,6 +85,7 @@ class MonoTrainConfig:
     out_dir: str
     init: str | None = None
     preset: str = "cpu"
+    mono: MonoConfig | None = None
     max_steps: int = 4000
     batch_size: int = 12
     lr: float = 2e-3
@@ -245,8 +248,12 @@ def _lr(step: int, cfg: MonoTrainConfig) -> float:
 def _model_config(cfg: MonoTrainConfig) -> ModelConfig:
     preset = get_preset(cfg.preset)
     base = preset if cfg.init is None else read_checkpoint(cfg.init).config
-    mono = base.mono or preset.mono or MonoConfig()
+    mono = base.mono or cfg.mono or preset.mono or MonoConfig()
     return dataclasses.replace(base, mono=mono)
+
+
+def _jsonable(cfg: MonoTrainConfig) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
 def _append_csv(path: Path, row: dict[str, float | int]) -> None:
@@ -346,7 +353,7 @@ def train_mono(cfg: MonoTrainConfig,
     def checkpoint(path: Path) -> Path:
         return save_checkpoint(path, model, mcfg, opt,
                                extra={"train": {"stage": "mono", "step": step,
-                                                "config": dataclasses.asdict(cfg)}},
+                                                "config": _jsonable(cfg)}},
                                extra_tensors={"rng": gen.get_state()})
 
     def validate() -> dict[str, float]:
@@ -394,8 +401,8 @@ def train_mono(cfg: MonoTrainConfig,
         opt.step()
         step += 1
         steps_run += 1
-        window.append([float(total), float(losses["depth"]),
-                       float(losses.get("semantic", 0.0))])
+        window.append([float(total.detach()), float(losses["depth"].detach()),
+                       float(losses.get("semantic", torch.zeros(())).detach())])
         if step % cfg.log_every == 0 or step == cfg.max_steps:
             mean = np.mean(window, axis=0)
             _append_csv(out / TRAIN_CSV, {
