@@ -13,7 +13,7 @@ trained on dense 2D targets alone, with large batches of single images, at a fra
 a 3D step's cost, and swapped in without touching the rest.
 
     net = MonoNet(MonoConfig())
-    depth_m, class_logits = net(images)   # (V, 1, H/4, W/4) metres, (V, 20, H/4, W/4)
+    depth_m, class_logits = net(images)   # (V, 1, h/4, w/4) metres, (V, 20, h/4, w/4)
 """
 
 from __future__ import annotations
@@ -39,7 +39,9 @@ class MonoConfig:
         width_mult, repeats: its MnasNet FPN (`BackboneConfig`); smaller than the main
             backbone (it runs on every view of every fragment, inside the latency budget).
         hidden: channels of its heads.
-        semantic: also a per-pixel class head (`SemanticHead2D`, with stride-16 context).
+        depth: a per-pixel depth head (`DepthHead`): the depth cue then comes from it.
+        semantic: a per-pixel class head (`SemanticHead2D`, with stride-16 context): the
+            semantic cue then comes from it.
         num_classes: classes of that head (ScanNet-20).
     """
 
@@ -47,6 +49,7 @@ class MonoConfig:
     width_mult: float = 0.5
     repeats: tuple[int, int, int] = (2, 2, 2)
     hidden: int = 32
+    depth: bool = True
     semantic: bool = True
     num_classes: int = 20
 
@@ -56,6 +59,8 @@ class MonoConfig:
                              f"got {self.width_mult}, {self.repeats}, {self.hidden}")
         if len(self.image_size) != 2 or min(self.image_size) < 16:
             raise ValueError(f"image_size must be (h, w) of at least 16, got {self.image_size}")
+        if not (self.depth or self.semantic):
+            raise ValueError("MonoConfig needs the depth head, the class head or both")
         if self.num_classes < 2:
             raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
 
@@ -64,7 +69,8 @@ class MonoNet(nn.Module):
     """Per-view depth and class logits from the images alone.
 
     forward(images: (V, 3, H, W) float RGB in [0, 1], any H, W) ->
-        depth_m: (V, 1, h/4, w/4) float metres (`DepthHead`'s range),
+        depth_m: (V, 1, h/4, w/4) float metres (`DepthHead`'s range), or None without
+            the depth head,
         logits: (V, num_classes, h/4, w/4) float, or None without the semantic head,
         with (h, w) = `config.image_size`.
     """
@@ -77,12 +83,12 @@ class MonoNet(nn.Module):
         bb = BackboneConfig(width_mult=config.width_mult, repeats=config.repeats, norm="batch")
         self.backbone = MnasNetFPN(bb)
         c4, _, c16 = bb.channels
-        self.depth = DepthHead(c4, config.hidden)
+        self.depth = DepthHead(c4, config.hidden) if config.depth else None
         self.semantic = (SemanticHead2D(c4, config.num_classes, config.hidden,
                                         context_channels=c16)
                          if config.semantic else None)
 
-    def forward(self, images: Tensor) -> tuple[Tensor, Tensor | None]:
+    def forward(self, images: Tensor) -> tuple[Tensor | None, Tensor | None]:
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (V, 3, H, W), got {tuple(images.shape)}")
         if tuple(images.shape[-2:]) != self.config.image_size:
@@ -90,4 +96,4 @@ class MonoNet(nn.Module):
                                    align_corners=False, antialias=True)
         f4, _, f16 = self.backbone(images)
         logits = None if self.semantic is None else self.semantic(f4, f16)
-        return self.depth(f4), logits
+        return (None if self.depth is None else self.depth(f4)), logits

@@ -69,11 +69,12 @@ class ModelConfig:
         use_depth_prior: False is the Table V ablation "without depth prior": the coarse
             level starts from every coarse voxel some view sees (NeuralRecon's start).
         mono: the cue network (`eprecon.model.mono`, beyond the paper), or None. With it,
-            the depth cue's per-view depth (`ReconConfig.depth_cue`) and, with
-            `PanopticConfig.semantic_cue` and `MonoConfig.semantic`, the semantic cue's
-            per-view classes come from it instead of heads on the backbone (which are
-            then not built). It trains in its own stage on 2D targets (`eprecon train
-            --stage mono`) and is frozen in the others.
+            the depth cue's per-view depth (with `ReconConfig.depth_cue` and
+            `MonoConfig.depth`) and the semantic cue's per-view classes (with
+            `PanopticConfig.semantic_cue` and `MonoConfig.semantic`) come from it instead
+            of heads on the backbone (which are then not built). It trains in its own
+            stage on 2D targets (`eprecon train --stage mono`) and is frozen in the
+            others.
     """
 
     name: str = "custom"
@@ -92,6 +93,11 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.mono is not None and not isinstance(self.mono, MonoConfig):
             raise ValueError(f"mono must be a MonoConfig or None, got {type(self.mono).__name__}")
+
+    @property
+    def mono_depth(self) -> bool:
+        """Whether the depth cue's per-view depth comes from the cue network."""
+        return bool(self.mono is not None and self.mono.depth and self.recon.depth_cue)
 
     @property
     def mono_semantics(self) -> bool:
@@ -172,7 +178,7 @@ class EPRecon(nn.Module):
         # Built only with the cue (and without the cue network, which gives the depth
         # then), so that weights without one load unchanged.
         self.depth_head = (DepthHead(channels[0])
-                           if config.recon.depth_cue and self.mono is None else None)
+                           if config.recon.depth_cue and not config.mono_depth else None)
         self.panoptic = PanopticHead(tuple(config.recon.channels), channels, config.panoptic,
                                      external_view_logits=config.mono_semantics)
 
@@ -210,6 +216,7 @@ class EPRecon(nn.Module):
         if depth_m is None:
             if self.mono is not None:
                 depth_m, view_logits = self.view_cues(inp.images, features)
+                view_logits = view_logits if self.config.mono_semantics else None
             else:
                 depth_m = self.view_depth(features)
         recon, state = self.recon(inp, features, prior.coarse_coords, state, targets, depth_m)
@@ -228,7 +235,7 @@ class EPRecon(nn.Module):
         if self.mono is not None:
             h, w = features[0].shape[-2:]
             m_depth, m_logits = self.mono(images)
-            if self.config.recon.depth_cue:
+            if self.config.mono_depth and m_depth is not None:
                 depth_m = _resize_map(m_depth, (h, w))
             if self.config.mono_semantics and m_logits is not None:
                 logits = _resize_map(m_logits, (h, w))
@@ -242,7 +249,7 @@ class EPRecon(nn.Module):
                    ) -> Tensor | None:
         """(V, 1, h, w) per-view depth (metres) at stride 4 for the depth cue, or None when
         the model has no cue; a model with the cue network needs `images`."""
-        if self.mono is not None:
+        if self.config.mono_depth:
             if images is None:
                 raise ValueError("this model's depth cue comes from its cue network: pass "
                                  "the images")
@@ -365,9 +372,13 @@ class EPRecon(nn.Module):
         unchanged.
         """
         own = self.state_dict()
-        replaced = [p for p, gone in (("depth_head.", self.depth_head is None),
-                                      ("panoptic.view_head.", self.panoptic.view_head is None))
-                    if gone and self.mono is not None]
+        replaced = [p for p, gone in (("depth_head.", self.config.mono_depth),
+                                      ("panoptic.view_head.", self.config.mono_semantics),
+                                      ("mono.depth.", self.mono is not None
+                                       and self.mono.depth is None),
+                                      ("mono.semantic.", self.mono is not None
+                                       and self.mono.semantic is None))
+                    if gone]
         if replaced:
             weights = {k: v for k, v in weights.items()
                        if not (k.startswith(tuple(replaced)) and k not in own)}

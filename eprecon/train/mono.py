@@ -200,13 +200,13 @@ def mono_metrics(model: EPRecon, views: ViewSet, batch_size: int = 16) -> dict[s
             lab = views.labels[i:i + batch_size]
             depth, logits = mono(x)
             valid = (d_gt > MIN_DEPTH_M) & (d_gt < 10.0)
-            if bool(valid.any()):
+            if depth is not None and bool(valid.any()):
                 e = (depth.log() - d_gt.clamp_min(MIN_DEPTH_M).log()).abs()[valid]
                 err_sum += float(e.sum())
                 n_valid += int(e.numel())
                 n_good += int((e < math.log(1.25)).sum())
             losses = mono_losses(depth, logits, d_gt, lab, 0.0)
-            loss_d += float(losses["depth"])
+            loss_d += float(losses.get("depth", 0.0))
             loss_s += float(losses.get("semantic", 0.0))
             batches += 1
             if logits is not None:
@@ -227,10 +227,12 @@ def mono_metrics(model: EPRecon, views: ViewSet, batch_size: int = 16) -> dict[s
 
 def mono_losses(depth_m: Tensor, logits: Tensor | None, depth_gt: Tensor, labels: Tensor,
                 semantic_balance: float) -> dict[str, Tensor]:
-    """The cue network's losses: `depth` (`depth_loss`) and, with logits, `semantic`
-    (`semantic_loss_2d`). depth_m: (V, 1, h, w); logits: (V, C, h, w); depth_gt: (V, 1,
-    h', w') metres; labels: (V, h', w') int64."""
-    out = {"depth": depth_loss(depth_m, depth_gt)}
+    """The cue network's losses: with depth, `depth` (`depth_loss`); with logits,
+    `semantic` (`semantic_loss_2d`). depth_m: (V, 1, h, w) or None; logits: (V, C, h, w)
+    or None; depth_gt: (V, 1, h', w') metres; labels: (V, h', w') int64."""
+    out = {}
+    if depth_m is not None:
+        out["depth"] = depth_loss(depth_m, depth_gt)
     if logits is not None:
         out["semantic"] = semantic_loss_2d(logits, labels, semantic_balance)
     return out
@@ -390,8 +392,8 @@ def train_mono(cfg: MonoTrainConfig,
             g["lr"] = _lr(step, cfg)
         depth, logits = model.mono(x)
         losses = mono_losses(depth, logits, d_gt, lab, cfg.semantic_balance)
-        total = losses["depth"] + cfg.semantic_weight * losses.get(
-            "semantic", torch.zeros(()))
+        zero = torch.zeros(())
+        total = losses.get("depth", zero) + cfg.semantic_weight * losses.get("semantic", zero)
         if not torch.isfinite(total):
             raise ValueError(f"non-finite loss at step {step}: {float(total)}")
         opt.zero_grad(set_to_none=True)
@@ -401,8 +403,8 @@ def train_mono(cfg: MonoTrainConfig,
         opt.step()
         step += 1
         steps_run += 1
-        window.append([float(total.detach()), float(losses["depth"].detach()),
-                       float(losses.get("semantic", torch.zeros(())).detach())])
+        window.append([float(total.detach()), float(losses.get("depth", zero).detach()),
+                       float(losses.get("semantic", zero).detach())])
         if step % cfg.log_every == 0 or step == cfg.max_steps:
             mean = np.mean(window, axis=0)
             _append_csv(out / TRAIN_CSV, {

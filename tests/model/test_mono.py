@@ -163,3 +163,24 @@ def test_cue_prior_adds_its_vote_to_the_coarse_logits():
     assert torch.equal(voted.levels[0].coords, plain.levels[0].coords)
     assert torch.allclose(voted.levels[0].occ_logits, expected, atol=1e-5)
     assert not torch.allclose(voted.levels[0].occ_logits, plain.levels[0].occ_logits)
+
+
+def test_cue_network_without_its_depth_head_leaves_the_depth_to_the_backbone_head(tmp_path):
+    torch.manual_seed(0)
+    both = _tiny(semantic_cue=True)
+    path = save_checkpoint(tmp_path / "both.safetensors", EPRecon(both).eval(), both)
+    cfg = _tiny(mono=dataclasses.replace(TINY_MONO, depth=False), semantic_cue=True)
+    net = EPRecon(cfg)
+    assert net.depth_head is not None and net.mono.depth is None
+    load_weights(net, path, allow_missing=True)  # mono.depth.* dropped, depth head new
+    net.eval()
+    inp = fragment()
+    with torch.no_grad():
+        feats = net.encode(inp.images)
+        depth, logits = net.view_cues(inp.images, feats)
+    assert torch.equal(depth, net.depth_head(feats[0]))
+    assert torch.equal(logits, torch.nn.functional.interpolate(
+        net.mono(inp.images)[1], size=feats[0].shape[-2:], mode="bilinear",
+        align_corners=False))
+    with pytest.raises(ValueError, match="depth head"):
+        MonoConfig(depth=False, semantic=False)
