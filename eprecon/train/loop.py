@@ -623,8 +623,9 @@ class _Trainer:
             mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(cfg.use_depth_prior))
         self.model_config: ModelConfig = mcfg
         # Depth / label images only when the model has a depth / semantic cue to supervise.
-        depth = mcfg.recon.depth_cue and cfg.stage != "semantic_cue"
-        labels = mcfg.panoptic.semantic_cue
+        # The cue network's cues are trained in its own stage (`eprecon.train.mono`).
+        depth = mcfg.recon.depth_cue and cfg.stage != "semantic_cue" and not mcfg.mono_depth
+        labels = mcfg.panoptic.semantic_cue and not mcfg.mono_semantics
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
                                     cfg.seed, cfg.gt_root, load_depth=depth,
                                     load_labels=labels)
@@ -678,6 +679,11 @@ class _Trainer:
     def _freeze(self) -> list[nn.Module]:
         """Set requires_grad per stage; returns the modules kept in eval mode."""
         cfg, m = self.cfg, self.module
+        # The cue network trains in stage mono only (`eprecon.train.mono`): frozen here,
+        # its batch-norm statistics included.
+        mono = [m.mono] if m.mono is not None else []
+        for part in mono:
+            part.requires_grad_(False)
         if cfg.stage == "depth_prior":
             # Not run in this stage: no gradient, not in the optimizer, ignored by DDP.
             for part in (m.recon, m.panoptic):
@@ -685,7 +691,7 @@ class _Trainer:
             if m.panoptic.view_head is not None:
                 # The semantic cue's image head trains here with the backbone.
                 m.panoptic.view_head.requires_grad_(True)
-            return []
+            return mono
         if cfg.stage == "semantic_cue":
             # The semantic cue's image head alone, on the features of a trained network
             # (which the forward computes without autograd): nothing else changes, so
@@ -696,8 +702,8 @@ class _Trainer:
                                  f"preset {cfg.preset} has none")
             m.panoptic.view_head.requires_grad_(True)
             return [part for part in (m.backbone, m.depth_prior, m.recon, m.depth_head)
-                    if part is not None]
-        frozen = []
+                    if part is not None] + mono
+        frozen: list[nn.Module] = list(mono)
         freeze_prior = cfg.freeze_depth_prior
         if freeze_prior is None:
             freeze_prior = cfg.init is not None

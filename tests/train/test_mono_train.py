@@ -111,3 +111,23 @@ def test_bad_data_is_a_data_error(tmp_path, init):
         train_mono(_cfg(tmp_path, tmp_path / "out", init))
     with pytest.raises(ValueError):
         MonoTrainConfig(str(tmp_path), str(tmp_path), max_steps=0)
+
+
+def test_stage_all_keeps_the_cue_network_as_trained(data, init, tmp_path, monkeypatch):
+    from eprecon.model import presets
+    from eprecon.train.loop import TrainConfig, train
+
+    mono_run = train_mono(_cfg(data, tmp_path / "mono", init, max_steps=2, val_every=0))
+    cfg = dataclasses.replace(get_preset("tiny"), mono=MONO,
+                              panoptic=dataclasses.replace(get_preset("tiny").panoptic,
+                                                           semantic_cue=True))
+    monkeypatch.setitem(presets.PRESETS, "tiny_mono", cfg)
+    result = train(TrainConfig(str(data), str(tmp_path / "all"), preset="tiny_mono",
+                               stage="all", init=str(mono_run.final), max_steps=2,
+                               warmup_steps=1, threads=1, progress=False))
+    before, _, _ = load_checkpoint(mono_run.final)
+    after, _, _ = load_checkpoint(result.final)
+    sd_b, sd_a = before.state_dict(), after.state_dict()
+    assert all(torch.equal(v, sd_b[k]) for k, v in sd_a.items() if k.startswith("mono."))
+    assert any(not torch.equal(v, sd_b[k]) for k, v in sd_a.items()
+               if k.startswith("recon."))
