@@ -45,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("out/quality"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--ablations", action="store_true")
+    parser.add_argument("--sensor-depth", action="store_true",
+                        help="RGB-D: the depth cue takes the scenes' depth images "
+                             "(InferenceConfig.sensor_depth); default monocular")
     parser.add_argument("--only", default=None,
                         help="comma-separated variant names to run (default: all)")
     args = parser.parse_args(argv)
@@ -106,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         for scene in scenes:
             t = time.perf_counter()
-            pred = predict_scene_dir(model, scene, out)
+            pred = predict_scene_dir(model, scene, out, sensor_depth=args.sensor_depth)
             print(f"[{name}] {scene.name}: reconstructed in {time.perf_counter() - t:.1f} s",
                   flush=True)
             pairs.append((pred, scene))

@@ -60,12 +60,16 @@ class View:
         intrinsics: the image's pinhole intrinsics (pixels).
         world_from_cam: (4, 4) float64 rigid pose, metres, OpenCV camera axes.
         index: frame index in the input.
+        depth_m: (Hd, Wd) float32 metres of a depth sensor, 0 = no measurement, or None
+            (monocular input); depth_intrinsics: its camera's (None: the image's).
     """
 
     image: np.ndarray
     intrinsics: Intrinsics
     world_from_cam: np.ndarray
     index: int = 0
+    depth_m: np.ndarray | None = None
+    depth_intrinsics: Intrinsics | None = None
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,9 @@ class InferenceConfig:
         fbv_z_min_m: world height of the FBV's floor when +z is up (None: centred).
         scene: the global scene's settings (voxel size must be the model's).
         bf16: run the network under bfloat16 autocast (CPU or CUDA).
+        sensor_depth: give the network the views' sensor depth where they have one
+            (`View.depth_m`; RGB-D input): the depth cue takes it instead of its
+            prediction. False (default): monocular, whatever the input holds.
     """
 
     min_rotation_deg: float = 15.0
@@ -88,6 +95,7 @@ class InferenceConfig:
     fbv_z_min_m: float | None = -0.2
     scene: SceneConfig = field(default_factory=SceneConfig)
     bf16: bool = False
+    sensor_depth: bool = False
 
 
 @dataclass
@@ -146,11 +154,13 @@ def resize_view(image: np.ndarray, k: Intrinsics, size: tuple[int, int]
 
 
 def fragment_input(views: Sequence[View], fbv: VoxelGrid, image_size: tuple[int, int],
-                   fragment_index: int = 0, device: str | torch.device = "cpu"
-                   ) -> FragmentInput:
+                   fragment_index: int = 0, device: str | torch.device = "cpu",
+                   sensor_depth: bool = False) -> FragmentInput:
     """The network's input for one fragment: images resized to `image_size` = (h, w),
     scaled to [0, 1], (V, 3, h, w) float32; intrinsics (V, 3, 3) of the resized images;
-    poses (V, 4, 4) float32."""
+    poses (V, 4, 4) float32. With `sensor_depth`, the views' depth maps too, on the
+    images' stride-4 grid (`FragmentInput.depth_m`; a view without one gives zeros, so
+    the cue's predicted depth stands in there)."""
     if not views:
         raise ValueError("a fragment needs at least one view")
     images, ks = [], []
@@ -163,8 +173,17 @@ def fragment_input(views: Sequence[View], fbv: VoxelGrid, image_size: tuple[int,
     imgs = torch.stack(images).float().div_(255.0)
     poses = torch.from_numpy(np.stack([np.asarray(v.world_from_cam, np.float64)
                                        for v in views])).float()
+    depth = None
+    if sensor_depth:
+        from eprecon.data.frames import on_colour_grid
+
+        size = (image_size[0] // 4, image_size[1] // 4)
+        maps = [on_colour_grid(np.asarray(v.depth_m, np.float32), v.intrinsics,
+                               v.depth_intrinsics or v.intrinsics, size)
+                if v.depth_m is not None else np.zeros(size, np.float32) for v in views]
+        depth = torch.from_numpy(np.stack(maps)).unsqueeze(1).to(device)
     return FragmentInput(imgs.to(device), torch.stack(ks).to(device), poses.to(device), fbv,
-                         fragment_index)
+                         fragment_index, depth)
 
 
 def _autocast(device: torch.device, bf16: bool) -> contextlib.AbstractContextManager:
@@ -234,7 +253,8 @@ def iter_fragments(net: EPRecon, windows: Iterable[Sequence[View]],
     state = ReconState()
     for index, window in enumerate(windows):
         fbv = window_fbv(window, net, config)
-        inp = fragment_input(window, fbv, net.config.image_size, index, device)
+        inp = fragment_input(window, fbv, net.config.image_size, index, device,
+                             config.sensor_depth)
         out, state = predict_fragment(net, inp, state, config.bf16)
         result = fragment_result(out, fbv, index)
         scene, _ = fuse(scene, result)
@@ -262,7 +282,8 @@ def views_of_reader(reader: Iterable, max_frames: int | None = None) -> list[Vie
     for frame in reader:
         if frame.world_from_cam is None:
             continue
-        out.append(View(frame.image, frame.intrinsics, frame.world_from_cam, frame.index))
+        out.append(View(frame.image, frame.intrinsics, frame.world_from_cam, frame.index,
+                        frame.depth_m, frame.depth_intrinsics))
         if max_frames is not None and len(out) >= max_frames:
             break
     return out

@@ -72,3 +72,37 @@ class Frame:
             if arr is not None and arr.shape != (k.height, k.width):
                 raise DataError(self.source or "frame", f"{name} is {arr.shape[::-1]} but "
                                 f"the depth intrinsics are for {k.width}x{k.height}")
+
+
+def on_colour_grid(image: np.ndarray, colour: Intrinsics | None, depth: Intrinsics | None,
+                   size: tuple[int, int]) -> np.ndarray:
+    """A depth-camera image (depth or labels) on the colour camera's pixel grid, resized
+    to `size` = (h, w), nearest neighbour, 0 outside it.
+
+    Where the depth camera's intrinsics differ from the colour camera's (ScanNet's
+    640 x 480 depth beside 1296 x 968 colour), each target pixel's ray is looked up in the
+    image through both matrices (the two cameras taken as co-located, as ScanNet's tools
+    do); without both intrinsics the image is resized as it is.
+
+    Args:
+        image: (Hd, Wd) array (any dtype); colour, depth: the two cameras' intrinsics.
+    Returns:
+        (h, w) array of `image`'s dtype.
+    """
+    import cv2
+
+    h, w = size
+    if colour is None or depth is None:
+        return cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST)
+    k = colour.resized(w, h)
+    dk = depth.resized(image.shape[1], image.shape[0])  # the file's own size
+    # Target pixel -> normalised ray -> depth pixel, separable per axis.
+    u = (np.arange(w) - k.cx) / k.fx * dk.fx + dk.cx
+    v = (np.arange(h) - k.cy) / k.fy * dk.fy + dk.cy
+    cols, rows = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
+    ok_c = (cols >= 0) & (cols < image.shape[1])
+    ok_r = (rows >= 0) & (rows < image.shape[0])
+    m = image[np.clip(rows, 0, image.shape[0] - 1)][:, np.clip(cols, 0, image.shape[1] - 1)]
+    m[~ok_r] = 0
+    m[:, ~ok_c] = 0
+    return m

@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.model.backbone import BackboneConfig, MnasNetFPN
-from eprecon.model.depth_cue import DepthHead, depth_loss
+from eprecon.model.depth_cue import MIN_DEPTH_M, DepthHead, depth_loss
 from eprecon.model.depth_prior import (
     DepthPrior,
     DepthPriorConfig,
@@ -219,7 +219,9 @@ class EPRecon(nn.Module):
                 view_logits = view_logits if self.config.mono_semantics else None
             else:
                 depth_m = self.view_depth(features)
-        recon, state = self.recon(inp, features, prior.coarse_coords, state, targets, depth_m)
+        depth_m, sensor = self.with_sensor_depth(inp, depth_m)
+        recon, state = self.recon(inp, features, prior.coarse_coords, state, targets, depth_m,
+                                  sensor)
         if view_logits is not None:
             recon = dataclasses.replace(recon, view_logits=view_logits)
         return recon, state
@@ -244,6 +246,19 @@ class EPRecon(nn.Module):
         if logits is None and not self.config.mono_semantics:
             logits = self.panoptic.view_semantics(features)
         return depth_m, logits
+
+    def with_sensor_depth(self, inp: FragmentInput, depth_m: Tensor | None
+                          ) -> tuple[Tensor | None, bool]:
+        """The depth cue's depth: the sensor's (`inp.depth_m`) where it measured, the
+        predicted `depth_m` elsewhere; and whether a sensor gave it. Without sensor depth
+        (or without a depth cue), `depth_m` unchanged and False."""
+        if inp.depth_m is None or not self.config.recon.depth_cue or depth_m is None:
+            return depth_m, False
+        sensor = inp.depth_m.to(device=depth_m.device, dtype=depth_m.dtype)
+        if sensor.shape != depth_m.shape:
+            raise ValueError(f"sensor depth of shape {tuple(sensor.shape)} for predicted "
+                             f"depth maps of {tuple(depth_m.shape)}")
+        return torch.where(sensor > MIN_DEPTH_M, sensor, depth_m), True
 
     def view_depth(self, features: list[Tensor], images: Tensor | None = None
                    ) -> Tensor | None:
@@ -303,9 +318,11 @@ class EPRecon(nn.Module):
             depth_m, view_sem = self.view_cues(inp.images, features)
         if stage == "depth_prior":
             return NetworkOutput(prior, None, None, depth_m, view_sem), state
+        # The depth cue's loss is on the prediction; the levels see the sensor's depth.
+        predicted = depth_m
         recon, state = self.reconstruct(inp, features, prior, state, targets, depth_m)
         panoptic = self.segment(inp, features, recon, view_sem)
-        return NetworkOutput(prior, recon, panoptic, depth_m, view_sem), state
+        return NetworkOutput(prior, recon, panoptic, predicted, view_sem), state
 
     def losses(self, out: NetworkOutput, targets: list[LevelTargets],
                view_depth_m: Tensor | None = None,

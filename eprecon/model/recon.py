@@ -125,12 +125,14 @@ class ReconConfig:
             the paper; off in the `paper` preset.
         depth_cue_trunc_voxels: the cue's truncation in each level's voxels (the ground
             truth's `trunc_voxels`, so the cue and the TSDF target share units).
-        cue_prior_gain: per level (coarse first), with the depth cue: `gain * (band -
-            |m|)` is added to the occupancy logit of every voxel some view sees, m being
-            the cue's mean TSDF there (`depth_cue_features`) and band the level's
-            occupancy band: the cue's own vote, occupied where the views' depths put the
-            surface within the band. None (or 0): none. Not a weight: a knob chosen on
-            validation rooms, as the thresholds are (its measured effect: README).
+        sensor_cue_gain: per level (coarse first), when the depth cue's depth comes from a
+            depth sensor (`FragmentInput.depth_m`): `gain * (band - |m|)` is added to the
+            occupancy logit of every voxel some view sees, m being the cue's mean TSDF
+            there (`depth_cue_features`) and band the level's occupancy band: the
+            sensor's own vote, occupied where the views' depths put the surface within
+            the band. None (or 0): none. Predicted depth never votes (its vote did not
+            separate occupied from free voxels better than the network: session 7). Not a
+            weight: a knob chosen on validation rooms, as the thresholds are.
     """
 
     level_factors: tuple[int, ...] = (4, 2, 1)
@@ -149,17 +151,17 @@ class ReconConfig:
     unobserved_as_empty: bool = False
     depth_cue: bool = False
     depth_cue_trunc_voxels: float = 3.0
-    cue_prior_gain: tuple[float, ...] | None = None
+    sensor_cue_gain: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.level_factors)
-        if self.cue_prior_gain is not None and (
-                len(self.cue_prior_gain) != n
-                or any(not (math.isfinite(g) and g >= 0) for g in self.cue_prior_gain)):
-            raise ValueError(f"cue_prior_gain needs one finite gain >= 0 per level, got "
-                             f"{self.cue_prior_gain}")
-        if self.cue_prior_gain is not None and any(self.cue_prior_gain) and not self.depth_cue:
-            raise ValueError("cue_prior_gain needs the depth cue (depth_cue=True)")
+        if self.sensor_cue_gain is not None and (
+                len(self.sensor_cue_gain) != n
+                or any(not (math.isfinite(g) and g >= 0) for g in self.sensor_cue_gain)):
+            raise ValueError(f"sensor_cue_gain needs one finite gain >= 0 per level, got "
+                             f"{self.sensor_cue_gain}")
+        if self.sensor_cue_gain is not None and any(self.sensor_cue_gain) and not self.depth_cue:
+            raise ValueError("sensor_cue_gain needs the depth cue (depth_cue=True)")
         if not self.depth_cue_trunc_voxels > 0:
             raise ValueError(f"depth_cue_trunc_voxels must be positive, got "
                              f"{self.depth_cue_trunc_voxels}")
@@ -656,6 +658,8 @@ class CoarseToFineRecon(nn.Module):
             `ReconConfig.train_with_gt_occupancy`); the losses are `recon_losses`.
         depth_m: (V, 1, h, w) per-view depth maps, metres, when `ReconConfig.depth_cue`
             (ignored otherwise).
+        depth_from_sensor: `depth_m` is (mostly) a depth sensor's: the levels add
+            `ReconConfig.sensor_cue_gain` times the cue's vote to their logits.
 
     Pure: neither `state` nor the module is changed (BatchNorm's running statistics aside,
     in training mode). Deterministic. A level without voxels gives empty outputs (N = 0)
@@ -680,7 +684,8 @@ class CoarseToFineRecon(nn.Module):
 
     def forward(self, inp: FragmentInput, features: list[Tensor], init_coords: Tensor,
                 state: ReconState, targets: list[LevelTargets] | None = None,
-                depth_m: Tensor | None = None) -> tuple[ReconOutput, ReconState]:
+                depth_m: Tensor | None = None, depth_from_sensor: bool = False
+                ) -> tuple[ReconOutput, ReconState]:
         cfg = self.config
         if cfg.depth_cue and depth_m is None:
             raise ValueError("this reconstruction takes a depth cue (ReconConfig.depth_cue): "
@@ -739,7 +744,8 @@ class CoarseToFineRecon(nn.Module):
                 raise ValueError(f"state level {i} has {old.feats.shape[1]} channels, the "
                                  f"model {level.channels}")
             global_coords = coords + lattice_offset(grid).to(device)
-            gain = cfg.cue_prior_gain[i] if cfg.cue_prior_gain else 0.0
+            gain = (cfg.sensor_cue_gain[i] if cfg.sensor_cue_gain and depth_from_sensor
+                    else 0.0)
             if coords.shape[0] == 0:
                 h, logits, tsdf = level(global_coords, img, parent, old.feats[:0])
                 new_levels.append(old)

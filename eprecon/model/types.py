@@ -40,6 +40,10 @@ class FragmentInput:
         world_from_cam: (V, 4, 4) float32 poses, metres, OpenCV axes.
         fbv: the fragment's fine grid (e.g. 96^3 at 4 cm).
         fragment_index: position of the fragment in its scene.
+        depth_m: (V, 1, H / 4, W / 4) float32 metres of a depth sensor on the images'
+            stride-4 grid, 0 where it measured nothing; None (monocular input, the
+            default). With it, the depth cue takes the sensor's depth where it has one
+            (`EPRecon.view_cues`), and the levels its vote (`ReconConfig.sensor_cue_gain`).
     """
 
     images: Tensor
@@ -47,6 +51,7 @@ class FragmentInput:
     world_from_cam: Tensor
     fbv: VoxelGrid
     fragment_index: int = 0
+    depth_m: Tensor | None = None
 
     @property
     def image_size(self) -> tuple[int, int]:

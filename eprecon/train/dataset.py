@@ -300,31 +300,11 @@ class _SceneFrames:
                 self.semantic, _ = find_role_files(scene_dir, "semantic")
 
     def _on_colour_grid(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-        """A depth-camera image (depth or labels) on the colour camera's pixel grid
-        resized to `size` = (h, w), nearest neighbour, 0 outside it. Where the depth
-        camera's intrinsics differ from the colour camera's (ScanNet's 640 x 480 depth
-        beside 1296 x 968 colour), each target pixel's ray is looked up in the image
-        through both matrices (the two cameras taken as co-located, as ScanNet's tools
-        do)."""
-        import cv2
+        """A depth-camera image on the colour camera's grid (`on_colour_grid`)."""
+        from eprecon.data.frames import on_colour_grid
 
-        h, w = size
-        kc = self.reader.intrinsics
-        kd = self.reader.depth_intrinsics
-        if kc is None or kd is None:
-            return cv2.resize(image, (w, h), interpolation=cv2.INTER_NEAREST)
-        k = kc.resized(w, h)
-        dk = kd.resized(image.shape[1], image.shape[0])  # the file's own size
-        # Target pixel -> normalised ray -> depth pixel, separable per axis.
-        u = (np.arange(w) - k.cx) / k.fx * dk.fx + dk.cx
-        v = (np.arange(h) - k.cy) / k.fy * dk.fy + dk.cy
-        cols, rows = np.rint(u).astype(np.int64), np.rint(v).astype(np.int64)
-        ok_c = (cols >= 0) & (cols < image.shape[1])
-        ok_r = (rows >= 0) & (rows < image.shape[0])
-        m = image[np.clip(rows, 0, image.shape[0] - 1)][:, np.clip(cols, 0, image.shape[1] - 1)]
-        m[~ok_r] = 0
-        m[:, ~ok_c] = 0
-        return m
+        return on_colour_grid(image, self.reader.intrinsics, self.reader.depth_intrinsics,
+                              size)
 
     def depths(self, frame_ids: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
         """(V, h, w) float32 metres of the keyframes' depth images on the colour camera's

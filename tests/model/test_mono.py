@@ -132,16 +132,16 @@ def test_cue_vote_known_answer_and_bad_input():
         cue_vote(torch.zeros(4, 2), 0.5)
 
 
-def test_cue_prior_config_is_checked():
+def test_sensor_cue_gain_config_is_checked():
     for bad in ((1.0, 1.0), (1.0, -1.0, 0.0), (float("nan"), 0.0, 0.0)):
-        with pytest.raises(ValueError, match="cue_prior_gain"):
-            ReconConfig(depth_cue=True, cue_prior_gain=bad)
+        with pytest.raises(ValueError, match="sensor_cue_gain"):
+            ReconConfig(depth_cue=True, sensor_cue_gain=bad)
     with pytest.raises(ValueError, match="depth cue"):
-        ReconConfig(depth_cue=False, cue_prior_gain=(1.0, 0.0, 0.0))
-    ReconConfig(depth_cue=False, cue_prior_gain=(0.0, 0.0, 0.0))
+        ReconConfig(depth_cue=False, sensor_cue_gain=(1.0, 0.0, 0.0))
+    ReconConfig(depth_cue=False, sensor_cue_gain=(0.0, 0.0, 0.0))
 
 
-def test_cue_prior_adds_its_vote_to_the_coarse_logits():
+def test_sensor_depth_votes_in_the_coarse_logits_and_predicted_depth_does_not():
     torch.manual_seed(0)
     base = _tiny(mono=None)
     net = EPRecon(base).eval()
@@ -151,18 +151,42 @@ def test_cue_prior_adds_its_vote_to_the_coarse_logits():
         prior = net.prior(inp, feats)
         depth = net.view_depth(feats)
         plain, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
-        net.recon.config = dataclasses.replace(base.recon, cue_prior_gain=(3.0, 0.0, 0.0))
-        voted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
+        net.recon.config = dataclasses.replace(base.recon, sensor_cue_gain=(3.0, 0.0, 0.0))
+        predicted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
+        voted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth,
+                             depth_from_sensor=True)
         from eprecon.model.recon import backproject_features
         lvl = plain.levels[0]
         cfg = base.recon
         img = backproject_features(lvl.grid, lvl.coords, feats[2], inp.world_from_cam,
                                    inp.intrinsics, cfg.feature_strides[0], cfg.max_depth_m,
                                    depth, cfg.depth_cue_trunc_voxels * lvl.grid.voxel_size_m)
+    assert torch.equal(predicted.levels[0].occ_logits, plain.levels[0].occ_logits)
     expected = plain.levels[0].occ_logits + 3.0 * cue_vote(img, cfg.bands[0])
     assert torch.equal(voted.levels[0].coords, plain.levels[0].coords)
     assert torch.allclose(voted.levels[0].occ_logits, expected, atol=1e-5)
     assert not torch.allclose(voted.levels[0].occ_logits, plain.levels[0].occ_logits)
+
+
+def test_sensor_depth_replaces_the_prediction_where_it_measured():
+    torch.manual_seed(0)
+    net = EPRecon(_tiny(mono=None)).eval()
+    inp = fragment()
+    with torch.no_grad():
+        feats = net.encode(inp.images)
+        predicted = net.view_depth(feats)
+        sensor = torch.full_like(predicted, 1.25)
+        sensor[:, :, :2] = 0.0  # no measurement in the top rows
+        merged, from_sensor = net.with_sensor_depth(
+            dataclasses.replace(inp, depth_m=sensor), predicted)
+        out, _ = net(dataclasses.replace(inp, depth_m=sensor), ReconState())
+    assert from_sensor and torch.equal(merged[:, :, :2], predicted[:, :, :2])
+    assert bool((merged[:, :, 2:] == 1.25).all())
+    # The recon used the merged depth; the output's depth (the cue's loss) is predicted.
+    assert torch.equal(out.recon.depth_m, merged) and torch.equal(out.depth_m, predicted)
+    assert net.with_sensor_depth(inp, predicted) == (predicted, False)
+    with pytest.raises(ValueError, match="sensor depth"):
+        net.with_sensor_depth(dataclasses.replace(inp, depth_m=sensor[:, :, :3]), predicted)
 
 
 def test_cue_network_without_its_depth_head_leaves_the_depth_to_the_backbone_head(tmp_path):
