@@ -41,6 +41,7 @@ the depth prior's kept voxels (occupancy probability), each level's occupied vox
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 from dataclasses import dataclass
 
@@ -153,19 +154,34 @@ class DepthPriorPayload:
             (bfloat16 under autocast).
         prior: the depth prior: its 8 cm voxels `coords` (N, 3) int64 local, occupancy
             `logits` (N,), and `coarse_coords` (M, 3) int64 where reconstruction starts.
+        cue_depth, cue_logits: with the cue network (`ModelConfig.mono`), its per-view
+            predicted depth (V, 1, H / 4, W / 4) metres and class logits (V, 20, H / 4,
+            W / 4), computed here from the images (which the later stages' records do
+            not hold); None otherwise (the later stages compute the heads' cues from the
+            features).
     """
 
     input: FragmentInput
     features: tuple[Tensor, ...]
     prior: DepthPriorOutput
+    cue_depth: Tensor | None = None
+    cue_logits: Tensor | None = None
 
     def tensors(self) -> dict[str, np.ndarray]:
         """input/intrinsics (V, 3, 3) f32, input/world_from_cam (V, 4, 4) f32,
         input/image_size (2,) int64 [H, W], input/fragment_index (1,) int64, input/fbv/*;
         features/<s> (V, C, h, w); prior/coords (N, 3) int64, prior/logits (N,),
-        prior/coarse_coords (M, 3) int64, prior/grid/*."""
+        prior/coarse_coords (M, 3) int64, prior/grid/*; with sensor depth input/depth_m
+        (V, 1, H / 4, W / 4) f32 metres; with the cue network cues/depth_m,
+        cues/view_logits (each when present)."""
         inp = self.input
         out: dict[str, np.ndarray] = {}
+        if inp.depth_m is not None:
+            _put(out, "input/depth_m", inp.depth_m)
+        if self.cue_depth is not None:
+            _put(out, "cues/depth_m", self.cue_depth)
+        if self.cue_logits is not None:
+            _put(out, "cues/view_logits", self.cue_logits)
         _put(out, "input/intrinsics", inp.intrinsics)
         _put(out, "input/world_from_cam", inp.world_from_cam)
         out["input/image_size"] = np.array(inp.image_size, dtype=np.int64)
@@ -190,14 +206,24 @@ class DepthPriorPayload:
         images = torch.zeros((), dtype=torch.float32, device=device).expand(k.shape[0], 3, h, w)
         inp = FragmentInput(images, k, _get(tensors, "input/world_from_cam", device),
                             _get_grid(tensors, "input/fbv"),
-                            int(tensors["input/fragment_index"][0]))
+                            int(tensors["input/fragment_index"][0]),
+                            _get_optional(tensors, "input/depth_m", device))
         n = sum(1 for name in tensors if name.startswith("features/"))
         features = tuple(_get(tensors, f"features/{i}", device) for i in range(n))
         prior = DepthPriorOutput(_get_grid(tensors, "prior/grid"),
                                  _get(tensors, "prior/coords", device),
                                  _get(tensors, "prior/logits", device),
                                  _get(tensors, "prior/coarse_coords", device))
-        return cls(inp, features, prior)
+        return cls(inp, features, prior, _get_optional(tensors, "cues/depth_m", device),
+                   _get_optional(tensors, "cues/view_logits", device))
+
+
+def _get_optional(tensors: dict[str, np.ndarray], name: str,
+                  device: torch.device | str) -> Tensor | None:
+    """`_get` of a tensor a record holds only sometimes; None when it does not."""
+    if name in tensors or name + _BF16_SUFFIX in tensors:
+        return _get(tensors, name, device)
+    return None
 
 
 def _state_inside(state: ReconState, grids: tuple[VoxelGrid, ...]) -> ReconState:
@@ -232,10 +258,13 @@ class ReconPayload:
     def tensors(self) -> dict[str, np.ndarray]:
         """levels/<i>/{coords, feats, occ_logits, tsdf, grid/*},
         state_in/<i>/{coords (S, 3) int64 global, feats (S, C)} and, with a depth cue,
-        depth_m (V, 1, h, w) the views' predicted depth, metres."""
+        depth_m (V, 1, h, w) the views' depth the levels saw, metres; with the cue
+        network's classes, view_logits (V, 20, h, w)."""
         out: dict[str, np.ndarray] = {}
         if self.recon.depth_m is not None:
             _put(out, "depth_m", self.recon.depth_m)
+        if self.recon.view_logits is not None:
+            _put(out, "view_logits", self.recon.view_logits)
         for i, level in enumerate(self.recon.levels):
             p = f"levels/{i}"
             _put(out, f"{p}/coords", level.coords)
@@ -269,9 +298,9 @@ class ReconPayload:
             states.append(SparseState(_get(tensors, f"state_in/{i}/coords", device),
                                       _get(tensors, f"state_in/{i}/feats", device)))
             i += 1
-        has_depth = "depth_m" in tensors or "depth_m" + _BF16_SUFFIX in tensors
-        depth = _get(tensors, "depth_m", device) if has_depth else None
-        return cls(prior.input, prior.features, ReconOutput(levels, depth),
+        depth = _get_optional(tensors, "depth_m", device)
+        logits = _get_optional(tensors, "view_logits", device)
+        return cls(prior.input, prior.features, ReconOutput(levels, depth, logits),
                    ReconState(tuple(states)))
 
 
@@ -374,10 +403,14 @@ class DepthPriorStage(_ModelStage):
                              f"{cfg.voxel_size_m} m")
         views = [View(f.image, f.intrinsics, f.world_from_cam, f.index) for f in msg.frames]
         inp = fragment_input(views, grid, cfg.image_size, msg.fragment, self.device)
+        cue_depth = cue_logits = None
         with _inference(self.device, self.bf16):
             features = self.net.encode(inp.images)
             prior = self.net.prior(inp, features)
-        payload = DepthPriorPayload(inp, tuple(features), prior)
+            if self.net.mono is not None:
+                # The cue network reads the images, which only this stage has.
+                cue_depth, cue_logits = self.net.view_cues(inp.images, features)
+        payload = DepthPriorPayload(inp, tuple(features), prior, cue_depth, cue_logits)
         keep = prior.probabilities > cfg.depth_prior.threshold
         self._log_voxels(msg.fragment, "depth_prior", prior.grid, prior.coords[keep], msg,
                          values=prior.probabilities[keep])
@@ -407,7 +440,9 @@ class ReconStage(_ModelStage):
         p: DepthPriorPayload = msg.payload
         with _inference(self.device, self.bf16):
             recon, state = self.net.reconstruct(p.input, list(p.features), p.prior,
-                                                self.state)
+                                                self.state, depth_m=p.cue_depth)
+        if p.cue_logits is not None:
+            recon = dataclasses.replace(recon, view_logits=p.cue_logits)
         payload = ReconPayload(p.input, p.features, recon, self.state)
         self.state = state
         for level in recon.levels:
@@ -452,7 +487,8 @@ class PanopticStage(_ModelStage):
             raise TypeError(f"the panoptic stage takes VolumeMsg, got {type(msg).__name__}")
         p: ReconPayload = msg.payload
         with _inference(self.device, self.bf16):
-            view_logits = self.net.view_semantics(list(p.features))
+            view_logits = (p.recon.view_logits if p.recon.view_logits is not None
+                           else self.net.view_semantics(list(p.features)))
             pan = self.net.segment(p.input, list(p.features), p.recon, view_logits)
         fine = p.recon.fine
         payload = PanopticPayload(p.input.fbv, fine, pan, p.input.fragment_index)

@@ -319,3 +319,35 @@ def test_model_stages_share_one_gate_by_default(net):
     assert all(s.gate is None for s in model_stages(net, serialize=False))
     # Two calls (two runs) never share a gate.
     assert model_stages(net)[0].gate is not stages[0].gate
+
+
+def test_a_cue_network_runs_in_the_depth_prior_stage_and_replays_without_images(windows):
+    from eprecon.model.mono import MonoConfig
+
+    torch.manual_seed(0)
+    base = tiny_network().config
+    cfg = dataclasses.replace(
+        base, mono=MonoConfig(image_size=(24, 32), width_mult=0.25, repeats=(1, 1, 1),
+                              hidden=8),
+        panoptic=dataclasses.replace(base.panoptic, semantic_cue=True))
+    net = EPRecon(cfg).eval()
+    prior_s, recon_s, pan_s = model_stages(net)
+    (pm,) = prior_s.process(windows[0])
+    assert pm.payload.cue_depth is not None and pm.payload.cue_logits is not None
+    (vm,) = recon_s.process(pm)
+    (om,) = pan_s.process(vm)
+    with torch.no_grad():
+        direct, _ = net(pm.payload.input, ReconState())
+    for a, b in zip(vm.payload.recon.levels, direct.recon.levels):
+        assert torch.equal(a.coords, b.coords) and torch.equal(a.occ_logits, b.occ_logits)
+    assert torch.equal(om.payload.panoptic.semantic, direct.panoptic.semantic)
+    # From the records alone (no images: a zero placeholder), the same outputs.
+    prior = DepthPriorPayload.from_tensors(pm.payload.tensors())
+    assert bool((prior.input.images == 0).all())
+    assert torch.equal(prior.cue_logits, pm.payload.cue_logits)
+    rebuilt = ReconPayload.from_tensors(vm.payload.tensors(), prior)
+    assert torch.equal(rebuilt.recon.view_logits, vm.payload.recon.view_logits)
+    (vm2,) = ReconStage(net).process(dataclasses.replace(pm, payload=prior))
+    (om2,) = PanopticStage(net).process(dataclasses.replace(vm, payload=rebuilt))
+    assert torch.equal(vm2.payload.recon.fine.tsdf, vm.payload.recon.fine.tsdf)
+    assert torch.equal(om2.payload.panoptic.semantic, om.payload.panoptic.semantic)
