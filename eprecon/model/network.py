@@ -236,7 +236,10 @@ class EPRecon(nn.Module):
         depth_m = logits = None
         if self.mono is not None:
             h, w = features[0].shape[-2:]
-            m_depth, m_logits = self.mono(images)
+            # The cue network trains in its own stage (`eprecon.train.mono`, which calls it
+            # directly) and is frozen everywhere else.
+            with torch.no_grad():
+                m_depth, m_logits = self.mono(images)
             if self.config.mono_depth and m_depth is not None:
                 depth_m = _resize_map(m_depth, (h, w))
             if self.config.mono_semantics and m_logits is not None:
@@ -310,12 +313,7 @@ class EPRecon(nn.Module):
             return NetworkOutput(None, None, None, None, self.view_semantics(features)), state
         features = self.encode(inp.images)
         prior = self.prior(inp, features)
-        if self.mono is not None:
-            # Trained in its own stage (`mono`), frozen in every other one.
-            with torch.no_grad():
-                depth_m, view_sem = self.view_cues(inp.images, features)
-        else:
-            depth_m, view_sem = self.view_cues(inp.images, features)
+        depth_m, view_sem = self.view_cues(inp.images, features)
         if stage == "depth_prior":
             return NetworkOutput(prior, None, None, depth_m, view_sem), state
         # The depth cue's loss is on the prediction; the levels see the sensor's depth.

@@ -38,8 +38,16 @@
   voxel whose TSDF puts the surface more than 26 cm away cannot hold the medium level's
   12 cm band; the medium limit is tighter than its geometric bound, 0.79, chosen on a
   validation room at the same F-score; on session 5's weights the fine voxels a fragment
-  fell from ~64k to 31-45k, 3.1 s -> 1.6-1.8 s). The FBV and voxel sizes are the
-  paper's, so geometry and ground truth are shared.
+  fell from ~64k to 31-45k, 3.1 s -> 1.6-1.8 s); the semantic cue's classes come from a
+  separate small image network (`mono`, `eprecon.model.mono`: MnasNet-0.5 FPN at
+  180 x 240, trained on single views' label images, `eprecon train --stage mono`; the
+  main backbone's head labelled only walls and floor), whose depth head is left out
+  (trained on the same views its depth did not generalise: validation log-depth L1
+  0.22-0.25, against 0.25 for a constant 2 m); with RGB-D input
+  (`FragmentInput.depth_m`) the sensor's depth votes in every level's occupancy
+  (`sensor_cue_gain`, chosen on validation rooms: the trained levels barely read the
+  depth cue, so without the vote a perfect depth changes little). The FBV and voxel
+  sizes are the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
 
@@ -47,6 +55,7 @@ from __future__ import annotations
 
 from eprecon.model.backbone import BackboneConfig
 from eprecon.model.depth_prior import DepthPriorConfig
+from eprecon.model.mono import MonoConfig
 from eprecon.model.network import ModelConfig
 from eprecon.model.panoptic import PanopticConfig
 from eprecon.model.recon import ReconConfig
@@ -67,11 +76,13 @@ PRESETS: dict[str, ModelConfig] = {
         depth_prior=DepthPriorConfig(channels=16, num_points=2, conv_channels=(16, 16)),
         recon=ReconConfig(channels=(48, 24, 16), occupancy_band=(0.5, 0.5, 1.0),
                           train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True,
-                          depth_cue=True, child_max_abs_tsdf=(0.54, 0.6)),
+                          depth_cue=True, child_max_abs_tsdf=(0.54, 0.6),
+                          sensor_cue_gain=(32.0, 64.0, 4.0)),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32, semantic_weight=0.5, semantic_from="voxels",
                                 semantic_cue=True, semantic_cue_context=True,
                                 component_min_voxels=40, semantic_balance=0.5),
+        mono=MonoConfig(depth=False),
     ),
     "tiny": ModelConfig(
         name="tiny",
