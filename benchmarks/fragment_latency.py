@@ -108,6 +108,8 @@ def run_preset(net, samples, oracle: bool, bf16: bool, threads: int) -> dict:
         timer.attach(level, f"level {i}")
     if net.depth_head is not None:
         timer.attach(net.depth_head, "depth cue")
+    if net.mono is not None:
+        timer.attach(net.mono, "cue network")
     if oracle:
         net.train()
         net.config = dataclasses.replace(net.config, recon=dataclasses.replace(
@@ -139,7 +141,7 @@ def run_preset(net, samples, oracle: bool, bf16: bool, threads: int) -> dict:
             pan = net.segment(inp, feats, recon)
             row["panoptic"] = (time.perf_counter() - t) * 1e3
         levels = {k: v for k, v in timer.ms.items()
-                  if k.startswith("level") or k == "depth cue"}
+                  if k.startswith("level") or k in ("depth cue", "cue network")}
         row.update(levels)
         row["recon other"] = recon_ms - sum(levels.values())
         t = time.perf_counter()
