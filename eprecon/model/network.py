@@ -209,9 +209,12 @@ class EPRecon(nn.Module):
                     prior: DepthPriorOutput, state: ReconState,
                     targets: list[LevelTargets] | None = None,
                     depth_m: Tensor | None = None) -> tuple[ReconOutput, ReconState]:
-        """`depth_m`: the views' depth (`view_depth`), computed here when not given (with
-        the cue network, its class logits too, kept in `ReconOutput.view_logits` for
-        `segment`: the cue network runs once a fragment)."""
+        """`depth_m`: the views' predicted depth (`view_depth`), computed here when not
+        given (with the cue network, its class logits too, kept in
+        `ReconOutput.view_logits` for `segment`: the cue network runs once a fragment).
+        With sensor depth in `inp` (`FragmentInput.depth_m`), the sensor's replaces it
+        where it measured and the levels add its vote (`with_sensor_depth`,
+        `ReconConfig.sensor_cue_gain`); `ReconOutput.depth_m` is what the levels saw."""
         view_logits = None
         if depth_m is None:
             if self.mono is not None:
