@@ -89,6 +89,10 @@ def _configure_run(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-mcap", action="store_true", help="do not write recording.mcap")
     parser.add_argument("--bf16", action="store_true",
                         help="run the network under bfloat16 autocast")
+    parser.add_argument("--sensor-depth", action="store_true",
+                        help="RGB-D: a dataset's depth images replace the depth cue's "
+                             "prediction where they measured (needs metric poses; default: "
+                             "monocular, whatever the input holds)")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
                              "once (default: one at a time, each with every torch thread)")
@@ -118,7 +122,7 @@ def _run_run(args: argparse.Namespace) -> int:
                        camera_height_m=camera_height, scale=scale, sync=args.sync,
                        threads=threads, rrd=not args.no_rrd, mcap=not args.no_mcap,
                        bf16=args.bf16, torch_profile=args.torch_profile,
-                       overlap_model=args.overlap_model)
+                       overlap_model=args.overlap_model, sensor_depth=args.sensor_depth)
     try:
         result = run(config)
     except RunError as err:

@@ -53,6 +53,9 @@ class FrameMsg:
         source: where the frame came from (file and frame), for messages.
         source_id: the frame's number in its source (a video's frame number, a dataset's
             own frame id), which external pose files refer to; -1 when none.
+        depth_m: (Hd, Wd) float32 metres of a depth sensor, 0 = no measurement, or None
+            (monocular runs: the capture stage reads depth only for `--sensor-depth`);
+            depth_intrinsics: its camera's (None: the image's).
     """
 
     index: int
@@ -62,8 +65,15 @@ class FrameMsg:
     world_from_cam: np.ndarray | None = None
     source: str = ""
     source_id: int = -1
+    depth_m: np.ndarray | None = None
+    depth_intrinsics: Intrinsics | None = None
 
     def __post_init__(self) -> None:
+        if self.depth_m is not None:
+            d = np.asarray(self.depth_m, dtype=np.float32)
+            if d.ndim != 2:
+                raise ValueError(f"FrameMsg.depth_m must be (H, W), got {d.shape}")
+            object.__setattr__(self, "depth_m", d)
         img = self.image
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
             raise ValueError(f"FrameMsg.image must be (H, W, 3) uint8, got {img.shape} "
@@ -88,11 +98,16 @@ class FrameMsg:
 
     def tensors(self) -> dict[str, np.ndarray]:
         """image (H, W, 3) uint8; intrinsics (6,) float64 (see `intrinsics_vector`);
-        source_id (1,) int64; world_from_cam (4, 4) float64 when known."""
+        source_id (1,) int64; world_from_cam (4, 4) float64 when known; with sensor depth
+        depth_m (Hd, Wd) float32 metres and depth_intrinsics (6,) float64."""
         out = {"image": self.image, "intrinsics": intrinsics_vector(self.intrinsics),
                "source_id": np.array([self.source_id], dtype=np.int64)}
         if self.world_from_cam is not None:
             out["world_from_cam"] = self.world_from_cam
+        if self.depth_m is not None:
+            out["depth_m"] = self.depth_m
+            out["depth_intrinsics"] = intrinsics_vector(self.depth_intrinsics
+                                                        or self.intrinsics)
         return out
 
     @classmethod
@@ -104,7 +119,10 @@ class FrameMsg:
                    image=np.ascontiguousarray(tensors["image"]),
                    intrinsics=intrinsics_from_vector(tensors["intrinsics"]),
                    world_from_cam=tensors.get("world_from_cam"), source=source,
-                   source_id=-1 if source_id is None else int(np.asarray(source_id)[0]))
+                   source_id=-1 if source_id is None else int(np.asarray(source_id)[0]),
+                   depth_m=tensors.get("depth_m"),
+                   depth_intrinsics=intrinsics_from_vector(tensors["depth_intrinsics"])
+                   if "depth_intrinsics" in tensors else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,9 +177,21 @@ class KeyframeWindowMsg:
         """images (V, H, W, 3) uint8; world_from_cam (V, 4, 4) float64; intrinsics (V, 6)
         float64; frame_indices (V,) int64; source_ids (V,) int64; timestamps (V,)
         float64 s; fbv_origin_m (3,) float64; fbv_voxel_size_m (1,) float64; fbv_dims (3,)
-        int64. The images are included so the window alone re-runs the model stages."""
+        int64; with sensor depth depth_m (V, Hd, Wd) float32 and depth_intrinsics (V, 6).
+        The images are included so the window alone re-runs the model stages."""
         g = self.grid
+        depth = {}
+        present = [f.depth_m for f in self.frames if f.depth_m is not None]
+        if present:
+            # A frame without a measurement records zeros: what the model reads it as.
+            depth = {"depth_m": np.stack([f.depth_m if f.depth_m is not None
+                                          else np.zeros_like(present[0])
+                                          for f in self.frames]),
+                     "depth_intrinsics": np.stack([
+                         intrinsics_vector(f.depth_intrinsics or f.intrinsics)
+                         for f in self.frames])}
         return {
+            **depth,
             "images": self.images,
             "world_from_cam": self.world_from_cam,
             "intrinsics": np.stack([intrinsics_vector(f.intrinsics) for f in self.frames]),
@@ -185,7 +215,10 @@ class KeyframeWindowMsg:
                      intrinsics=intrinsics_from_vector(tensors["intrinsics"][i]),
                      world_from_cam=np.array(tensors["world_from_cam"][i]),
                      source_id=int(tensors["source_ids"][i]) if "source_ids" in tensors
-                     else -1)
+                     else -1,
+                     depth_m=tensors["depth_m"][i] if "depth_m" in tensors else None,
+                     depth_intrinsics=intrinsics_from_vector(tensors["depth_intrinsics"][i])
+                     if "depth_intrinsics" in tensors else None)
             for i in range(n))
         grid = VoxelGrid(tuple(float(v) for v in tensors["fbv_origin_m"]),
                          float(tensors["fbv_voxel_size_m"][0]),

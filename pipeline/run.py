@@ -104,6 +104,9 @@ class RunConfig:
         threads: torch intra-op threads during the run (None: leave as is).
         rrd, mcap: write the Rerun / MCAP recording.
         bf16: run the network under bfloat16 autocast.
+        sensor_depth: RGB-D: read the input's depth images and give them to the network's
+            depth cue (`FragmentInput.depth_m`); needs a dataset with depth images and its
+            own (or given) metric poses. False: monocular, whatever the input holds.
         overlap_model: let the model stages compute at the same time (threaded mode);
             by default they share one gate and take turns (`model_stages`).
         device: torch device of the network ("cpu", "cuda").
@@ -128,6 +131,7 @@ class RunConfig:
     rrd: bool = True
     mcap: bool = True
     bf16: bool = False
+    sensor_depth: bool = False
     overlap_model: bool = False
     device: str = "cpu"
     queue_size: int = 4
@@ -412,7 +416,7 @@ def run(config: RunConfig) -> RunSummary:
     from pipeline.stages.fusion import FusionStage
     from pipeline.stages.keyframes import KeyframeStage
     from pipeline.stages.model import model_stages
-    from pipeline.stages.pose import make_pose_stage
+    from pipeline.stages.pose import SfmPoseStage, make_pose_stage
 
     t_start = time.perf_counter()
     out = Path(config.out_dir)
@@ -423,9 +427,15 @@ def run(config: RunConfig) -> RunSummary:
         if config.poses is not None:
             _check_pose_numbers(Path(config.poses))
         capture = CaptureStage(config.input, intrinsics=config.intrinsics,
-                               max_frames=config.max_frames)
+                               max_frames=config.max_frames,
+                               load_depth=config.sensor_depth)
         pose = make_pose_stage(capture, poses=config.poses, scale=config.scale,
                                camera_height_m=config.camera_height_m)
+        if config.sensor_depth and isinstance(pose, SfmPoseStage):
+            # Structure-from-motion poses have a guessed scale, the sensor a metric one.
+            raise DataError(config.input, "--sensor-depth needs the input's own poses or "
+                                          "--poses (metric); this input would get "
+                                          "structure-from-motion poses")
     except DataError as err:
         raise RunError(str(err)) from None
     net, checkpoint = _load_net(config)
@@ -464,6 +474,7 @@ def run(config: RunConfig) -> RunSummary:
     recorder.log_summary("run_config", {
         "checkpoint": str(checkpoint), "checkpoint_sha256": _file_sha256(checkpoint),
         "model": mc.name, "threads": threads_used, "bf16": bool(config.bf16),
+        "sensor_depth": bool(config.sensor_depth),
         "torch": torch.__version__, "input": str(config.input)})
     graph = Graph(stages, queue_size=config.queue_size, observer=observer,
                   keep_outputs=False)
@@ -553,6 +564,7 @@ def run(config: RunConfig) -> RunSummary:
             "model_stages": "overlapping" if config.overlap_model else "one at a time",
             "threads": threads_used,
             "bf16": config.bf16,
+            "sensor_depth": config.sensor_depth,
             "device": config.device,
             "notes": list(cap_summary.notes) + list(pose_summary.notes),
         }

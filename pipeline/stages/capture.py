@@ -95,6 +95,9 @@ class CaptureStage(Source):
         recorder: the run's recorder; the source description and the final summary are
             written to it as summaries "capture" and "capture_end".
         camera_max_failures: a camera that fails this many reads in a row has stopped.
+        load_depth: RGB-D runs: read a dataset's depth images too and pass them on
+            (`FrameMsg.depth_m`); a camera, a video or a dataset without depth images is
+            then a DataError. A recording passes on whatever depth it holds either way.
 
     Public attributes (known at construction):
         kind, intrinsics (None for a camera until its first frame), intrinsics_guessed,
@@ -108,13 +111,15 @@ class CaptureStage(Source):
     def __init__(self, source: str | Path | int, *, stride: int = 1,
                  max_frames: int | None = None, intrinsics: object = None,
                  format: str | None = None, reader_options: dict | None = None,
-                 recorder: Recorder | None = None, camera_max_failures: int = 30) -> None:
+                 recorder: Recorder | None = None, camera_max_failures: int = 30,
+                 load_depth: bool = False) -> None:
         if not isinstance(stride, int) or stride < 1:
             raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
         if max_frames is not None and (not isinstance(max_frames, int) or max_frames < 0):
             raise ValueError(f"max_frames must be None or an integer >= 0, got {max_frames!r}")
         self.stride = stride
         self.max_frames = max_frames
+        self.load_depth = bool(load_depth)
         self.recorder = recorder
         self.reader: SequenceReader | None = None
         self.intrinsics: Intrinsics | None = None
@@ -131,6 +136,9 @@ class CaptureStage(Source):
         self._camera: cv2.VideoCapture | None = None
         self._camera_max_failures = int(camera_max_failures)
 
+        if self.load_depth and _is_camera_index(source):
+            raise DataError(f"camera {source}", "a camera gives no depth images to use as "
+                                                "sensor depth; drop --sensor-depth")
         if _is_camera_index(source):
             self.kind = "camera"
             self.source = f"camera {int(source)}"
@@ -153,7 +161,7 @@ class CaptureStage(Source):
             options["intrinsics"] = intrinsics
         try:
             reader = open_sequence(path, format=fmt, stride=self.stride,
-                                   max_frames=self.max_frames, load_depth=False,
+                                   max_frames=self.max_frames, load_depth=self.load_depth,
                                    load_labels=False, **options)
         except TypeError as err:
             if intrinsics is not None and "intrinsics" in str(err):
@@ -162,6 +170,9 @@ class CaptureStage(Source):
             raise
         if len(reader) == 0:
             raise DataError(path, f"no frames to read ({reader.summary()})")
+        if self.load_depth and getattr(reader, "depth_intrinsics", None) is None:
+            raise DataError(path, f"this {fmt} input has no depth images to use as sensor "
+                                  f"depth; drop --sensor-depth")
         self.kind = fmt
         self.reader = reader
         self.intrinsics = reader.intrinsics
@@ -250,7 +261,9 @@ class CaptureStage(Source):
         for f in self.reader:
             yield FrameMsg(index=f.index, timestamp_s=f.timestamp_s, image=f.image,
                            intrinsics=f.intrinsics, world_from_cam=f.world_from_cam,
-                           source=f.source, source_id=int(f.extras.get("frame_id", f.index)))
+                           source=f.source, source_id=int(f.extras.get("frame_id", f.index)),
+                           depth_m=f.depth_m if self.load_depth else None,
+                           depth_intrinsics=f.depth_intrinsics if self.load_depth else None)
 
     def _recorded_frames(self) -> Iterator[FrameMsg]:
         n = 0

@@ -401,8 +401,11 @@ class DepthPriorStage(_ModelStage):
             raise ValueError(f"fragment {msg.fragment}: FBV of {grid.dims} voxels of "
                              f"{grid.voxel_size_m} m, but the model takes {cfg.fbv_dims} of "
                              f"{cfg.voxel_size_m} m")
-        views = [View(f.image, f.intrinsics, f.world_from_cam, f.index) for f in msg.frames]
-        inp = fragment_input(views, grid, cfg.image_size, msg.fragment, self.device)
+        views = [View(f.image, f.intrinsics, f.world_from_cam, f.index, f.depth_m,
+                      f.depth_intrinsics) for f in msg.frames]
+        # Frames carry depth only in RGB-D runs (`eprecon run --sensor-depth`).
+        sensor = any(f.depth_m is not None for f in msg.frames)
+        inp = fragment_input(views, grid, cfg.image_size, msg.fragment, self.device, sensor)
         cue_depth = cue_logits = None
         with _inference(self.device, self.bf16):
             features = self.net.encode(inp.images)

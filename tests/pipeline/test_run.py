@@ -380,3 +380,40 @@ def test_demo_without_shipped_weights_fails_before_generating(tmp_path, capsys, 
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not available yet" in err and "none" in err
     assert not (tmp_path / "demo").exists()
+
+
+def test_sensor_depth_run_uses_the_depth_images_and_replays_bit_for_bit(
+        runs, scene, checkpoint, tmp_path, capsys):
+    from pipeline.record import paths, read_tensors
+
+    out = tmp_path / "rgbd"
+    code, _, err = _run(capsys, scene, "--out", out, "--checkpoint", checkpoint,
+                        "--sensor-depth", "--no-rrd", "--sync", "--threads", "1")
+    assert code == 0, err
+    assert _summary(out)["sensor_depth"] is True
+    assert _summary(runs["sync"]).get("sensor_depth") is False
+    prior = next(iter(read_tensors(out / "recording.mcap", paths.tensor_topic("depth_prior"))))
+    depth = prior.tensors["input/depth_m"]
+    assert depth.ndim == 4 and float(depth.max()) > 0.1
+    # The sensor's depth reached the levels: the reconstruction differs from monocular.
+    rgbd = read_tensors(out / "recording.mcap", paths.tensor_topic("recon"))
+    mono = read_tensors(runs["sync"] / "recording.mcap", paths.tensor_topic("recon"))
+    a, b = next(iter(rgbd)).tensors, next(iter(mono)).tensors
+    assert not np.array_equal(a["depth_m"], b["depth_m"])
+    code, rep, err = _run_cmd(capsys, "replay", out / "recording.mcap", "--report",
+                              tmp_path / "replay.json")
+    assert code == 0, rep + err
+
+
+def _run_cmd(capsys, *args: object) -> tuple[int, str, str]:
+    code = main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_sensor_depth_needs_depth_images_and_metric_poses(scene, checkpoint, tmp_path, capsys):
+    code, _, err = _run(capsys, scene / "video.mp4", "--out", tmp_path / "v", "--intrinsics",
+                        scene / "intrinsic" / "intrinsic_color.txt", "--checkpoint",
+                        checkpoint, "--sensor-depth")
+    _assert_one_line_error(code, err, "video.mp4")
+    assert "depth" in err and not (tmp_path / "v").exists()
