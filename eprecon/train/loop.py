@@ -275,6 +275,18 @@ class TrainResult:
 # ------------------------------------------------------------------------ small helpers
 
 
+def warmup_cosine(step: int, base_lr: float, warmup_steps: int, total_steps: int,
+                  min_lr_ratio: float) -> float:
+    """Linear warm-up from 0 over `warmup_steps`, then cosine decay to
+    `min_lr_ratio * base_lr` at `total_steps` (step is 0-based)."""
+    if warmup_steps and step < warmup_steps:
+        return base_lr * (step + 1) / warmup_steps
+    span = max(1, total_steps - warmup_steps)
+    progress = min(1.0, (step - warmup_steps) / span)
+    lo = min_lr_ratio
+    return base_lr * (lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
 def learning_rate(step: int, config: TrainConfig, total_steps: int) -> float:
     """The learning rate of optimizer step `step` (0-based) of a `total_steps` run."""
     base = config.lr
@@ -285,10 +297,7 @@ def learning_rate(step: int, config: TrainConfig, total_steps: int) -> float:
     if config.schedule == "step":
         every = config.step_every or max(1, math.ceil(total_steps / 3))
         return base * config.step_gamma ** (step // every)
-    span = max(1, total_steps - config.warmup_steps)
-    progress = min(1.0, (step - config.warmup_steps) / span)
-    lo = config.min_lr_ratio
-    return base * (lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * progress)))
+    return warmup_cosine(step, base, config.warmup_steps, total_steps, config.min_lr_ratio)
 
 
 def weights_sha256(model: nn.Module) -> str:

@@ -46,6 +46,7 @@ from eprecon.model.mono import MonoConfig
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
+from eprecon.train.loop import warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -239,12 +240,7 @@ def mono_losses(depth_m: Tensor, logits: Tensor | None, depth_gt: Tensor, labels
 
 
 def _lr(step: int, cfg: MonoTrainConfig) -> float:
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    span = max(1, cfg.max_steps - cfg.warmup_steps)
-    t = min(1.0, (step - cfg.warmup_steps) / span)
-    low = cfg.lr * cfg.min_lr_ratio
-    return low + 0.5 * (cfg.lr - low) * (1.0 + math.cos(math.pi * t))
+    return warmup_cosine(step, cfg.lr, cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio)
 
 
 def _model_config(cfg: MonoTrainConfig) -> ModelConfig:
