@@ -8,6 +8,8 @@ The same steps the streaming runtime runs as stages (`pipeline/`), in one functi
 offline evaluation, validation during training and tests:
 
 1. keyframes (15 deg OR 0.1 m) and fragments of 9 keyframes (`eprecon.data.keyframes`);
+   each keyframe's depth from its neighbouring frames by a plane sweep
+   (`eprecon.geometry.mvs`; `InferenceConfig.mvs`), unless a sensor gives it;
 2. each fragment's FBV (`fragment_volume`, floor at `fbv_z_min_m` when +z is up);
 3. the network in eval mode without autograd: backbone, depth prior, coarse-to-fine
    reconstruction fused with the scene's GRU state, panoptic head (`predict_fragment`);
@@ -32,6 +34,7 @@ from eprecon.fusion.mesh import extract_scene_mesh
 from eprecon.fusion.scene import FragmentResult, SceneConfig, SceneState, empty_scene, fuse
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.mvs import MvsConfig
 from eprecon.geometry.volume import VoxelGrid, fragment_volume
 from eprecon.model.network import EPRecon, NetworkOutput
 from eprecon.model.types import FragmentInput, ReconState
@@ -48,6 +51,7 @@ __all__ = [
     "predict_fragment",
     "reconstruct_sequence",
     "resize_view",
+    "with_plane_sweep_depth",
 ]
 
 
@@ -85,6 +89,10 @@ class InferenceConfig:
         sensor_depth: give the network the views' sensor depth where they have one
             (`View.depth_m`; RGB-D input): the depth cue takes it instead of its
             prediction. False (default): monocular, whatever the input holds.
+        mvs: monocular input: each keyframe's depth from its neighbouring frames by a
+            plane sweep (`eprecon.geometry.mvs`), given to the network as measured depth
+            (`with_plane_sweep_depth`); None: the network's own depth cue alone. Not used
+            with `sensor_depth` (a sensor's depth is better).
     """
 
     min_rotation_deg: float = 15.0
@@ -96,6 +104,12 @@ class InferenceConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
     bf16: bool = False
     sensor_depth: bool = False
+    mvs: MvsConfig | None = field(default_factory=MvsConfig)
+
+    @property
+    def measured_depth(self) -> bool:
+        """Whether the network gets depth maps with its views (a sensor's or the sweep's)."""
+        return self.sensor_depth or self.mvs is not None
 
 
 @dataclass
@@ -230,6 +244,33 @@ def keyframe_windows(views: Sequence[View], config: InferenceConfig) -> list[lis
             for frag in make_fragments(kf, config.fragment_size, config.min_fragment_size)]
 
 
+def with_plane_sweep_depth(views: Sequence[View], windows: Sequence[Sequence[View]],
+                           mvs: MvsConfig) -> list[list[View]]:
+    """The windows' keyframes with `View.depth_m` from a plane sweep over their neighbours
+    in `views` (the whole posed sequence, in order; `eprecon.geometry.mvs.view_depth`);
+    a keyframe without a usable neighbour gets no depth (None). Any depth the views held
+    is replaced."""
+    import dataclasses
+
+    from eprecon.geometry.mvs import view_depth
+
+    position = {id(v): i for i, v in enumerate(views)}
+    poses = np.stack([np.asarray(v.world_from_cam, np.float64) for v in views])
+    images = [v.image for v in views]
+    ks = [v.intrinsics for v in views]
+    out = []
+    for window in windows:
+        new = []
+        for v in window:
+            if id(v) not in position:
+                raise ValueError(f"keyframe {v.index} is not one of the sequence's views")
+            got = view_depth(images, ks, poses, position[id(v)], mvs)
+            depth, k = got if got is not None else (None, None)
+            new.append(dataclasses.replace(v, depth_m=depth, depth_intrinsics=k))
+        out.append(new)
+    return out
+
+
 def window_fbv(window: Sequence[View], net: EPRecon, config: InferenceConfig) -> VoxelGrid:
     """The FBV of a window of keyframes (the model's voxel size and dims)."""
     mc = net.config
@@ -254,7 +295,7 @@ def iter_fragments(net: EPRecon, windows: Iterable[Sequence[View]],
     for index, window in enumerate(windows):
         fbv = window_fbv(window, net, config)
         inp = fragment_input(window, fbv, net.config.image_size, index, device,
-                             config.sensor_depth)
+                             config.measured_depth)
         out, state = predict_fragment(net, inp, state, config.bf16)
         result = fragment_result(out, fbv, index)
         scene, _ = fuse(scene, result)
@@ -266,6 +307,8 @@ def reconstruct_sequence(net: EPRecon, views: Sequence[View],
                          device: str | torch.device = "cpu") -> SceneOutput:
     """A posed sequence (all frames, in order) to a labelled scene mesh and instances."""
     windows = keyframe_windows(views, config)
+    if config.mvs is not None and not config.sensor_depth:
+        windows = with_plane_sweep_depth(views, windows, config.mvs)
     scene = empty_scene(config.scene)
     n = 0
     for _, fused in iter_fragments(net, windows, config, device):

@@ -93,6 +93,9 @@ def _configure_run(parser: argparse.ArgumentParser) -> None:
                         help="RGB-D: a dataset's depth images replace the depth cue's "
                              "prediction where they measured (needs metric poses; default: "
                              "monocular, whatever the input holds)")
+    parser.add_argument("--no-mvs", action="store_true",
+                        help="monocular input without the keyframes' plane-sweep depth from "
+                             "their neighbouring frames (the network's own depth cue alone)")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
                              "once (default: one at a time, each with every torch thread)")
@@ -122,7 +125,8 @@ def _run_run(args: argparse.Namespace) -> int:
                        camera_height_m=camera_height, scale=scale, sync=args.sync,
                        threads=threads, rrd=not args.no_rrd, mcap=not args.no_mcap,
                        bf16=args.bf16, torch_profile=args.torch_profile,
-                       overlap_model=args.overlap_model, sensor_depth=args.sensor_depth)
+                       overlap_model=args.overlap_model, sensor_depth=args.sensor_depth,
+                       mvs=not args.no_mvs)
     try:
         result = run(config)
     except RunError as err:

@@ -863,7 +863,9 @@ def _with_images(frames: Iterator[Any], captured: Iterator[Any]) -> Iterator[Any
 def keyframe_stage_for(net: Any, metadata: dict[str, dict[str, str]]) -> Any:
     """The keyframe stage a run builds for this network and these recorded poses (the
     FBV floor at -0.2 m when the poses are +z up, as `pipeline.run` decides from the pose
-    stage's `z_up`: SfM, or given poses whose source has a known up axis)."""
+    stage's `z_up`: SfM, or given poses whose source has a known up axis), with the
+    run's plane sweep (`run_config`'s `mvs`; none in recordings made before it)."""
+    from eprecon.geometry.mvs import MvsConfig
     from pipeline.stages.keyframes import KeyframeStage
 
     pose = metadata.get("pose")
@@ -875,8 +877,19 @@ def keyframe_stage_for(net: Any, metadata: dict[str, dict[str, str]]) -> Any:
         # source's up axis is what decides for given poses.
         z_up = metadata.get("capture", {}).get("up_axis", "unknown") != "unknown"
     mc = net.config
+    mvs = None
+    raw = metadata.get("run_config", {}).get("mvs")
+    if raw not in (None, "null"):
+        try:
+            fields = json.loads(raw)
+            mvs = MvsConfig(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in fields.items()})
+        except (ValueError, TypeError) as err:
+            raise ReplayError(f"the recording's run_config has an unusable mvs ({err})") \
+                from None
     return KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,
-                         dims=tuple(mc.fbv_dims), fbv_z_min_m=-0.2 if z_up else None)
+                         dims=tuple(mc.fbv_dims), fbv_z_min_m=-0.2 if z_up else None,
+                         mvs=mvs)
 
 
 def _replay_keyframes(r: _Replayer) -> list[RowDiff]:

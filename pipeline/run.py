@@ -29,6 +29,7 @@ drains the graph (the fragment in flight finishes) and then writes the scene so 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -46,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from eprecon.data.frames import DataError
+from eprecon.geometry.mvs import MvsConfig
 from pipeline.graph import Graph, StageError, Timings
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 
@@ -107,6 +109,10 @@ class RunConfig:
         sensor_depth: RGB-D: read the input's depth images and give them to the network's
             depth cue (`FragmentInput.depth_m`); needs a dataset with depth images and its
             own (or given) metric poses. False: monocular, whatever the input holds.
+        mvs: monocular input: each keyframe's depth from a plane sweep over its
+            neighbouring frames (`eprecon.geometry.mvs`, `KeyframeStage`), given to the
+            network as measured depth (`--no-mvs`: the network's own depth cue alone).
+            Not used with `sensor_depth`.
         overlap_model: let the model stages compute at the same time (threaded mode);
             by default they share one gate and take turns (`model_stages`).
         device: torch device of the network ("cpu", "cuda").
@@ -132,6 +138,7 @@ class RunConfig:
     mcap: bool = True
     bf16: bool = False
     sensor_depth: bool = False
+    mvs: bool = True
     overlap_model: bool = False
     device: str = "cpu"
     queue_size: int = 4
@@ -440,9 +447,11 @@ def run(config: RunConfig) -> RunSummary:
         raise RunError(str(err)) from None
     net, checkpoint = _load_net(config)
     mc = net.config
+    mvs = MvsConfig() if config.mvs and not config.sensor_depth else None
     keyframes = KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,
                               dims=tuple(mc.fbv_dims),
-                              fbv_z_min_m=-0.2 if getattr(pose, "z_up", False) else None)
+                              fbv_z_min_m=-0.2 if getattr(pose, "z_up", False) else None,
+                              mvs=mvs)
     fusion = FusionStage(SceneConfig(voxel_size_m=mc.voxel_size_m))
 
     staging = _prepare_out_dir(out)
@@ -475,6 +484,7 @@ def run(config: RunConfig) -> RunSummary:
         "checkpoint": str(checkpoint), "checkpoint_sha256": _file_sha256(checkpoint),
         "model": mc.name, "threads": threads_used, "bf16": bool(config.bf16),
         "sensor_depth": bool(config.sensor_depth),
+        "mvs": json.dumps(None if mvs is None else dataclasses.asdict(mvs)),
         "torch": torch.__version__, "input": str(config.input)})
     graph = Graph(stages, queue_size=config.queue_size, observer=observer,
                   keep_outputs=False)
@@ -565,6 +575,7 @@ def run(config: RunConfig) -> RunSummary:
             "threads": threads_used,
             "bf16": config.bf16,
             "sensor_depth": config.sensor_depth,
+            "mvs": mvs is not None,
             "device": config.device,
             "notes": list(cap_summary.notes) + list(pose_summary.notes),
         }

@@ -65,7 +65,9 @@ def depth_cue_features(depth_m: Tensor, views: ViewSamples, trunc_m: float) -> T
 
     For a voxel at depth z in a view whose depth map reads D at its pixel, the view says
     s = clamp((D - z) / trunc_m, -1, 1) (positive in front of the surface, as the TSDF
-    targets are).
+    targets are). Pixels whose depth is 0 (unknown: a sensor's holes, a plane sweep's
+    rejected pixels) say nothing: a view counts only where all four pixels around the
+    voxel's projection are known, so that no hole edge is read as a near surface.
 
     Args:
         depth_m: (V, 1, h, w) float depth maps, metres (any resolution: `views.grid` is
@@ -73,8 +75,8 @@ def depth_cue_features(depth_m: Tensor, views: ViewSamples, trunc_m: float) -> T
         views: the voxels' `ViewSamples` (grid (V, N, 2), valid (V, N), depth (V, N)).
         trunc_m: truncation distance, metres (> 0).
     Returns:
-        (N, 2) float: the masked mean of s over the views that see the voxel, and its
-        standard deviation; both 0 where no view sees it.
+        (N, 2) float: the masked mean of s over the views that see the voxel with a known
+        depth, and its standard deviation (> 0); both exactly 0 where no such view is.
     """
     if depth_m.dim() != 4 or depth_m.shape[1] != 1:
         raise ValueError(f"depth_m must be (V, 1, h, w), got {tuple(depth_m.shape)}")
@@ -83,11 +85,15 @@ def depth_cue_features(depth_m: Tensor, views: ViewSamples, trunc_m: float) -> T
     if not trunc_m > 0:
         raise ValueError(f"trunc_m must be positive, got {trunc_m}")
     d = sample_features(depth_m, views.grid)[..., 0]  # (V, N)
+    known = sample_features((depth_m > 0).to(depth_m.dtype), views.grid)[..., 0] > 0.999
     s = ((d - views.depth.to(d.dtype)) / trunc_m).clamp(-1.0, 1.0)
-    mean, var, _ = masked_mean_var(s.unsqueeze(-1), views.valid)
+    mean, var, count = masked_mean_var(s.unsqueeze(-1), views.valid & known)
     # The epsilon keeps sqrt's gradient finite where the views agree exactly (var = 0),
-    # which they do wherever one view sees a voxel.
-    return torch.cat([mean, (var.clamp_min(0.0) + 1e-6).sqrt()], dim=1)
+    # which they do wherever one view sees a voxel; a spread of exactly 0 marks the
+    # voxels no view knows (`eprecon.model.recon.cue_vote` reads it).
+    spread = (var.clamp_min(0.0) + 1e-6).sqrt()
+    spread = torch.where(count.unsqueeze(1) > 0, spread, torch.zeros_like(spread))
+    return torch.cat([mean, spread], dim=1)
 
 
 def depth_loss(pred_m: Tensor, target_m: Tensor, max_depth_m: float = 10.0) -> Tensor:

@@ -212,8 +212,9 @@ class EPRecon(nn.Module):
         """`depth_m`: the views' predicted depth (`view_depth`), computed here when not
         given (with the cue network, its class logits too, kept in
         `ReconOutput.view_logits` for `segment`: the cue network runs once a fragment).
-        With sensor depth in `inp` (`FragmentInput.depth_m`), the sensor's replaces it
-        where it measured and the levels add its vote (`with_sensor_depth`,
+        With measured depth in `inp` (`FragmentInput.depth_m`: a sensor's or a plane
+        sweep's), it replaces the prediction (its holes are unknown) and the levels add its
+        vote (`with_sensor_depth`,
         `ReconConfig.sensor_cue_gain`); `ReconOutput.depth_m` is what the levels saw."""
         view_logits = None
         if depth_m is None:
@@ -255,8 +256,8 @@ class EPRecon(nn.Module):
 
     def with_sensor_depth(self, inp: FragmentInput, depth_m: Tensor | None
                           ) -> tuple[Tensor | None, bool]:
-        """The depth cue's depth: the sensor's (`inp.depth_m`) where it measured, the
-        predicted `depth_m` elsewhere; and whether a sensor gave it. Without sensor depth
+        """The depth cue's depth: the sensor's (`inp.depth_m`) where it measured, 0
+        (unknown) elsewhere; and whether a sensor gave it. Without sensor depth
         (or without a depth cue), `depth_m` unchanged and False."""
         if inp.depth_m is None or not self.config.recon.depth_cue or depth_m is None:
             return depth_m, False
@@ -264,7 +265,9 @@ class EPRecon(nn.Module):
         if sensor.shape != depth_m.shape:
             raise ValueError(f"sensor depth of shape {tuple(sensor.shape)} for predicted "
                              f"depth maps of {tuple(depth_m.shape)}")
-        return torch.where(sensor > MIN_DEPTH_M, sensor, depth_m), True
+        # Holes stay unknown (0): the cue's prediction there measured worse than nothing
+        # with plane-sweep depth (session 8, val F 0.464 -> 0.51).
+        return torch.where(sensor > MIN_DEPTH_M, sensor, torch.zeros_like(sensor)), True
 
     def view_depth(self, features: list[Tensor], images: Tensor | None = None
                    ) -> Tensor | None:

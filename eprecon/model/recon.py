@@ -133,6 +133,10 @@ class ReconConfig:
             the band. None (or 0): none. Predicted depth never votes (its vote did not
             separate occupied from free voxels better than the network: session 7). Not a
             weight: a knob chosen on validation rooms, as the thresholds are.
+        sensor_tsdf_weight: per level, with measured depth, the level's TSDF becomes
+            `(1 - w) * tsdf + w * m` where some view knows the voxel's depth
+            (`blend_cue_tsdf`): the trained TSDF heads ignore the cue (session 7), and the
+            mesh's surface lies where the fine TSDF crosses zero. None: unchanged.
     """
 
     level_factors: tuple[int, ...] = (4, 2, 1)
@@ -152,9 +156,18 @@ class ReconConfig:
     depth_cue: bool = False
     depth_cue_trunc_voxels: float = 3.0
     sensor_cue_gain: tuple[float, ...] | None = None
+    sensor_tsdf_weight: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.level_factors)
+        if self.sensor_tsdf_weight is not None and (
+                len(self.sensor_tsdf_weight) != n
+                or any(not 0.0 <= w <= 1.0 for w in self.sensor_tsdf_weight)):
+            raise ValueError(f"sensor_tsdf_weight needs one weight in [0, 1] per level, got "
+                             f"{self.sensor_tsdf_weight}")
+        if self.sensor_tsdf_weight is not None and any(self.sensor_tsdf_weight) \
+                and not self.depth_cue:
+            raise ValueError("sensor_tsdf_weight needs the depth cue (depth_cue=True)")
         if self.sensor_cue_gain is not None and (
                 len(self.sensor_cue_gain) != n
                 or any(not (math.isfinite(g) and g >= 0) for g in self.sensor_cue_gain)):
@@ -253,7 +266,8 @@ def backproject_features(grid: VoxelGrid, coords: Tensor, feats: Tensor,
 
 
 def cue_vote(image_feats: Tensor, band: float) -> Tensor:
-    """The depth cue's occupancy vote: band - |m| where some view sees the voxel, else 0.
+    """The depth cue's occupancy vote: band - |m| where some view knows the voxel's depth
+    (`depth_cue_features`' spread > 0), else 0.
 
     Args:
         image_feats: (N, C + 1 + CUE_CHANNELS) `backproject_features` with a depth cue
@@ -266,9 +280,28 @@ def cue_vote(image_feats: Tensor, band: float) -> Tensor:
     if image_feats.dim() != 2 or image_feats.shape[1] < 1 + CUE_CHANNELS:
         raise ValueError(f"image_feats must be (N, C + 3) with the depth cue, got "
                          f"{tuple(image_feats.shape)}")
-    seen = image_feats[:, -1 - CUE_CHANNELS] > 0
+    seen = image_feats[:, -1] > 0
     mean = image_feats[:, -CUE_CHANNELS]
     return torch.where(seen, band - mean.abs(), torch.zeros_like(mean))
+
+
+def blend_cue_tsdf(tsdf: Tensor, image_feats: Tensor, weight: float) -> Tensor:
+    """The level's TSDF moved towards the one the views' depths imply where some view
+    knows it: (1 - weight) * tsdf + weight * m (`depth_cue_features`' mean m, in the
+    same truncation units).
+
+    Args:
+        tsdf: (N,) float predicted TSDF; image_feats: (N, C + 1 + CUE_CHANNELS)
+            `backproject_features` with a depth cue; weight: in [0, 1].
+    Returns:
+        (N,) float.
+    """
+    if image_feats.dim() != 2 or image_feats.shape[0] != tsdf.shape[0]:
+        raise ValueError(f"image_feats must be ({tsdf.shape[0]}, C + 3), got "
+                         f"{tuple(image_feats.shape)}")
+    seen = image_feats[:, -1] > 0
+    mean = image_feats[:, -CUE_CHANNELS].to(tsdf.dtype)
+    return torch.where(seen, (1.0 - weight) * tsdf + weight * mean, tsdf)
 
 
 def clean_coords(coords: Tensor, grid: VoxelGrid) -> Tensor:
@@ -756,6 +789,10 @@ class CoarseToFineRecon(nn.Module):
                 new_levels.append(indexed.merge(global_coords, h))
                 if gain:
                     logits = logits + gain * cue_vote(img, cfg.bands[i])
+                blend = (cfg.sensor_tsdf_weight[i] if cfg.sensor_tsdf_weight
+                         and depth_from_sensor else 0.0)
+                if blend:
+                    tsdf = blend_cue_tsdf(tsdf, img, blend)
             if i == len(self.levels) - 1 and cfg.fine_occ_threshold and not self.training:
                 logits = logits - cfg.fine_occ_threshold
             prev = LevelOutput(grid, coords, h, logits, tsdf)

@@ -12,14 +12,26 @@ its fragment bounding volume (`eprecon.geometry.volume.fragment_volume`: 96^3 at
 floor at `fbv_z_min_m` when +z is up). At end of stream the last partial window is
 emitted when it has at least `min_fragment_size` (3) keyframes, as `make_fragments`
 keeps it.
+
+With `mvs` (monocular input), each keyframe gets its depth (`FrameMsg.depth_m`) from a
+plane sweep over its neighbouring frames (`eprecon.geometry.mvs`), the frames before it
+and after it: a keyframe waits for the later frames its sources may be among
+(`sources_pending`), a few frames at most, and the stage keeps the last
+2 * `max_frame_gap` + 1 posed frames as small grey images. Its sources are those
+`pick_sources` picks on the whole stream, so the depth is the one
+`eprecon.inference.with_plane_sweep_depth` computes offline.
 """
 
 from __future__ import annotations
+
+import dataclasses
+from collections import deque
 
 import numpy as np
 import torch
 
 from eprecon.data.keyframes import KEYFRAME_RULES, select_keyframes
+from eprecon.geometry.mvs import MvsConfig, grey, sources_pending, view_depth
 from eprecon.geometry.volume import VoxelGrid, fragment_volume
 from pipeline.graph import Stage
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
@@ -36,6 +48,7 @@ class KeyframeStage(Stage):
         max_depth_m, voxel_size_m, dims, snap_voxels: the FBV (see `fragment_volume`).
         fbv_z_min_m: world height of the FBV's floor, for worlds with +z up (the pose
             stage's output); None centres the FBV vertically (unknown gravity).
+        mvs: keyframe depth by plane sweep (see the module docstring); None: none.
         recorder: logs each FBV.
     """
 
@@ -45,7 +58,8 @@ class KeyframeStage(Stage):
                  min_rotation_deg: float = 15.0, min_translation_m: float = 0.1,
                  rule: str = "or", max_depth_m: float = 3.0, voxel_size_m: float = 0.04,
                  dims: tuple[int, int, int] | None = (96, 96, 96), snap_voxels: int = 8,
-                 fbv_z_min_m: float | None = -0.2, recorder: Recorder | None = None) -> None:
+                 fbv_z_min_m: float | None = -0.2, mvs: MvsConfig | None = None,
+                 recorder: Recorder | None = None) -> None:
         if int(fragment_size) < 1:
             raise ValueError(f"fragment_size must be >= 1, got {fragment_size}")
         if not 1 <= int(min_fragment_size) <= int(fragment_size):
@@ -64,9 +78,15 @@ class KeyframeStage(Stage):
         self.snap_voxels = int(snap_voxels)
         self.fbv_z_min_m = fbv_z_min_m
         self.recorder = recorder
-        # State of the stream: the last keyframe's pose, the window being filled.
+        self.mvs = mvs
+        # State of the stream: the last keyframe's pose, the window being filled, and for
+        # the plane sweep the recent posed frames (stream position, grey image, intrinsics,
+        # pose) and the keyframes waiting for later frames (with their stream position).
         self._last_pose: np.ndarray | None = None
         self._pending: list[FrameMsg] = []
+        self._recent: deque = deque(maxlen=2 * mvs.max_frame_gap + 1 if mvs else 1)
+        self._waiting: list[tuple[int, FrameMsg]] = []
+        self._posed = 0
         self._fragment = 0
         self.keyframe_indices: list[int] = []
         self.frames_without_pose = 0
@@ -101,23 +121,59 @@ class KeyframeStage(Stage):
                                   timestamp_s=msg.timestamp_s)
         return msg
 
+    def _with_depth(self, position: int, msg: FrameMsg) -> FrameMsg:
+        """The keyframe at stream `position` with its plane-sweep depth (None without a
+        source), from the recent frames."""
+        assert self.mvs is not None
+        first = self._recent[0][0]
+        got = view_depth([r[1] for r in self._recent], [r[2] for r in self._recent],
+                         np.stack([r[3] for r in self._recent]), position - first, self.mvs)
+        depth, k = got if got is not None else (None, None)
+        return dataclasses.replace(msg, depth_m=depth, depth_intrinsics=k)
+
+    def _add(self, msg: FrameMsg) -> list[KeyframeWindowMsg]:
+        self._pending.append(msg)
+        if len(self._pending) == self.fragment_size:
+            return [self._window()]
+        return []
+
+    def _release(self, final: bool) -> list[KeyframeWindowMsg]:
+        """Sweep the waiting keyframes whose sources are all in (all of them at the end)."""
+        out: list[KeyframeWindowMsg] = []
+        while self._waiting:
+            position, msg = self._waiting[0]
+            first = self._recent[0][0]
+            if not final and sources_pending(np.stack([r[3] for r in self._recent]),
+                                             position - first, self.mvs):
+                break
+            self._waiting.pop(0)
+            out += self._add(self._with_depth(position, msg))
+        return out
+
     def process(self, msg: FrameMsg) -> list[KeyframeWindowMsg]:
         if not isinstance(msg, FrameMsg):
             raise TypeError(f"the keyframe stage takes FrameMsg, got {type(msg).__name__}")
         if msg.world_from_cam is None:
             self.frames_without_pose += 1
             return []
-        if not self.is_keyframe(msg.world_from_cam):
-            return []
-        self._last_pose = msg.world_from_cam
-        self.keyframe_indices.append(msg.index)
-        self._pending.append(msg)
-        if len(self._pending) == self.fragment_size:
-            return [self._window()]
-        return []
+        key = self.is_keyframe(msg.world_from_cam)
+        if key:
+            self._last_pose = msg.world_from_cam
+            self.keyframe_indices.append(msg.index)
+        if self.mvs is None:
+            return self._add(msg) if key else []
+        size = self.mvs.size
+        # The frame's own intrinsics (`view_depth` resizes them, as offline).
+        self._recent.append((self._posed, grey(msg.image, size), msg.intrinsics,
+                             np.asarray(msg.world_from_cam, np.float64)))
+        if key:
+            self._waiting.append((self._posed, msg))
+        self._posed += 1
+        return self._release(final=False)
 
     def finish(self) -> list[KeyframeWindowMsg]:
+        out = self._release(final=True) if self.mvs is not None else []
         if len(self._pending) >= self.min_fragment_size:
-            return [self._window()]
+            out.append(self._window())
         self._pending = []
-        return []
+        return out

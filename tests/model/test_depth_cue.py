@@ -80,6 +80,22 @@ def test_cue_spread_and_unseen_voxels():
     assert torch.allclose(cue[1], torch.zeros(2), atol=2e-3)
 
 
+def test_cue_ignores_unknown_depth():
+    poses = cameras_facing_wall(2)
+    k = K.matrix().expand(2, 3, 3)
+    depth = torch.stack([torch.full((1, 18, 24), 2.0), torch.zeros(1, 18, 24)])
+    depth[0, 0, :, 12:] = 0.0  # the right half of view 0 is a hole too
+    pts = torch.tensor([[-0.1, 2.06, 1.0], [0.4, 2.06, 1.0]])
+    views = project_to_views(pts, poses, k, (18, 24), 4, None)
+    assert views.valid.all()
+    cue = depth_cue_features(depth, views, 0.12)
+    # The first point: view 0 alone knows its depth (view 1's zeros say nothing).
+    assert cue[0, 0] == pytest.approx(-0.5, abs=1e-4)
+    assert cue[0, 1] > 0
+    # The second projects into holes of both views: exactly 0, 0.
+    assert torch.equal(cue[1], torch.zeros(2))
+
+
 def test_cue_bad_input_and_gradient():
     poses = cameras_facing_wall(2)
     k = K.matrix().expand(2, 3, 3)

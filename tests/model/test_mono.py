@@ -13,7 +13,7 @@ from eprecon.model.depth_cue import CUE_CHANNELS, MAX_DEPTH_M, MIN_DEPTH_M
 from eprecon.model.mono import MonoConfig, MonoNet
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
-from eprecon.model.recon import ReconConfig, cue_vote
+from eprecon.model.recon import ReconConfig, blend_cue_tsdf, cue_vote
 from eprecon.model.types import ReconState
 from tests.model.test_network import fragment
 
@@ -124,12 +124,60 @@ def test_init_from_a_model_with_heads_drops_what_the_cue_network_replaces(tmp_pa
 
 
 def test_cue_vote_known_answer_and_bad_input():
-    feats = torch.zeros(4, 5 + 1 + CUE_CHANNELS)
-    feats[:, 5] = torch.tensor([0.0, 0.7, 0.7, 1.1])  # log1p(views): unseen, then seen
-    feats[:, 6] = torch.tensor([0.0, 0.0, -0.8, 0.3])  # the cue's mean TSDF
-    assert torch.allclose(cue_vote(feats, 0.5), torch.tensor([0.0, 0.5, -0.3, 0.2]))
+    feats = torch.zeros(5, 5 + 1 + CUE_CHANNELS)
+    feats[:, 5] = torch.tensor([0.0, 0.7, 0.7, 1.1, 0.7])  # log1p(views)
+    feats[:, 6] = torch.tensor([0.0, 0.0, -0.8, 0.3, 0.0])  # the cue's mean TSDF
+    # The cue's spread: 0 exactly where no view knows the depth (unseen, or the last
+    # voxel: seen, but only through holes of the depth maps).
+    feats[:, 7] = torch.tensor([0.0, 1e-3, 0.2, 0.1, 0.0])
+    assert torch.allclose(cue_vote(feats, 0.5), torch.tensor([0.0, 0.5, -0.3, 0.2, 0.0]))
     with pytest.raises(ValueError):
         cue_vote(torch.zeros(4, 2), 0.5)
+
+
+def test_blend_cue_tsdf_known_answer_and_bad_input():
+    feats = torch.zeros(3, 4 + 1 + CUE_CHANNELS)
+    feats[:, -2] = torch.tensor([0.5, -1.0, 0.9])  # the cue's mean TSDF
+    feats[:, -1] = torch.tensor([0.1, 0.2, 0.0])  # the last voxel: no view knows it
+    tsdf = torch.tensor([-0.5, 1.0, 0.3])
+    got = blend_cue_tsdf(tsdf, feats, 0.75)
+    assert torch.allclose(got, torch.tensor([0.25, -0.5, 0.3]))
+    assert torch.equal(blend_cue_tsdf(tsdf, feats, 0.0), tsdf)
+    with pytest.raises(ValueError):
+        blend_cue_tsdf(tsdf[:2], feats, 0.5)
+    for bad in ((0.5, 0.5), (0.0, 0.0, 1.5)):
+        with pytest.raises(ValueError, match="sensor_tsdf_weight"):
+            ReconConfig(depth_cue=True, sensor_tsdf_weight=bad)
+    with pytest.raises(ValueError, match="depth cue"):
+        ReconConfig(depth_cue=False, sensor_tsdf_weight=(0.0, 0.0, 1.0))
+
+
+def test_measured_depth_moves_the_fine_tsdf_and_predicted_depth_does_not():
+    torch.manual_seed(0)
+    base = _tiny(mono=None)
+    # Every voxel passes children, so that the untrained net reaches the fine level.
+    base = dataclasses.replace(base, recon=dataclasses.replace(
+        base.recon, child_thresholds=(-1e9, -1e9)))
+    net = EPRecon(base).eval()
+    inp = fragment()
+    with torch.no_grad():
+        feats = net.encode(inp.images)
+        prior = net.prior(inp, feats)
+        depth = net.view_depth(feats)
+        plain, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
+        net.recon.config = dataclasses.replace(base.recon, sensor_tsdf_weight=(0.0, 0.0, 1.0))
+        predicted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
+        measured, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth,
+                                depth_from_sensor=True)
+    fine = plain.levels[-1]
+    assert fine.coords.shape[0] > 0
+    assert torch.equal(predicted.levels[-1].tsdf, fine.tsdf)
+    # The coarser levels (weight 0) are as they were; the fine TSDF is the cue's.
+    for a, b in zip(measured.levels[:-1], plain.levels[:-1]):
+        assert torch.equal(a.tsdf, b.tsdf)
+    assert torch.equal(measured.levels[-1].coords, fine.coords)
+    assert not torch.allclose(measured.levels[-1].tsdf, fine.tsdf)
+    assert bool((measured.levels[-1].tsdf.abs() <= 1.0 + 1e-6).all())
 
 
 def test_sensor_cue_gain_config_is_checked():
@@ -168,7 +216,7 @@ def test_sensor_depth_votes_in_the_coarse_logits_and_predicted_depth_does_not():
     assert not torch.allclose(voted.levels[0].occ_logits, plain.levels[0].occ_logits)
 
 
-def test_sensor_depth_replaces_the_prediction_where_it_measured():
+def test_sensor_depth_replaces_the_prediction():
     torch.manual_seed(0)
     net = EPRecon(_tiny(mono=None)).eval()
     inp = fragment()
@@ -180,7 +228,8 @@ def test_sensor_depth_replaces_the_prediction_where_it_measured():
         merged, from_sensor = net.with_sensor_depth(
             dataclasses.replace(inp, depth_m=sensor), predicted)
         out, _ = net(dataclasses.replace(inp, depth_m=sensor), ReconState())
-    assert from_sensor and torch.equal(merged[:, :, :2], predicted[:, :, :2])
+    # Holes stay unknown (0): the cue's prediction is not read there.
+    assert from_sensor and bool((merged[:, :, :2] == 0).all())
     assert bool((merged[:, :, 2:] == 1.25).all())
     # The recon used the merged depth; the output's depth (the cue's loss) is predicted.
     assert torch.equal(out.recon.depth_m, merged) and torch.equal(out.depth_m, predicted)

@@ -12,6 +12,7 @@ import torch
 
 from eprecon.data.readers import open_sequence
 from eprecon.fusion.scene import SceneConfig
+from eprecon.geometry.mvs import MvsConfig
 from eprecon.inference import (
     InferenceConfig,
     load_model,
@@ -76,8 +77,10 @@ def _front(scene: Path, net: EPRecon, recorder: Recorder | None = None) -> list:
     capture = CaptureStage(scene, recorder=recorder)
     pose = make_pose_stage(capture, recorder=recorder)
     mc = net.config
+    # With the plane sweep, as a run builds it (and as InferenceConfig has by default).
     keyframes = KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,
-                              dims=mc.fbv_dims, fbv_z_min_m=-0.2, recorder=recorder)
+                              dims=mc.fbv_dims, fbv_z_min_m=-0.2, mvs=MvsConfig(),
+                              recorder=recorder)
     return [capture, pose, keyframes]
 
 
@@ -256,19 +259,23 @@ def test_voxels_mesh_and_boxes_are_logged_in_world_coordinates(net, windows):
     for (_, pts, _, classes), (_, cue_pts, _, _) in zip(sem, log.voxels["depth_cue"]):
         assert np.array_equal(pts, cue_pts)
         assert classes.shape == (len(pts),) and np.isin(classes, SCANNET20_IDS).all()
-    # The depth cue's points: every second pixel of each view's stride-4 depth map, at
-    # the logged depth along that view's axis.
+    # The depth cue's points: every second pixel of each view's stride-4 depth map whose
+    # depth is known (the plane sweep's rejected pixels are not), each at the logged
+    # depth along some view's axis.
     cue = log.voxels.pop("depth_cue")
     assert [e[0] for e in cue] == [0, 1]
     for fragment, pts, depth, _ in cue:
         frames = windows[fragment].frames
         h, w = net.config.image_size
         per_view = ((h // 4 + 1) // 2) * ((w // 4 + 1) // 2)
-        assert pts.shape == (len(frames) * per_view, 3)
-        assert depth.shape == (len(frames) * per_view,)
-        cam = np.linalg.inv(np.asarray(frames[0].world_from_cam, dtype=np.float64))
-        z = (pts[:per_view].astype(np.float64) @ cam[:3, :3].T + cam[:3, 3])[:, 2]
-        assert np.allclose(z, depth[:per_view], rtol=1e-4, atol=1e-4)
+        assert 0 < pts.shape[0] <= len(frames) * per_view and pts.shape[1] == 3
+        assert depth.shape == (pts.shape[0],) and (depth > 0).all()
+        match = np.zeros(len(pts), bool)
+        for f in frames:
+            cam = np.linalg.inv(np.asarray(f.world_from_cam, dtype=np.float64))
+            z = (pts.astype(np.float64) @ cam[:3, :3].T + cam[:3, 3])[:, 2]
+            match |= np.isclose(z, depth, rtol=1e-4, atol=1e-4)
+        assert match.all()
     for name, entries in log.voxels.items():
         assert [e[0] for e in entries] == [0, 1], name
         for fragment, coords, _, _ in entries:

@@ -1,0 +1,330 @@
+"""Depth of a keyframe from its neighbouring video frames: a plane sweep with ZNCC.
+
+Beyond the paper. The network's depth cues are learnt from 33 generated rooms and do not
+generalise (measured in session 7: log-depth L1 0.22-0.25 on held-out rooms, a constant
+2 m scoring 0.25), while the reconstruction, handed a good depth map, reaches F 0.75
+(session 7, depth images). The frames between keyframes are a stereo rig that is already
+there: the keyframes pan ~15 degrees apart, but neighbouring frames overlap almost
+entirely with a baseline of several centimetres. Measured on the two validation rooms
+(60 x 80, 48 planes, two frames either side, session 8): 88-92 % of the pixels get a
+depth, and of those 95-96 % are within 25 % (median error 2 %; the learnt head: 69 %
+within 25 %). Frames on both sides matter: with past frames only, the image's leading
+edge (where new content enters a panning view) has no match (log-depth L1 0.35 against
+0.11 before filtering). One source a side: 94 % within 25 %.
+
+A classical cost volume, written here because no dependency has one for posed frames on
+CPU (OpenCV's stereo matchers need rectified pairs; COLMAP's patch-match stereo needs
+CUDA):
+
+    depth_m, cost = plane_sweep_depth(ref, sources, k_ref, k_sources,
+                                      world_from_ref, world_from_sources, MvsConfig())
+
+and `pick_sources` chooses the neighbours by baseline, so that the same settings work at
+any frame rate.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+
+@dataclass(frozen=True)
+class MvsConfig:
+    """Settings of the plane sweep.
+
+    Attributes:
+        size: (h, w) the depth map is computed at (the images are resized to it).
+        min_depth_m, max_depth_m: the swept depth range; planes are uniform in inverse
+            depth (equal steps in disparity).
+        num_planes: depth hypotheses (a plane step is ~7 % of depth at 2 m with 48
+            planes from 0.3 to 8 m, and the parabola refines within it: median error 2 %
+            on validation rooms, as with 64 planes; 32 planes lose 1-3 points).
+        ncc_radius: half-size of the ZNCC window, pixels at `size`.
+        aggregate_radius: half-size of the box filter on the cost volume (0: none).
+        max_cost: pixels whose best cost (1 - ZNCC, 0..2) is above this get depth 0
+            (unknown): textureless or occluded, where a wrong depth does more harm than
+            none.
+        min_baseline_m, max_baseline_m, max_rotation_deg: which neighbouring frames may
+            serve as sources (`pick_sources`).
+        sources_per_side: up to this many source frames before and after the keyframe.
+        max_frame_gap: neighbours are searched this many frames away at most.
+    """
+
+    size: tuple[int, int] = (60, 80)
+    min_depth_m: float = 0.3
+    max_depth_m: float = 8.0
+    num_planes: int = 48
+    ncc_radius: int = 2
+    aggregate_radius: int = 2
+    max_cost: float = 0.5
+    min_baseline_m: float = 0.04
+    max_baseline_m: float = 0.4
+    max_rotation_deg: float = 25.0
+    sources_per_side: int = 2
+    max_frame_gap: int = 30
+
+    def __post_init__(self) -> None:
+        if len(self.size) != 2 or min(self.size) < 8:
+            raise ValueError(f"MvsConfig.size must be (h, w) of at least 8, got {self.size}")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ValueError(f"need 0 < min_depth_m < max_depth_m, got {self.min_depth_m}, "
+                             f"{self.max_depth_m}")
+        if self.num_planes < 2 or self.ncc_radius < 1 or self.aggregate_radius < 0:
+            raise ValueError("need num_planes >= 2, ncc_radius >= 1, aggregate_radius >= 0")
+        if not 0 <= self.min_baseline_m < self.max_baseline_m:
+            raise ValueError(f"need 0 <= min_baseline_m < max_baseline_m, got "
+                             f"{self.min_baseline_m}, {self.max_baseline_m}")
+        if self.sources_per_side < 1 or self.max_frame_gap < 1 or not self.max_cost > 0:
+            raise ValueError("need sources_per_side >= 1, max_frame_gap >= 1, max_cost > 0")
+
+
+def _rotation_deg(a: np.ndarray, b: np.ndarray) -> float:
+    r = a[:3, :3].T @ b[:3, :3]
+    return math.degrees(math.acos(float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _check_poses(world_from_cam: np.ndarray, ref: int) -> np.ndarray:
+    poses = np.asarray(world_from_cam, np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"world_from_cam must be (N, 4, 4), got {poses.shape}")
+    if not 0 <= ref < len(poses):
+        raise ValueError(f"ref {ref} is not a frame of {len(poses)}")
+    return poses
+
+
+def _side(poses: np.ndarray, ref: int, step: int, config: MvsConfig) -> tuple[list[int], bool]:
+    """The sources on one side of `ref` (step -1: before, +1: after), and whether more
+    frames on that side could still change them (False: decided)."""
+    side: list[int] = []
+    j = ref + step
+    while len(side) < config.sources_per_side:
+        if abs(j - ref) > config.max_frame_gap:
+            return side, False
+        if not 0 <= j < len(poses):
+            return side, True
+        base = float(np.linalg.norm(poses[j, :3, 3] - poses[ref, :3, 3]))
+        if base > config.max_baseline_m or \
+                _rotation_deg(poses[ref], poses[j]) > config.max_rotation_deg:
+            return side, False
+        if base >= config.min_baseline_m:
+            side.append(j)
+        j += step
+    return side, False
+
+
+def pick_sources(world_from_cam: np.ndarray, ref: int, config: MvsConfig = MvsConfig()
+                 ) -> list[int]:
+    """Indices of the frames that serve as the plane sweep's sources for frame `ref`.
+
+    On each side of `ref`, the nearest frames (at most `max_frame_gap` away) whose
+    baseline to `ref` is within [min_baseline_m, max_baseline_m] and whose rotation is
+    within `max_rotation_deg`, up to `sources_per_side` of them; the search on a side
+    stops at the first frame beyond the baseline or rotation limit. Too short a baseline
+    gives no depth resolution, too long a one (or too much rotation) little overlap.
+
+    Args:
+        world_from_cam: (N, 4, 4) float poses of the sequence's frames, in order, metres.
+        ref: index of the reference frame in it.
+    Returns:
+        source indices, those before `ref` first (possibly empty).
+    """
+    poses = _check_poses(world_from_cam, ref)
+    before, _ = _side(poses, ref, -1, config)
+    after, _ = _side(poses, ref, 1, config)
+    return sorted(before) + after
+
+
+def sources_pending(world_from_cam: np.ndarray, ref: int, config: MvsConfig = MvsConfig()
+                    ) -> bool:
+    """Whether frames after the last of `world_from_cam` could still add a source for
+    `ref` (`pick_sources`): a stream waits for them before it sweeps `ref`."""
+    poses = _check_poses(world_from_cam, ref)
+    return _side(poses, ref, 1, config)[1]
+
+
+def _window_sum(x: Tensor, r: int) -> Tensor:
+    # Sum over a (2r+1)^2 window, zero outside the image: 2 (2r+1) shifted adds of the
+    # padded tensor (r is 1-3 here), ~5x faster on CPU than avg_pool2d at these sizes.
+    h, w = x.shape[-2:]
+    xp = F.pad(x, (r, r, r, r))
+    rows = xp[..., 0:h, :].clone()
+    for i in range(1, 2 * r + 1):
+        rows += xp[..., i:i + h, :]
+    out = rows[..., 0:w].clone()
+    for j in range(1, 2 * r + 1):
+        out += rows[..., j:j + w]
+    return out
+
+
+def _box(x: Tensor, r: int) -> Tensor:
+    """Mean over a (2r+1)^2 window clipped at the borders (avg_pool2d with
+    count_include_pad=False), of (N, C, h, w) float."""
+    count = _window_sum(torch.ones((1, 1, *x.shape[-2:]), dtype=x.dtype), r)
+    return _window_sum(x, r) / count
+
+
+def plane_sweep_depth(ref: Tensor, sources: Tensor, k_ref: Tensor, k_sources: Tensor,
+                      world_from_ref: Tensor, world_from_sources: Tensor,
+                      config: MvsConfig = MvsConfig()) -> tuple[Tensor, Tensor]:
+    """Depth of the reference view by a fronto-parallel plane sweep.
+
+    Each plane's depth warps every source onto the reference; the cost is 1 - ZNCC over a
+    (2r+1)^2 window, averaged over the sources that see the pixel, box-filtered, and the
+    best plane wins (refined to sub-plane precision by a parabola through its
+    neighbours' costs).
+
+    Args:
+        ref: (h, w) float grey image in [0, 1] at `config.size`.
+        sources: (S, h, w) float grey images, same size.
+        k_ref: (3, 3) float intrinsics of the reference at that size, pixels.
+        k_sources: (S, 3, 3) float intrinsics of the sources.
+        world_from_ref: (4, 4) float pose, metres, OpenCV camera axes.
+        world_from_sources: (S, 4, 4) float poses.
+    Returns:
+        depth_m: (h, w) float32 z-depth, metres; 0 where unknown (no source sees the
+        pixel, or its best cost is above `config.max_cost`).
+        cost: (h, w) float32 best cost (2 where no source sees the pixel).
+    """
+    if ref.dim() != 2:
+        raise ValueError(f"ref must be (h, w), got {tuple(ref.shape)}")
+    h, w = ref.shape
+    if sources.dim() != 3 or tuple(sources.shape[1:]) != (h, w):
+        raise ValueError(f"sources must be (S, {h}, {w}), got {tuple(sources.shape)}")
+    s = sources.shape[0]
+    if s < 1:
+        raise ValueError("the plane sweep needs at least one source view")
+    if tuple(k_ref.shape) != (3, 3) or tuple(k_sources.shape) != (s, 3, 3):
+        raise ValueError(f"intrinsics must be (3, 3) and ({s}, 3, 3), got "
+                         f"{tuple(k_ref.shape)} and {tuple(k_sources.shape)}")
+    if tuple(world_from_ref.shape) != (4, 4) or tuple(world_from_sources.shape) != (s, 4, 4):
+        raise ValueError(f"poses must be (4, 4) and ({s}, 4, 4), got "
+                         f"{tuple(world_from_ref.shape)} and {tuple(world_from_sources.shape)}")
+    dt = torch.float32
+    ref, sources = ref.to(dt), sources.to(dt)
+    v, u = torch.meshgrid(torch.arange(h, dtype=dt), torch.arange(w, dtype=dt), indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)  # (P, 3)
+    rays = pix @ torch.linalg.inv(k_ref.to(dt)).T  # (P, 3), z = 1
+    # Source-from-reference transforms: a point x_ref = d * ray maps to R x_ref + t in
+    # the source camera.
+    src_from_ref = torch.linalg.inv(world_from_sources.to(torch.float64)) @ \
+        world_from_ref.to(torch.float64)
+    rot = src_from_ref[:, :3, :3].to(dt)
+    trans = src_from_ref[:, :3, 3].to(dt)
+    r = config.ncc_radius
+    a = ref[None, None]
+    mu_a = _box(a, r)
+    sd_a = (_box(a * a, r) - mu_a * mu_a).clamp_min(1e-6).sqrt()
+    # Per source, a plane point d * ray projects to pixel (q0 / q2, q1 / q2) with
+    # q = d * (K_s R ray) + K_s t: two products per plane, no matrix product.
+    k_s = k_sources.to(dt)
+    proj = [(rays @ rot[i].T @ k_s[i].T, k_s[i] @ trans[i]) for i in range(s)]
+    sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
+
+    def sweep(inv_depth: Tensor) -> tuple[Tensor, Tensor]:
+        # inv_depth: (D, P) hypotheses per pixel -> (D, h, w) cost, (h, w) sources seen.
+        n = inv_depth.shape[0]
+        depth = 1.0 / inv_depth
+        cost_sum = torch.zeros((n, h, w), dtype=dt)
+        seen = torch.zeros((n, h, w), dtype=dt)
+        for i in range(s):
+            a_i, b_i = proj[i]
+            z = depth * a_i[:, 2] + b_i[2]  # (D, P)
+            zc = z.clamp_min(1e-6)
+            gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
+            gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
+            grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
+            ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
+            b = F.grid_sample(sources[i][None, None].expand(n, 1, h, w), grid,
+                              mode="bilinear", padding_mode="border", align_corners=True)
+            # One box filter over the three window sums ZNCC needs.
+            mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1), r).unbind(1)
+            mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
+            sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
+            ncc = (mu_ab - mu_a * mu_b) / (sd_a * sd_b)
+            c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
+            cost_sum += torch.where(ok, c, torch.zeros_like(c))
+            seen += ok.to(dt)
+        cost = torch.where(seen > 0, cost_sum / seen.clamp_min(1.0),
+                           torch.full_like(cost_sum, 2.0))
+        if config.aggregate_radius > 0:
+            cost = _box(cost[:, None], config.aggregate_radius)[:, 0]
+        return cost, seen.amax(0)
+
+    def best_of(cost: Tensor, inv: Tensor, step: Tensor | float) -> tuple[Tensor, Tensor]:
+        # The best hypothesis, moved to the vertex of the parabola through it and its two
+        # neighbours (hypotheses are equally spaced in inverse depth, `step` apart).
+        n = cost.shape[0]
+        best_cost, best = cost.min(0)
+        lo, hi = (best - 1).clamp_min(0), (best + 1).clamp_max(n - 1)
+        c0 = cost.gather(0, lo[None])[0]
+        c2 = cost.gather(0, hi[None])[0]
+        denom = c0 - 2 * best_cost + c2
+        inner = (best > 0) & (best < n - 1) & (denom > 1e-6)
+        shift = torch.where(inner, 0.5 * (c0 - c2) / denom.clamp_min(1e-6),
+                            torch.zeros_like(denom)).clamp(-0.5, 0.5)
+        chosen = inv.reshape(n, h, w).gather(0, best[None])[0]
+        return chosen + shift * step, best_cost
+
+    n = config.num_planes
+    inv_lo, inv_hi = 1.0 / config.max_depth_m, 1.0 / config.min_depth_m
+    planes = torch.linspace(inv_hi, inv_lo, n, dtype=dt)
+    step = float(planes[1] - planes[0])
+    inv0 = planes[:, None].expand(n, h * w)
+    cost, seen = sweep(inv0)
+    inv_best, best_cost = best_of(cost, inv0, step)
+    depth = 1.0 / inv_best.clamp(inv_lo * 0.5, inv_hi * 2.0)
+    known = (seen > 0) & (best_cost <= config.max_cost)
+    depth = torch.where(known, depth, torch.zeros_like(depth))
+    return depth.float(), best_cost.float()
+
+
+def grey(image: np.ndarray, size: tuple[int, int]) -> Tensor:
+    """(H, W, 3) uint8 RGB -> (h, w) float32 grey in [0, 1] at `size` = (h, w)."""
+    import cv2
+
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be (H, W, 3), got {image.shape}")
+    g = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    h, w = size
+    if g.shape != (h, w):
+        interp = cv2.INTER_AREA if h < g.shape[0] else cv2.INTER_LINEAR
+        g = cv2.resize(g, (w, h), interpolation=interp)
+    return torch.from_numpy(g.astype(np.float32) / 255.0)
+
+
+def view_depth(images: Sequence[np.ndarray], intrinsics: Sequence, world_from_cam: np.ndarray,
+               ref: int, config: MvsConfig = MvsConfig()) -> tuple[np.ndarray, object] | None:
+    """Depth of frame `ref` of a posed sequence from its neighbours (`pick_sources`).
+
+    Args:
+        images: the sequence's (H, W, 3) uint8 RGB images, or their (h, w) `grey` images at
+            `config.size` (only `ref` and its sources are read).
+        intrinsics: their `eprecon.geometry.camera.Intrinsics`.
+        world_from_cam: (N, 4, 4) float poses, metres.
+    Returns:
+        ((h, w) float32 metres at `config.size`, 0 = unknown; the `Intrinsics` of that
+        grid), or None when no neighbour qualifies as a source.
+    """
+    src = pick_sources(world_from_cam, ref, config)
+    if not src:
+        return None
+    h, w = config.size
+    k_ref = intrinsics[ref].resized(w, h)
+    ks = [intrinsics[j].resized(w, h) for j in src]
+    poses = torch.from_numpy(np.asarray(world_from_cam, np.float64))
+    def g(i: int) -> Tensor:
+        im = images[i]
+        return im if isinstance(im, Tensor) else grey(im, config.size)
+
+    depth, _ = plane_sweep_depth(
+        g(ref), torch.stack([g(j) for j in src]),
+        k_ref.matrix(torch.float32), torch.stack([k.matrix(torch.float32) for k in ks]),
+        poses[ref], poses[src], config)
+    return depth.numpy(), k_ref

@@ -1,0 +1,168 @@
+"""Plane-sweep depth: source choice, bad input, shapes, known answers on a textured plane."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from eprecon.geometry.camera import Intrinsics
+from eprecon.geometry.mvs import (
+    MvsConfig,
+    grey,
+    pick_sources,
+    plane_sweep_depth,
+    sources_pending,
+    view_depth,
+)
+
+K = Intrinsics(72.0, 72.0, 39.5, 29.5, 80, 60)
+CFG = MvsConfig(size=(60, 80), num_planes=48)
+
+
+def _pose(x: float, yaw_deg: float = 0.0) -> np.ndarray:
+    """world_from_cam: camera at (x, 0, 0) looking down +z, turned about its y axis."""
+    t = math.radians(yaw_deg)
+    p = np.eye(4)
+    p[:3, :3] = [[math.cos(t), 0, math.sin(t)], [0, 1, 0], [-math.sin(t), 0, math.cos(t)]]
+    p[0, 3] = x
+    return p
+
+
+def _texture(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    # A smooth, non-repeating pattern in plane coordinates (metres).
+    return 0.5 + 0.2 * np.sin(23 * x + 3 * np.sin(11 * y)) + 0.2 * np.cos(17 * y + 5 * x * x)
+
+
+def _render_plane(pose: np.ndarray, depth_m: float) -> np.ndarray:
+    """(60, 80) grey image of the plane z = depth_m (world) seen by a camera at `pose`."""
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1)
+    d = rays @ pose[:3, :3].T
+    s = (depth_m - pose[2, 3]) / d[..., 2]
+    pts = pose[:3, 3] + d * s[..., None]
+    return _texture(pts[..., 0], pts[..., 1]).astype(np.float32)
+
+
+def _sweep(ref_pose, src_poses, depth_m=2.0, config=CFG):
+    ref = torch.from_numpy(_render_plane(ref_pose, depth_m))
+    src = torch.stack([torch.from_numpy(_render_plane(p, depth_m)) for p in src_poses])
+    k = K.matrix(torch.float32)
+    return plane_sweep_depth(ref, src, k, k.expand(len(src_poses), 3, 3),
+                             torch.from_numpy(ref_pose),
+                             torch.from_numpy(np.stack(src_poses)), config)
+
+
+def test_known_plane_depth():
+    depth, cost = _sweep(_pose(0.0), [_pose(-0.1), _pose(0.1)], depth_m=2.0)
+    assert depth.shape == (60, 80) and depth.dtype == torch.float32
+    assert cost.shape == (60, 80)
+    inner = depth[8:-8, 8:-8]
+    known = inner > 0
+    assert known.float().mean() > 0.9
+    rel = (inner[known] / 2.0 - 1.0).abs()
+    assert float(rel.median()) < 0.02
+    assert float((rel < 0.05).float().mean()) > 0.9
+
+
+def test_known_depth_other_distance():
+    depth, _ = _sweep(_pose(0.0), [_pose(-0.08), _pose(0.08)], depth_m=1.2)
+    inner = depth[8:-8, 8:-8]
+    assert float((inner[inner > 0] / 1.2 - 1.0).abs().median()) < 0.02
+
+
+def test_no_overlap_gives_unknown():
+    # A source looking the other way sees none of the reference's pixels.
+    ref = torch.rand(60, 80)
+    k = K.matrix(torch.float32)
+    away = torch.from_numpy(_pose(0.1, yaw_deg=180.0))[None]
+    depth, cost = plane_sweep_depth(ref, torch.rand(1, 60, 80), k, k[None],
+                                    torch.from_numpy(_pose(0.0)), away, CFG)
+    assert bool((depth == 0).all())
+    assert bool((cost == 2.0).all())
+
+
+def test_max_cost_rejects_noise():
+    # Independent noise matches at no depth: most pixels are rejected.
+    torch.manual_seed(0)
+    k = K.matrix(torch.float32)
+    depth, _ = plane_sweep_depth(torch.rand(60, 80), torch.rand(2, 60, 80), k,
+                                 k.expand(2, 3, 3), torch.from_numpy(_pose(0.0)),
+                                 torch.from_numpy(np.stack([_pose(-0.1), _pose(0.1)])),
+                                 MvsConfig(size=(60, 80), max_cost=0.3))
+    assert float((depth > 0).float().mean()) < 0.2
+
+
+def test_bad_input():
+    k = K.matrix(torch.float32)
+    p = torch.eye(4)
+    with pytest.raises(ValueError, match="ref must be"):
+        plane_sweep_depth(torch.rand(1, 60, 80), torch.rand(1, 60, 80), k, k[None], p, p[None])
+    with pytest.raises(ValueError, match="sources must be"):
+        plane_sweep_depth(torch.rand(60, 80), torch.rand(1, 60, 70), k, k[None], p, p[None])
+    with pytest.raises(ValueError, match="at least one source"):
+        plane_sweep_depth(torch.rand(60, 80), torch.rand(0, 60, 80), k, k[:0], p, p[:0])
+    with pytest.raises(ValueError, match="intrinsics"):
+        plane_sweep_depth(torch.rand(60, 80), torch.rand(2, 60, 80), k, k[None], p, p[None])
+    with pytest.raises(ValueError, match="poses"):
+        plane_sweep_depth(torch.rand(60, 80), torch.rand(1, 60, 80), k, k[None], p, p)
+    with pytest.raises(ValueError, match="min_depth_m"):
+        MvsConfig(min_depth_m=2.0, max_depth_m=1.0)
+    with pytest.raises(ValueError, match="size"):
+        MvsConfig(size=(4, 80))
+    with pytest.raises(ValueError, match="baseline"):
+        MvsConfig(min_baseline_m=0.5, max_baseline_m=0.4)
+    with pytest.raises(ValueError, match="must be"):
+        grey(np.zeros((60, 80), np.uint8), (30, 40))
+
+
+def test_pick_sources_by_baseline():
+    poses = np.stack([_pose(0.03 * i) for i in range(20)])
+    cfg = MvsConfig(min_baseline_m=0.05, max_baseline_m=0.2, sources_per_side=2)
+    # Frames 2 apart (0.06 m) and 3 apart qualify; 1 apart (0.03 m) is too short.
+    assert pick_sources(poses, 10, cfg) == [7, 8, 12, 13]
+    # At the start of the sequence only the later side exists.
+    assert pick_sources(poses, 0, cfg) == [2, 3]
+    # A limit on the search: nothing within one frame qualifies.
+    assert pick_sources(poses, 10, MvsConfig(min_baseline_m=0.05, max_frame_gap=1)) == []
+    with pytest.raises(ValueError, match="not a frame"):
+        pick_sources(poses, 20, cfg)
+    with pytest.raises(ValueError, match=r"\(N, 4, 4\)"):
+        pick_sources(poses[:, :3], 0, cfg)
+
+
+def test_pick_sources_stops_at_large_rotation():
+    poses = np.stack([_pose(0.06 * i, yaw_deg=0.0 if i < 3 else 40.0) for i in range(6)])
+    assert pick_sources(poses, 1, MvsConfig(max_rotation_deg=25.0)) == [0, 2]
+
+
+def test_view_depth_of_a_sequence():
+    poses = np.stack([_pose(0.05 * (i - 2)) for i in range(5)])
+    images = []
+    for p in poses:
+        g = _render_plane(p, 2.0)
+        images.append(np.repeat((g * 255).round().astype(np.uint8)[..., None], 3, -1))
+    ks = [K] * 5
+    got = view_depth(images, ks, poses, 2, CFG)
+    assert got is not None
+    depth, k = got
+    assert depth.shape == CFG.size and (k.width, k.height) == (80, 60)
+    inner = depth[8:-8, 8:-8]
+    assert float(np.median(inner[inner > 0])) == pytest.approx(2.0, rel=0.03)
+    # A lone frame has no neighbour: no depth.
+    assert view_depth(images[:1], ks[:1], poses[:1], 0, CFG) is None
+
+
+def test_sources_pending_until_the_later_side_is_decided():
+    poses = np.stack([_pose(0.03 * i) for i in range(20)])
+    cfg = MvsConfig(min_baseline_m=0.05, max_baseline_m=0.2, sources_per_side=2)
+    # Sources of 10 are 7, 8, 12, 13: with frames up to 12 only, 13 may still come.
+    assert sources_pending(poses[:13], 10, cfg)
+    assert not sources_pending(poses[:14], 10, cfg)
+    assert pick_sources(poses[:14], 10, cfg) == pick_sources(poses, 10, cfg)
+    # A frame beyond the baseline limit decides the side too.
+    far = np.concatenate([poses[:12], [_pose(5.0)]])
+    assert not sources_pending(far, 10, cfg)
+    assert pick_sources(far, 10, cfg) == [7, 8]
