@@ -157,6 +157,40 @@ def run_preset(net, samples, oracle: bool, bf16: bool, threads: int) -> dict:
     return {"ms": med, "voxels": voxels}
 
 
+def with_plane_sweep(data: Path, scene: str, samples: list, image_size: tuple[int, int]
+                     ) -> tuple[list, list[float]]:
+    """The samples with their keyframes' plane-sweep depth as `FragmentInput.depth_m`, and
+    the milliseconds each fragment's sweeps took (at the current thread count)."""
+    import numpy as np
+
+    from eprecon.data.frames import on_colour_grid
+    from eprecon.geometry.mvs import MvsConfig, view_depth
+    from eprecon.train.dataset import _SceneFrames
+
+    frames = _SceneFrames(data / scene, load_depth=False, load_labels=False)
+    ids = np.array(sorted(frames.color))
+    loaded = frames.frames(ids)
+    images = [f[0] for f in loaded]
+    ks = [f[1] for f in loaded]
+    poses = np.stack([f[2] for f in loaded])
+    position = {int(i): n for n, i in enumerate(ids)}
+    mvs = MvsConfig()
+    size = (image_size[0] // 4, image_size[1] // 4)
+    out, ms = [], []
+    for s in samples:
+        t = time.perf_counter()
+        maps = []
+        for fid in s.frame_ids.tolist():
+            n = position[int(fid)]
+            got = view_depth(images, ks, poses, n, mvs)
+            maps.append(np.zeros(size, np.float32) if got is None
+                        else on_colour_grid(got[0], ks[n], got[1], size))
+        ms.append((time.perf_counter() - t) * 1e3)
+        depth = torch.from_numpy(np.stack(maps)).unsqueeze(1)
+        out.append(dataclasses.replace(s, input=dataclasses.replace(s.input, depth_m=depth)))
+    return out, ms
+
+
 def count_flops(net, sample, oracle: bool) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -178,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="occupancy oracle for every preset (ground-truth voxel counts)")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    parser.add_argument("--no-mvs", action="store_true",
+                        help="without the keyframes' plane-sweep depth")
     args = parser.parse_args(argv)
 
     from eprecon.model.checkpoint import load_checkpoint
@@ -214,10 +250,19 @@ def main(argv: list[str] | None = None) -> int:
                     net = EPRecon(trained[1])
                     net.load_state_dict(trained[0].state_dict())
                 torch.set_num_threads(threads)
-                flops = count_flops(net.eval() if not oracle else net.train(), samples[0],
-                                    oracle)
-                res = run_preset(net, samples, oracle, prec == "bf16", threads)
+                run_samples, sweep_ms = samples, None
+                if not args.no_mvs:
+                    run_samples, sweep_ms = with_plane_sweep(args.data, scene, samples,
+                                                             cfg.image_size)
+                flops = count_flops(net.eval() if not oracle else net.train(),
+                                    run_samples[0], oracle)
+                res = run_preset(net, run_samples, oracle, prec == "bf16", threads)
                 ms = res["ms"]
+                if sweep_ms is not None:
+                    # Before the network, as in a run (the keyframe stage).
+                    body = sweep_ms[1:] if len(sweep_ms) > 1 else sweep_ms
+                    ms = {"plane sweep": statistics.median(body), **ms}
+                    ms["total"] += ms["plane sweep"]
                 pct = flops / (ms["total"] / 1e3) / (peaks[(threads, prec)] * 1e9) * 100
                 table.append((name + (" (oracle)" if oracle else ""), prec, threads, ms,
                               flops, pct, res["voxels"]))

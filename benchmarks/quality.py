@@ -48,6 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sensor-depth", action="store_true",
                         help="RGB-D: the depth cue takes the scenes' depth images "
                              "(InferenceConfig.sensor_depth); default monocular")
+    parser.add_argument("--no-mvs", action="store_true",
+                        help="monocular without the keyframes' plane-sweep depth "
+                             "(InferenceConfig.mvs None: the network's own depth cue)")
     parser.add_argument("--only", default=None,
                         help="comma-separated variant names to run (default: all)")
     args = parser.parse_args(argv)
@@ -109,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         for scene in scenes:
             t = time.perf_counter()
-            pred = predict_scene_dir(model, scene, out, sensor_depth=args.sensor_depth)
+            pred = predict_scene_dir(model, scene, out, sensor_depth=args.sensor_depth,
+                                     mvs=not args.no_mvs)
             print(f"[{name}] {scene.name}: reconstructed in {time.perf_counter() - t:.1f} s",
                   flush=True)
             pairs.append((pred, scene))

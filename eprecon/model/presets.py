@@ -44,10 +44,16 @@
   main backbone's head labelled only walls and floor), whose depth head is left out
   (trained on the same views its depth did not generalise: validation log-depth L1
   0.22-0.25, against 0.25 for a constant 2 m); with RGB-D input
-  (`FragmentInput.depth_m`) the sensor's depth votes in every level's occupancy
-  (`sensor_cue_gain`, chosen on validation rooms: the trained levels barely read the
-  depth cue, so without the vote a perfect depth changes little). The FBV and voxel
-  sizes are the paper's, so geometry and ground truth are shared.
+  (`FragmentInput.depth_m`: a sensor's, or monocular, by default, the keyframes'
+  plane-sweep depth from their neighbouring frames, `eprecon.geometry.mvs`) the
+  measured depth votes in every level's occupancy (`sensor_cue_gain`) and the fine
+  TSDF moves 3/4 of the way to the one it implies (`sensor_tsdf_weight`): the trained
+  levels barely read the depth cue, so without the vote a perfect depth changes little.
+  Both were chosen on the validation rooms (session 8: plane-sweep depth, F 0.51 without
+  the TSDF blend, 0.659 with it; gains (32, 64, 8) 0.659, (16, 32, 8) 0.664,
+  (8, 16, 8) 0.669, (4, 8, 8) 0.613; with the depth images, (32, 64, 4) 0.873 and
+  (8, 16, 8) 0.864). The FBV and voxel sizes are the paper's, so geometry and ground
+  truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
 
@@ -77,7 +83,8 @@ PRESETS: dict[str, ModelConfig] = {
         recon=ReconConfig(channels=(48, 24, 16), occupancy_band=(0.5, 0.5, 1.0),
                           train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True,
                           depth_cue=True, child_max_abs_tsdf=(0.54, 0.6),
-                          sensor_cue_gain=(32.0, 64.0, 4.0)),
+                          sensor_cue_gain=(8.0, 16.0, 8.0),
+                          sensor_tsdf_weight=(0.0, 0.0, 0.75)),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32, semantic_weight=0.5, semantic_from="voxels",
                                 semantic_cue=True, semantic_cue_context=True,

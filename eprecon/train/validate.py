@@ -35,17 +35,21 @@ METRICS = ("fscore", "precision", "recall", "miou", "ap50", "pq")
 
 
 def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
-                      fragment_size: int = 9, sensor_depth: bool = False) -> Path:
+                      fragment_size: int = 9, sensor_depth: bool = False,
+                      mvs: bool = True) -> Path:
     """Reconstruct one scene folder (any reader layout) and write its prediction folder;
-    with `sensor_depth`, from its depth images too (`InferenceConfig.sensor_depth`)."""
+    with `sensor_depth`, from its depth images too (`InferenceConfig.sensor_depth`);
+    without `mvs`, without the keyframes' plane-sweep depth (`InferenceConfig.mvs`)."""
     from eprecon.data.readers import open_sequence
     from eprecon.eval.evaluate import save_prediction
     from eprecon.fusion.scene import SceneConfig
+    from eprecon.geometry.mvs import MvsConfig
     from eprecon.inference import InferenceConfig, reconstruct_sequence, views_of_reader
 
     reader = open_sequence(scene_dir, load_depth=sensor_depth, load_labels=False)
     views = views_of_reader(reader)
     config = InferenceConfig(fragment_size=fragment_size, sensor_depth=sensor_depth,
+                             mvs=MvsConfig() if mvs else None,
                              fbv_z_min_m=-0.2 if reader.up_axis == "+z" else None,
                              scene=SceneConfig(voxel_size_m=model.config.voxel_size_m))
     device = next(model.parameters()).device

@@ -405,6 +405,36 @@ def test_sensor_depth_run_uses_the_depth_images_and_replays_bit_for_bit(
     assert code == 0, rep + err
 
 
+def test_monocular_runs_sweep_the_keyframes_depth_unless_no_mvs(
+        runs, scene, checkpoint, tmp_path, capsys):
+    # The default run: every keyframe window carries the plane sweep's depth maps, and
+    # the recording replays bit for bit with the run's settings (run_config's mvs).
+    assert _summary(runs["sync"])["mvs"] is True
+    windows = list(read_tensors(runs["sync"] / "recording.mcap",
+                                paths.tensor_topic("keyframes")))
+    assert windows
+    for w in windows:
+        depth = w.tensors["depth_m"]
+        assert depth.ndim == 3 and depth.shape[1:] == (60, 80)
+        known = depth[depth > 0]
+        # The test room's surfaces lie 0.3-8 m away; most pixels get a depth.
+        assert known.size > 0.5 * depth.size and known.min() >= 0.3 - 1e-3
+    code, rep, err = _run_cmd(capsys, "replay", runs["sync"] / "recording.mcap", "--report",
+                              tmp_path / "replay.json")
+    assert code == 0, rep + err
+    out = tmp_path / "no_mvs"
+    code, _, err = _run(capsys, scene, "--out", out, "--checkpoint", checkpoint, "--no-mvs",
+                        "--no-rrd", "--sync", "--threads", "1")
+    assert code == 0, err
+    assert _summary(out)["mvs"] is False
+    plain = next(iter(read_tensors(out / "recording.mcap", paths.tensor_topic("keyframes"))))
+    assert "depth_m" not in plain.tensors
+    a = next(iter(read_tensors(out / "recording.mcap", paths.tensor_topic("recon")))).tensors
+    b = next(iter(read_tensors(runs["sync"] / "recording.mcap",
+                               paths.tensor_topic("recon")))).tensors
+    assert not np.array_equal(a["depth_m"], b["depth_m"])
+
+
 def _run_cmd(capsys, *args: object) -> tuple[int, str, str]:
     code = main([str(a) for a in args])
     captured = capsys.readouterr()
