@@ -46,14 +46,16 @@
   0.22-0.25, against 0.25 for a constant 2 m); with RGB-D input
   (`FragmentInput.depth_m`: a sensor's, or monocular, by default, the keyframes'
   plane-sweep depth from their neighbouring frames, `eprecon.geometry.mvs`) the
-  measured depth votes in every level's occupancy (`sensor_cue_gain`) and the fine
-  TSDF moves 3/4 of the way to the one it implies (`sensor_tsdf_weight`): the trained
-  levels barely read the depth cue, so without the vote a perfect depth changes little.
-  Both were chosen on the validation rooms (session 8: plane-sweep depth, F 0.51 without
-  the TSDF blend, 0.659 with it; gains (32, 64, 8) 0.659, (16, 32, 8) 0.664,
-  (8, 16, 8) 0.669, (4, 8, 8) 0.613; with the depth images, (32, 64, 4) 0.873 and
-  (8, 16, 8) 0.864). The FBV and voxel sizes are the paper's, so geometry and ground
-  truth are shared.
+  measured depth votes in every level's occupancy (`sensor_cue_gain`) and every
+  level's TSDF moves 3/4 of the way to the one it implies (`sensor_tsdf_weight`): the
+  trained levels barely read the depth cue, so without the vote a perfect depth changes
+  little. Both were chosen on the validation rooms (session 8: plane-sweep depth, F 0.51
+  without the TSDF blend, 0.659 with it at the fine level alone; gains (32, 64, 8)
+  0.659, (16, 32, 8) 0.664, (8, 16, 8) 0.669, (4, 8, 8) 0.613; with the depth images,
+  (32, 64, 4) 0.873 and (8, 16, 8) 0.864); the blend at the coarse and medium levels
+  leaves F as it is (0.668) and lets `child_max_abs_tsdf` read the measured geometry
+  (without the blend the limits cost F: 0.521), so fewer voxels reach the finer levels.
+  The FBV and voxel sizes are the paper's, so geometry and ground truth are shared.
 - `tiny`: for tests: every part present, everything small.
 """
 
@@ -84,7 +86,7 @@ PRESETS: dict[str, ModelConfig] = {
                           train_max_voxels=(None, 24576, 49152), unobserved_as_empty=True,
                           depth_cue=True, child_max_abs_tsdf=(0.54, 0.6),
                           sensor_cue_gain=(8.0, 16.0, 8.0),
-                          sensor_tsdf_weight=(0.0, 0.0, 0.75)),
+                          sensor_tsdf_weight=(0.75, 0.75, 0.75)),
         panoptic=PanopticConfig(num_queries=40, num_blocks=3, hidden=32, heads=4, ffn=128,
                                 pe_dims=32, semantic_weight=0.5, semantic_from="voxels",
                                 semantic_cue=True, semantic_cue_context=True,

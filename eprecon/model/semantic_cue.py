@@ -85,8 +85,9 @@ class SemanticHead2D(nn.Module):
 
 def view_weights(views: ViewSamples, depth_m: Tensor | None) -> Tensor:
     """(V, N) float weight of each view for each voxel: 1 where the view sees the voxel
-    and (with depth maps) the voxel is not hidden behind the view's surface, else 0; a
-    voxel hidden in every view that sees it falls back to all of them.
+    and (with depth maps) the voxel is not hidden behind the view's surface (or the
+    view's depth there is unknown, 0), else 0; a voxel hidden in every view that sees it
+    falls back to all of them.
 
     Args:
         views: the voxels' `ViewSamples`.
@@ -99,7 +100,11 @@ def view_weights(views: ViewSamples, depth_m: Tensor | None) -> Tensor:
         raise ValueError(f"depth_m must be ({views.grid.shape[0]}, 1, h, w), got "
                          f"{tuple(depth_m.shape)}")
     d = sample_features(depth_m, views.grid)[..., 0].to(views.depth.dtype)  # (V, N)
-    seen = (views.depth <= d * (1.0 + OCCLUSION_REL) + OCCLUSION_ABS_M).to(valid.dtype)
+    # Where the depth is unknown (0: a measured map's holes) nothing says the voxel is
+    # hidden: the view counts.
+    known = sample_features((depth_m > 0).to(depth_m.dtype), views.grid)[..., 0] > 0.999
+    seen = ((views.depth <= d * (1.0 + OCCLUSION_REL) + OCCLUSION_ABS_M) | ~known
+            ).to(valid.dtype)
     w = valid * seen
     none = w.sum(0, keepdim=True) <= 0
     return torch.where(none, valid, w)

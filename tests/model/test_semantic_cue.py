@@ -123,6 +123,12 @@ def test_occluded_views_are_left_out():
     # Hidden in every view: all the views that see it count again.
     both = torch.full((2, 1, 18, 24), 1.0)
     assert view_weights(views, both)[:, 0].tolist() == [1.0, 1.0]
+    # Unknown depth (0, a hole of a measured map) hides nothing: view 1 counts beside
+    # view 0's measured surface behind the voxel.
+    holes = torch.stack([torch.full((1, 18, 24), 3.0), torch.zeros(1, 18, 24)])
+    assert view_weights(views, holes)[:, 0].tolist() == [1.0, 1.0]
+    holes[0] = 1.0  # view 0 hides it, view 1 does not know: view 1 alone
+    assert view_weights(views, holes)[:, 0].tolist() == [0.0, 1.0]
     with pytest.raises(ValueError, match="depth_m"):
         view_weights(views, torch.ones(2, 18, 24))
 
