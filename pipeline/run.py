@@ -38,6 +38,7 @@ import resource
 import secrets
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -448,10 +449,12 @@ def run(config: RunConfig) -> RunSummary:
     net, checkpoint = _load_net(config)
     mc = net.config
     mvs = MvsConfig() if config.mvs and not config.sensor_depth else None
+    # One gate for the model stages and the keyframe stage's sweeps (all compute-bound).
+    gate = None if config.overlap_model else threading.Lock()
     keyframes = KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,
                               dims=tuple(mc.fbv_dims),
                               fbv_z_min_m=-0.2 if getattr(pose, "z_up", False) else None,
-                              mvs=mvs)
+                              mvs=mvs, sweep_gate=gate)
     fusion = FusionStage(SceneConfig(voxel_size_m=mc.voxel_size_m))
 
     staging = _prepare_out_dir(out)
@@ -465,7 +468,7 @@ def run(config: RunConfig) -> RunSummary:
     # written; they log through their `recorder` attribute.
     capture.recorder = pose.recorder = keyframes.recorder = fusion.recorder = recorder
     models = model_stages(net, bf16=config.bf16, recorder=recorder,
-                          serialize=not config.overlap_model)
+                          serialize=not config.overlap_model, gate=gate)
     stages = [capture, pose, keyframes, *models, fusion]
 
     progress = sys.stderr.isatty() if config.progress is None else config.progress

@@ -24,7 +24,9 @@ and after it: a keyframe waits for the later frames its sources may be among
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import threading
 from collections import deque
 
 import numpy as np
@@ -49,6 +51,9 @@ class KeyframeStage(Stage):
         fbv_z_min_m: world height of the FBV's floor, for worlds with +z up (the pose
             stage's output); None centres the FBV vertically (unknown gravity).
         mvs: keyframe depth by plane sweep (see the module docstring); None: none.
+        sweep_gate: held during each sweep only (the model stages' gate, `model_stages`: a
+            sweep is compute-bound, and beside the model on 2 cores both run at half
+            speed). Not the stage's `gate`, which the graph would hold for every frame.
         recorder: logs each FBV.
     """
 
@@ -59,6 +64,7 @@ class KeyframeStage(Stage):
                  rule: str = "or", max_depth_m: float = 3.0, voxel_size_m: float = 0.04,
                  dims: tuple[int, int, int] | None = (96, 96, 96), snap_voxels: int = 8,
                  fbv_z_min_m: float | None = -0.2, mvs: MvsConfig | None = None,
+                 sweep_gate: threading.Lock | None = None,
                  recorder: Recorder | None = None) -> None:
         if int(fragment_size) < 1:
             raise ValueError(f"fragment_size must be >= 1, got {fragment_size}")
@@ -79,6 +85,7 @@ class KeyframeStage(Stage):
         self.fbv_z_min_m = fbv_z_min_m
         self.recorder = recorder
         self.mvs = mvs
+        self.sweep_gate = sweep_gate
         # State of the stream: the last keyframe's pose, the window being filled, and for
         # the plane sweep the recent posed frames (stream position, grey image, intrinsics,
         # pose) and the keyframes waiting for later frames (with their stream position).
@@ -126,8 +133,11 @@ class KeyframeStage(Stage):
         source), from the recent frames."""
         assert self.mvs is not None
         first = self._recent[0][0]
-        got = view_depth([r[1] for r in self._recent], [r[2] for r in self._recent],
-                         np.stack([r[3] for r in self._recent]), position - first, self.mvs)
+        gate = self.sweep_gate
+        with gate if gate is not None else contextlib.nullcontext():
+            got = view_depth([r[1] for r in self._recent], [r[2] for r in self._recent],
+                             np.stack([r[3] for r in self._recent]), position - first,
+                             self.mvs)
         depth, k = got if got is not None else (None, None)
         return dataclasses.replace(msg, depth_m=depth, depth_intrinsics=k)
 

@@ -526,7 +526,7 @@ class PanopticStage(_ModelStage):
 
 
 def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None = None,
-                 serialize: bool = True) -> list[Stage]:
+                 serialize: bool = True, gate: threading.Lock | None = None) -> list[Stage]:
     """The three model stages over one network, in dataflow order.
 
     serialize: the three share one gate, so that in threaded mode only one of them
@@ -535,8 +535,10 @@ def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None 
         panoptic beside fragment k+1's reconstruction) oversubscribe the cores and each
         takes about twice as long, for no gain. Decode, pose, keyframes, fusion and the
         recorders still overlap the model. False: no gate (every stage free-running).
+    gate: the gate to share (with serialize), e.g. also held by the keyframe stage's
+        plane sweeps, which are as compute-bound; None: a new one.
     """
-    gate = threading.Lock() if serialize else None
+    gate = (gate or threading.Lock()) if serialize else None
     return [DepthPriorStage(net, bf16=bf16, recorder=recorder, gate=gate),
             ReconStage(net, bf16=bf16, recorder=recorder, gate=gate),
             PanopticStage(net, bf16=bf16, recorder=recorder, gate=gate)]
