@@ -152,12 +152,11 @@ def test_blend_cue_tsdf_known_answer_and_bad_input():
         ReconConfig(depth_cue=False, sensor_tsdf_weight=(0.0, 0.0, 1.0))
 
 
-def test_measured_depth_moves_the_fine_tsdf_and_predicted_depth_does_not():
+def _recon_three_ways(base, **recon_changes):
+    """The recon of one fragment by an untrained `base` net: as configured, then with
+    `recon_changes` from predicted depth, then with them from 'sensor' depth (the same
+    maps). Returns (plain, predicted, measured, feats, depth, inp)."""
     torch.manual_seed(0)
-    base = _tiny(mono=None)
-    # Every voxel passes children, so that the untrained net reaches the fine level.
-    base = dataclasses.replace(base, recon=dataclasses.replace(
-        base.recon, child_thresholds=(-1e9, -1e9)))
     net = EPRecon(base).eval()
     inp = fragment()
     with torch.no_grad():
@@ -165,10 +164,20 @@ def test_measured_depth_moves_the_fine_tsdf_and_predicted_depth_does_not():
         prior = net.prior(inp, feats)
         depth = net.view_depth(feats)
         plain, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
-        net.recon.config = dataclasses.replace(base.recon, sensor_tsdf_weight=(0.0, 0.0, 1.0))
+        net.recon.config = dataclasses.replace(base.recon, **recon_changes)
         predicted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
         measured, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth,
                                 depth_from_sensor=True)
+    return plain, predicted, measured, feats, depth, inp
+
+
+def test_measured_depth_moves_the_fine_tsdf_and_predicted_depth_does_not():
+    base = _tiny(mono=None)
+    # Every voxel passes children, so that the untrained net reaches the fine level.
+    base = dataclasses.replace(base, recon=dataclasses.replace(
+        base.recon, child_thresholds=(-1e9, -1e9)))
+    plain, predicted, measured, *_ = _recon_three_ways(
+        base, sensor_tsdf_weight=(0.0, 0.0, 1.0))
     fine = plain.levels[-1]
     assert fine.coords.shape[0] > 0
     assert torch.equal(predicted.levels[-1].tsdf, fine.tsdf)
@@ -190,19 +199,10 @@ def test_sensor_cue_gain_config_is_checked():
 
 
 def test_sensor_depth_votes_in_the_coarse_logits_and_predicted_depth_does_not():
-    torch.manual_seed(0)
     base = _tiny(mono=None)
-    net = EPRecon(base).eval()
-    inp = fragment()
+    plain, predicted, voted, feats, depth, inp = _recon_three_ways(
+        base, sensor_cue_gain=(3.0, 0.0, 0.0))
     with torch.no_grad():
-        feats = net.encode(inp.images)
-        prior = net.prior(inp, feats)
-        depth = net.view_depth(feats)
-        plain, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
-        net.recon.config = dataclasses.replace(base.recon, sensor_cue_gain=(3.0, 0.0, 0.0))
-        predicted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth)
-        voted, _ = net.recon(inp, feats, prior.coarse_coords, ReconState(), None, depth,
-                             depth_from_sensor=True)
         from eprecon.model.recon import backproject_features
         lvl = plain.levels[0]
         cfg = base.recon
