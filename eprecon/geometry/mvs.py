@@ -227,62 +227,49 @@ def plane_sweep_depth(ref: Tensor, sources: Tensor, k_ref: Tensor, k_sources: Te
     proj = [(rays @ rot[i].T @ k_s[i].T, k_s[i] @ trans[i]) for i in range(s)]
     sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
 
-    def sweep(inv_depth: Tensor) -> tuple[Tensor, Tensor]:
-        # inv_depth: (D, P) hypotheses per pixel -> (D, h, w) cost, (h, w) sources seen.
-        n = inv_depth.shape[0]
-        depth = 1.0 / inv_depth
-        cost_sum = torch.zeros((n, h, w), dtype=dt)
-        seen = torch.zeros((n, h, w), dtype=dt)
-        for i in range(s):
-            a_i, b_i = proj[i]
-            z = depth * a_i[:, 2] + b_i[2]  # (D, P)
-            zc = z.clamp_min(1e-6)
-            gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
-            gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
-            grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
-            ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
-            b = F.grid_sample(sources[i][None, None].expand(n, 1, h, w), grid,
-                              mode="bilinear", padding_mode="border", align_corners=True)
-            # One box filter over the three window sums ZNCC needs.
-            mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1), r).unbind(1)
-            mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
-            sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
-            ncc = (mu_ab - mu_a * mu_b) / (sd_a * sd_b)
-            c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
-            cost_sum += torch.where(ok, c, torch.zeros_like(c))
-            seen += ok.to(dt)
-        cost = torch.where(seen > 0, cost_sum / seen.clamp_min(1.0),
-                           torch.full_like(cost_sum, 2.0))
-        if config.aggregate_radius > 0:
-            cost = _box(cost[:, None], config.aggregate_radius)[:, 0]
-        return cost, seen.amax(0)
-
-    def best_of(cost: Tensor, inv: Tensor, step: Tensor | float) -> tuple[Tensor, Tensor]:
-        # The best hypothesis, moved to the vertex of the parabola through it and its two
-        # neighbours (hypotheses are equally spaced in inverse depth, `step` apart).
-        n = cost.shape[0]
-        best_cost, best = cost.min(0)
-        lo, hi = (best - 1).clamp_min(0), (best + 1).clamp_max(n - 1)
-        c0 = cost.gather(0, lo[None])[0]
-        c2 = cost.gather(0, hi[None])[0]
-        denom = c0 - 2 * best_cost + c2
-        inner = (best > 0) & (best < n - 1) & (denom > 1e-6)
-        shift = torch.where(inner, 0.5 * (c0 - c2) / denom.clamp_min(1e-6),
-                            torch.zeros_like(denom)).clamp(-0.5, 0.5)
-        chosen = inv.reshape(n, h, w).gather(0, best[None])[0]
-        return chosen + shift * step, best_cost
-
     n = config.num_planes
     inv_lo, inv_hi = 1.0 / config.max_depth_m, 1.0 / config.min_depth_m
-    planes = torch.linspace(inv_hi, inv_lo, n, dtype=dt)
-    step = float(planes[1] - planes[0])
-    inv0 = planes[:, None].expand(n, h * w)
-    cost, seen = sweep(inv0)
-    inv_best, best_cost = best_of(cost, inv0, step)
-    depth = 1.0 / inv_best.clamp(inv_lo * 0.5, inv_hi * 2.0)
-    known = (seen > 0) & (best_cost <= config.max_cost)
-    depth = torch.where(known, depth, torch.zeros_like(depth))
-    return depth.float(), best_cost.float()
+    planes = torch.linspace(inv_hi, inv_lo, n, dtype=dt)  # (D,) inverse depths
+    depth = (1.0 / planes)[:, None]  # (D, 1): every pixel's hypotheses
+    cost_sum = torch.zeros((n, h, w), dtype=dt)
+    seen = torch.zeros((n, h, w), dtype=dt)
+    for i in range(s):
+        a_i, b_i = proj[i]
+        z = depth * a_i[:, 2] + b_i[2]  # (D, P)
+        zc = z.clamp_min(1e-6)
+        gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
+        gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
+        grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
+        ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
+        b = F.grid_sample(sources[i][None, None].expand(n, 1, h, w), grid,
+                          mode="bilinear", padding_mode="border", align_corners=True)
+        # One box filter over the three window sums ZNCC needs.
+        mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1), r).unbind(1)
+        mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
+        sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
+        ncc = (mu_ab - mu_a * mu_b) / (sd_a * sd_b)
+        c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
+        cost_sum += torch.where(ok, c, torch.zeros_like(c))
+        seen += ok.to(dt)
+    cost = torch.where(seen > 0, cost_sum / seen.clamp_min(1.0),
+                       torch.full_like(cost_sum, 2.0))
+    if config.aggregate_radius > 0:
+        cost = _box(cost[:, None], config.aggregate_radius)[:, 0]
+    # The best plane, moved to the vertex of the parabola through it and its two
+    # neighbours (planes are equally spaced in inverse depth).
+    best_cost, best = cost.min(0)
+    lo, hi = (best - 1).clamp_min(0), (best + 1).clamp_max(n - 1)
+    c0 = cost.gather(0, lo[None])[0]
+    c2 = cost.gather(0, hi[None])[0]
+    denom = c0 - 2 * best_cost + c2
+    inner = (best > 0) & (best < n - 1) & (denom > 1e-6)
+    shift = torch.where(inner, 0.5 * (c0 - c2) / denom.clamp_min(1e-6),
+                        torch.zeros_like(denom)).clamp(-0.5, 0.5)
+    inv_best = planes[best] + shift * float(planes[1] - planes[0])
+    out = 1.0 / inv_best.clamp(inv_lo * 0.5, inv_hi * 2.0)
+    known = (seen.amax(0) > 0) & (best_cost <= config.max_cost)
+    out = torch.where(known, out, torch.zeros_like(out))
+    return out.float(), best_cost.float()
 
 
 def grey(image: np.ndarray, size: tuple[int, int]) -> Tensor:
