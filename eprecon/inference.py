@@ -31,6 +31,7 @@ import torch
 
 from eprecon.data.keyframes import make_fragments, select_keyframes
 from eprecon.fusion.mesh import extract_scene_mesh
+from eprecon.fusion.regroup import finished_scene
 from eprecon.fusion.scene import FragmentResult, SceneConfig, SceneState, empty_scene, fuse
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.mesh import Mesh
@@ -313,6 +314,7 @@ def reconstruct_sequence(net: EPRecon, views: Sequence[View],
     n = 0
     for _, fused in iter_fragments(net, windows, config, device):
         scene, n = fused, n + 1
+    scene = finished_scene(scene)
     mesh = extract_scene_mesh(scene)
     keyframes = [v.index for w in windows for v in w]
     return SceneOutput(mesh, instance_list(scene), scene, keyframes, n)

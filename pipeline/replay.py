@@ -860,6 +860,18 @@ def _with_images(frames: Iterator[Any], captured: Iterator[Any]) -> Iterator[Any
         yield rec
 
 
+def recorded_z_up(metadata: dict[str, dict[str, str]]) -> bool:
+    """Whether the run's poses were +z up, as `pipeline.run` decides from the pose
+    stage's `z_up`: SfM, or given poses whose source has a known up axis."""
+    pose = metadata.get("pose")
+    if pose is not None:
+        return pose.get("method") == "sfm" or not pose.get("up_from", "unknown").startswith(
+            "unknown")
+    # A killed run's file lacks the pose summary (written at end of stream): the
+    # source's up axis is what decides for given poses.
+    return metadata.get("capture", {}).get("up_axis", "unknown") != "unknown"
+
+
 def keyframe_stage_for(net: Any, metadata: dict[str, dict[str, str]]) -> Any:
     """The keyframe stage a run builds for this network and these recorded poses (the
     FBV floor at -0.2 m when the poses are +z up, as `pipeline.run` decides from the pose
@@ -868,14 +880,7 @@ def keyframe_stage_for(net: Any, metadata: dict[str, dict[str, str]]) -> Any:
     from eprecon.geometry.mvs import MvsConfig
     from pipeline.stages.keyframes import KeyframeStage
 
-    pose = metadata.get("pose")
-    if pose is not None:
-        z_up = pose.get("method") == "sfm" or not pose.get("up_from", "unknown").startswith(
-            "unknown")
-    else:
-        # A killed run's file lacks the pose summary (written at end of stream): the
-        # source's up axis is what decides for given poses.
-        z_up = metadata.get("capture", {}).get("up_axis", "unknown") != "unknown"
+    z_up = recorded_z_up(metadata)
     mc = net.config
     mvs = None
     raw = metadata.get("run_config", {}).get("mvs")
@@ -1073,7 +1078,9 @@ def _replay_fusion(r: _Replayer) -> list[RowDiff]:
 
     panoptic = r.rec.stage("panoptic")
     meshes = r.rec.meshes()
-    stage = FusionStage(SceneConfig(voxel_size_m=r.net.config.voxel_size_m))
+    stage = FusionStage(SceneConfig(voxel_size_m=r.net.config.voxel_size_m,
+                                    floor_band_voxels=SceneConfig.floor_band_voxels
+                                    if recorded_z_up(r.rec.metadata) else 0))
     rows = []
     broken = ""
     last = -1

@@ -451,11 +451,15 @@ def run(config: RunConfig) -> RunSummary:
     mvs = MvsConfig() if config.mvs and not config.sensor_depth else None
     # One gate for the model stages and the keyframe stage's sweeps (all compute-bound).
     gate = None if config.overlap_model else threading.Lock()
+    # The FBV floor and the scene's floor rule need +z up.
+    z_up = bool(getattr(pose, "z_up", False))
     keyframes = KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,
                               dims=tuple(mc.fbv_dims),
-                              fbv_z_min_m=-0.2 if getattr(pose, "z_up", False) else None,
+                              fbv_z_min_m=-0.2 if z_up else None,
                               mvs=mvs, sweep_gate=gate)
-    fusion = FusionStage(SceneConfig(voxel_size_m=mc.voxel_size_m))
+    fusion = FusionStage(SceneConfig(voxel_size_m=mc.voxel_size_m,
+                                     floor_band_voxels=SceneConfig.floor_band_voxels
+                                     if z_up else 0))
 
     staging = _prepare_out_dir(out)
     try:

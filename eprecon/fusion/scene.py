@@ -98,6 +98,17 @@ class SceneConfig:
         occ_threshold: a fragment voxel is occupied when its occupancy logit exceeds this.
         block_voxels: edge of the mesh blocks, voxels (see `eprecon.fusion.mesh`).
         stuff_ids: NYU40 ids that never become instances (wall, floor).
+        regroup_min_voxels: at the end of a sequence the instances are rebuilt from the
+            connected components of the scene's thing voxels of at least this many
+            voxels (`eprecon.fusion.regroup`; beyond the paper); 0: the fragment-wise
+            instances stay (the paper).
+        regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26 (on 6
+            validation rooms 6 gave AP50 0.051, 18 0.035, 26 0.028: fewer touching
+            objects join).
+        floor_band_voxels: at the end of a sequence voxels within this many voxels of
+            the floor's height whose surface faces up become floor, and floor labels well
+            above it are replaced (`eprecon.fusion.regroup.floor_by_height`); 0: off.
+            Needs +z up: callers set 0 when the poses' up axis is unknown.
     """
 
     voxel_size_m: float = 0.04
@@ -110,6 +121,9 @@ class SceneConfig:
     occ_threshold: float = 0.0
     block_voxels: int = 16
     stuff_ids: tuple[int, ...] = STUFF_IDS
+    regroup_min_voxels: int = 80
+    regroup_connectivity: int = 6
+    floor_band_voxels: int = 2
 
     def __post_init__(self) -> None:
         if not (self.voxel_size_m > 0 and math.isfinite(self.voxel_size_m)):
@@ -133,6 +147,17 @@ class SceneConfig:
         if isinstance(self.block_voxels, bool) or not isinstance(self.block_voxels, int) \
                 or self.block_voxels < 4:
             raise ValueError(f"block_voxels must be an int >= 4, got {self.block_voxels!r}")
+        if isinstance(self.regroup_min_voxels, bool) or not isinstance(
+                self.regroup_min_voxels, int) or self.regroup_min_voxels < 0:
+            raise ValueError(f"regroup_min_voxels must be an int >= 0, got "
+                             f"{self.regroup_min_voxels!r}")
+        if self.regroup_connectivity not in (6, 18, 26):
+            raise ValueError(f"regroup_connectivity must be 6, 18 or 26, got "
+                             f"{self.regroup_connectivity!r}")
+        if isinstance(self.floor_band_voxels, bool) or not isinstance(
+                self.floor_band_voxels, int) or self.floor_band_voxels < 0:
+            raise ValueError(f"floor_band_voxels must be an int >= 0, got "
+                             f"{self.floor_band_voxels!r}")
         object.__setattr__(self, "stuff_ids", tuple(int(i) for i in self.stuff_ids))
 
     @property

@@ -52,6 +52,7 @@ from eprecon.data.labels import SCANNET20_IDS, STUFF_IDS
 from eprecon.geometry.volume import VoxelGrid, parent_coords
 from eprecon.model.matcher import hungarian_match, match_cost
 from eprecon.model.projection import project_to_views, sample_features
+from eprecon.model.refine import SemanticRefiner, refine_features
 from eprecon.model.semantic_cue import (
     SemanticHead2D,
     balanced_cross_entropy,
@@ -123,6 +124,15 @@ class PanopticConfig:
             are grouped into instances by connected components of one class
             (`component_instances`) of at least this many fine voxels; 0: off (the
             paper: instances from queries only).
+        component_by_class: those components are of one class (True), or of all thing
+            classes together, each taking its most common class (`component_instances`).
+        query_instances: with semantic_from "voxels", instances come from the thing
+            queries too (True; they have priority over components); False: from the
+            components alone (queries a session's training left unreliable).
+        refine_hidden: width of the scene-context refiner of the per-voxel classes
+            (`eprecon.model.refine`: an MLP over each voxel's class distribution, that of
+            its 16 / 32 cm cells, its TSDF normal and heights, added to the semantic
+            logits); 0: none (the paper). Needs semantic_weight > 0.
     """
 
     num_queries: int = 80
@@ -153,8 +163,14 @@ class PanopticConfig:
     semantic_cue_context: bool = False
     component_min_voxels: int = 0
     semantic_balance: float = 0.0
+    refine_hidden: int = 0
+    component_by_class: bool = True
+    query_instances: bool = True
 
     def __post_init__(self) -> None:
+        if self.refine_hidden < 0 or (self.refine_hidden and self.semantic_weight <= 0):
+            raise ValueError("refine_hidden must be >= 0, and > 0 only with semantic_weight "
+                             "> 0 (it refines the semantic head's logits)")
         if not 0.0 <= self.semantic_balance <= 1.0:
             raise ValueError(f"semantic_balance must be in [0, 1], got "
                              f"{self.semantic_balance}")
@@ -524,10 +540,11 @@ def voxel_semantic_panoptic(semantic_logits: Tensor, instance: Tensor,
 @torch.no_grad()
 def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
                         instance_labels: Tensor, instance_scores: Tensor,
-                        class_scores: Tensor, min_voxels: int
-                        ) -> tuple[Tensor, Tensor, Tensor]:
+                        class_scores: Tensor, min_voxels: int, by_class: bool = True
+                        ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Instances for the thing voxels no query claimed: 26-connected components of voxels
-    of one thing class.
+    of one thing class (`by_class`), or of any thing classes, each component then taking
+    the most common class of its voxels (and its voxels that class: a segment has one).
 
     Why: the Hungarian-matched queries of a head trained in a CPU session rarely reach
     the score threshold (measured: no instance at all on held-out rooms), while the
@@ -542,9 +559,14 @@ def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
         class_scores: (N,) float in [0, 1], each voxel's confidence in its class; an
             instance's score is the mean over its voxels.
         min_voxels: components with fewer voxels stay without an instance.
+        by_class: components of one class; False: of all thing classes together. Why
+            both: with noisy per-voxel classes one object splits into pieces of several
+            classes, none the object; touching objects of different classes, though,
+            join into one component without the class split.
     Returns:
-        instance (N,) int64 (the query ids, then I+1.. for the components in order of
-        decreasing score), instance_labels, instance_scores extended likewise.
+        semantic (N,) int64 (changed only without `by_class`), instance (N,) int64 (the
+        query ids, then I+1.. for the components in order of decreasing score),
+        instance_labels, instance_scores extended likewise.
     """
     import numpy as np
     from scipy import ndimage
@@ -553,7 +575,7 @@ def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
     thing = ~torch.isin(semantic, torch.tensor(STUFF_IDS, device=semantic.device))
     free = thing & (instance == 0) & (semantic > 0)
     if n == 0 or not bool(free.any()):
-        return instance, instance_labels, instance_scores
+        return semantic, instance, instance_labels, instance_scores
     c = coords[free].cpu().numpy()
     cls = semantic[free].cpu().numpy()
     conf = class_scores[free].float().cpu().numpy()
@@ -565,8 +587,8 @@ def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
     comp = np.zeros(len(c), dtype=np.int64)
     found = 0
     structure = np.ones((3, 3, 3), dtype=bool)
-    for k in np.unique(cls):
-        sel = cls == k
+    for k in (np.unique(cls) if by_class else [None]):
+        sel = cls == k if by_class else np.ones(len(cls), dtype=bool)
         grid = np.zeros(dims, dtype=bool)
         grid[c[sel, 0], c[sel, 1], c[sel, 2]] = True
         labels, num = ndimage.label(grid, structure=structure)
@@ -576,7 +598,14 @@ def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
     sizes = np.bincount(comp, minlength=found + 1)
     keep = np.nonzero(sizes[1:] >= max(1, int(min_voxels)))[0] + 1
     if keep.size == 0:
-        return instance, instance_labels, instance_scores
+        return semantic, instance, instance_labels, instance_scores
+    if not by_class:
+        # Each component's most common class (ties: the smaller NYU40 id).
+        votes = np.zeros((found + 1, int(cls.max()) + 1), dtype=np.int64)
+        np.add.at(votes, (comp, cls), 1)
+        majority = votes.argmax(1)
+        big = sizes >= max(1, int(min_voxels))
+        cls = np.where(big[comp] & (comp > 0), majority[comp], cls)
     score = np.bincount(comp, weights=conf, minlength=found + 1)[keep] / sizes[keep]
     order = keep[np.argsort(-score, kind="stable")]
     new_id = np.zeros(found + 1, dtype=np.int64)
@@ -587,12 +616,14 @@ def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
     dev = instance.device
     out = instance.clone()
     out[free] = torch.from_numpy(new_id[comp]).to(dev)
+    sem = semantic.clone()
+    sem[free] = torch.from_numpy(cls).to(dev, semantic.dtype)
     labels = torch.cat([instance_labels.to(dev),
                         torch.from_numpy(label_of[order]).to(dev, instance_labels.dtype)])
     ranked = score[np.argsort(-score, kind="stable")]
     scores = torch.cat([instance_scores.float().to(dev),
                         torch.from_numpy(ranked.copy()).float().to(dev)])
-    return out, labels, scores
+    return sem, out, labels, scores
 
 
 def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance: Tensor,
@@ -862,6 +893,8 @@ class PanopticHead(nn.Module):
             # Weight of the views' log-probabilities in the voxel logits; starts at 1 so
             # that a head trained on images alone (stage 1) labels voxels by itself.
             self.cue_gain = nn.Parameter(torch.ones(()))
+        self.refiner = (SemanticRefiner(cfg.num_classes, cfg.refine_hidden)
+                        if cfg.refine_hidden > 0 else None)
         self.decoder_norm = nn.LayerNorm(d)
         self.class_head = nn.Linear(d, cfg.num_classes + 1)
         self.mask_embed = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True),
@@ -963,13 +996,19 @@ class PanopticHead(nn.Module):
                                      cfg.max_depth_m)
             probs = semantic_cue_probs(view_logits, views, recon.depth_m)
             sem_logits = sem_logits + self.cue_gain * torch.log(probs + 1e-4)
+        if sem_logits is not None and self.refiner is not None:
+            feats = refine_features(coords_f, torch.softmax(sem_logits.float(), -1), fine,
+                                    inp.world_from_cam[:, 2, 3])
+            sem_logits = self.refiner(feats, sem_logits)
         if cfg.semantic_from == "voxels" and sem_logits is not None:
+            if not cfg.query_instances:
+                instance, scores = torch.zeros_like(instance), scores[:0]
             semantic, instance, labels, scores = voxel_semantic_panoptic(
                 sem_logits, instance, scores)
             if cfg.component_min_voxels > 0:
                 conf = torch.softmax(sem_logits.detach().float(), -1).amax(-1)
-                instance, labels, scores = component_instances(
+                semantic, instance, labels, scores = component_instances(
                     coords_f, semantic, instance, labels, scores, conf,
-                    cfg.component_min_voxels)
+                    cfg.component_min_voxels, cfg.component_by_class)
         return PanopticOutput(coords_f, semantic, instance, labels, scores,
                               class_logits, mask_logits, sem_logits)

@@ -26,6 +26,7 @@ from eprecon.fusion.mesh import (
     scene_mesh,
     update_mesh,
 )
+from eprecon.fusion.regroup import finished_scene
 from eprecon.fusion.scene import SceneConfig, SceneDelta, SceneState, empty_scene, fuse
 from eprecon.geometry.mesh import Mesh
 from eprecon.inference import instance_list
@@ -167,25 +168,27 @@ class FusionStage(Stage):
                                ScenePayload(self.scene, delta, self.mesh_cache.num_faces),
                                msg.window)]
 
-    def _log(self, mesh: Mesh) -> None:
+    def _log(self, mesh: Mesh, scene: SceneState | None = None) -> None:
         assert self.recorder is not None
         fragment, frame, ts = self._last
         self.recorder.log_mesh(mesh, fragment, frame=frame, timestamp_s=ts)
-        boxes = instance_boxes(self.scene)
+        boxes = instance_boxes(self.scene if scene is None else scene)
         self.recorder.log_boxes(fragment, boxes.centers_m, boxes.half_sizes_m, boxes.labels,
                                 boxes.ids, frame=frame, timestamp_s=ts)
 
     def finish(self) -> list[SceneUpdateMsg]:
         result = self.result()
         if self.recorder is not None and self.recorder.enabled and self.fragments:
-            self._log(result.mesh)
+            self._log(result.mesh, result.scene)
             self.recorder.flush()
         return []
 
     def result(self) -> SceneResult:
-        """The scene so far, its mesh (one marching-cubes run, cached until the next
-        fragment) and instance list."""
+        """The scene so far as the sequence's end gives it (`finished_scene`: instances
+        regrouped), its mesh (one marching-cubes run, cached until the next fragment) and
+        instance list."""
         if self._final is None:
-            self._final = SceneResult(self.scene, extract_scene_mesh(self.scene),
-                                      instance_list(self.scene), self.fragments)
+            scene = finished_scene(self.scene)
+            self._final = SceneResult(scene, extract_scene_mesh(scene), instance_list(scene),
+                                      self.fragments)
         return self._final

@@ -483,23 +483,34 @@ def test_component_instances_known_answer():
     semantic = torch.tensor([5, 5, 5, 5, 5, 7, 7, 7, 1, 1, 5])
     instance = torch.tensor([0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1])
     conf = torch.tensor([0.9, 0.9, 0.9, 0.5, 0.5, 0.7, 0.7, 0.7, 1.0, 1.0, 1.0])
-    inst, labels, scores = component_instances(coords, semantic, instance,
-                                               torch.tensor([5]), torch.tensor([0.8]),
-                                               conf, min_voxels=2)
+    sem, inst, labels, scores = component_instances(coords, semantic, instance,
+                                                    torch.tensor([5]), torch.tensor([0.8]),
+                                                    conf, min_voxels=2)
+    assert torch.equal(sem, semantic)
     # Query instance 1 first, then by decreasing mean confidence: chair A, table, chair B.
     assert inst.tolist() == [2, 2, 2, 4, 4, 3, 3, 3, 0, 0, 1]
     assert labels.tolist() == [5, 5, 7, 5]
     torch.testing.assert_close(scores, torch.tensor([0.8, 0.9, 0.7, 0.5]))
     # Components below the size stay without an instance.
-    inst, labels, scores = component_instances(coords, semantic, instance,
-                                               torch.tensor([5]), torch.tensor([0.8]),
-                                               conf, min_voxels=3)
+    _, inst, labels, scores = component_instances(coords, semantic, instance,
+                                                  torch.tensor([5]), torch.tensor([0.8]),
+                                                  conf, min_voxels=3)
     assert inst.tolist() == [2, 2, 2, 0, 0, 3, 3, 3, 0, 0, 1]
     assert labels.tolist() == [5, 5, 7]
+    # Across classes: chair A and the table join (6 voxels, 3 chair and 3 table: the
+    # tie goes to the smaller id, chair), and their voxels become chairs; chair B alone.
+    sem, inst, labels, scores = component_instances(coords, semantic, instance,
+                                                    torch.tensor([5]), torch.tensor([0.8]),
+                                                    conf, min_voxels=2, by_class=False)
+    assert inst.tolist() == [2, 2, 2, 3, 3, 2, 2, 2, 0, 0, 1]
+    assert labels.tolist() == [5, 5, 5]
+    assert sem.tolist() == [5, 5, 5, 5, 5, 5, 5, 5, 1, 1, 5]
+    torch.testing.assert_close(scores, torch.tensor([0.8, 0.8, 0.5]))
     # Nothing to group: unchanged.
     empty = torch.zeros((0, 3), dtype=torch.int64)
     e = torch.zeros(0, dtype=torch.int64)
-    inst, labels, scores = component_instances(empty, e, e, e, torch.zeros(0), torch.zeros(0), 2)
+    _, inst, labels, scores = component_instances(empty, e, e, e, torch.zeros(0),
+                                                  torch.zeros(0), 2)
     assert inst.numel() == 0 and labels.numel() == 0
     with pytest.raises(ValueError, match="component_min_voxels"):
         PanopticConfig(component_min_voxels=-1)

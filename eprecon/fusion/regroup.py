@@ -1,0 +1,216 @@
+"""The scene's instances regrouped at the end of a sequence: connected components of its
+thing voxels (beyond the paper).
+
+The paper builds instances fragment by fragment: each fragment's mask queries give
+fragment-local instances, merged into the scene's by same-class voxel IoU
+(`eprecon.fusion.scene`). With the shipped network that yields no usable object (measured
+on 6 validation rooms: AP50 0.00; the queries were trained on the poor geometry of
+session 4, and a fragment sees only part of an object). The fused scene, though, holds
+every object whole. So when the sequence ends, the scene's thing voxels (a class that is
+not wall or floor) are split into connected components (6-connected by default),
+whatever their classes; each component of at least `min_voxels` voxels becomes one
+instance and takes the most common class of its voxels. The voxels keep their own
+classes (the benchmark scores an instance by its listed class; relabelling them lowered
+mIoU 16.8 -> 13.1). Measured on those rooms: AP50 0.00 -> 0.051, PQ 3.1 -> 8.4 (min 80
+voxels). A mesh-level prototype that gave each component its true majority class reached
+AP50 0.21 and mIoU 38: the per-voxel classes, not the grouping, limit it now.
+
+Before that, `floor_by_height` makes the floor labels agree with the floor's height.
+
+    scene = finished_scene(scene)      # both, as the scene's config says
+    scene = regroup_instances(scene, min_voxels=80)
+
+The graph is built from key lookups of the 13 forward neighbours of every voxel (a
+binary search each in the scene's sorted keys), so memory is linear in the voxels, never
+a dense grid over the scene's box.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from eprecon.fusion.scene import InstanceTable, SceneState
+from eprecon.geometry.sparse import encode_coords
+
+# Half of the 26 neighbour offsets (the other half are their negatives): an undirected
+# edge per neighbouring pair.
+_FORWARD = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+            if (dx, dy, dz) > (0, 0, 0)]
+CONNECTIVITY = {6: [o for o in _FORWARD if sum(map(abs, o)) == 1],
+                18: [o for o in _FORWARD if sum(map(abs, o)) <= 2], 26: _FORWARD}
+# An instance's score: 1 - exp(-voxels / SCORE_VOXELS). Larger components are more often
+# whole objects (and fragments of noise are small); the score only ranks instances for AP.
+SCORE_VOXELS = 400.0
+FLOOR_ID = 2  # NYU40 floor
+# Fewer floor-labelled voxels than this: no floor height is estimated.
+MIN_FLOOR_VOXELS = 100
+
+
+def voxel_components(coords: Tensor, connectivity: int = 26) -> tuple[np.ndarray, int]:
+    """Connected components of a set of voxels.
+
+    Args:
+        coords: (N, 3) int64 voxel indices, unique.
+        connectivity: 6 (faces), 18 (and edges) or 26 (and corners) neighbours.
+    Returns:
+        (N,) int64 component of each voxel in 0..K-1, and K.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if connectivity not in CONNECTIVITY:
+        raise ValueError(f"connectivity must be 6, 18 or 26, got {connectivity}")
+    n = int(coords.shape[0])
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    keys = encode_coords(coords.long())
+    sorted_keys, order = torch.sort(keys)
+    rows, cols = [], []
+    for off in CONNECTIVITY[connectivity]:
+        q = encode_coords(coords.long() + torch.tensor(off, dtype=torch.int64))
+        pos = torch.searchsorted(sorted_keys, q).clamp_max(n - 1)
+        hit = sorted_keys[pos] == q
+        rows.append(torch.nonzero(hit).squeeze(1))
+        cols.append(order[pos[hit]])
+    r = torch.cat(rows).numpy()
+    c = torch.cat(cols).numpy()
+    graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(n, n))
+    k, labels = connected_components(graph, directed=False)
+    return labels.astype(np.int64), int(k)
+
+
+def regroup_instances(state: SceneState, min_voxels: int, connectivity: int = 6,
+                      relabel: bool = False) -> SceneState:
+    """The scene with its instances rebuilt from connected thing voxels (module doc).
+
+    Args:
+        state: the fused scene (not changed).
+        min_voxels: smallest component that becomes an instance (>= 1); the voxels of
+            smaller ones keep their class and get instance 0.
+    Returns:
+        A new `SceneState`: same voxels and TSDF; thing voxels of kept components carry
+        their component's class and instance ids 1..K in order of decreasing size; the
+        instance table lists those (score `1 - exp(-voxels / SCORE_VOXELS)`, fragments
+        0 .. the last the scene saw, as they are no longer known per instance).
+    """
+    if min_voxels < 1:
+        raise ValueError(f"min_voxels must be >= 1, got {min_voxels}")
+    sem = state.semantic
+    stuff = torch.tensor(state.config.stuff_ids, dtype=sem.dtype)
+    thing = (sem > 0) & ~torch.isin(sem, stuff)
+    idx = torch.nonzero(thing).squeeze(1)
+    comp, k = voxel_components(state.coords()[idx], connectivity)
+    semantic = sem.clone()
+    instance = torch.zeros_like(state.instance)
+    last = int(state.instances.last_fragment.max()) if len(state.instances) else 0
+    if k == 0:
+        return dataclasses.replace(state, semantic=semantic, instance=instance,
+                                   instances=InstanceTable.empty())
+    sizes = np.bincount(comp, minlength=k)
+    cls = sem[idx].numpy()
+    # Each component's most common class (ties: the smaller NYU40 id).
+    votes = np.zeros((k, int(cls.max()) + 1), dtype=np.int64)
+    np.add.at(votes, (comp, cls), 1)
+    majority = votes.argmax(1)
+    kept = np.nonzero(sizes >= min_voxels)[0]
+    kept = kept[np.argsort(-sizes[kept], kind="stable")]
+    new_id = np.zeros(k, dtype=np.int64)
+    new_id[kept] = np.arange(1, kept.size + 1)
+    ids = torch.from_numpy(new_id[comp])
+    on = ids > 0
+    instance[idx[on]] = ids[on]
+    if relabel:
+        semantic[idx[on]] = torch.from_numpy(majority[comp])[on].to(sem.dtype)
+    n = kept.size
+    vox = torch.from_numpy(sizes[kept].astype(np.int64))
+    scores = torch.tensor([1.0 - math.exp(-float(s) / SCORE_VOXELS) for s in sizes[kept]],
+                          dtype=torch.float32)
+    f = state.config.iou_factor
+    if f == 1:
+        cells = vox.clone()
+    else:
+        cell = encode_coords(torch.div(state.coords()[idx[on]], f, rounding_mode="floor"))
+        pairs = torch.unique(torch.stack([ids[on], cell], dim=1), dim=0)
+        cells = torch.bincount(pairs[:, 0], minlength=n + 1)[1:]
+    table = InstanceTable(torch.arange(1, n + 1, dtype=torch.int64),
+                          torch.from_numpy(majority[kept].astype(np.int64)), scores,
+                          vox, cells, torch.zeros(n, dtype=torch.int64),
+                          torch.full((n,), last, dtype=torch.int64))
+    return dataclasses.replace(state, semantic=semantic, instance=instance, instances=table,
+                               next_instance_id=max(state.next_instance_id, n + 1))
+
+
+def floor_height(state: SceneState, floor_id: int = FLOOR_ID) -> int | None:
+    """The floor's z voxel index: the most common z among the voxels labelled floor
+    (None with fewer than `MIN_FLOOR_VOXELS` of them). Needs +z up."""
+    sem = state.semantic
+    floor = sem == floor_id
+    if int(floor.sum()) < MIN_FLOOR_VOXELS:
+        return None
+    z = state.coords()[floor, 2]
+    lo = int(z.min())
+    return int(torch.bincount(z - lo).argmax()) + lo
+
+
+def floor_by_height(state: SceneState, band_voxels: int, above_voxels: int = 3,
+                    min_normal_z: float = 0.7) -> SceneState:
+    """Floor labels made consistent with the floor's height (+z up).
+
+    The semantic cue labels a voxel from the pixels it projects to, so the floor next to
+    furniture takes the furniture's class and low furniture tops are called floor
+    (measured on held-out rooms: 15 % of the floor's vertices called cabinet). The scene
+    knows where the floor is: `floor_height`. Voxels within `band_voxels` of it whose
+    TSDF normal points up (n_z > `min_normal_z`) become floor; voxels labelled floor more
+    than `above_voxels` above it take the most common thing class of their 6-connected
+    component of thing voxels (0 where it has none). On 6 validation rooms: mIoU 16.8
+    -> 18.1, PQ 8.4 -> 11.9 (stuff 27.9 -> 41.8).
+
+    Args:
+        state: the fused scene (not changed). band_voxels: >= 0.
+    Returns:
+        A new `SceneState` with changed `semantic` (instances untouched); the scene itself
+        when it has too little floor to tell its height.
+    """
+    from eprecon.model.refine import tsdf_normals
+
+    if band_voxels < 0 or above_voxels < 0:
+        raise ValueError("band_voxels and above_voxels must be >= 0")
+    fz = floor_height(state)
+    if fz is None:
+        return state
+    coords = state.coords()
+    z = coords[:, 2]
+    sem = state.semantic.clone()
+    up = tsdf_normals(coords, state.tsdf, coords)[:, 2] > min_normal_z
+    sem[((z - fz).abs() <= band_voxels) & up] = FLOOR_ID
+    wrong = (state.semantic == FLOOR_ID) & (z - fz > above_voxels)
+    if bool(wrong.any()):
+        stuff = torch.tensor(state.config.stuff_ids, dtype=sem.dtype)
+        thing = (sem > 0) & ~torch.isin(sem, stuff) & ~wrong
+        idx = torch.nonzero(thing | wrong).squeeze(1)
+        comp, k = voxel_components(coords[idx], 6)
+        cls = sem[idx].numpy()
+        voter = ~wrong[idx].numpy()
+        votes = np.zeros((k, int(cls.max()) + 1), dtype=np.int64)
+        np.add.at(votes, (comp[voter], cls[voter]), 1)
+        choice = np.where(votes.sum(1) > 0, votes.argmax(1), 0)[comp]
+        cls = np.where(voter, cls, choice)
+        sem[idx] = torch.from_numpy(cls).to(sem.dtype)
+    return dataclasses.replace(state, semantic=sem)
+
+
+def finished_scene(state: SceneState) -> SceneState:
+    """The scene as a sequence's end gives it: floor labels fixed by height
+    (`floor_by_height`, when the config's `floor_band_voxels` is set) and instances
+    regrouped (`regroup_instances`, when its `regroup_min_voxels` is), else itself."""
+    cfg = state.config
+    if cfg.floor_band_voxels:
+        state = floor_by_height(state, cfg.floor_band_voxels)
+    if cfg.regroup_min_voxels:
+        state = regroup_instances(state, cfg.regroup_min_voxels, cfg.regroup_connectivity)
+    return state

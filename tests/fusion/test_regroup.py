@@ -1,0 +1,133 @@
+"""The end-of-sequence scene passes: instances from connected thing voxels, and floor
+labels made consistent with the floor's height."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from eprecon.fusion.regroup import (
+    MIN_FLOOR_VOXELS,
+    finished_scene,
+    floor_by_height,
+    floor_height,
+    regroup_instances,
+    voxel_components,
+)
+from eprecon.fusion.scene import InstanceTable, SceneConfig, SceneState
+from eprecon.geometry.sparse import encode_coords
+
+WALL, FLOOR, CHAIR, TABLE, SOFA = 1, 2, 5, 7, 6
+
+
+def box(lo: tuple[int, int, int], hi: tuple[int, int, int]) -> torch.Tensor:
+    """(N, 3) int64 voxels of the box [lo, hi)."""
+    axes = [torch.arange(a, b) for a, b in zip(lo, hi)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+
+
+def scene_of(parts: list[tuple[torch.Tensor, int, torch.Tensor | None]],
+             config: SceneConfig | None = None) -> SceneState:
+    """A scene from (voxels, NYU40 class, TSDF or None) parts; later parts win on shared
+    voxels. TSDF defaults to 0."""
+    coords = torch.cat([p[0] for p in parts])
+    sem = torch.cat([torch.full((len(p[0]),), p[1]) for p in parts])
+    tsdf = torch.cat([p[2] if p[2] is not None else torch.zeros(len(p[0])) for p in parts])
+    keys = encode_coords(coords)
+    # Keep the last occurrence of each key, in increasing key order.
+    order = torch.argsort(keys, stable=True)
+    keys, sem, tsdf = keys[order], sem[order], tsdf[order]
+    last = torch.ones_like(keys, dtype=torch.bool)
+    last[:-1] = keys[1:] != keys[:-1]
+    keys, sem, tsdf = keys[last], sem[last], tsdf[last]
+    n = keys.numel()
+    return SceneState(config or SceneConfig(), keys, tsdf.float(), torch.ones(n), sem.long(),
+                      torch.zeros(n, dtype=torch.int64), InstanceTable.empty(), 1)
+
+
+def floor_slab(n: int = 20, labels: int = FLOOR) -> tuple[torch.Tensor, int, torch.Tensor]:
+    """Floor voxels at z = 0 and 1 (surface between them, free space above)."""
+    c = box((0, 0, 0), (n, n, 2))
+    return c, labels, (c[:, 2].float() - 0.5) / 3.0
+
+
+def test_components_known_answer_and_connectivity():
+    coords = torch.tensor([[0, 0, 0], [1, 0, 0], [2, 1, 0], [5, 5, 5], [5, 5, 6]])
+    comp, k = voxel_components(coords, 26)
+    assert k == 2 and comp[0] == comp[1] == comp[2] and comp[3] == comp[4] != comp[0]
+    comp6, k6 = voxel_components(coords, 6)
+    assert k6 == 3 and comp6[0] == comp6[1] != comp6[2]
+    assert voxel_components(torch.zeros(0, 3, dtype=torch.int64))[1] == 0
+    with pytest.raises(ValueError, match="connectivity"):
+        voxel_components(coords, 8)
+
+
+def test_regroup_known_answer():
+    chair = box((2, 2, 2), (5, 5, 6))              # 36 voxels
+    table = box((10, 10, 2), (14, 14, 5))          # 48 voxels, 3 of them called sofa
+    sofa_bits = torch.tensor([[10, 10, 2], [11, 10, 2], [12, 10, 2]])
+    speck = torch.tensor([[18, 18, 8]])            # one lone chair voxel
+    st = scene_of([floor_slab(), (chair, CHAIR, None), (table, TABLE, None),
+                   (sofa_bits, SOFA, None), (speck, CHAIR, None)])
+    out = regroup_instances(st, min_voxels=10)
+    assert torch.equal(out.keys, st.keys) and torch.equal(out.tsdf, st.tsdf)
+    # The voxels keep their classes; the instances take the majority class.
+    assert torch.equal(out.semantic, st.semantic)
+    assert out.instances.labels.tolist() == [TABLE, CHAIR]  # larger first
+    assert out.instances.voxels.tolist() == [48, 36]
+    s = out.instances.scores
+    assert bool((s[0] > s[1]) & (s > 0).all() & (s < 1).all())
+    keys = st.keys
+    inst_of = dict(zip(keys.tolist(), out.instance.tolist()))
+    assert {inst_of[int(k)] for k in encode_coords(table)} == {1}
+    assert {inst_of[int(k)] for k in encode_coords(chair)} == {2}
+    assert inst_of[int(encode_coords(speck)[0])] == 0
+    assert set(out.instance[st.semantic == FLOOR].tolist()) == {0}
+    # Relabelled on request: the sofa voxels become table.
+    rel = regroup_instances(st, min_voxels=10, relabel=True)
+    assert set(rel.semantic[out.instance == 1].tolist()) == {TABLE}
+    # Nothing to group.
+    empty = regroup_instances(scene_of([floor_slab()]), 10)
+    assert len(empty.instances) == 0 and int(empty.instance.abs().sum()) == 0
+    with pytest.raises(ValueError, match="min_voxels"):
+        regroup_instances(st, 0)
+
+
+def test_floor_by_height_known_answer():
+    # A floor slab with a patch called "cabinet" (the cue's bleed), and a sofa seat at
+    # z = 10 partly called floor.
+    slab = floor_slab()
+    patch = box((0, 0, 1), (4, 4, 2))
+    seat = box((8, 8, 10), (12, 12, 11))
+    seat_floor = box((8, 8, 10), (10, 12, 11))
+    seat_tsdf = torch.zeros(len(seat))
+    st = scene_of([slab, (patch, 3, (patch[:, 2].float() - 0.5) / 3.0),
+                   (seat, SOFA, seat_tsdf), (seat_floor, FLOOR, torch.zeros(len(seat_floor)))])
+    assert floor_height(st) in (0, 1)
+    out = floor_by_height(st, band_voxels=2)
+    sem = dict(zip(st.keys.tolist(), out.semantic.tolist()))
+    assert {sem[int(k)] for k in encode_coords(patch)} == {FLOOR}
+    assert {sem[int(k)] for k in encode_coords(seat)} == {SOFA}
+    assert torch.equal(out.instance, st.instance)
+    # Too little floor: unchanged.
+    few = scene_of([(box((0, 0, 0), (2, 2, 1)), FLOOR, None)])
+    assert few.num_voxels < MIN_FLOOR_VOXELS and floor_by_height(few, 2) is few
+    with pytest.raises(ValueError, match="band_voxels"):
+        floor_by_height(st, -1)
+
+
+def test_finished_scene_follows_the_config():
+    chair = box((2, 2, 2), (5, 5, 6))
+    parts = [floor_slab(), (chair, CHAIR, None)]
+    on = scene_of(parts)
+    assert len(finished_scene(on).instances) == 0  # 36 voxels < the default 80
+    small = scene_of(parts, SceneConfig(regroup_min_voxels=10))
+    assert finished_scene(small).instances.labels.tolist() == [CHAIR]
+    off = scene_of(parts, SceneConfig(regroup_min_voxels=0, floor_band_voxels=0))
+    assert finished_scene(off) is off
+    for bad in ({"regroup_min_voxels": -1}, {"regroup_connectivity": 4},
+                {"floor_band_voxels": -2}, {"floor_band_voxels": 1.5}):
+        with pytest.raises(ValueError):
+            dataclasses.replace(SceneConfig(), **bad)
