@@ -11,9 +11,10 @@ not wall or floor) are split into connected components (6-connected by default),
 whatever their classes; each component of at least `min_voxels` voxels becomes one
 instance and takes the most common class of its voxels. The voxels keep their own
 classes (the benchmark scores an instance by its listed class; relabelling them lowered
-mIoU 16.8 -> 13.1). Measured on those rooms: AP50 0.00 -> 0.051, PQ 3.1 -> 8.4 (min 80
-voxels). A mesh-level prototype that gave each component its true majority class reached
-AP50 0.21 and mIoU 38: the per-voxel classes, not the grouping, limit it now.
+mIoU 16.8 -> 13.1). Measured on those rooms: AP50 0.00 -> 0.114, PQ 3.1 -> 8.4 (min 80
+voxels; with `floor_by_height` PQ 11.9). A mesh-level prototype that gave each
+component its true majority class reached AP50 0.21 and mIoU 38: the per-voxel classes,
+not the grouping, limit it now.
 
 Before that, `floor_by_height` makes the floor labels agree with the floor's height.
 
@@ -28,7 +29,6 @@ a dense grid over the scene's box.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import torch
@@ -43,8 +43,11 @@ _FORWARD = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1
             if (dx, dy, dz) > (0, 0, 0)]
 CONNECTIVITY = {6: [o for o in _FORWARD if sum(map(abs, o)) == 1],
                 18: [o for o in _FORWARD if sum(map(abs, o)) <= 2], 26: _FORWARD}
-# An instance's score: 1 - exp(-voxels / SCORE_VOXELS). Larger components are more often
-# whole objects (and fragments of noise are small); the score only ranks instances for AP.
+# An instance's score: the fraction of its voxels of its class times
+# 1 - exp(-voxels / SCORE_VOXELS). Components whose voxels agree on a class are more often
+# one object of that class, and larger ones more often whole objects (noise is small). On
+# 6 validation rooms AP50 0.043 with the size term alone, 0.112 with the agreement alone,
+# 0.114 with both.
 SCORE_VOXELS = 400.0
 FLOOR_ID = 2  # NYU40 floor
 # Fewer floor-labelled voxels than this: no floor height is estimated.
@@ -95,8 +98,8 @@ def regroup_instances(state: SceneState, min_voxels: int, connectivity: int = 6,
     Returns:
         A new `SceneState`: same voxels and TSDF; thing voxels of kept components carry
         their component's class and instance ids 1..K in order of decreasing size; the
-        instance table lists those (score `1 - exp(-voxels / SCORE_VOXELS)`, fragments
-        0 .. the last the scene saw, as they are no longer known per instance).
+        instance table lists those (score: `SCORE_VOXELS`; fragments 0 .. the last the
+        scene saw, as they are no longer known per instance).
     """
     if min_voxels < 1:
         raise ValueError(f"min_voxels must be >= 1, got {min_voxels}")
@@ -128,8 +131,8 @@ def regroup_instances(state: SceneState, min_voxels: int, connectivity: int = 6,
         semantic[idx[on]] = torch.from_numpy(majority[comp])[on].to(sem.dtype)
     n = kept.size
     vox = torch.from_numpy(sizes[kept].astype(np.int64))
-    scores = torch.tensor([1.0 - math.exp(-float(s) / SCORE_VOXELS) for s in sizes[kept]],
-                          dtype=torch.float32)
+    agree = votes[kept, majority[kept]] / sizes[kept]
+    scores = torch.from_numpy(agree * -np.expm1(-sizes[kept] / SCORE_VOXELS)).float()
     f = state.config.iou_factor
     if f == 1:
         cells = vox.clone()
