@@ -35,6 +35,7 @@ import torch
 from torch import Tensor
 
 from eprecon.fusion.scene import InstanceTable, SceneState
+from eprecon.geometry.normals import tsdf_normals
 from eprecon.geometry.sparse import encode_coords
 
 # Half of the 26 neighbour offsets (the other half are their negatives): an undirected
@@ -179,8 +180,6 @@ def floor_by_height(state: SceneState, band_voxels: int, above_voxels: int = 3,
         A new `SceneState` with changed `semantic` (instances untouched); the scene itself
         when it has too little floor to tell its height.
     """
-    from eprecon.model.refine import tsdf_normals
-
     if band_voxels < 0 or above_voxels < 0:
         raise ValueError("band_voxels and above_voxels must be >= 0")
     fz = floor_height(state)

@@ -52,7 +52,6 @@ from eprecon.data.labels import SCANNET20_IDS, STUFF_IDS
 from eprecon.geometry.volume import VoxelGrid, parent_coords
 from eprecon.model.matcher import hungarian_match, match_cost
 from eprecon.model.projection import project_to_views, sample_features
-from eprecon.model.refine import SemanticRefiner, refine_features
 from eprecon.model.semantic_cue import (
     SemanticHead2D,
     balanced_cross_entropy,
@@ -126,13 +125,6 @@ class PanopticConfig:
             paper: instances from queries only).
         component_by_class: those components are of one class (True), or of all thing
             classes together, each taking its most common class (`component_instances`).
-        query_instances: with semantic_from "voxels", instances come from the thing
-            queries too (True; they have priority over components); False: from the
-            components alone (queries a session's training left unreliable).
-        refine_hidden: width of the scene-context refiner of the per-voxel classes
-            (`eprecon.model.refine`: an MLP over each voxel's class distribution, that of
-            its 16 / 32 cm cells, its TSDF normal and heights, added to the semantic
-            logits); 0: none (the paper). Needs semantic_weight > 0.
     """
 
     num_queries: int = 80
@@ -163,14 +155,9 @@ class PanopticConfig:
     semantic_cue_context: bool = False
     component_min_voxels: int = 0
     semantic_balance: float = 0.0
-    refine_hidden: int = 0
     component_by_class: bool = True
-    query_instances: bool = True
 
     def __post_init__(self) -> None:
-        if self.refine_hidden < 0 or (self.refine_hidden and self.semantic_weight <= 0):
-            raise ValueError("refine_hidden must be >= 0, and > 0 only with semantic_weight "
-                             "> 0 (it refines the semantic head's logits)")
         if not 0.0 <= self.semantic_balance <= 1.0:
             raise ValueError(f"semantic_balance must be in [0, 1], got "
                              f"{self.semantic_balance}")
@@ -893,8 +880,6 @@ class PanopticHead(nn.Module):
             # Weight of the views' log-probabilities in the voxel logits; starts at 1 so
             # that a head trained on images alone (stage 1) labels voxels by itself.
             self.cue_gain = nn.Parameter(torch.ones(()))
-        self.refiner = (SemanticRefiner(cfg.num_classes, cfg.refine_hidden)
-                        if cfg.refine_hidden > 0 else None)
         self.decoder_norm = nn.LayerNorm(d)
         self.class_head = nn.Linear(d, cfg.num_classes + 1)
         self.mask_embed = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True),
@@ -996,13 +981,7 @@ class PanopticHead(nn.Module):
                                      cfg.max_depth_m)
             probs = semantic_cue_probs(view_logits, views, recon.depth_m)
             sem_logits = sem_logits + self.cue_gain * torch.log(probs + 1e-4)
-        if sem_logits is not None and self.refiner is not None:
-            feats = refine_features(coords_f, torch.softmax(sem_logits.float(), -1), fine,
-                                    inp.world_from_cam[:, 2, 3])
-            sem_logits = self.refiner(feats, sem_logits)
         if cfg.semantic_from == "voxels" and sem_logits is not None:
-            if not cfg.query_instances:
-                instance, scores = torch.zeros_like(instance), scores[:0]
             semantic, instance, labels, scores = voxel_semantic_panoptic(
                 sem_logits, instance, scores)
             if cfg.component_min_voxels > 0:
