@@ -1078,9 +1078,8 @@ def _replay_fusion(r: _Replayer) -> list[RowDiff]:
 
     panoptic = r.rec.stage("panoptic")
     meshes = r.rec.meshes()
-    stage = FusionStage(SceneConfig(voxel_size_m=r.net.config.voxel_size_m,
-                                    floor_band_voxels=SceneConfig.floor_band_voxels
-                                    if recorded_z_up(r.rec.metadata) else 0))
+    stage = FusionStage(SceneConfig.for_poses(r.net.config.voxel_size_m,
+                                              recorded_z_up(r.rec.metadata)))
     rows = []
     broken = ""
     last = -1

@@ -457,9 +457,7 @@ def run(config: RunConfig) -> RunSummary:
                               dims=tuple(mc.fbv_dims),
                               fbv_z_min_m=-0.2 if z_up else None,
                               mvs=mvs, sweep_gate=gate)
-    fusion = FusionStage(SceneConfig(voxel_size_m=mc.voxel_size_m,
-                                     floor_band_voxels=SceneConfig.floor_band_voxels
-                                     if z_up else 0))
+    fusion = FusionStage(SceneConfig.for_poses(mc.voxel_size_m, z_up))
 
     staging = _prepare_out_dir(out)
     try:

@@ -160,6 +160,13 @@ class SceneConfig:
                              f"{self.floor_band_voxels!r}")
         object.__setattr__(self, "stuff_ids", tuple(int(i) for i in self.stuff_ids))
 
+    @classmethod
+    def for_poses(cls, voxel_size_m: float, z_up: bool) -> SceneConfig:
+        """The defaults for poses whose up axis is +z (`z_up`) or unknown: the floor rule
+        (`floor_band_voxels`) needs +z up and is off otherwise."""
+        return cls(voxel_size_m=voxel_size_m,
+                   floor_band_voxels=cls.floor_band_voxels if z_up else 0)
+
     @property
     def trunc_m(self) -> float:
         """The truncation distance, metres (TSDF 1 means this far in front of a surface)."""

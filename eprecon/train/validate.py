@@ -51,9 +51,8 @@ def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
     config = InferenceConfig(fragment_size=fragment_size, sensor_depth=sensor_depth,
                              mvs=MvsConfig() if mvs else None,
                              fbv_z_min_m=-0.2 if reader.up_axis == "+z" else None,
-                             scene=SceneConfig(voxel_size_m=model.config.voxel_size_m,
-                                               floor_band_voxels=SceneConfig.floor_band_voxels
-                                               if reader.up_axis == "+z" else 0))
+                             scene=SceneConfig.for_poses(model.config.voxel_size_m,
+                                                         reader.up_axis == "+z"))
     device = next(model.parameters()).device
     out = reconstruct_sequence(model, views, config, device)
     return save_prediction(out_dir / scene_dir.name, out.mesh, out.instances)

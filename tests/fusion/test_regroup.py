@@ -125,6 +125,9 @@ def test_finished_scene_follows_the_config():
     assert len(finished_scene(on).instances) == 0  # 36 voxels < the default 80
     small = scene_of(parts, SceneConfig(regroup_min_voxels=10))
     assert finished_scene(small).instances.labels.tolist() == [CHAIR]
+    assert SceneConfig.for_poses(0.05, z_up=True).floor_band_voxels == 2
+    unknown_up = SceneConfig.for_poses(0.05, z_up=False)
+    assert unknown_up.floor_band_voxels == 0 and unknown_up.voxel_size_m == 0.05
     off = scene_of(parts, SceneConfig(regroup_min_voxels=0, floor_band_voxels=0))
     assert finished_scene(off) is off
     for bad in ({"regroup_min_voxels": -1}, {"regroup_connectivity": 4},
