@@ -36,7 +36,7 @@ from torch import Tensor
 
 from eprecon.fusion.scene import InstanceTable, SceneState
 from eprecon.geometry.normals import tsdf_normals
-from eprecon.geometry.sparse import encode_coords
+from eprecon.geometry.sparse import encode_coords, find_keys
 
 # Half of the 26 neighbour offsets (the other half are their negatives): an undirected
 # edge per neighbouring pair.
@@ -53,6 +53,14 @@ SCORE_VOXELS = 400.0
 FLOOR_ID = 2  # NYU40 floor
 # Fewer floor-labelled voxels than this: no floor height is estimated.
 MIN_FLOOR_VOXELS = 100
+
+
+def class_votes(comp: np.ndarray, cls: np.ndarray, k: int) -> np.ndarray:
+    """(K, max class + 1) int64: how many voxels of each class each of K components holds
+    (`comp` (N,) in 0..K-1, `cls` (N,) non-negative class ids)."""
+    votes = np.zeros((k, int(cls.max(initial=0)) + 1), dtype=np.int64)
+    np.add.at(votes, (comp, cls), 1)
+    return votes
 
 
 def voxel_components(coords: Tensor, connectivity: int = 26) -> tuple[np.ndarray, int]:
@@ -77,8 +85,8 @@ def voxel_components(coords: Tensor, connectivity: int = 26) -> tuple[np.ndarray
     rows, cols = [], []
     for off in CONNECTIVITY[connectivity]:
         q = encode_coords(coords.long() + torch.tensor(off, dtype=torch.int64))
-        pos = torch.searchsorted(sorted_keys, q).clamp_max(n - 1)
-        hit = sorted_keys[pos] == q
+        pos = find_keys(sorted_keys, q)
+        hit = pos >= 0
         rows.append(torch.nonzero(hit).squeeze(1))
         cols.append(order[pos[hit]])
     r = torch.cat(rows).numpy()
@@ -118,8 +126,7 @@ def regroup_instances(state: SceneState, min_voxels: int, connectivity: int = 6,
     sizes = np.bincount(comp, minlength=k)
     cls = sem[idx].numpy()
     # Each component's most common class (ties: the smaller NYU40 id).
-    votes = np.zeros((k, int(cls.max()) + 1), dtype=np.int64)
-    np.add.at(votes, (comp, cls), 1)
+    votes = class_votes(comp, cls, k)
     majority = votes.argmax(1)
     kept = np.nonzero(sizes >= min_voxels)[0]
     kept = kept[np.argsort(-sizes[kept], kind="stable")]
@@ -198,8 +205,7 @@ def floor_by_height(state: SceneState, band_voxels: int, above_voxels: int = 3,
         comp, k = voxel_components(coords[idx], 6)
         cls = sem[idx].numpy()
         voter = ~wrong[idx].numpy()
-        votes = np.zeros((k, int(cls.max()) + 1), dtype=np.int64)
-        np.add.at(votes, (comp[voter], cls[voter]), 1)
+        votes = class_votes(comp[voter], cls[voter], k)
         choice = np.where(votes.sum(1) > 0, votes.argmax(1), 0)[comp]
         cls = np.where(voter, cls, choice)
         sem[idx] = torch.from_numpy(cls).to(sem.dtype)

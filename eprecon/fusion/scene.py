@@ -46,7 +46,7 @@ import torch
 from torch import Tensor
 
 from eprecon.data.labels import STUFF_IDS
-from eprecon.geometry.sparse import COORD_LIMIT, decode_keys, encode_coords
+from eprecon.geometry.sparse import COORD_LIMIT, decode_keys, encode_coords, find_keys
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.model.types import LevelOutput, PanopticOutput, lattice_offset
 
@@ -709,11 +709,7 @@ def _add_counts(table: InstanceTable, col: Tensor, delta: tuple[Tensor, Tensor])
 
 def _find(keys: Tensor, query: Tensor) -> Tensor:
     """(M,) int64 row of each (M,) query in the sorted (S,) `keys`, -1 where absent."""
-    n = keys.numel()
-    if n == 0 or query.numel() == 0:
-        return torch.full(query.shape, -1, dtype=torch.int64)
-    pos = torch.searchsorted(keys, query).clamp_(max=n - 1)
-    return torch.where(keys[pos] == query, pos, -1)
+    return find_keys(keys, query)
 
 
 def _gather(col: Tensor, rows: Tensor, fill: float | int) -> Tensor:

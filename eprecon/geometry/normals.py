@@ -12,16 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from eprecon.geometry.sparse import encode_coords
-
-
-def _lookup(keys_sorted: Tensor, query: Tensor) -> tuple[Tensor, Tensor]:
-    """Positions of `query` keys in the sorted `keys_sorted` and whether each was found."""
-    if keys_sorted.numel() == 0:
-        z = torch.zeros_like(query)
-        return z, torch.zeros_like(query, dtype=torch.bool)
-    pos = torch.searchsorted(keys_sorted, query).clamp_max(keys_sorted.numel() - 1)
-    return pos, keys_sorted[pos] == query
+from eprecon.geometry.sparse import encode_coords, find_keys
 
 
 def tsdf_normals(coords: Tensor, tsdf: Tensor, query: Tensor) -> Tensor:
@@ -45,8 +36,10 @@ def tsdf_normals(coords: Tensor, tsdf: Tensor, query: Tensor) -> Tensor:
     vals = values[order] if values.numel() else values
 
     def at(c: Tensor) -> tuple[Tensor, Tensor]:
-        pos, hit = _lookup(keys, encode_coords(c))
-        v = vals[pos] if vals.numel() else torch.zeros(c.shape[0], device=c.device)
+        pos = find_keys(keys, encode_coords(c))
+        hit = pos >= 0
+        v = vals[pos.clamp_min(0)] if vals.numel() else torch.zeros(c.shape[0],
+                                                                    device=c.device)
         return torch.where(hit, v, torch.zeros_like(v)), hit
 
     q = query.long()

@@ -36,6 +36,7 @@ __all__ = [
     "SparseVoxelTensor",
     "decode_keys",
     "encode_coords",
+    "find_keys",
     "sparse_from_points",
     "unique_coords",
 ]
@@ -85,6 +86,21 @@ def decode_keys(keys: Tensor) -> Tensor:
         [keys >> (2 * COORD_BITS), (keys >> COORD_BITS) & _COORD_MASK, keys & _COORD_MASK], dim=1
     )
     return c - COORD_LIMIT
+
+
+def find_keys(sorted_keys: Tensor, query: Tensor) -> Tensor:
+    """Position of each query in a sorted key array (a binary search each).
+
+    Args:
+        sorted_keys: (S,) int64, increasing. query: (M,) int64.
+    Returns:
+        (M,) int64 index into `sorted_keys`, -1 where the query is absent.
+    """
+    n = sorted_keys.numel()
+    if n == 0 or query.numel() == 0:
+        return torch.full(query.shape, -1, dtype=torch.int64, device=query.device)
+    pos = torch.searchsorted(sorted_keys, query).clamp_(max=n - 1)
+    return torch.where(sorted_keys[pos] == query, pos, -1)
 
 
 def _in_range(coords: Tensor) -> Tensor:

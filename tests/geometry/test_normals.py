@@ -48,3 +48,4 @@ def test_gradients_flow_to_the_tsdf():
     n = tsdf_normals(coords, tsdf, coords)
     n[:, 0].sum().backward()
     assert tsdf.grad is not None and tsdf.grad.abs().sum() > 0
+

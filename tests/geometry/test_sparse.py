@@ -278,3 +278,12 @@ def test_cache_cached_counts_builds() -> None:
     for _ in range(3):
         assert cache.cached(("k",), lambda: calls.append(1) or "v") == "v"
     assert calls == [1] and cache.num_builds == 1
+
+
+def test_find_keys_known_answer():
+    from eprecon.geometry.sparse import find_keys
+
+    keys = torch.tensor([2, 5, 9])
+    assert find_keys(keys, torch.tensor([9, 1, 5, 10, 2])).tolist() == [2, -1, 1, -1, 0]
+    assert find_keys(keys[:0], torch.tensor([3])).tolist() == [-1]
+    assert find_keys(keys, torch.zeros(0, dtype=torch.int64)).shape == (0,)
