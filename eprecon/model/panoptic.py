@@ -520,7 +520,9 @@ def voxel_semantic_panoptic(semantic_logits: Tensor, instance: Tensor,
     new_id[1:][alive] = torch.arange(1, int(alive.sum()) + 1, device=dev)
     inst = new_id[inst]
     labels = train_to_nyu[majority[alive]]
-    semantic = torch.where(inst > 0, labels[(inst - 1).clamp_min(0)], semantic)
+    if labels.numel():
+        # (Indexing an empty table fails even where `where` would not pick it.)
+        semantic = torch.where(inst > 0, labels[(inst - 1).clamp_min(0)], semantic)
     return semantic, inst, labels, instance_scores[alive].float()
 
 

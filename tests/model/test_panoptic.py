@@ -445,6 +445,12 @@ def test_voxel_semantic_panoptic_known_answer():
                                                            torch.zeros(0))
     assert semantic.tolist() == [1, 2, 5, 5, 7, 5, 1, 7] and inst.sum() == 0
     assert labels.numel() == 0 and kept.numel() == 0
+    # Queries only over stuff voxels: every instance dropped, no error (an unseen room
+    # once crashed here).
+    semantic, inst, labels, kept = voxel_semantic_panoptic(
+        logits, torch.tensor([1, 1, 0, 0, 0, 0, 2, 0]), torch.tensor([0.9, 0.8]))
+    assert semantic.tolist() == [1, 2, 5, 5, 7, 5, 1, 7] and inst.sum() == 0
+    assert labels.numel() == 0 and kept.numel() == 0
     with pytest.raises(ValueError):
         voxel_semantic_panoptic(logits, torch.zeros(3, dtype=torch.long), scores)
 
