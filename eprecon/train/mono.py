@@ -46,7 +46,7 @@ from eprecon.model.mono import MonoConfig
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
-from eprecon.train.loop import warmup_cosine
+from eprecon.train.loop import plot_curves, warmup_cosine
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +54,7 @@ LAST = "last.safetensors"
 FINAL = "final.safetensors"
 TRAIN_CSV = "train.csv"
 VAL_CSV = "val.csv"
+CURVES_PNG = "curves.png"
 
 
 @dataclass(frozen=True)
@@ -272,6 +273,38 @@ def _truncate_csv(path: Path, upto_step: int) -> None:
     path.write_text("\n".join(keep) + "\n", encoding="utf-8")
 
 
+def _read_csv(path: Path) -> dict[str, list[float]]:
+    if not path.exists():
+        return {}
+    lines = path.read_text(encoding="utf-8").splitlines()
+    if len(lines) < 2:
+        return {}
+    names = lines[0].split(",")
+    cols = list(zip(*(ln.split(",") for ln in lines[1:] if ln)))
+    return {n: [float(v) for v in c] for n, c in zip(names, cols)}
+
+
+def plot_mono_curves(out_dir: Path) -> Path | None:
+    """`curves.png` of a run folder: the training losses and the validation class loss
+    and 2D mIoU (as a fraction, so that one log axis holds them all)."""
+    train, val = _read_csv(out_dir / TRAIN_CSV), _read_csv(out_dir / VAL_CSV)
+    series = []
+    for key in ("depth", "semantic"):
+        if train and any(v > 0 for v in train.get(key, [])):
+            series.append((f"train {key}", train["step"], train[key]))
+    for key, name, scale in (("depth", "val depth", 1.0), ("semantic", "val classes", 1.0),
+                             ("miou_2d", "val 2D mIoU / 100", 0.01)):
+        if val and any(v > 0 for v in val.get(key, [])):
+            series.append((name, val["step"], [v * scale for v in val[key]]))
+    if not series:
+        return None
+    try:
+        return plot_curves(out_dir / CURVES_PNG, series, "EPRecon cue network, stage mono")
+    except OSError as err:
+        log.warning("%s", err)
+        return None
+
+
 @dataclass(frozen=True)
 class MonoTrainResult:
     step: int
@@ -359,6 +392,7 @@ def train_mono(cfg: MonoTrainConfig,
             return {}
         m = mono_metrics(model, val_views)
         _append_csv(out / VAL_CSV, {"step": step, **m})
+        plot_mono_curves(out)
         say(f"step {step}: val depth log-L1 {m['depth_log_l1']:.3f}, within 25 % "
             f"{m['depth_d125']:.3f}, 2D mIoU {m['miou_2d']:.1f}")
         return m
@@ -415,6 +449,7 @@ def train_mono(cfg: MonoTrainConfig,
         if step % cfg.checkpoint_every == 0:
             checkpoint(last)
     ckpt_path = checkpoint(last)
+    plot_mono_curves(out)
     final = None
     if step >= cfg.max_steps:
         val = validate()

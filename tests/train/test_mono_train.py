@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 
+import cv2
 import pytest
 import torch
 
@@ -70,6 +71,8 @@ def test_only_the_cue_network_trains_and_logs(data, init, tmp_path):
     assert [int(r["step"]) for r in val] == [2, 4]
     assert 0 <= float(val[-1]["depth_d125"]) <= 1 and float(val[-1]["depth_log_l1"]) > 0
     assert result.val["miou_2d"] >= 0
+    png = cv2.imread(str(tmp_path / "curves.png"))
+    assert png is not None and png.shape[2] == 3 and (png < 250).any()
 
 
 def test_a_killed_run_resumes_to_the_same_weights(data, init, tmp_path):
