@@ -20,6 +20,7 @@ optimizer, step and the batch generator's state); `train.csv` and `val.csv` log 
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import logging
@@ -274,14 +275,19 @@ def _truncate_csv(path: Path, upto_step: int) -> None:
 
 
 def _read_csv(path: Path) -> dict[str, list[float]]:
-    if not path.exists():
+    """The numeric columns of one of the run's logs (rows that do not parse are skipped)."""
+    if not path.is_file():
         return {}
-    lines = path.read_text(encoding="utf-8").splitlines()
-    if len(lines) < 2:
-        return {}
-    names = lines[0].split(",")
-    cols = list(zip(*(ln.split(",") for ln in lines[1:] if ln)))
-    return {n: [float(v) for v in c] for n, c in zip(names, cols)}
+    out: dict[str, list[float]] = {}
+    with open(path, newline="", encoding="utf-8") as f:
+        for row in csv.DictReader(f):
+            try:
+                values = {k: float(v) for k, v in row.items() if k}
+            except (TypeError, ValueError):
+                continue
+            for k, v in values.items():
+                out.setdefault(k, []).append(v)
+    return out
 
 
 def plot_mono_curves(out_dir: Path) -> Path | None:
