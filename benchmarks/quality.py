@@ -13,7 +13,10 @@ never seen in training) with `eprecon.inference` and prints the metrics table; w
 - `no_semantic_cue`: for a model with a semantic cue, the voxel semantic head alone (the
   views' classes not added);
 - `no_component_instances`: for a model that groups unclaimed thing voxels into
-  instances, the query instances only (the paper's).
+  instances, the query instances only (the paper's);
+- `no_refiner`: for a model with a scene refiner, the scene's classes as the fragments
+  gave them (and, as `SceneConfig.regroup_by_class` then says, instances from thing
+  voxels of any class).
 
 The Table V variants "voxel features only" / "image features only" change the network
 (`PanopticConfig.features_from`) and need a model trained that way: pass such a
@@ -94,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         if pan.semantic_cue:
             variants["no_semantic_cue"] = variant(dataclasses.replace(
                 net.config, panoptic=dataclasses.replace(pan, semantic_cue=False)))
+        if net.config.refiner is not None:
+            variants["no_refiner"] = variant(dataclasses.replace(net.config, refiner=None))
         if pan.component_min_voxels > 0 and pan.semantic_from == "voxels":
             variants["no_component_instances"] = variant(dataclasses.replace(
                 net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))

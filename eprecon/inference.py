@@ -314,7 +314,7 @@ def reconstruct_sequence(net: EPRecon, views: Sequence[View],
     n = 0
     for _, fused in iter_fragments(net, windows, config, device):
         scene, n = fused, n + 1
-    scene = finished_scene(scene)
+    scene = finished_scene(scene, net.refiner)
     mesh = extract_scene_mesh(scene)
     keyframes = [v.index for w in windows for v in w]
     return SceneOutput(mesh, instance_list(scene), scene, keyframes, n)

@@ -376,10 +376,13 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", default="all",
                         help="depth_prior (stage 1), all (stage 2; default), "
                              "semantic_cue (the semantic cue's image head alone, the rest "
-                             "of --init frozen), or mono (the cue network alone, on single "
-                             "views' depth and label images; the rest of --init kept)")
-    parser.add_argument("--batch-size", default="12",
-                        help="stage mono: views per step (default: 12)")
+                             "of --init frozen), mono (the cue network alone, on single "
+                             "views' depth and label images; the rest of --init kept), or "
+                             "refiner (the scene refiner alone, on the scenes --init "
+                             "reconstructs; the rest of --init kept)")
+    parser.add_argument("--batch-size", default=None,
+                        help="stage mono: views per step (default: 12); stage refiner: "
+                             "voxels per step (default: 1024)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="start from these weights (stage 2: stage 1's "
                              "final.safetensors; the depth prior is then frozen)")
@@ -387,7 +390,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--epochs", default=None, help="epochs (with --steps: the first "
                                                        "reached ends the run)")
     parser.add_argument("--lr", default=None,
-                        help="peak learning rate (default: 1e-3; stage mono 2e-3)")
+                        help="peak learning rate (default: 1e-3; stages mono and refiner "
+                             "2e-3)")
     parser.add_argument("--threads", default=None, help="torch threads (default: torch's)")
     parser.add_argument("--time-budget-s", default=None,
                         help="stop cleanly with a checkpoint before this many seconds")
@@ -427,14 +431,15 @@ def _run_train(args: argparse.Namespace) -> int:
         raise UserError(f"--data {data} is not a folder")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
-    if args.stage not in ("depth_prior", "all", "semantic_cue", "mono"):
-        raise UserError(f"--stage must be depth_prior, all, semantic_cue or mono, got "
-                        f"{args.stage!r}")
+    if args.stage not in ("depth_prior", "all", "semantic_cue", "mono", "refiner"):
+        raise UserError(f"--stage must be depth_prior, all, semantic_cue, mono or refiner, "
+                        f"got {args.stage!r}")
     steps = None if args.steps is None else _parse_int("steps", args.steps, 1)
     epochs = None if args.epochs is None else _parse_int("epochs", args.epochs, 1)
     if steps is None and epochs is None:
         raise UserError("give --steps or --epochs")
-    lr = _parse_positive_float("lr", args.lr or ("2e-3" if args.stage == "mono" else "1e-3"))
+    lr = _parse_positive_float("lr", args.lr or ("2e-3" if args.stage in ("mono", "refiner")
+                                                 else "1e-3"))
     threads = None if args.threads is None else _parse_int("threads", args.threads, 1)
     budget = (None if args.time_budget_s is None
               else _parse_positive_float("time-budget-s", args.time_budget_s))
@@ -455,6 +460,9 @@ def _run_train(args: argparse.Namespace) -> int:
 
     if args.preset not in PRESETS:
         raise UserError(f"unknown --preset {args.preset!r}; choose from {', '.join(PRESETS)}")
+    if args.stage == "refiner":
+        return _run_train_refiner(args, data, out, steps, epochs, lr, threads, budget, seed,
+                                  warmup, ckpt_every, val_every)
     if args.stage == "mono":
         return _run_train_mono(args, data, out, steps, epochs, lr, threads, budget, seed,
                                warmup, ckpt_every, val_every)
@@ -493,7 +501,7 @@ def _run_train_mono(args: argparse.Namespace, data: object, out: object, steps: 
     """`eprecon train --stage mono`: the cue network on single views (`eprecon.train.mono`)."""
     if epochs is not None or steps is None:
         raise UserError("stage mono counts --steps (batches of single views), not --epochs")
-    batch = _parse_int("batch-size", args.batch_size, 1)
+    batch = _parse_int("batch-size", args.batch_size or "12", 1)
     from eprecon.data.frames import DataError
     from eprecon.model.checkpoint import CheckpointError
     from eprecon.train.mono import MonoTrainConfig, train_mono
@@ -510,6 +518,39 @@ def _run_train_mono(args: argparse.Namespace, data: object, out: object, steps: 
         raise UserError(str(err)) from None
     print(f"stage mono: step {result.step} of {config.max_steps} ({result.steps_run} this "
           f"run, {result.seconds:.0f} s)")
+    print(f"checkpoint {result.checkpoint}"
+          + (f"; final weights {result.final}" if result.final else ""))
+    return 0
+
+
+def _run_train_refiner(args: argparse.Namespace, data: object, out: object,
+                       steps: int | None, epochs: int | None, lr: float,
+                       threads: int | None, budget: float | None, seed: int, warmup: int,
+                       ckpt_every: int, val_every: int) -> int:
+    """`eprecon train --stage refiner`: the scene refiner on reconstructed scenes
+    (`eprecon.train.refiner`)."""
+    if epochs is not None or steps is None:
+        raise UserError("stage refiner counts --steps (batches of voxels), not --epochs")
+    if args.init is None:
+        raise UserError("stage refiner needs --init (the network whose scenes it refines)")
+    batch = _parse_int("batch-size", args.batch_size or "1024", 1)
+    from eprecon.data.frames import DataError
+    from eprecon.eval.evaluate import EvalInputError
+    from eprecon.model.checkpoint import CheckpointError
+    from eprecon.train.refiner import RefinerTrainConfig, train_refiner
+
+    try:
+        config = RefinerTrainConfig(data_dir=str(data), out_dir=str(out), init=args.init,
+                                    max_steps=steps, batch_size=batch, lr=lr,
+                                    warmup_steps=warmup, val_every=val_every,
+                                    checkpoint_every=ckpt_every, time_budget_s=budget,
+                                    threads=threads, seed=seed)
+        result = train_refiner(config, progress=lambda msg: print(msg, file=sys.stderr,
+                                                                  flush=True))
+    except (DataError, CheckpointError, EvalInputError, ValueError) as err:
+        raise UserError(str(err)) from None
+    print(f"stage refiner: step {result.step} of {config.max_steps} ({result.steps_run} "
+          f"this run, {result.seconds:.0f} s)")
     print(f"checkpoint {result.checkpoint}"
           + (f"; final weights {result.final}" if result.final else ""))
     return 0

@@ -1079,7 +1079,8 @@ def _replay_fusion(r: _Replayer) -> list[RowDiff]:
     panoptic = r.rec.stage("panoptic")
     meshes = r.rec.meshes()
     stage = FusionStage(SceneConfig.for_poses(r.net.config.voxel_size_m,
-                                              recorded_z_up(r.rec.metadata)))
+                                              recorded_z_up(r.rec.metadata)),
+                        refiner=r.net.refiner)
     rows = []
     broken = ""
     last = -1

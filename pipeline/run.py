@@ -457,7 +457,7 @@ def run(config: RunConfig) -> RunSummary:
                               dims=tuple(mc.fbv_dims),
                               fbv_z_min_m=-0.2 if z_up else None,
                               mvs=mvs, sweep_gate=gate)
-    fusion = FusionStage(SceneConfig.for_poses(mc.voxel_size_m, z_up))
+    fusion = FusionStage(SceneConfig.for_poses(mc.voxel_size_m, z_up), refiner=net.refiner)
 
     staging = _prepare_out_dir(out)
     try:

@@ -16,9 +16,11 @@ voxels; with `floor_by_height` PQ 11.9). A mesh-level prototype that gave each
 component its true majority class reached AP50 0.21 and mIoU 38: the per-voxel classes,
 not the grouping, limit it now.
 
-Before that, `floor_by_height` makes the floor labels agree with the floor's height.
+Before that, `floor_by_height` makes the floor labels agree with the floor's height, and
+before that the model's scene refiner (`refine_classes`, `eprecon.model.refiner`), when it
+has one, predicts every voxel's class again from its context in the fused scene.
 
-    scene = finished_scene(scene)      # both, as the scene's config says
+    scene = finished_scene(scene, net.refiner)   # all three, as the scene's config says
     scene = regroup_instances(scene, min_voxels=80)
 
 The graph is built from key lookups of the 13 forward neighbours of every voxel (a
@@ -37,6 +39,7 @@ from torch import Tensor
 from eprecon.fusion.scene import InstanceTable, SceneState
 from eprecon.geometry.normals import tsdf_normals
 from eprecon.geometry.sparse import encode_coords, find_keys
+from eprecon.model.refiner import SceneRefiner, refiner_features
 
 # Half of the 26 neighbour offsets (the other half are their negatives): an undirected
 # edge per neighbouring pair.
@@ -63,12 +66,15 @@ def class_votes(comp: np.ndarray, cls: np.ndarray, k: int) -> np.ndarray:
     return votes
 
 
-def voxel_components(coords: Tensor, connectivity: int = 26) -> tuple[np.ndarray, int]:
+def voxel_components(coords: Tensor, connectivity: int = 26,
+                     groups: Tensor | None = None) -> tuple[np.ndarray, int]:
     """Connected components of a set of voxels.
 
     Args:
         coords: (N, 3) int64 voxel indices, unique.
         connectivity: 6 (faces), 18 (and edges) or 26 (and corners) neighbours.
+        groups: (N,) int64, or None: neighbours connect only within one group (e.g. a
+            class), so that no component spans two.
     Returns:
         (N,) int64 component of each voxel in 0..K-1, and K.
     """
@@ -78,6 +84,8 @@ def voxel_components(coords: Tensor, connectivity: int = 26) -> tuple[np.ndarray
     if connectivity not in CONNECTIVITY:
         raise ValueError(f"connectivity must be 6, 18 or 26, got {connectivity}")
     n = int(coords.shape[0])
+    if groups is not None and tuple(groups.shape) != (n,):
+        raise ValueError(f"groups must be ({n},), got {tuple(groups.shape)}")
     if n == 0:
         return np.zeros(0, dtype=np.int64), 0
     keys = encode_coords(coords.long())
@@ -87,8 +95,13 @@ def voxel_components(coords: Tensor, connectivity: int = 26) -> tuple[np.ndarray
         q = encode_coords(coords.long() + torch.tensor(off, dtype=torch.int64))
         pos = find_keys(sorted_keys, q)
         hit = pos >= 0
-        rows.append(torch.nonzero(hit).squeeze(1))
-        cols.append(order[pos[hit]])
+        src = torch.nonzero(hit).squeeze(1)
+        dst = order[pos[hit]]
+        if groups is not None:
+            same = groups[src] == groups[dst]
+            src, dst = src[same], dst[same]
+        rows.append(src)
+        cols.append(dst)
     r = torch.cat(rows).numpy()
     c = torch.cat(cols).numpy()
     graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(n, n))
@@ -97,13 +110,15 @@ def voxel_components(coords: Tensor, connectivity: int = 26) -> tuple[np.ndarray
 
 
 def regroup_instances(state: SceneState, min_voxels: int, connectivity: int = 6,
-                      relabel: bool = False) -> SceneState:
+                      relabel: bool = False, by_class: bool = False) -> SceneState:
     """The scene with its instances rebuilt from connected thing voxels (module doc).
 
     Args:
         state: the fused scene (not changed).
         min_voxels: smallest component that becomes an instance (>= 1); the voxels of
             smaller ones keep their class and get instance 0.
+        by_class: components of voxels of one class (neighbours of two classes do not
+            connect); False: of thing voxels whatever their classes.
     Returns:
         A new `SceneState`: same voxels and TSDF; thing voxels of kept components carry
         their component's class and instance ids 1..K in order of decreasing size; the
@@ -116,7 +131,8 @@ def regroup_instances(state: SceneState, min_voxels: int, connectivity: int = 6,
     stuff = torch.tensor(state.config.stuff_ids, dtype=sem.dtype)
     thing = (sem > 0) & ~torch.isin(sem, stuff)
     idx = torch.nonzero(thing).squeeze(1)
-    comp, k = voxel_components(state.coords()[idx], connectivity)
+    comp, k = voxel_components(state.coords()[idx], connectivity,
+                               sem[idx] if by_class else None)
     semantic = sem.clone()
     instance = torch.zeros_like(state.instance)
     last = int(state.instances.last_fragment.max()) if len(state.instances) else 0
@@ -212,13 +228,40 @@ def floor_by_height(state: SceneState, band_voxels: int, above_voxels: int = 3,
     return dataclasses.replace(state, semantic=sem)
 
 
-def finished_scene(state: SceneState) -> SceneState:
-    """The scene as a sequence's end gives it: floor labels fixed by height
-    (`floor_by_height`, when the config's `floor_band_voxels` is set) and instances
-    regrouped (`regroup_instances`, when its `regroup_min_voxels` is), else itself."""
+def refine_classes(state: SceneState, refiner: SceneRefiner) -> SceneState:
+    """The scene's voxel classes predicted again from their context by `refiner`
+    (`eprecon.model.refiner`; +z up). Voxels, TSDF and instances unchanged; the voxels
+    take the refiner's most likely class. An empty scene is returned as it is.
+
+    Args:
+        state: the fused scene (not changed).
+        refiner: a trained `SceneRefiner` (put in eval mode here, and left so).
+    """
+    if state.num_voxels == 0:
+        return state
+    coords = state.coords()
+    feats = refiner_features(coords, state.tsdf, state.semantic, state.config.voxel_size_m,
+                             floor_height(state), refiner.config)
+    refiner.eval()
+    semantic = refiner.classes(feats).to(state.semantic.dtype)
+    return dataclasses.replace(state, semantic=semantic)
+
+
+def finished_scene(state: SceneState, refiner: SceneRefiner | None = None) -> SceneState:
+    """The scene as a sequence's end gives it, each step as the scene's config says:
+    classes refined by `refiner` (`refine_classes`, when one is given and the config's
+    `refine_classes` is set), floor labels fixed by height (`floor_by_height`, when its
+    `floor_band_voxels` is set) and instances regrouped (`regroup_instances`, when its
+    `regroup_min_voxels` is; by class as its `regroup_by_class` says); else the scene
+    itself."""
     cfg = state.config
+    refined = refiner is not None and cfg.refine_classes
+    if refined:
+        state = refine_classes(state, refiner)
     if cfg.floor_band_voxels:
         state = floor_by_height(state, cfg.floor_band_voxels)
     if cfg.regroup_min_voxels:
-        state = regroup_instances(state, cfg.regroup_min_voxels, cfg.regroup_connectivity)
+        by_class = refined if cfg.regroup_by_class is None else cfg.regroup_by_class
+        state = regroup_instances(state, cfg.regroup_min_voxels, cfg.regroup_connectivity,
+                                  by_class=by_class)
     return state

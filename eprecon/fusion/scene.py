@@ -105,10 +105,22 @@ class SceneConfig:
         regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26 (on 6
             validation rooms 6 gave AP50 0.051, 18 0.035, 26 0.028: fewer touching
             objects join).
+        regroup_by_class: whether those components join voxels of one class only (True)
+            or thing voxels of any class (False); None (default): of one class when the
+            classes were refined (`refine_classes` and a model with a refiner), else of
+            any. Measured on 6 validation rooms (session 11): with the cue network's
+            classes, one class only gave AP50 0.186 -> 0.189 but PQ 14.0 -> 7.8 (noisy
+            classes break objects into pieces); with refined classes AP50 0.142 -> 0.265
+            and PQ 13.7 -> 13.6 (touching objects of different classes no longer join).
         floor_band_voxels: at the end of a sequence voxels within this many voxels of
             the floor's height whose surface faces up become floor, and floor labels well
             above it are replaced (`eprecon.fusion.regroup.floor_by_height`); 0: off.
             Needs +z up: callers set 0 when the poses' up axis is unknown.
+        refine_classes: at the end of a sequence, before the floor rule, the voxels'
+            classes are predicted again from their context by the model's scene refiner
+            when it has one (`eprecon.fusion.regroup.refine_classes`; beyond the paper).
+            Needs +z up (heights above the floor): callers set False when the poses' up
+            axis is unknown.
     """
 
     voxel_size_m: float = 0.04
@@ -123,7 +135,9 @@ class SceneConfig:
     stuff_ids: tuple[int, ...] = STUFF_IDS
     regroup_min_voxels: int = 80
     regroup_connectivity: int = 6
+    regroup_by_class: bool | None = None
     floor_band_voxels: int = 2
+    refine_classes: bool = True
 
     def __post_init__(self) -> None:
         if not (self.voxel_size_m > 0 and math.isfinite(self.voxel_size_m)):
@@ -154,6 +168,9 @@ class SceneConfig:
         if self.regroup_connectivity not in (6, 18, 26):
             raise ValueError(f"regroup_connectivity must be 6, 18 or 26, got "
                              f"{self.regroup_connectivity!r}")
+        if self.regroup_by_class is not None and not isinstance(self.regroup_by_class, bool):
+            raise ValueError(f"regroup_by_class must be True, False or None, got "
+                             f"{self.regroup_by_class!r}")
         if isinstance(self.floor_band_voxels, bool) or not isinstance(
                 self.floor_band_voxels, int) or self.floor_band_voxels < 0:
             raise ValueError(f"floor_band_voxels must be an int >= 0, got "
@@ -163,9 +180,11 @@ class SceneConfig:
     @classmethod
     def for_poses(cls, voxel_size_m: float, z_up: bool) -> SceneConfig:
         """The defaults for poses whose up axis is +z (`z_up`) or unknown: the floor rule
-        (`floor_band_voxels`) needs +z up and is off otherwise."""
+        (`floor_band_voxels`) and the class refiner (`refine_classes`) need +z up and are
+        off otherwise."""
         return cls(voxel_size_m=voxel_size_m,
-                   floor_band_voxels=cls.floor_band_voxels if z_up else 0)
+                   floor_band_voxels=cls.floor_band_voxels if z_up else 0,
+                   refine_classes=z_up)
 
     @property
     def trunc_m(self) -> float:

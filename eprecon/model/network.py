@@ -31,6 +31,7 @@ from eprecon.model.mono import MonoConfig, MonoNet
 from eprecon.model.panoptic import PanopticConfig, PanopticHead, panoptic_loss
 from eprecon.model.projection import project_to_views
 from eprecon.model.recon import CoarseToFineRecon, ReconConfig, recon_losses
+from eprecon.model.refiner import RefinerConfig, SceneRefiner
 from eprecon.model.semantic_cue import semantic_loss_2d
 from eprecon.model.types import (
     FragmentInput,
@@ -75,6 +76,11 @@ class ModelConfig:
             of heads on the backbone (which are then not built). It trains in its own
             stage on 2D targets (`eprecon train --stage mono`) and is frozen in the
             others.
+        refiner: the scene refiner (`eprecon.model.refiner`, beyond the paper), or None:
+            the fused scene's voxel classes predicted again from their context when a
+            sequence ends (`eprecon.fusion.regroup.finished_scene`). Trained last, on the
+            scenes this network reconstructs (`eprecon train --stage refiner`); no other
+            stage trains it.
     """
 
     name: str = "custom"
@@ -89,10 +95,14 @@ class ModelConfig:
     panoptic: PanopticConfig = field(default_factory=PanopticConfig)
     loss: LossWeights = field(default_factory=LossWeights)
     mono: MonoConfig | None = None
+    refiner: RefinerConfig | None = None
 
     def __post_init__(self) -> None:
         if self.mono is not None and not isinstance(self.mono, MonoConfig):
             raise ValueError(f"mono must be a MonoConfig or None, got {type(self.mono).__name__}")
+        if self.refiner is not None and not isinstance(self.refiner, RefinerConfig):
+            raise ValueError(f"refiner must be a RefinerConfig or None, got "
+                             f"{type(self.refiner).__name__}")
 
     @property
     def mono_depth(self) -> bool:
@@ -125,7 +135,7 @@ def _resize_map(x: Tensor, size: tuple[int, int]) -> Tensor:
 
 
 # Config fields that hold a part's config or None (JSON: an object or null).
-_OPTIONAL_PARTS: dict[str, type] = {"mono": MonoConfig}
+_OPTIONAL_PARTS: dict[str, type] = {"mono": MonoConfig, "refiner": RefinerConfig}
 
 
 def _from_dict(cls: type, data: dict[str, Any]) -> Any:
@@ -175,6 +185,7 @@ class EPRecon(nn.Module):
         self.depth_prior = DepthPrior(channels, coarse_factor, config.depth_prior)
         self.recon = CoarseToFineRecon(channels, config.recon)
         self.mono = MonoNet(config.mono) if config.mono is not None else None
+        self.refiner = SceneRefiner(config.refiner) if config.refiner is not None else None
         # Built only with the cue (and without the cue network, which gives the depth
         # then), so that weights without one load unchanged.
         self.depth_head = (DepthHead(channels[0])

@@ -689,8 +689,9 @@ class _Trainer:
         """Set requires_grad per stage; returns the modules kept in eval mode."""
         cfg, m = self.cfg, self.module
         # The cue network trains in stage mono only (`eprecon.train.mono`): frozen here,
-        # its batch-norm statistics included.
-        mono = [m.mono] if m.mono is not None else []
+        # its batch-norm statistics included. So does the scene refiner (stage refiner,
+        # `eprecon.train.refiner`): the fragment forward never runs it.
+        mono = [part for part in (m.mono, m.refiner) if part is not None]
         for part in mono:
             part.requires_grad_(False)
         if cfg.stage == "depth_prior":

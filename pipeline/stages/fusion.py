@@ -30,6 +30,7 @@ from eprecon.fusion.regroup import finished_scene
 from eprecon.fusion.scene import SceneConfig, SceneDelta, SceneState, empty_scene, fuse
 from eprecon.geometry.mesh import Mesh
 from eprecon.inference import instance_list
+from eprecon.model.refiner import SceneRefiner
 from pipeline.graph import Stage
 from pipeline.messages import PanopticMsg, SceneUpdateMsg
 from pipeline.record.tee import Recorder
@@ -133,6 +134,8 @@ class FusionStage(Stage):
             final mesh at end of stream.
         log_mesh_every: log the incremental mesh every n-th fragment (the final mesh is
             always logged); meshing itself is incremental either way.
+        refiner: the model's scene refiner (`EPRecon.refiner`), run on the finished
+            scene (`finished_scene`), or None.
 
     Public state: `scene` (the `SceneState` so far), `mesh_cache`, `fragments`.
     """
@@ -140,12 +143,13 @@ class FusionStage(Stage):
     name = "fusion"
 
     def __init__(self, config: SceneConfig | None = None, *, recorder: Recorder | None = None,
-                 log_mesh_every: int = 1) -> None:
+                 log_mesh_every: int = 1, refiner: SceneRefiner | None = None) -> None:
         if int(log_mesh_every) < 1:
             raise ValueError(f"log_mesh_every must be >= 1, got {log_mesh_every}")
         self.config = config or SceneConfig()
         self.recorder = recorder
         self.log_mesh_every = int(log_mesh_every)
+        self.refiner = refiner
         self.scene: SceneState = empty_scene(self.config)
         self.mesh_cache: MeshCache = empty_mesh_cache(self.config)
         self.fragments = 0
@@ -184,11 +188,11 @@ class FusionStage(Stage):
         return []
 
     def result(self) -> SceneResult:
-        """The scene so far as the sequence's end gives it (`finished_scene`: instances
-        regrouped), its mesh (one marching-cubes run, cached until the next fragment) and
-        instance list."""
+        """The scene so far as the sequence's end gives it (`finished_scene`: classes
+        refined, floor fixed, instances regrouped), its mesh (one marching-cubes run,
+        cached until the next fragment) and instance list."""
         if self._final is None:
-            scene = finished_scene(self.scene)
+            scene = finished_scene(self.scene, self.refiner)
             self._final = SceneResult(scene, extract_scene_mesh(scene), instance_list(scene),
                                       self.fragments)
         return self._final

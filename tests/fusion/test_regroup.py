@@ -13,11 +13,13 @@ from eprecon.fusion.regroup import (
     finished_scene,
     floor_by_height,
     floor_height,
+    refine_classes,
     regroup_instances,
     voxel_components,
 )
 from eprecon.fusion.scene import InstanceTable, SceneConfig, SceneState
 from eprecon.geometry.sparse import encode_coords
+from eprecon.model.refiner import RefinerConfig, SceneRefiner
 
 WALL, FLOOR, CHAIR, TABLE, SOFA = 1, 2, 5, 7, 6
 
@@ -134,3 +136,66 @@ def test_finished_scene_follows_the_config():
                 {"floor_band_voxels": -2}, {"floor_band_voxels": 1.5}):
         with pytest.raises(ValueError):
             dataclasses.replace(SceneConfig(), **bad)
+
+
+def _chair_refiner():
+    """A scene refiner that calls every voxel a chair (training id 4)."""
+    net = SceneRefiner(RefinerConfig(hidden=8))
+    with torch.no_grad():
+        net.mlp[-1].weight.zero_()
+        net.mlp[-1].bias.zero_()
+        net.mlp[-1].bias[4] = 3.0
+    return net
+
+
+def test_refine_classes_relabels_every_voxel_and_keeps_the_rest():
+    floor = floor_slab(8)
+    scene = scene_of([floor, (box((2, 2, 2), (4, 4, 4)), TABLE, None)])
+    out = refine_classes(scene, _chair_refiner())
+    assert out.semantic.tolist() == [CHAIR] * scene.num_voxels
+    assert torch.equal(out.keys, scene.keys) and torch.equal(out.tsdf, scene.tsdf)
+    assert torch.equal(out.instance, scene.instance)
+    assert scene.semantic.tolist() != out.semantic.tolist()  # the input is not changed
+    empty = scene_of([floor])
+    empty = dataclasses.replace(empty, keys=empty.keys[:0], tsdf=empty.tsdf[:0],
+                                weight=empty.weight[:0], semantic=empty.semantic[:0],
+                                instance=empty.instance[:0])
+    assert refine_classes(empty, _chair_refiner()) is empty
+
+
+def test_finished_scene_runs_the_refiner_first_when_the_config_says():
+    floor = floor_slab(12)
+    scene = scene_of([floor], SceneConfig(regroup_min_voxels=10, floor_band_voxels=0))
+    # Refined: the whole slab becomes one chair instance.
+    done = finished_scene(scene, _chair_refiner())
+    assert done.instances.labels.tolist() == [CHAIR] and set(done.semantic.tolist()) == {CHAIR}
+    # Off in the config, or no refiner: the classes stay.
+    off = dataclasses.replace(scene, config=dataclasses.replace(scene.config,
+                                                                refine_classes=False))
+    assert finished_scene(off, _chair_refiner()).semantic.tolist() == scene.semantic.tolist()
+    assert finished_scene(scene, None).semantic.tolist() == scene.semantic.tolist()
+    assert SceneConfig.for_poses(0.04, z_up=False).refine_classes is False
+    assert SceneConfig.for_poses(0.04, z_up=True).refine_classes is True
+
+
+def test_components_within_groups_and_regroup_by_class():
+    coords = torch.tensor([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]])
+    comp, k = voxel_components(coords, 6, torch.tensor([7, 7, 9, 9]))
+    assert k == 2 and comp[0] == comp[1] != comp[2] == comp[3]
+    assert voxel_components(coords, 6)[1] == 1
+    with pytest.raises(ValueError, match="groups"):
+        voxel_components(coords, 6, torch.tensor([1, 2]))
+    # A chair touching a table: one instance across classes, two by class.
+    chair, table = box((0, 0, 2), (4, 4, 6)), box((4, 0, 2), (8, 4, 6))
+    scene = scene_of([floor_slab(), (chair, CHAIR, None), (table, TABLE, None)])
+    assert len(regroup_instances(scene, 10).instances) == 1
+    split = regroup_instances(scene, 10, by_class=True)
+    assert sorted(split.instances.labels.tolist()) == [CHAIR, TABLE]
+    assert split.instances.voxels.tolist() == [64, 64]
+    # finished_scene: by class when the refiner ran (None), or as the config says.
+    cfg = SceneConfig(regroup_min_voxels=10, floor_band_voxels=0)
+    assert len(finished_scene(dataclasses.replace(scene, config=cfg)).instances) == 1
+    forced = dataclasses.replace(cfg, regroup_by_class=True)
+    assert len(finished_scene(dataclasses.replace(scene, config=forced)).instances) == 2
+    with pytest.raises(ValueError, match="regroup_by_class"):
+        SceneConfig(regroup_by_class=1)

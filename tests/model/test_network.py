@@ -1,6 +1,7 @@
 """The whole network: every preset runs a forward and backward step on a tiny fragment."""
 
 import dataclasses
+import json
 
 import pytest
 import torch
@@ -9,6 +10,7 @@ from eprecon.geometry.camera import Intrinsics, look_at
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import PRESETS, get_preset
+from eprecon.model.refiner import RefinerConfig
 from eprecon.model.types import FragmentInput, LevelTargets, ReconState
 
 FBV = VoxelGrid((0.0, 0.0, 0.0), 0.08, (16, 16, 16))  # 1.28 m cube; levels 32/16/8 cm
@@ -103,6 +105,16 @@ def test_config_json_round_trip():
         assert back == cfg
     with pytest.raises(ValueError, match="unknown keys"):
         ModelConfig.from_dict({"name": "x", "bogus": 1})
+    # A scene refiner round-trips too; a config from before it (no key) has none.
+    with_refiner = dataclasses.replace(PRESETS["tiny"], refiner=RefinerConfig(hidden=8))
+    back = ModelConfig.from_dict(json.loads(with_refiner.to_json()))
+    assert back == with_refiner and back.refiner.box_cells == (1, 3, 7)
+    old = json.loads(PRESETS["tiny"].to_json())
+    del old["refiner"]
+    assert ModelConfig.from_dict(old).refiner is None
+    assert EPRecon(with_refiner).refiner is not None and EPRecon(PRESETS["tiny"]).refiner is None
+    with pytest.raises(ValueError, match="refiner"):
+        ModelConfig(refiner="yes")
     with pytest.raises(ValueError, match="unknown model preset"):
         get_preset("huge")
 

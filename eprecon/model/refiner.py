@@ -1,0 +1,210 @@
+"""The scene's voxel classes refined from their context when a sequence ends (beyond the
+paper).
+
+Each fragment labels its voxels from what its 9 views saw (the semantic cue); nothing
+there knows that a wall runs up from the floor, that a bed's top is 0.5 m high with
+floor around it, or that a voxel with the floor above it cannot be floor. The fused
+scene holds that context. `SceneRefiner` is a per-voxel MLP over features that
+summarise a voxel's surroundings in the fused scene: its own class; the class
+histograms and occupancy of boxes 1, 3 and 7 cells wide around it (cells of
+`cell_voxels` voxels: 8, 24 and 56 cm for 4 cm voxels); the same of a column above and
+one below it (`column_cells` wide, `column_height_cells` tall); its height above the
+floor, its TSDF normal, its horizontal distance from the edge of the scene's extent and
+its TSDF. It predicts the voxel's class again.
+
+Why these and not more: on 6 validation rooms (scenes of seeds the classes were not
+trained on), adding boxes 15 and 31 cells wide let the MLP memorise the training rooms
+(training loss 0.12, validation voxel mIoU 19.4) where this set with dropout reaches
+22.0 (16.5 before it); see `weights/README.md`, session 11.
+
+    feats = refiner_features(coords, tsdf, semantic, 0.04, floor_z, RefinerConfig())
+    logits = SceneRefiner(RefinerConfig())(feats)       # (V, 20)
+
+Counting is done with a 3D summed-area table over the scene's bounding box of cells
+(C + 1 channels per cell, 8 cm cells: a 10 x 10 x 3 m room is 125 x 125 x 38 cells,
+13 MB a channel group) and eight lookups per box and voxel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
+from eprecon.geometry.normals import tsdf_normals
+
+__all__ = ["RefinerConfig", "SceneRefiner", "class_index", "refiner_features"]
+
+
+@dataclass(frozen=True)
+class RefinerConfig:
+    """Sizes of the scene refiner.
+
+    Attributes:
+        cell_voxels: voxels per cell side for the context counts (2: 8 cm cells).
+        box_cells: odd widths, in cells, of the cubes centred on a voxel's cell.
+        column_cells: odd width, in cells, of the columns above and below a voxel.
+        column_height_cells: their height, in cells (8: 64 cm for 8 cm cells).
+        edge_clip_m: the distance-to-edge feature is clipped here, metres.
+        hidden: width of the MLP's two hidden layers.
+        dropout: after each hidden layer, in training.
+        num_classes: ScanNet-20.
+    """
+
+    cell_voxels: int = 2
+    box_cells: tuple[int, ...] = (1, 3, 7)
+    column_cells: int = 7
+    column_height_cells: int = 8
+    edge_clip_m: float = 3.0
+    hidden: int = 256
+    dropout: float = 0.3
+    num_classes: int = NUM_CLASSES
+
+    def __post_init__(self) -> None:
+        widths = (*self.box_cells, self.column_cells)
+        if self.cell_voxels < 1 or any(w < 1 or w % 2 == 0 for w in widths):
+            raise ValueError(f"RefinerConfig needs cell_voxels >= 1 and odd widths >= 1, got "
+                             f"{self.cell_voxels}, {self.box_cells}, {self.column_cells}")
+        if self.column_height_cells < 1 or self.hidden < 1 or not 0 <= self.dropout < 1:
+            raise ValueError(f"RefinerConfig needs column_height_cells >= 1, hidden >= 1 and "
+                             f"dropout in [0, 1), got {self.column_height_cells}, "
+                             f"{self.hidden}, {self.dropout}")
+
+    @property
+    def num_features(self) -> int:
+        groups = len(self.box_cells) + 2  # boxes, column above, column below
+        return (self.num_classes + 1) * (1 + groups) + groups + 8
+
+
+def class_index(nyu40: Tensor) -> Tensor:
+    """(...) NYU40 ids -> (...) int64 0 (none or not one of the 20) or 1..20 (benchmark
+    order)."""
+    lut = torch.zeros(256, dtype=torch.int64)
+    lut[list(SCANNET20_IDS)] = torch.arange(1, NUM_CLASSES + 1)
+    return lut[nyu40.long().clamp(0, 255)]
+
+
+def _box_sums(table: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    """Sums over the cell boxes [lo, hi) (clipped to the grid) of a summed-area table.
+
+    table: (X + 1, Y + 1, Z + 1, C), table[i, j, k] = sum of cells < (i, j, k).
+    lo, hi: (N, 3) int64 cell bounds. Returns (N, C).
+    """
+    lim = torch.tensor(table.shape[:3], dtype=torch.int64) - 1
+    lo = torch.minimum(lo.clamp(min=0), lim)
+    hi = torch.maximum(torch.minimum(hi.clamp(min=0), lim), lo)
+    out = torch.zeros(lo.shape[0], table.shape[3], dtype=table.dtype)
+    for sx, ix in ((1, hi[:, 0]), (-1, lo[:, 0])):
+        for sy, iy in ((1, hi[:, 1]), (-1, lo[:, 1])):
+            for sz, iz in ((1, hi[:, 2]), (-1, lo[:, 2])):
+                out += (sx * sy * sz) * table[ix, iy, iz]
+    return out
+
+
+def refiner_features(coords: Tensor, tsdf: Tensor, semantic: Tensor, voxel_size_m: float,
+                     floor_z: int | None, config: RefinerConfig = RefinerConfig()) -> Tensor:
+    """Context features of a fused scene's voxels (see the module docstring).
+
+    Args:
+        coords: (V, 3) int64 global voxel indices, unique, +z up. tsdf: (V,) float TSDF
+            there (in truncation units). semantic: (V,) int64 NYU40 ids (0 = none).
+        voxel_size_m: the voxels' size, metres.
+        floor_z: the floor's z voxel index, or None (the lowest voxel is used).
+        config: the feature sizes.
+    Returns:
+        (V, config.num_features) float32.
+    """
+    if coords.dim() != 2 or coords.shape[1] != 3:
+        raise ValueError(f"coords must be (V, 3), got {tuple(coords.shape)}")
+    v = coords.shape[0]
+    if tsdf.shape != (v,) or semantic.shape != (v,):
+        raise ValueError(f"tsdf and semantic must be ({v},), got {tuple(tsdf.shape)} and "
+                         f"{tuple(semantic.shape)}")
+    if not voxel_size_m > 0:
+        raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m}")
+    nc = config.num_classes + 1
+    if v == 0:
+        return torch.zeros(0, config.num_features)
+    coords = coords.long()
+    cls = class_index(semantic)
+    cells = torch.div(coords, config.cell_voxels, rounding_mode="floor")
+    cells = cells - cells.min(0).values
+    dims = (cells.max(0).values + 1).tolist()
+    flat = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * nc + cls
+    # Counts are integers below 2^24, exact in float32.
+    table = torch.zeros(dims[0] + 1, dims[1] + 1, dims[2] + 1, nc)
+    inner = torch.zeros(dims[0] * dims[1] * dims[2] * nc)
+    inner.index_add_(0, flat, torch.ones(v))
+    table[1:, 1:, 1:] = inner.view(*dims, nc).cumsum(0).cumsum(1).cumsum(2)
+    del inner
+
+    cell_vox = config.cell_voxels ** 3
+    feats = [nn.functional.one_hot(cls, nc).float()]
+
+    def counted(lo: Tensor, hi: Tensor, volume_cells: int) -> None:
+        b = _box_sums(table, lo, hi)
+        n = b.sum(1, keepdim=True)
+        feats.append(b / n.clamp(min=1))
+        feats.append(torch.log1p(n) / math.log1p(volume_cells * cell_vox))
+
+    for w in config.box_cells:
+        r = w // 2
+        counted(cells - r, cells + r + 1, w ** 3)
+    r, h = config.column_cells // 2, config.column_height_cells
+    counted(cells + torch.tensor([-r, -r, 1]), cells + torch.tensor([r + 1, r + 1, h + 1]),
+            config.column_cells ** 2 * h)
+    counted(cells + torch.tensor([-r, -r, -h]), cells + torch.tensor([r + 1, r + 1, 0]),
+            config.column_cells ** 2 * h)
+
+    z = coords[:, 2].float()
+    base = float(floor_z) if floor_z is not None else float(z.min())
+    height = (z - base) * voxel_size_m
+    normal = tsdf_normals(coords, tsdf.float(), coords)
+    xy = coords[:, :2].float() * voxel_size_m
+    edge = torch.minimum(xy - xy.min(0).values, xy.max(0).values - xy).min(1).values
+    feats.append(torch.stack([
+        height, height.clamp(0, 3) ** 2 / 3, normal[:, 0].abs(), normal[:, 1].abs(),
+        normal[:, 2], edge.clamp(max=config.edge_clip_m), (edge < 0.3).float(),
+        tsdf.float()], 1))
+    return torch.cat(feats, 1)
+
+
+class SceneRefiner(nn.Module):
+    """Per-voxel MLP: `refiner_features` -> class logits (V, num_classes), benchmark
+    order. The features are standardised by buffers set from the training data
+    (`set_normalisation`)."""
+
+    def __init__(self, config: RefinerConfig = RefinerConfig()) -> None:
+        super().__init__()
+        self.config = config
+        f, h = config.num_features, config.hidden
+        self.register_buffer("feature_mean", torch.zeros(f))
+        self.register_buffer("feature_std", torch.ones(f))
+        self.mlp = nn.Sequential(nn.Linear(f, h), nn.ReLU(), nn.Dropout(config.dropout),
+                                 nn.Linear(h, h), nn.ReLU(), nn.Dropout(config.dropout),
+                                 nn.Linear(h, config.num_classes))
+
+    def set_normalisation(self, features: Tensor) -> None:
+        """Standardise by the mean and spread of (N, F) training features."""
+        self.feature_mean.copy_(features.mean(0))
+        self.feature_std.copy_(features.std(0).clamp(min=1e-3))
+
+    def forward(self, features: Tensor) -> Tensor:
+        """(V, F) float features -> (V, num_classes) logits."""
+        if features.dim() != 2 or features.shape[1] != self.config.num_features:
+            raise ValueError(f"features must be (V, {self.config.num_features}), got "
+                             f"{tuple(features.shape)}")
+        return self.mlp((features - self.feature_mean) / self.feature_std)
+
+    @torch.no_grad()
+    def classes(self, features: Tensor, batch: int = 65536) -> Tensor:
+        """(V, F) features -> (V,) int64 NYU40 ids of the most likely class (eval mode
+        is the caller's; batched so that memory stays bounded)."""
+        ids = torch.tensor(SCANNET20_IDS, dtype=torch.int64)
+        out = [self(features[i:i + batch]).argmax(1) for i in range(0, len(features), batch)]
+        if not out:
+            return torch.zeros(0, dtype=torch.int64)
+        return ids[torch.cat(out)]

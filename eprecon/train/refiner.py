@@ -1,0 +1,505 @@
+"""Training of the scene refiner (`eprecon.model.refiner`): `eprecon train --stage refiner`.
+
+The refiner learns to predict a fused scene's voxel classes from their context, so it
+learns from the scenes the rest of the network reconstructs: each training (and
+validation) scene is first reconstructed with the `init` network, monocular, as
+`eprecon run` would (plane-sweep depth, no end-of-sequence passes), and its voxels get
+the class of the nearest ground-truth mesh vertex within `label_radius_m` (farther
+voxels are ignored). Those scenes are cached in `out_dir/scenes/` (coordinates, TSDF,
+classes, targets; ~2 MB a room), so that a resumed run, or one with other refiner sizes,
+does not reconstruct again. Then the MLP trains on random batches of voxels drawn from
+every training scene (at most `max_voxels_per_scene` each, so that large rooms do not
+dominate), with class-balanced cross-entropy. Only `model.refiner` trains; every other
+weight of `init` is written back unchanged.
+
+    result = train_refiner(RefinerTrainConfig(data_dir="data/train", out_dir="runs/refiner",
+                                              init="weights/eprecon_cpu.safetensors"))
+
+Validation reports the voxel mIoU and accuracy of the refined classes on the validation
+scenes' labelled voxels, beside those of the classes the scene had before (`miou_before`),
+in `val.csv`; `train.csv` logs the loss. Resumes from `out_dir/last.safetensors`. Needs
+scenes with +z up (the features include heights above the floor); others are skipped
+with a warning.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from eprecon.data.frames import DataError
+from eprecon.data.labels import NUM_CLASSES
+from eprecon.model.checkpoint import (
+    CheckpointError,
+    load_optimizer_state,
+    load_weights,
+    read_checkpoint,
+    save_checkpoint,
+)
+from eprecon.model.network import EPRecon
+from eprecon.model.refiner import RefinerConfig, class_index, refiner_features
+from eprecon.train.loop import plot_curves, warmup_cosine
+
+log = logging.getLogger(__name__)
+
+LAST = "last.safetensors"
+FINAL = "final.safetensors"
+TRAIN_CSV = "train.csv"
+VAL_CSV = "val.csv"
+CURVES_PNG = "curves.png"
+SCENES = "scenes"
+
+
+@dataclass(frozen=True)
+class RefinerTrainConfig:
+    """One run of the refiner's stage.
+
+    Attributes:
+        data_dir: dataset folder (ScanNet-layout scenes with ground-truth meshes and a
+            `splits.json`); out_dir: checkpoints, logs and the scene cache (resumed).
+        init: the whole network whose scenes the refiner learns from (required); its
+            other weights are kept as they are.
+        refiner: the refiner's sizes (None: init's own if it has one, else the default).
+        max_steps: optimizer steps; batch_size: voxels per step.
+        lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
+            and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
+        class_balance: class weights (frequency ** -class_balance), normalised; 0: none.
+        max_voxels_per_scene: labelled voxels drawn from each training scene.
+        label_radius_m: a voxel's target is the nearest ground-truth vertex's class when
+            it lies within this distance, else it is ignored.
+        max_frames: use at most this many frames of each scene (None: all); for tests.
+        val_every, log_every, checkpoint_every: in steps (val_every 0: at the end only).
+        time_budget_s: stop cleanly, with a checkpoint, before this many seconds.
+        threads: torch threads (None: leave torch's); seed: voxel draws and batches.
+    """
+
+    data_dir: str
+    out_dir: str
+    init: str
+    refiner: RefinerConfig | None = None
+    max_steps: int = 3000
+    batch_size: int = 1024
+    lr: float = 2e-3
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.01
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    class_balance: float = 0.5
+    max_voxels_per_scene: int = 40000
+    label_radius_m: float = 0.1
+    max_frames: int | None = None
+    val_every: int = 500
+    log_every: int = 50
+    checkpoint_every: int = 500
+    time_budget_s: float | None = None
+    threads: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("max_steps", "batch_size", "log_every", "checkpoint_every",
+                     "max_voxels_per_scene"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if self.val_every < 0 or self.warmup_steps < 0:
+            raise ValueError("val_every and warmup_steps must be >= 0")
+        if not self.lr > 0 or not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"lr must be > 0 and min_lr_ratio in [0, 1], got {self.lr}, "
+                             f"{self.min_lr_ratio}")
+        if self.class_balance < 0 or not self.label_radius_m > 0:
+            raise ValueError("class_balance must be >= 0 and label_radius_m > 0")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"max_frames must be >= 1 or None, got {self.max_frames}")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
+
+
+@dataclass(frozen=True)
+class CachedScene:
+    """A reconstructed scene's voxels as the refiner sees them.
+
+    Attributes:
+        coords: (V, 3) int64 global voxel indices. tsdf: (V,) float32.
+        semantic: (V,) int64 NYU40 ids the fragments gave. target: (V,) int64 training
+            ids 0..19 of the nearest ground-truth vertex, -1 = ignored.
+        voxel_size_m: their size, metres; floor_z: the floor's z voxel index or -1.
+    """
+
+    coords: Tensor
+    tsdf: Tensor
+    semantic: Tensor
+    target: Tensor
+    voxel_size_m: float
+    floor_z: int
+
+    def features(self, config: RefinerConfig) -> Tensor:
+        return refiner_features(self.coords, self.tsdf, self.semantic, self.voxel_size_m,
+                                None if self.floor_z < 0 else self.floor_z, config)
+
+
+def voxel_targets(coords: Tensor, voxel_size_m: float, vertices: np.ndarray,
+                  labels: np.ndarray, radius_m: float) -> Tensor:
+    """Training ids (0..19) of the nearest ground-truth vertex of each voxel centre.
+
+    Args:
+        coords: (V, 3) int64 voxel indices. vertices: (M, 3) float metres, M >= 1.
+        labels: (M,) NYU40 ids of the vertices. radius_m: farther voxels get -1.
+    Returns:
+        (V,) int64; -1 where the nearest vertex is farther than `radius_m` or its class
+        is not one of the 20.
+    """
+    if coords.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.int64)
+    centres = (coords.double().numpy() + 0.5) * voxel_size_m
+    dist, j = cKDTree(np.asarray(vertices, dtype=np.float64)).query(centres, workers=-1)
+    cls = class_index(torch.from_numpy(np.asarray(labels)[j].astype(np.int64))) - 1
+    return torch.where(torch.from_numpy(dist <= radius_m), cls, torch.full_like(cls, -1))
+
+
+def _reconstruct(net: EPRecon, scene_dir: Path, radius_m: float, max_frames: int | None
+                 ) -> CachedScene | None:
+    from eprecon.data.readers import open_sequence
+    from eprecon.eval.evaluate import find_gt_files, read_gt_mesh
+    from eprecon.fusion.regroup import floor_height
+    from eprecon.fusion.scene import SceneConfig
+    from eprecon.inference import InferenceConfig, reconstruct_sequence, views_of_reader
+
+    reader = open_sequence(scene_dir, load_depth=False, load_labels=False)
+    if reader.up_axis != "+z":
+        log.warning("%s: up axis unknown; skipped (the refiner needs +z up)", scene_dir)
+        return None
+    mesh = read_gt_mesh(find_gt_files(scene_dir))
+    scene_cfg = SceneConfig(voxel_size_m=net.config.voxel_size_m, regroup_min_voxels=0,
+                            floor_band_voxels=0, refine_classes=False)
+    out = reconstruct_sequence(net, views_of_reader(reader, max_frames),
+                               InferenceConfig(fbv_z_min_m=-0.2, scene=scene_cfg))
+    st = out.scene
+    coords = st.coords()
+    fz = floor_height(st)
+    target = voxel_targets(coords, st.config.voxel_size_m, mesh.vertices, mesh.labels,
+                           radius_m)
+    return CachedScene(coords, st.tsdf.float(), st.semantic.long(), target,
+                       st.config.voxel_size_m, -1 if fz is None else fz)
+
+
+def cached_scene(net: EPRecon, scene_dir: Path, cache_dir: Path, radius_m: float,
+                 max_frames: int | None = None) -> CachedScene | None:
+    """The scene from `cache_dir` when there, else reconstructed and written there
+    (atomically). None for a scene that cannot be used (up axis unknown). The cache is
+    keyed by the scene's name only: a run folder belongs to one init network."""
+    path = cache_dir / f"{scene_dir.name}.safetensors"
+    if path.is_file():
+        t = load_file(str(path))
+        return CachedScene(t["coords"].long(), t["tsdf"].float(), t["semantic"].long(),
+                           t["target"].long(), float(t["voxel_size_m"]), int(t["floor_z"]))
+    scene = _reconstruct(net, scene_dir, radius_m, max_frames)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    if scene is None:
+        return None
+    tmp = path.with_suffix(".tmp")
+    save_file({"coords": scene.coords.to(torch.int32).contiguous(),
+               "tsdf": scene.tsdf.to(torch.float16).contiguous(),
+               "semantic": scene.semantic.to(torch.int16).contiguous(),
+               "target": scene.target.to(torch.int8).contiguous(),
+               "voxel_size_m": torch.tensor(scene.voxel_size_m, dtype=torch.float64),
+               "floor_z": torch.tensor(scene.floor_z, dtype=torch.int64)}, str(tmp))
+    tmp.replace(path)
+    return scene
+
+
+def voxel_miou(pred: Tensor, target: Tensor, num_classes: int = NUM_CLASSES) -> float:
+    """Mean IoU (percent) over the classes present in `target` (training ids; -1 ignored)
+    of (N,) predictions."""
+    keep = target >= 0
+    pred, target = pred[keep], target[keep]
+    ious = []
+    for c in range(num_classes):
+        t = target == c
+        if t.any():
+            p = pred == c
+            ious.append(float((p & t).sum()) / float((p | t).sum()))
+    return 100.0 * float(np.mean(ious)) if ious else 0.0
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.is_file()
+    with path.open("a", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _truncate_csv(path: Path, upto_step: int) -> None:
+    """Drop rows logged after `upto_step` (a resumed run logs them again)."""
+    if not path.is_file():
+        return
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    keep = [r for r in rows if _int(r.get("step")) is not None and _int(r["step"]) <= upto_step]
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
+
+
+def _int(text: object) -> int | None:
+    try:
+        return int(str(text))
+    except ValueError:
+        return None
+
+
+def _read_csv(path: Path) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {}
+    if not path.is_file():
+        return out
+    with path.open(newline="", encoding="utf-8") as f:
+        for row in csv.DictReader(f):
+            try:
+                vals = {k: float(v) for k, v in row.items()}
+            except (TypeError, ValueError):
+                continue
+            for k, v in vals.items():
+                out.setdefault(k, []).append(v)
+    return out
+
+
+def plot_refiner_curves(out_dir: Path) -> Path | None:
+    """`curves.png` of the run's training loss and validation voxel mIoU."""
+    train, val = _read_csv(out_dir / TRAIN_CSV), _read_csv(out_dir / VAL_CSV)
+    series = []
+    if train.get("loss"):
+        series.append(("train loss", train["step"], train["loss"]))
+    for key, name in (("miou", "val voxel mIoU / 100"), ("miou_before", "val before / 100")):
+        if val.get(key):
+            series.append((name, val["step"], [v / 100 for v in val[key]]))
+    if not series:
+        return None
+    try:
+        return plot_curves(out_dir / CURVES_PNG, series, "EPRecon scene refiner")
+    except OSError as err:
+        log.warning("%s", err)
+        return None
+
+
+@dataclass(frozen=True)
+class RefinerTrainResult:
+    step: int
+    steps_run: int
+    seconds: float
+    checkpoint: Path
+    final: Path | None
+    val: dict[str, float]
+
+
+def _scene_list(data_dir: Path) -> tuple[list[str], list[str]]:
+    path = data_dir / "splits.json"
+    try:
+        splits = json.loads(path.read_text(encoding="utf-8"))
+        return list(splits["train"]), list(splits.get("val", []))
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise DataError(path, f"unreadable splits ({err})") from None
+
+
+def train_refiner(cfg: RefinerTrainConfig,
+                  progress: Callable[[str], None] | None = None) -> RefinerTrainResult:
+    """Train the scene refiner; see the module docstring.
+
+    Raises:
+        DataError: unusable data (no usable training scene included);
+        CheckpointError: an unusable init or resume file.
+    """
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    say = progress or (lambda msg: log.info("%s", msg))
+    data_dir, out = Path(cfg.data_dir), Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    train_names, val_names = _scene_list(data_dir)
+    last = out / LAST
+    resume = last.is_file()
+    mcfg = read_checkpoint(last if resume else cfg.init).config
+    if not resume:
+        mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or mcfg.refiner
+                                   or RefinerConfig())
+    elif mcfg.refiner is None:
+        raise CheckpointError(last, "holds a model without a scene refiner")
+    assert mcfg.refiner is not None
+    rcfg = mcfg.refiner
+    torch.manual_seed(cfg.seed)
+    model = EPRecon(mcfg)
+    load_weights(model, last if resume else cfg.init, allow_missing=not resume)
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    assert model.refiner is not None
+    refiner = model.refiner
+
+    # Scenes: reconstructed by the network as it is (the refiner plays no part there).
+    cache = out / SCENES
+    t0 = time.perf_counter()
+
+    def scenes(names: list[str]) -> list[tuple[str, CachedScene]]:
+        got = []
+        for i, name in enumerate(names):
+            t = time.perf_counter()
+            with torch.no_grad():
+                sc = cached_scene(model, data_dir / name, cache, cfg.label_radius_m,
+                                  cfg.max_frames)
+            if sc is not None:
+                got.append((name, sc))
+                say(f"scene {i + 1}/{len(names)} {name}: {sc.coords.shape[0]} voxels, "
+                    f"{int((sc.target >= 0).sum())} labelled ({time.perf_counter() - t:.1f} s)")
+        return got
+
+    train_scenes = scenes(train_names)
+    val_scenes = scenes(val_names)
+    if not train_scenes:
+        raise DataError(data_dir, "no usable training scene for the refiner (+z up and a "
+                                  "ground-truth mesh needed)")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    xs, ys = [], []
+    for _, sc in train_scenes:
+        f = sc.features(rcfg)
+        keep = torch.nonzero(sc.target >= 0).squeeze(1)
+        if keep.numel() > cfg.max_voxels_per_scene:
+            keep = keep[torch.randperm(keep.numel(), generator=gen)[:cfg.max_voxels_per_scene]]
+        xs.append(f[keep])
+        ys.append(sc.target[keep])
+    x_train, y_train = torch.cat(xs), torch.cat(ys)
+    val_sets = []
+    for _, sc in val_scenes:
+        keep = sc.target >= 0
+        val_sets.append((sc.features(rcfg)[keep], sc.target[keep],
+                         class_index(sc.semantic[keep]) - 1))
+    say(f"{len(y_train)} training voxels of {len(train_scenes)} scenes, "
+        f"{sum(len(v[1]) for v in val_sets)} validation voxels of {len(val_sets)} "
+        f"({time.perf_counter() - t0:.0f} s)")
+    if len(y_train) == 0:
+        raise DataError(data_dir, "no training voxel lies near the ground-truth mesh")
+
+    freq = torch.bincount(y_train, minlength=rcfg.num_classes).double() + 1.0
+    prior = freq / freq.sum()
+    weight = prior ** -cfg.class_balance
+    weight = (weight / (weight * prior).sum()).float()
+    params = list(refiner.parameters())
+    for p in params:
+        p.requires_grad_(True)
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    step = 0
+    if resume:
+        ckpt = read_checkpoint(last)
+        meta = ckpt.extra.get("train", {})
+        if meta.get("stage") != "refiner":
+            raise CheckpointError(last, f"holds a stage {meta.get('stage')!r} run, not "
+                                        "'refiner': use another out_dir")
+        load_optimizer_state(opt, ckpt)
+        step = int(meta.get("step", 0))
+        if "rng" in ckpt.extra_tensors:
+            gen.set_state(ckpt.extra_tensors["rng"])
+        if "dropout_rng" in ckpt.extra_tensors:
+            # Dropout draws from torch's global generator.
+            torch.set_rng_state(ckpt.extra_tensors["dropout_rng"])
+        for name in (TRAIN_CSV, VAL_CSV):
+            _truncate_csv(out / name, step)
+    else:
+        refiner.set_normalisation(x_train)
+
+    def lr_at(s: int) -> float:
+        return warmup_cosine(s, cfg.lr, cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio)
+
+    def checkpoint(path: Path) -> Path:
+        return save_checkpoint(path, model, mcfg, opt,
+                               extra={"train": {"stage": "refiner", "step": step,
+                                                "config": _jsonable(cfg)}},
+                               extra_tensors={"rng": gen.get_state(),
+                                              "dropout_rng": torch.get_rng_state()})
+
+    def validate() -> dict[str, float]:
+        if not val_sets:
+            return {}
+        refiner.eval()
+        with torch.no_grad():
+            pred = torch.cat([torch.cat([refiner(f[i:i + 65536]).argmax(1)
+                                         for i in range(0, len(f), 65536)])
+                              if len(f) else torch.zeros(0, dtype=torch.int64)
+                              for f, _, _ in val_sets])
+        refiner.train()
+        target = torch.cat([t for _, t, _ in val_sets])
+        before = torch.cat([b for _, _, b in val_sets])
+        m = {"step": step, "miou": voxel_miou(pred, target),
+             "accuracy": float((pred == target).float().mean()) if len(target) else 0.0,
+             "miou_before": voxel_miou(before, target),
+             "accuracy_before": float((before == target).float().mean())
+             if len(target) else 0.0}
+        _append_csv(out / VAL_CSV, m)
+        plot_refiner_curves(out)
+        say(f"step {step}: val voxel mIoU {m['miou']:.1f} (before {m['miou_before']:.1f}), "
+            f"accuracy {m['accuracy']:.3f} ({m['accuracy_before']:.3f})")
+        return m
+
+    refiner.train()
+    start, steps_run, window = time.perf_counter(), 0, []
+    val: dict[str, float] = {}
+    while step < cfg.max_steps:
+        if cfg.time_budget_s is not None and time.perf_counter() - start > cfg.time_budget_s:
+            break
+        idx = torch.randint(0, len(y_train), (cfg.batch_size,), generator=gen)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step)
+        loss = torch.nn.functional.cross_entropy(refiner(x_train[idx]), y_train[idx],
+                                                 weight=weight)
+        if not torch.isfinite(loss):
+            raise ValueError(f"non-finite loss at step {step}: {float(loss)}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        step += 1
+        steps_run += 1
+        window.append(float(loss.detach()))
+        if step % cfg.log_every == 0 or step == cfg.max_steps:
+            _append_csv(out / TRAIN_CSV, {"step": step, "lr": lr_at(step - 1),
+                                          "loss": float(np.mean(window)),
+                                          "s_per_step": (time.perf_counter() - start)
+                                          / steps_run})
+            say(f"step {step}/{cfg.max_steps}: loss {np.mean(window):.4f}")
+            window = []
+        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.max_steps:
+            val = validate()
+        if step % cfg.checkpoint_every == 0:
+            checkpoint(last)
+    ckpt_path = checkpoint(last)
+    plot_refiner_curves(out)
+    final = None
+    if step >= cfg.max_steps:
+        val = validate()
+        model.eval()
+        final = save_checkpoint(out / FINAL, model, mcfg,
+                                extra={"train": {"stage": "refiner", "step": step,
+                                                 "complete": True, "val": val}})
+    return RefinerTrainResult(step, steps_run, time.perf_counter() - start, ckpt_path,
+                              final, val)
+
+
+def _jsonable(cfg: RefinerTrainConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    return json.loads(json.dumps(d, default=str))

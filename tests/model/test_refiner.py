@@ -1,0 +1,143 @@
+"""The scene refiner: context features (known answers, shapes, bad input) and its MLP."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
+from eprecon.model.refiner import RefinerConfig, SceneRefiner, class_index, refiner_features
+
+WALL, FLOOR, CHAIR = 1, 2, 5
+NC = NUM_CLASSES + 1
+
+
+def box(lo, hi):
+    axes = [torch.arange(a, b) for a, b in zip(lo, hi)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+
+
+def slab(n=10):
+    """Floor voxels at z = 0 and 1, surface between them (TSDF rising with z)."""
+    c = box((0, 0, 0), (n, n, 2))
+    return c, (c[:, 2].float() - 0.5) / 3.0
+
+
+def group(feats, cfg, g):
+    """Class histogram and log-count of context group g (boxes, column above, below)."""
+    start = NC + g * (NC + 1)
+    return feats[:, start:start + NC], feats[:, start + NC]
+
+
+def test_class_index_maps_nyu40_to_benchmark_order():
+    ids = torch.tensor([0, 1, 2, 39, 40, 3, 255, 300, -4])
+    out = class_index(ids)
+    assert out.tolist()[:3] == [0, 1, 2]
+    assert out[3] == SCANNET20_IDS.index(39) + 1 and out[4] == 0  # 40 is not one of the 20
+    assert out[6] == 0 and out[7] == 0 and out[8] == 0
+
+
+def test_feature_shapes_and_width():
+    cfg = RefinerConfig()
+    c, t = slab()
+    f = refiner_features(c, t, torch.full((len(c),), FLOOR), 0.04, 0, cfg)
+    assert f.shape == (len(c), cfg.num_features) and f.dtype == torch.float32
+    assert torch.isfinite(f).all()
+    small = RefinerConfig(box_cells=(1,), column_cells=3, column_height_cells=2)
+    assert refiner_features(c, t, torch.full((len(c),), FLOOR), 0.04, 0, small).shape[1] \
+        == small.num_features == NC * 4 + 3 + 8
+
+
+def test_known_answer_on_a_floor_with_a_chair_on_it():
+    cfg = RefinerConfig(cell_voxels=2, box_cells=(1, 3), column_cells=3, column_height_cells=4)
+    floor, ft = slab(10)
+    chair = box((4, 4, 2), (6, 6, 6))  # a 2 x 2 x 4 voxel post standing on the floor
+    coords = torch.cat([floor, chair])
+    tsdf = torch.cat([ft, torch.zeros(len(chair))])
+    sem = torch.cat([torch.full((len(floor),), FLOOR), torch.full((len(chair),), CHAIR)])
+    f = refiner_features(coords, tsdf, sem, 0.04, 1, cfg)
+    # Own class one-hot.
+    assert torch.equal(f[:, :NC].argmax(1), class_index(sem))
+    i_floor = 0  # voxel (0, 0, 0): a corner of the floor, cell (0, 0, 0)
+    hist, _ = group(f, cfg, 0)  # its own cell: 8 floor voxels, nothing else
+    assert hist[i_floor, FLOOR] == 1.0 and hist[i_floor].sum() == pytest.approx(1.0)
+    # The chair's lowest voxel (4, 4, 2) is in cell (2, 2, 1): the 3-cell box around it
+    # holds the chair's cells z 0..2 (z = 2, 3 in voxels: 2 x 2 x 2 = 8 voxels of cell 1,
+    # and cell 2's 8 at z = 4, 5) and floor cells z 0 (floor voxels at x, y 2..7: 36 x 2).
+    j = len(floor)
+    hist, logn = group(f, cfg, 1)
+    n_chair, n_floor = 16, 6 * 6 * 2
+    assert hist[j, CHAIR] == pytest.approx(n_chair / (n_chair + n_floor))
+    assert hist[j, FLOOR] == pytest.approx(n_floor / (n_chair + n_floor))
+    vol = 27 * 8
+    assert float(logn[j]) == pytest.approx(math.log1p(88) / math.log1p(vol), rel=1e-5)
+    # Columns: above the floor corner nothing; below the chair's bottom voxel the floor.
+    above, na = group(f, cfg, 2)
+    below, nb = group(f, cfg, 3)
+    assert above[i_floor].sum() == 0 and na[i_floor] == 0
+    assert below[j, FLOOR] == 1.0 and nb[j] > 0
+    geo = f[:, -8:]
+    # Height above the floor (z index 1) in metres, the normal's z, the distance to the
+    # scene's horizontal edge.
+    assert geo[i_floor, 0] == pytest.approx(-0.04)
+    assert geo[j, 0] == pytest.approx(0.04)
+    assert geo[i_floor, 4] == pytest.approx(1.0)
+    assert geo[i_floor, 5] == 0.0 and geo[j, 5] == pytest.approx(4 * 0.04)
+    assert geo[:, 7].tolist() == pytest.approx(tsdf.tolist())
+
+
+def test_without_a_floor_heights_start_at_the_lowest_voxel():
+    c, t = slab(4)
+    f = refiner_features(c + torch.tensor([0, 0, 7]), t, torch.full((len(c),), FLOOR), 0.05,
+                         None)
+    assert f[:, -8].min() == 0.0 and f[:, -8].max() == pytest.approx(0.05)
+
+
+def test_empty_scene_gives_no_rows():
+    f = refiner_features(torch.zeros(0, 3, dtype=torch.int64), torch.zeros(0),
+                         torch.zeros(0, dtype=torch.int64), 0.04, None)
+    assert f.shape == (0, RefinerConfig().num_features)
+    assert SceneRefiner().classes(f).shape == (0,)
+
+
+def test_bad_input_is_a_value_error():
+    c, t = slab(3)
+    s = torch.full((len(c),), FLOOR)
+    with pytest.raises(ValueError, match="coords"):
+        refiner_features(c[:, :2], t, s, 0.04, 0)
+    with pytest.raises(ValueError, match="tsdf and semantic"):
+        refiner_features(c, t[:-1], s, 0.04, 0)
+    with pytest.raises(ValueError, match="voxel_size_m"):
+        refiner_features(c, t, s, 0.0, 0)
+    with pytest.raises(ValueError, match="odd"):
+        RefinerConfig(box_cells=(2,))
+    with pytest.raises(ValueError):
+        RefinerConfig(dropout=1.0)
+    with pytest.raises(ValueError, match="features must be"):
+        SceneRefiner()(torch.zeros(3, 5))
+
+
+def test_refiner_gradients_and_classes():
+    torch.manual_seed(0)
+    cfg = RefinerConfig(hidden=16)
+    net = SceneRefiner(cfg)
+    c, t = slab(6)
+    f = refiner_features(c, t, torch.full((len(c),), FLOOR), 0.04, 1, cfg)
+    net.set_normalisation(f)
+    assert torch.allclose(net.feature_mean, f.mean(0))
+    logits = net(f)
+    assert logits.shape == (len(c), NUM_CLASSES)
+    torch.nn.functional.cross_entropy(logits, torch.full((len(c),), 1)).backward()
+    grads = [p.grad for p in net.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(float(g.abs().sum()) > 0 for g in grads)
+    # classes(): NYU40 ids of the argmax, batched the same as whole.
+    with torch.no_grad():
+        net.mlp[-1].bias.fill_(0)
+        net.mlp[-1].weight.fill_(0)
+        net.mlp[-1].bias[4] = 5.0  # training id 4 = chair
+    net.eval()
+    ids = net.classes(f, batch=7)
+    assert ids.tolist() == [CHAIR] * len(c)
