@@ -101,17 +101,20 @@ class SceneConfig:
         regroup_min_voxels: at the end of a sequence the instances are rebuilt from the
             connected components of the scene's thing voxels of at least this many
             voxels (`eprecon.fusion.regroup`; beyond the paper); 0: the fragment-wise
-            instances stay (the paper).
+            instances stay (the paper). On 6 validation rooms (session 11) 80 -> 200 gave
+            PQ 14.0 -> 15.0 with the cue network's classes and 14.6 -> 16.3 with refined
+            ones, AP50 unchanged (0.186, 0.297); 400: PQ 16.9, AP50 0.292.
         regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26 (on 6
             validation rooms 6 gave AP50 0.051, 18 0.035, 26 0.028: fewer touching
             objects join).
         regroup_by_class: whether those components join voxels of one class only (True)
             or thing voxels of any class (False); None (default): of one class when the
             classes were refined (`refine_classes` and a model with a refiner), else of
-            any. Measured on 6 validation rooms (session 11): with the cue network's
-            classes, one class only gave AP50 0.186 -> 0.189 but PQ 14.0 -> 7.8 (noisy
-            classes break objects into pieces); with refined classes AP50 0.142 -> 0.265
-            and PQ 13.7 -> 13.6 (touching objects of different classes no longer join).
+            any. Measured on 6 validation rooms (session 11, 80 voxels a component): with
+            the cue network's classes one class only gave AP50 0.186 -> 0.189 but PQ
+            14.0 -> 7.8 (noisy classes break objects into pieces); with refined classes
+            AP50 0.151 -> 0.297 and PQ 15.5 -> 14.6 (touching objects of different
+            classes no longer join).
         floor_band_voxels: at the end of a sequence voxels within this many voxels of
             the floor's height whose surface faces up become floor, and floor labels well
             above it are replaced (`eprecon.fusion.regroup.floor_by_height`); 0: off.
@@ -133,7 +136,7 @@ class SceneConfig:
     occ_threshold: float = 0.0
     block_voxels: int = 16
     stuff_ids: tuple[int, ...] = STUFF_IDS
-    regroup_min_voxels: int = 80
+    regroup_min_voxels: int = 200
     regroup_connectivity: int = 6
     regroup_by_class: bool | None = None
     floor_band_voxels: int = 2

@@ -12,9 +12,9 @@ one below it (`column_cells` wide, `column_height_cells` tall); its height above
 floor, its TSDF normal, its horizontal distance from the edge of the scene's extent and
 its TSDF. It predicts the voxel's class again.
 
-Why these and not more: on 6 validation rooms (scenes of seeds the classes were not
-trained on), adding boxes 15 and 31 cells wide let the MLP memorise the training rooms
-(training loss 0.12, validation voxel mIoU 19.4) where this set with dropout reaches
+Why these and not more: in a prototype on 6 validation rooms (session 9's classes),
+adding boxes 15 and 31 cells wide and no dropout let the MLP memorise the training rooms
+(training loss 0.12, validation voxel mIoU 19.4) where this set with dropout reached
 22.0 (16.5 before it); see `weights/README.md`, session 11.
 
     feats = refiner_features(coords, tsdf, semantic, 0.04, floor_z, RefinerConfig())

@@ -124,7 +124,7 @@ def test_finished_scene_follows_the_config():
     chair = box((2, 2, 2), (5, 5, 6))
     parts = [floor_slab(), (chair, CHAIR, None)]
     on = scene_of(parts)
-    assert len(finished_scene(on).instances) == 0  # 36 voxels < the default 80
+    assert len(finished_scene(on).instances) == 0  # 36 voxels < the default 200
     small = scene_of(parts, SceneConfig(regroup_min_voxels=10))
     assert finished_scene(small).instances.labels.tolist() == [CHAIR]
     assert SceneConfig.for_poses(0.05, z_up=True).floor_band_voxels == 2
