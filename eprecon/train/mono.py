@@ -20,7 +20,6 @@ optimizer, step and the batch generator's state); `train.csv` and `val.csv` log 
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import logging
@@ -47,6 +46,7 @@ from eprecon.model.mono import MonoConfig
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
+from eprecon.train.logs import append_row, read_columns, truncate_after_step
 from eprecon.train.loop import plot_curves, warmup_cosine
 
 log = logging.getLogger(__name__)
@@ -256,44 +256,16 @@ def _jsonable(cfg: MonoTrainConfig) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-def _append_csv(path: Path, row: dict[str, float | int]) -> None:
-    new = not path.exists()
-    with open(path, "a", encoding="utf-8") as f:
-        if new:
-            f.write(",".join(row) + "\n")
-        f.write(",".join(f"{v:.6g}" if isinstance(v, float) else str(v)
-                         for v in row.values()) + "\n")
 
 
-def _truncate_csv(path: Path, upto_step: int) -> None:
-    """Drop rows past the resumed step (written after the last checkpoint)."""
-    if not path.exists():
-        return
-    lines = path.read_text(encoding="utf-8").splitlines()
-    keep = lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= upto_step]
-    path.write_text("\n".join(keep) + "\n", encoding="utf-8")
 
 
-def _read_csv(path: Path) -> dict[str, list[float]]:
-    """The numeric columns of one of the run's logs (rows that do not parse are skipped)."""
-    if not path.is_file():
-        return {}
-    out: dict[str, list[float]] = {}
-    with open(path, newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            try:
-                values = {k: float(v) for k, v in row.items() if k}
-            except (TypeError, ValueError):
-                continue
-            for k, v in values.items():
-                out.setdefault(k, []).append(v)
-    return out
 
 
 def plot_mono_curves(out_dir: Path) -> Path | None:
     """`curves.png` of a run folder: the training losses and the validation class loss
     and 2D mIoU (as a fraction, so that one log axis holds them all)."""
-    train, val = _read_csv(out_dir / TRAIN_CSV), _read_csv(out_dir / VAL_CSV)
+    train, val = read_columns(out_dir / TRAIN_CSV), read_columns(out_dir / VAL_CSV)
     series = []
     for key in ("depth", "semantic"):
         if train and any(v > 0 for v in train.get(key, [])):
@@ -375,7 +347,7 @@ def train_mono(cfg: MonoTrainConfig,
         if "rng" in ckpt.extra_tensors:
             gen.set_state(ckpt.extra_tensors["rng"])
         for name in (TRAIN_CSV, VAL_CSV):
-            _truncate_csv(out / name, step)
+            truncate_after_step(out / name, step)
     say = progress or (lambda msg: log.info("%s", msg))
     h, w = mcfg.image_size
     mh, mw = mcfg.mono.image_size
@@ -397,7 +369,7 @@ def train_mono(cfg: MonoTrainConfig,
         if val_views is None:
             return {}
         m = mono_metrics(model, val_views)
-        _append_csv(out / VAL_CSV, {"step": step, **m})
+        append_row(out / VAL_CSV, {"step": step, **m})
         plot_mono_curves(out)
         say(f"step {step}: val depth log-L1 {m['depth_log_l1']:.3f}, within 25 % "
             f"{m['depth_d125']:.3f}, 2D mIoU {m['miou_2d']:.1f}")
@@ -443,7 +415,7 @@ def train_mono(cfg: MonoTrainConfig,
                        float(losses.get("semantic", zero).detach())])
         if step % cfg.log_every == 0 or step == cfg.max_steps:
             mean = np.mean(window, axis=0)
-            _append_csv(out / TRAIN_CSV, {
+            append_row(out / TRAIN_CSV, {
                 "step": step, "lr": _lr(step - 1, cfg), "total": float(mean[0]),
                 "depth": float(mean[1]), "semantic": float(mean[2]),
                 "s_per_step": (time.perf_counter() - start) / steps_run})

@@ -24,7 +24,6 @@ with a warning.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import logging
@@ -50,6 +49,7 @@ from eprecon.model.checkpoint import (
 )
 from eprecon.model.network import EPRecon
 from eprecon.model.refiner import RefinerConfig, class_index, refiner_features
+from eprecon.train.logs import append_row, read_columns, truncate_after_step
 from eprecon.train.loop import plot_curves, warmup_cosine
 
 log = logging.getLogger(__name__)
@@ -233,55 +233,17 @@ def voxel_miou(pred: Tensor, target: Tensor, num_classes: int = NUM_CLASSES) -> 
     return 100.0 * float(np.mean(ious)) if ious else 0.0
 
 
-def _append_csv(path: Path, row: dict) -> None:
-    new = not path.is_file()
-    with path.open("a", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            w.writeheader()
-        w.writerow(row)
 
 
-def _truncate_csv(path: Path, upto_step: int) -> None:
-    """Drop rows logged after `upto_step` (a resumed run logs them again)."""
-    if not path.is_file():
-        return
-    with path.open(newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return
-    keep = [r for r in rows if _int(r.get("step")) is not None and _int(r["step"]) <= upto_step]
-    with path.open("w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(keep)
 
 
-def _int(text: object) -> int | None:
-    try:
-        return int(str(text))
-    except ValueError:
-        return None
 
 
-def _read_csv(path: Path) -> dict[str, list[float]]:
-    out: dict[str, list[float]] = {}
-    if not path.is_file():
-        return out
-    with path.open(newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            try:
-                vals = {k: float(v) for k, v in row.items()}
-            except (TypeError, ValueError):
-                continue
-            for k, v in vals.items():
-                out.setdefault(k, []).append(v)
-    return out
 
 
 def plot_refiner_curves(out_dir: Path) -> Path | None:
     """`curves.png` of the run's training loss and validation voxel mIoU."""
-    train, val = _read_csv(out_dir / TRAIN_CSV), _read_csv(out_dir / VAL_CSV)
+    train, val = read_columns(out_dir / TRAIN_CSV), read_columns(out_dir / VAL_CSV)
     series = []
     if train.get("loss"):
         series.append(("train loss", train["step"], train["loss"]))
@@ -418,7 +380,7 @@ def train_refiner(cfg: RefinerTrainConfig,
             # Dropout draws from torch's global generator.
             torch.set_rng_state(ckpt.extra_tensors["dropout_rng"])
         for name in (TRAIN_CSV, VAL_CSV):
-            _truncate_csv(out / name, step)
+            truncate_after_step(out / name, step)
     else:
         refiner.set_normalisation(x_train)
 
@@ -449,7 +411,7 @@ def train_refiner(cfg: RefinerTrainConfig,
              "miou_before": voxel_miou(before, target),
              "accuracy_before": float((before == target).float().mean())
              if len(target) else 0.0}
-        _append_csv(out / VAL_CSV, m)
+        append_row(out / VAL_CSV, m)
         plot_refiner_curves(out)
         say(f"step {step}: val voxel mIoU {m['miou']:.1f} (before {m['miou_before']:.1f}), "
             f"accuracy {m['accuracy']:.3f} ({m['accuracy_before']:.3f})")
@@ -477,7 +439,7 @@ def train_refiner(cfg: RefinerTrainConfig,
         steps_run += 1
         window.append(float(loss.detach()))
         if step % cfg.log_every == 0 or step == cfg.max_steps:
-            _append_csv(out / TRAIN_CSV, {"step": step, "lr": lr_at(step - 1),
+            append_row(out / TRAIN_CSV, {"step": step, "lr": lr_at(step - 1),
                                           "loss": float(np.mean(window)),
                                           "s_per_step": (time.perf_counter() - start)
                                           / steps_run})
