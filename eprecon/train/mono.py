@@ -47,15 +47,11 @@ from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
 from eprecon.train.logs import append_row, read_columns, truncate_after_step
-from eprecon.train.loop import plot_curves, warmup_cosine
+from eprecon.train.loop import CURVES_PNG, FINAL, LAST, TRAIN_CSV, VAL_CSV, warmup_cosine
+from eprecon.train.parts import PartTrainResult, part_optimizer, write_curves
 
 log = logging.getLogger(__name__)
 
-LAST = "last.safetensors"
-FINAL = "final.safetensors"
-TRAIN_CSV = "train.csv"
-VAL_CSV = "val.csv"
-CURVES_PNG = "curves.png"
 
 
 @dataclass(frozen=True)
@@ -274,23 +270,10 @@ def plot_mono_curves(out_dir: Path) -> Path | None:
                              ("miou_2d", "val 2D mIoU / 100", 0.01)):
         if val and any(v > 0 for v in val.get(key, [])):
             series.append((name, val["step"], [v * scale for v in val[key]]))
-    if not series:
-        return None
-    try:
-        return plot_curves(out_dir / CURVES_PNG, series, "EPRecon cue network, stage mono")
-    except OSError as err:
-        log.warning("%s", err)
-        return None
+    return write_curves(out_dir / CURVES_PNG, series, "EPRecon cue network, stage mono")
 
 
-@dataclass(frozen=True)
-class MonoTrainResult:
-    step: int
-    steps_run: int
-    seconds: float
-    checkpoint: Path
-    final: Path | None
-    val: dict[str, float]
+MonoTrainResult = PartTrainResult
 
 
 def train_mono(cfg: MonoTrainConfig,
@@ -330,10 +313,7 @@ def train_mono(cfg: MonoTrainConfig,
     params = list(model.mono.parameters())
     for p in params:
         p.requires_grad_(True)
-    decay = [p for p in params if p.dim() >= 2]
-    no_decay = [p for p in params if p.dim() < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    opt = part_optimizer(params, cfg.lr, cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     step = 0
     if resume:

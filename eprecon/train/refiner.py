@@ -50,15 +50,11 @@ from eprecon.model.checkpoint import (
 from eprecon.model.network import EPRecon
 from eprecon.model.refiner import RefinerConfig, class_index, refiner_features
 from eprecon.train.logs import append_row, read_columns, truncate_after_step
-from eprecon.train.loop import plot_curves, warmup_cosine
+from eprecon.train.loop import CURVES_PNG, FINAL, LAST, TRAIN_CSV, VAL_CSV, warmup_cosine
+from eprecon.train.parts import PartTrainResult, part_optimizer, write_curves
 
 log = logging.getLogger(__name__)
 
-LAST = "last.safetensors"
-FINAL = "final.safetensors"
-TRAIN_CSV = "train.csv"
-VAL_CSV = "val.csv"
-CURVES_PNG = "curves.png"
 SCENES = "scenes"
 
 
@@ -250,23 +246,10 @@ def plot_refiner_curves(out_dir: Path) -> Path | None:
     for key, name in (("miou", "val voxel mIoU / 100"), ("miou_before", "val before / 100")):
         if val.get(key):
             series.append((name, val["step"], [v / 100 for v in val[key]]))
-    if not series:
-        return None
-    try:
-        return plot_curves(out_dir / CURVES_PNG, series, "EPRecon scene refiner")
-    except OSError as err:
-        log.warning("%s", err)
-        return None
+    return write_curves(out_dir / CURVES_PNG, series, "EPRecon scene refiner")
 
 
-@dataclass(frozen=True)
-class RefinerTrainResult:
-    step: int
-    steps_run: int
-    seconds: float
-    checkpoint: Path
-    final: Path | None
-    val: dict[str, float]
+RefinerTrainResult = PartTrainResult
 
 
 def _scene_list(data_dir: Path) -> tuple[list[str], list[str]]:
@@ -361,10 +344,7 @@ def train_refiner(cfg: RefinerTrainConfig,
     params = list(refiner.parameters())
     for p in params:
         p.requires_grad_(True)
-    decay = [p for p in params if p.dim() >= 2]
-    no_decay = [p for p in params if p.dim() < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    opt = part_optimizer(params, cfg.lr, cfg.weight_decay)
     step = 0
     if resume:
         ckpt = read_checkpoint(last)
