@@ -16,7 +16,10 @@ never seen in training) with `eprecon.inference` and prints the metrics table; w
   instances, the query instances only (the paper's);
 - `no_refiner`: for a model with a scene refiner, the scene's classes as the fragments
   gave them (and, as `SceneConfig.regroup_by_class` then says, instances from thing
-  voxels of any class).
+  voxels of any class);
+- `newest_classes`: the scene's classes before the refiner are the newest fragment's at
+  each voxel, not those of the class probabilities all fragments summed there
+  (`SceneConfig.vote_classes` off).
 
 The Table V variants "voxel features only" / "image features only" change the network
 (`PanopticConfig.features_from`) and need a model trained that way: pass such a
@@ -75,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("no scenes: give --data or --scenes")
     net = load_model(args.checkpoint)
     variants = {"full": net}
+    # Variants that change the scene's settings, not the network.
+    scene_overrides = {"newest_classes": {"vote_classes": False}}
     if args.ablations:
         from eprecon.model.network import EPRecon
 
@@ -99,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                 net.config, panoptic=dataclasses.replace(pan, semantic_cue=False)))
         if net.config.refiner is not None:
             variants["no_refiner"] = variant(dataclasses.replace(net.config, refiner=None))
+        variants["newest_classes"] = net
         if pan.component_min_voxels > 0 and pan.semantic_from == "voxels":
             variants["no_component_instances"] = variant(dataclasses.replace(
                 net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))
@@ -118,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         for scene in scenes:
             t = time.perf_counter()
             pred = predict_scene_dir(model, scene, out, sensor_depth=args.sensor_depth,
-                                     mvs=not args.no_mvs)
+                                     mvs=not args.no_mvs,
+                                     scene_overrides=scene_overrides.get(name))
             print(f"[{name}] {scene.name}: reconstructed in {time.perf_counter() - t:.1f} s",
                   flush=True)
             pairs.append((pred, scene))

@@ -386,6 +386,10 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="start from these weights (stage 2: stage 1's "
                              "final.safetensors; the depth prior is then frozen)")
+    parser.add_argument("--scenes-by", action="append", default=[], metavar="PREFIX=CKPT",
+                        help="stage refiner: training scenes whose folder name starts with "
+                             "PREFIX are reconstructed by CKPT instead of --init (e.g. an "
+                             "earlier cue network that never saw them); repeatable")
     parser.add_argument("--steps", default=None, help="optimizer steps")
     parser.add_argument("--epochs", default=None, help="epochs (with --steps: the first "
                                                        "reached ends the run)")
@@ -534,6 +538,12 @@ def _run_train_refiner(args: argparse.Namespace, data: object, out: object,
     if args.init is None:
         raise UserError("stage refiner needs --init (the network whose scenes it refines)")
     batch = _parse_int("batch-size", args.batch_size or "1024", 1)
+    pairs = []
+    for item in args.scenes_by:
+        prefix, eq, path = item.partition("=")
+        if not eq or not prefix or not path:
+            raise UserError(f"--scenes-by {item!r}: expected PREFIX=CKPT")
+        pairs.append((prefix, path))
     from eprecon.data.frames import DataError
     from eprecon.eval.evaluate import EvalInputError
     from eprecon.model.checkpoint import CheckpointError
@@ -541,7 +551,8 @@ def _run_train_refiner(args: argparse.Namespace, data: object, out: object,
 
     try:
         config = RefinerTrainConfig(data_dir=str(data), out_dir=str(out), init=args.init,
-                                    max_steps=steps, batch_size=batch, lr=lr,
+                                    scene_networks=tuple(pairs), max_steps=steps,
+                                    batch_size=batch, lr=lr,
                                     warmup_steps=warmup, val_every=val_every,
                                     checkpoint_every=ckpt_every, time_budget_s=budget,
                                     threads=threads, seed=seed)

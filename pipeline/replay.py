@@ -1060,7 +1060,10 @@ def panoptic_payload(t: dict[str, np.ndarray], index: int) -> Any:
     fine = LevelOutput(grid, coords, torch.zeros((coords.shape[0], 0)),
                        _tensor(t, "fine/occ_logits"), _tensor(t, "fine/tsdf"))
     pan = PanopticOutput(*(_tensor(t, f"panoptic/{n}") for n in (
-        "coords", "semantic", "instance", "instance_labels", "instance_scores")))
+        "coords", "semantic", "instance", "instance_labels", "instance_scores")),
+        semantic_logits=(_tensor(t, "panoptic/semantic_logits")
+                         if any(k.startswith("panoptic/semantic_logits") for k in t)
+                         else None))
     return PanopticPayload(grid, fine, pan, int(t["fragment_index"][0]) if
                            "fragment_index" in t else index)
 

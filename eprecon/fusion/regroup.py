@@ -16,11 +16,13 @@ voxels; with `floor_by_height` PQ 11.9). A mesh-level prototype that gave each
 component its true majority class reached AP50 0.21 and mIoU 38: the per-voxel classes,
 not the grouping, limit it now.
 
-Before that, `floor_by_height` makes the floor labels agree with the floor's height, and
+Before that, `floor_by_height` makes the floor labels agree with the floor's height;
 before that the model's scene refiner (`refine_classes`, `eprecon.model.refiner`), when it
-has one, predicts every voxel's class again from its context in the fused scene.
+has one, predicts every voxel's class again from its context in the fused scene; and
+first of all each voxel takes the class of the probabilities all fragments summed there
+(`vote_classes`).
 
-    scene = finished_scene(scene, net.refiner)   # all three, as the scene's config says
+    scene = finished_scene(scene, net.refiner)   # all four, as the scene's config says
     scene = regroup_instances(scene, min_voxels=80)
 
 The graph is built from key lookups of the 13 forward neighbours of every voxel (a
@@ -36,6 +38,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from eprecon.data.labels import SCANNET20_IDS
 from eprecon.fusion.scene import InstanceTable, SceneState
 from eprecon.geometry.normals import tsdf_normals
 from eprecon.geometry.sparse import encode_coords, find_keys
@@ -228,6 +231,25 @@ def floor_by_height(state: SceneState, band_voxels: int, above_voxels: int = 3,
     return dataclasses.replace(state, semantic=sem)
 
 
+def vote_classes(state: SceneState) -> SceneState:
+    """Each voxel's class from the class probabilities the fragments summed there
+    (`SceneState.class_votes`): the most likely one, as its NYU40 id. Voxels no fragment
+    gave probabilities keep their class; voxels, TSDF and instances are unchanged. A scene
+    without any votes is returned as it is.
+
+    Each fragment's head sees a voxel from its own views; the newest fragment's class
+    alone (what the scene holds until now) throws the others' evidence away.
+    """
+    votes = state.class_votes
+    assert votes is not None
+    voted = votes.sum(1) > 0
+    if not bool(voted.any()):
+        return state
+    nyu = torch.tensor(SCANNET20_IDS, dtype=state.semantic.dtype)
+    semantic = torch.where(voted, nyu[votes.argmax(1)], state.semantic)
+    return dataclasses.replace(state, semantic=semantic)
+
+
 def refine_classes(state: SceneState, refiner: SceneRefiner) -> SceneState:
     """The scene's voxel classes predicted again from their context by `refiner`
     (`eprecon.model.refiner`; +z up). Voxels, TSDF and instances unchanged; the voxels
@@ -249,12 +271,16 @@ def refine_classes(state: SceneState, refiner: SceneRefiner) -> SceneState:
 
 def finished_scene(state: SceneState, refiner: SceneRefiner | None = None) -> SceneState:
     """The scene as a sequence's end gives it, each step as the scene's config says:
-    classes refined by `refiner` (`refine_classes`, when one is given and the config's
-    `refine_classes` is set), floor labels fixed by height (`floor_by_height`, when its
-    `floor_band_voxels` is set) and instances regrouped (`regroup_instances`, when its
-    `regroup_min_voxels` is; by class as its `regroup_by_class` says); else the scene
+    classes from the fragments' summed class probabilities (`vote_classes`, when the
+    config's `vote_classes` is set), then refined by `refiner` (`refine_classes`, when one
+    is given and the config's `refine_classes` is set), floor labels fixed by height
+    (`floor_by_height`, when its `floor_band_voxels` is set) and instances regrouped
+    (`regroup_instances`, when its `regroup_min_voxels` is; by class as its
+    `regroup_by_class` says); else the scene
     itself."""
     cfg = state.config
+    if cfg.vote_classes:
+        state = vote_classes(state)
     refined = refiner is not None and cfg.refine_classes
     if refined:
         state = refine_classes(state, refiner)

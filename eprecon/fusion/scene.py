@@ -18,6 +18,11 @@ predictions are ignored. Voxels the fragment did not predict are never touched.
 Labels. In both modes the newest fragment's semantic class and instance replace the
 scene's at every voxel it predicts occupied (the panoptic head, too, saw the fused
 history); voxels it predicts occupied but leaves unlabelled get class 0 and instance 0.
+Beside them the scene sums, per voxel, the class probabilities (softmax of the voxel
+semantic head, `PanopticOutput.semantic_logits`) of every fragment that predicted it
+occupied and labelled it (`SceneState.class_votes`; beyond the paper): each fragment sees
+a voxel from other views, and at the end of a sequence the summed evidence gives its
+class (`SceneConfig.vote_classes`, `eprecon.fusion.regroup.vote_classes`).
 
 Instances (the paper's rule: same class and voxel IoU > 0.05). For each fragment-local thing
 instance A, the scene's instances it overlaps are found by looking A's voxel keys up in the
@@ -45,7 +50,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from eprecon.data.labels import STUFF_IDS
+from eprecon.data.labels import NUM_CLASSES, STUFF_IDS
 from eprecon.geometry.sparse import COORD_LIMIT, decode_keys, encode_coords, find_keys
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.model.types import LevelOutput, PanopticOutput, lattice_offset
@@ -124,6 +129,13 @@ class SceneConfig:
             when it has one (`eprecon.fusion.regroup.refine_classes`; beyond the paper).
             Needs +z up (heights above the floor): callers set False when the poses' up
             axis is unknown.
+        vote_classes: at the end of a sequence, first of all, each voxel takes the class
+            of its summed class probabilities (`SceneState.class_votes`) instead of the
+            newest fragment's (`eprecon.fusion.regroup.vote_classes`; voxels no fragment
+            gave probabilities keep theirs). Measured on 6 validation rooms (session 12):
+            voxel mIoU of the cue network's classes 20.1 (newest fragment) -> 21.5; with
+            the shipped refiner after them, benchmark mIoU 25.8 -> 26.7, AP50 0.297 ->
+            0.294, PQ 16.3 -> 16.0.
     """
 
     voxel_size_m: float = 0.04
@@ -141,6 +153,7 @@ class SceneConfig:
     regroup_by_class: bool | None = None
     floor_band_voxels: int = 2
     refine_classes: bool = True
+    vote_classes: bool = True
 
     def __post_init__(self) -> None:
         if not (self.voxel_size_m > 0 and math.isfinite(self.voxel_size_m)):
@@ -178,6 +191,9 @@ class SceneConfig:
                 self.floor_band_voxels, int) or self.floor_band_voxels < 0:
             raise ValueError(f"floor_band_voxels must be an int >= 0, got "
                              f"{self.floor_band_voxels!r}")
+        for name in ("refine_classes", "vote_classes"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         object.__setattr__(self, "stuff_ids", tuple(int(i) for i in self.stuff_ids))
 
     @classmethod
@@ -288,6 +304,9 @@ class SceneState:
             row of `instances`.
         instances: the instance table.
         next_instance_id: the id the next new instance gets (ids are never reused).
+        class_votes: (S, NUM_CLASSES) float32 summed class probabilities (ScanNet-20
+            training order) the fragments gave each voxel; a row of zeros where none
+            did. None (the default) means all zeros.
     """
 
     config: SceneConfig
@@ -298,6 +317,7 @@ class SceneState:
     instance: Tensor
     instances: InstanceTable
     next_instance_id: int = 1
+    class_votes: Tensor | None = None
 
     def __post_init__(self) -> None:
         n = self.keys.shape
@@ -306,6 +326,11 @@ class SceneState:
         for name in ("tsdf", "weight", "semantic", "instance"):
             if getattr(self, name).shape != n:
                 raise ValueError(f"{name} must have shape {tuple(n)}")
+        if self.class_votes is None:
+            object.__setattr__(self, "class_votes", torch.zeros(n[0], NUM_CLASSES))
+        elif self.class_votes.shape != (n[0], NUM_CLASSES):
+            raise ValueError(f"class_votes must have shape ({n[0]}, {NUM_CLASSES}), got "
+                             f"{tuple(self.class_votes.shape)}")
 
     @property
     def num_voxels(self) -> int:
@@ -319,7 +344,8 @@ class SceneState:
         """Same config, voxels, values and instances (exact)."""
         return (self.config == other.config and self.next_instance_id == other.next_instance_id
                 and all(torch.equal(getattr(self, n), getattr(other, n))
-                        for n in ("keys", "tsdf", "weight", "semantic", "instance"))
+                        for n in ("keys", "tsdf", "weight", "semantic", "instance",
+                                  "class_votes"))
                 and self.instances.equals(other.instances))
 
 
@@ -440,7 +466,7 @@ def fuse(state: SceneState, fragment: FragmentResult) -> tuple[SceneState, Scene
 
     occ = frag.occupied
     o_keys, o_tsdf = frag.keys[occ], frag.tsdf[occ]
-    o_sem, o_loc = frag.semantic[occ], frag.local[occ]
+    o_sem, o_loc, o_probs = frag.semantic[occ], frag.local[occ], frag.probs[occ]
     o_rows = _find(state.keys, o_keys)
     lookups = int(o_keys.numel())
     if cfg.combine == "replace":
@@ -467,10 +493,14 @@ def fuse(state: SceneState, fragment: FragmentResult) -> tuple[SceneState, Scene
         t_old = _gather(state.tsdf, o_rows, 0.0)
         tsdf_new = (w_old * t_old + o_tsdf) / (w_old + 1.0)
     weight_new = torch.clamp(w_old + 1.0, max=cfg.max_weight)
+    assert state.class_votes is not None
+    votes_new = o_probs.clone()
+    votes_new[found] += state.class_votes[o_rows[found]]
 
-    new_vals = (tsdf_new, weight_new, o_sem, o_inst)
-    keys, (tsdf, weight, semantic, instance) = _splice(
-        state.keys, (state.tsdf, state.weight, state.semantic, state.instance),
+    new_vals = (tsdf_new, weight_new, o_sem, o_inst, votes_new)
+    keys, (tsdf, weight, semantic, instance, votes) = _splice(
+        state.keys, (state.tsdf, state.weight, state.semantic, state.instance,
+                     state.class_votes),
         o_rows[found], tuple(v[found] for v in new_vals), rm_rows,
         o_keys[~found], tuple(v[~found] for v in new_vals))
 
@@ -491,7 +521,7 @@ def fuse(state: SceneState, fragment: FragmentResult) -> tuple[SceneState, Scene
                                              vox_delta, cell_delta)
 
     new_state = SceneState(cfg, keys, tsdf, weight, semantic, instance, table,
-                           match.next_id)
+                           match.next_id, votes)
     delta = SceneDelta(touched, rm_keys, block_of_keys(touched, cfg.block_voxels),
                        match.merges, removed_instances, lookups, match.candidate_pairs)
     return new_state, delta
@@ -529,7 +559,8 @@ class _Fragment:
 
     keys (N,) int64 sorted; tsdf (N,) float32 in scene truncation units; occupied (N,)
     bool; semantic (N,) int64 NYU40; local (N,) int64 local instance (0 off occupied
-    voxels, for stuff and for unlabelled voxels); labels / scores (I,) of local ids 1..I.
+    voxels, for stuff and for unlabelled voxels); labels / scores (I,) of local ids 1..I;
+    probs (N, NUM_CLASSES) float32 class probabilities (zeros where unlabelled).
     """
 
     keys: Tensor
@@ -537,6 +568,7 @@ class _Fragment:
     occupied: Tensor
     semantic: Tensor
     local: Tensor
+    probs: Tensor
     labels: Tensor
     scores: Tensor
     fragment_index: int
@@ -576,6 +608,7 @@ def _prepare(fragment: FragmentResult, cfg: SceneConfig) -> _Fragment:
     occupied = logits[order] > cfg.occ_threshold
     semantic = torch.zeros(n, dtype=torch.int64)
     local = torch.zeros(n, dtype=torch.int64)
+    probs = torch.zeros(n, NUM_CLASSES)
     labels = torch.zeros(0, dtype=torch.int64)
     scores = torch.zeros(0, dtype=torch.float32)
     pan = fragment.panoptic
@@ -594,17 +627,26 @@ def _prepare(fragment: FragmentResult, cfg: SceneConfig) -> _Fragment:
             raise ValueError(f"panoptic instance ids must lie in [0, {labels.numel()}]")
         if m and not bool(grid.contains(p_coords).all()):
             raise ValueError("panoptic coords hold voxels outside the fragment grid")
+        p_logits = pan.semantic_logits
+        if p_logits is not None and tuple(p_logits.shape) != (m, NUM_CLASSES):
+            raise ValueError(f"panoptic semantic_logits must be ({m}, {NUM_CLASSES}), got "
+                             f"{tuple(p_logits.shape)}")
         if m and n:
             rows = _find(keys, encode_coords(p_coords + offset))
             # Labels only go where the scene will hold the voxel (occupied in the fine level).
             ok = (rows >= 0) & occupied[rows.clamp(min=0)]
             semantic[rows[ok]] = p_sem[ok]
             local[rows[ok]] = p_inst[ok]
+            if p_logits is not None:
+                p = torch.softmax(p_logits.detach().cpu().float()[ok], dim=1)
+                if not bool(torch.isfinite(p).all()):
+                    raise ValueError("panoptic semantic_logits must be finite")
+                probs[rows[ok]] = p
         stuff = torch.tensor(cfg.stuff_ids, dtype=torch.int64)
         is_thing = torch.cat([torch.zeros(1, dtype=torch.bool),
                               (labels > 0) & ~torch.isin(labels, stuff)])
         local = torch.where(is_thing[local] & ~torch.isin(semantic, stuff), local, 0)
-    return _Fragment(keys, tsdf, occupied, semantic, local, labels, scores,
+    return _Fragment(keys, tsdf, occupied, semantic, local, probs, labels, scores,
                      int(fragment.fragment_index))
 
 

@@ -15,6 +15,14 @@ weight of `init` is written back unchanged.
     result = train_refiner(RefinerTrainConfig(data_dir="data/train", out_dir="runs/refiner",
                                               init="weights/eprecon_cpu.safetensors"))
 
+A network reconstructs its training rooms better than rooms it never saw: on its own 93
+training rooms the shipped cue network's classes reach a voxel mIoU of ~56 (session 12),
+on validation rooms ~20, so a refiner trained on those scenes learns to trust classes
+that at test time are wrong. `scene_networks` names other networks for some training
+scenes (by folder-name prefix), e.g. an earlier cue network that never saw those rooms,
+so that the refiner also learns from classes that err as they will on new rooms (a data
+folder may link one room in twice, under two names, for both).
+
 Validation reports the voxel mIoU and accuracy of the refined classes on the validation
 scenes' labelled voxels, beside those of the classes the scene had before (`miou_before`),
 in `val.csv`; `train.csv` logs the loss. Resumes from `out_dir/last.safetensors`. Needs
@@ -67,6 +75,9 @@ class RefinerTrainConfig:
             `splits.json`); out_dir: checkpoints, logs and the scene cache (resumed).
         init: the whole network whose scenes the refiner learns from (required); its
             other weights are kept as they are.
+        scene_networks: (prefix, checkpoint) pairs: a training scene whose folder name
+            starts with a prefix is reconstructed by that network instead of `init` (the
+            first matching pair wins); validation scenes always by `init`.
         refiner: the refiner's sizes (None: init's own if it has one, else the default).
         max_steps: optimizer steps; batch_size: voxels per step.
         lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
@@ -84,6 +95,7 @@ class RefinerTrainConfig:
     data_dir: str
     out_dir: str
     init: str
+    scene_networks: tuple[tuple[str, str], ...] = ()
     refiner: RefinerConfig | None = None
     max_steps: int = 3000
     batch_size: int = 1024
@@ -114,6 +126,10 @@ class RefinerTrainConfig:
         if not self.lr > 0 or not 0 <= self.min_lr_ratio <= 1:
             raise ValueError(f"lr must be > 0 and min_lr_ratio in [0, 1], got {self.lr}, "
                              f"{self.min_lr_ratio}")
+        pairs = tuple((str(p), str(c)) for p, c in self.scene_networks)
+        if any(not p for p, _ in pairs):
+            raise ValueError("scene_networks prefixes must not be empty")
+        object.__setattr__(self, "scene_networks", pairs)
         if self.class_balance < 0 or not self.label_radius_m > 0:
             raise ValueError("class_balance must be >= 0 and label_radius_m > 0")
         if self.max_frames is not None and self.max_frames < 1:
@@ -275,6 +291,8 @@ def train_refiner(cfg: RefinerTrainConfig,
     data_dir, out = Path(cfg.data_dir), Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     train_names, val_names = _scene_list(data_dir)
+    for _, path in cfg.scene_networks:
+        read_checkpoint(path)  # a bad file fails now, not after hours of reconstruction
     last = out / LAST
     resume = last.is_file()
     mcfg = read_checkpoint(last if resume else cfg.init).config
@@ -298,21 +316,34 @@ def train_refiner(cfg: RefinerTrainConfig,
     cache = out / SCENES
     t0 = time.perf_counter()
 
-    def scenes(names: list[str]) -> list[tuple[str, CachedScene]]:
+    others: dict[str, EPRecon] = {}
+
+    def network_of(name: str, training: bool) -> EPRecon:
+        for prefix, path in cfg.scene_networks if training else ():
+            if name.startswith(prefix):
+                if path not in others:
+                    from eprecon.inference import load_model
+
+                    others[path] = load_model(path)
+                return others[path]
+        return model
+
+    def scenes(names: list[str], training: bool) -> list[tuple[str, CachedScene]]:
         got = []
         for i, name in enumerate(names):
             t = time.perf_counter()
             with torch.no_grad():
-                sc = cached_scene(model, data_dir / name, cache, cfg.label_radius_m,
-                                  cfg.max_frames)
+                sc = cached_scene(network_of(name, training), data_dir / name, cache,
+                                  cfg.label_radius_m, cfg.max_frames)
             if sc is not None:
                 got.append((name, sc))
                 say(f"scene {i + 1}/{len(names)} {name}: {sc.coords.shape[0]} voxels, "
                     f"{int((sc.target >= 0).sum())} labelled ({time.perf_counter() - t:.1f} s)")
         return got
 
-    train_scenes = scenes(train_names)
-    val_scenes = scenes(val_names)
+    train_scenes = scenes(train_names, True)
+    val_scenes = scenes(val_names, False)
+    others.clear()
     if not train_scenes:
         raise DataError(data_dir, "no usable training scene for the refiner (+z up and a "
                                   "ground-truth mesh needed)")

@@ -36,10 +36,12 @@ METRICS = ("fscore", "precision", "recall", "miou", "ap50", "pq")
 
 def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
                       fragment_size: int = 9, sensor_depth: bool = False,
-                      mvs: bool = True) -> Path:
+                      mvs: bool = True, scene_overrides: dict[str, Any] | None = None
+                      ) -> Path:
     """Reconstruct one scene folder (any reader layout) and write its prediction folder;
     with `sensor_depth`, from its depth images too (`InferenceConfig.sensor_depth`);
-    without `mvs`, without the keyframes' plane-sweep depth (`InferenceConfig.mvs`)."""
+    without `mvs`, without the keyframes' plane-sweep depth (`InferenceConfig.mvs`);
+    `scene_overrides`: `SceneConfig` fields changed from the defaults for the poses."""
     from eprecon.data.readers import open_sequence
     from eprecon.eval.evaluate import save_prediction
     from eprecon.fusion.scene import SceneConfig
@@ -51,8 +53,10 @@ def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
     config = InferenceConfig(fragment_size=fragment_size, sensor_depth=sensor_depth,
                              mvs=MvsConfig() if mvs else None,
                              fbv_z_min_m=-0.2 if reader.up_axis == "+z" else None,
-                             scene=SceneConfig.for_poses(model.config.voxel_size_m,
-                                                         reader.up_axis == "+z"))
+                             scene=dataclasses.replace(
+                                 SceneConfig.for_poses(model.config.voxel_size_m,
+                                                       reader.up_axis == "+z"),
+                                 **(scene_overrides or {})))
     device = next(model.parameters()).device
     out = reconstruct_sequence(model, views, config, device)
     return save_prediction(out_dir / scene_dir.name, out.mesh, out.instances)

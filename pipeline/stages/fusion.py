@@ -189,7 +189,7 @@ class FusionStage(Stage):
 
     def result(self) -> SceneResult:
         """The scene so far as the sequence's end gives it (`finished_scene`: classes
-        refined, floor fixed, instances regrouped), its mesh (one marching-cubes run,
+        voted and refined, floor fixed, instances regrouped), its mesh (one marching-cubes run,
         cached until the next fragment) and instance list."""
         if self._final is None:
             scene = finished_scene(self.scene, self.refiner)

@@ -313,7 +313,8 @@ class PanopticPayload:
         fine: the fine level (`coords` (N, 3) int64 local, `occ_logits` (N,), `tsdf` (N,)).
         panoptic: labels of the fine level's occupied voxels: `coords` (M, 3) int64 local,
             `semantic` (M,) int64 NYU40, `instance` (M,) int64 fragment-local (0 = none),
-            `instance_labels` (I,) int64, `instance_scores` (I,).
+            `instance_labels` (I,) int64, `instance_scores` (I,), `semantic_logits`
+            (M, 20) or None (the scene sums their softmax: `SceneState.class_votes`).
         fragment_index: the fragment's position in the run.
     """
 
@@ -328,14 +329,17 @@ class PanopticPayload:
         fine = LevelOutput(f.grid, f.coords.cpu(), f.feats.cpu(), f.occ_logits.cpu(),
                            f.tsdf.cpu())
         pan = PanopticOutput(p.coords.cpu(), p.semantic.cpu(), p.instance.cpu(),
-                             p.instance_labels.cpu(), p.instance_scores.cpu())
+                             p.instance_labels.cpu(), p.instance_scores.cpu(),
+                             semantic_logits=None if p.semantic_logits is None
+                             else p.semantic_logits.cpu())
         return FragmentResult(self.fbv, fine, pan, self.fragment_index)
 
     def tensors(self) -> dict[str, np.ndarray]:
         """fbv/*; fine/{coords, occ_logits, tsdf}; panoptic/{coords, semantic, instance,
         instance_labels, instance_scores, class_logits (K, classes + 1), the final
-        decoder output's}; fragment_index (1,) int64. The per-query mask logits (K, M)
-        are left out: large, and only the loss reads them."""
+        decoder output's, semantic_logits (M, 20) when the head has them: the scene's
+        class votes, so replay fuses what the run fused}; fragment_index (1,) int64. The
+        per-query mask logits (K, M) are left out: large, and only the loss reads them."""
         out: dict[str, np.ndarray] = {}
         _put_grid(out, "fbv", self.fbv)
         _put(out, "fine/coords", self.fine.coords)
@@ -346,6 +350,8 @@ class PanopticPayload:
             _put(out, f"panoptic/{name}", getattr(p, name))
         if p.class_logits:
             _put(out, "panoptic/class_logits", p.class_logits[-1])
+        if p.semantic_logits is not None:
+            _put(out, "panoptic/semantic_logits", p.semantic_logits)
         out["fragment_index"] = np.array([self.fragment_index], dtype=np.int64)
         return out
 

@@ -159,7 +159,7 @@ def test_refine_classes_relabels_every_voxel_and_keeps_the_rest():
     empty = scene_of([floor])
     empty = dataclasses.replace(empty, keys=empty.keys[:0], tsdf=empty.tsdf[:0],
                                 weight=empty.weight[:0], semantic=empty.semantic[:0],
-                                instance=empty.instance[:0])
+                                instance=empty.instance[:0], class_votes=None)
     assert refine_classes(empty, _chair_refiner()) is empty
 
 

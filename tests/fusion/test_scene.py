@@ -454,8 +454,10 @@ def test_no_pairwise_structure_is_built(factor):
     mode = _LargestTensor()
     with mode:
         fuse(s, frag)
-    assert mode.largest <= 2 * s.num_voxels + 2 * n * factor ** 3 + 1000
-    assert s.num_voxels * n > 100 * mode.largest
+    # Linear columns only: the widest is the (S + N, NUM_CLASSES) class votes.
+    from eprecon.data.labels import NUM_CLASSES
+    assert mode.largest <= NUM_CLASSES * (s.num_voxels + n) + 2 * n * factor ** 3 + 1000
+    assert s.num_voxels * n > 50 * mode.largest
 
 
 # -- dirty blocks ---------------------------------------------------------------------------
@@ -507,3 +509,74 @@ def test_a_sliver_on_a_large_instance_merges_by_containment():
     assert d.merges.as_dict()[1][1] is True  # 50 / 100 = 0.5 >= 0.5
     with pytest.raises(ValueError):
         SceneConfig(merge_containment=0.0)
+
+
+def _with_logits(fr: FragmentResult, logits: torch.Tensor | None) -> FragmentResult:
+    assert fr.panoptic is not None
+    return dataclasses.replace(fr, panoptic=dataclasses.replace(fr.panoptic,
+                                                                semantic_logits=logits))
+
+
+def test_class_votes_sum_the_fragments_probabilities():
+    from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
+    from eprecon.fusion.regroup import vote_classes
+
+    chair, table = SCANNET20_IDS.index(CHAIR), SCANNET20_IDS.index(TABLE)
+    vox = box_voxels((10, 10, 10), (14, 14, 14))  # 64 voxels
+    strong = torch.zeros(64, NUM_CLASSES)
+    strong[:, chair] = 5.0
+    weak = torch.zeros(64, NUM_CLASSES)
+    weak[:, table] = 1.0
+    occ = torch.ones(64, dtype=torch.bool)
+    occ[:8] = False  # the second fragment frees these: they leave the scene, votes too
+    a = _with_logits(voxel_fragment(vox, CHAIR, 1, [CHAIR]), strong)
+    b = _with_logits(voxel_fragment(vox, TABLE, 1, [TABLE], occupied=occ, index=1),
+                     weak[occ])
+    s, _ = fuse_all(empty_scene(), [a, b])
+    assert s.num_voxels == 56 and s.class_votes.shape == (56, NUM_CLASSES)
+    want = torch.softmax(strong[0], 0) + torch.softmax(weak[0], 0)
+    assert torch.allclose(s.class_votes, want.expand(56, -1), atol=1e-6)
+    assert torch.allclose(s.class_votes.sum(1), torch.full((56,), 2.0), atol=1e-5)
+    # The scene shows the newest fragment's class; the summed evidence says chair.
+    assert bool((s.semantic == TABLE).all())
+    voted = vote_classes(s)
+    assert bool((voted.semantic == CHAIR).all())
+    assert torch.equal(voted.instance, s.instance) and torch.equal(voted.keys, s.keys)
+    # A fragment without class probabilities adds nothing; new voxels start at zero votes.
+    more = box_voxels((14, 10, 10), (15, 14, 14))
+    s2, _ = fuse(s, voxel_fragment(torch.cat([vox[8:], more]), TABLE, 1, [TABLE], index=2))
+    old = torch.isin(s2.keys, s.keys)
+    assert torch.allclose(s2.class_votes[old], s.class_votes)
+    assert bool((s2.class_votes[~old] == 0).all())
+    # Voxels without votes keep their class.
+    v2 = vote_classes(s2)
+    assert bool((v2.semantic[old] == CHAIR).all()) and bool((v2.semantic[~old] == TABLE).all())
+    # No votes at all: the scene itself.
+    s3, _ = fuse(empty_scene(), voxel_fragment(vox, TABLE, 1, [TABLE]))
+    assert vote_classes(s3) is s3
+    # The finished scene votes first, unless the config says not to.
+    from eprecon.fusion.regroup import finished_scene
+    off = SceneConfig(regroup_min_voxels=0, floor_band_voxels=0, vote_classes=False)
+    assert finished_scene(dataclasses.replace(s, config=off)).semantic.unique().tolist() == [
+        TABLE]
+    on = dataclasses.replace(off, vote_classes=True)
+    assert finished_scene(dataclasses.replace(s, config=on)).semantic.unique().tolist() == [
+        CHAIR]
+
+
+def test_class_votes_reject_bad_input():
+    from eprecon.data.labels import NUM_CLASSES
+
+    vox = box_voxels((0, 0, 0), (2, 2, 2))
+    with pytest.raises(ValueError, match="semantic_logits"):
+        fuse(empty_scene(), _with_logits(voxel_fragment(vox, CHAIR, 1, [CHAIR]),
+                                         torch.zeros(8, 3)))
+    bad = torch.zeros(8, NUM_CLASSES)
+    bad[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        fuse(empty_scene(), _with_logits(voxel_fragment(vox, CHAIR, 1, [CHAIR]), bad))
+    s, _ = fuse(empty_scene(), voxel_fragment(vox, CHAIR, 1, [CHAIR]))
+    with pytest.raises(ValueError, match="class_votes"):
+        dataclasses.replace(s, class_votes=torch.zeros(8, 3))
+    with pytest.raises(ValueError, match="vote_classes"):
+        SceneConfig(vote_classes=1)

@@ -185,7 +185,49 @@ def test_cli_stage_refiner(data, init, cache, tmp_path, capsys):
     for argv in (["--stage", "refiner", "--steps", "2"],  # no --init
                  ["--stage", "refiner", "--epochs", "1", "--init", str(init)],
                  ["--stage", "refiner", "--steps", "2", "--init", str(init),
-                  "--batch-size", "0"]):
+                  "--batch-size", "0"],
+                 ["--stage", "refiner", "--steps", "2", "--init", str(init),
+                  "--scenes-by", "scene0000"],  # no =CKPT
+                 ["--stage", "refiner", "--steps", "2", "--init", str(init),
+                  "--scenes-by", "scene=" + str(tmp_path / "missing.safetensors")]):
         assert main(["train", "--data", str(data), "--out", str(tmp_path / "x"), *argv]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("eprecon train: error: ") and "\n" not in err, err
+
+
+def test_scene_networks_reconstruct_the_training_scenes_they_name(data, init, tmp_path,
+                                                                   monkeypatch):
+    import json
+
+    splits = json.loads((data / "splits.json").read_text())
+    named, val = splits["train"][0], splits["val"]
+    torch.manual_seed(1)
+    other_net = EPRecon(load_checkpoint(init)[1])
+    other = save_checkpoint(tmp_path / "other.safetensors", other_net, other_net.config)
+    probe = "backbone."
+
+    def first_weight(net) -> torch.Tensor:
+        return next(v for k, v in net.state_dict().items() if k.startswith(probe))
+
+    want_other = first_weight(other_net)
+    seen: dict[str, bool] = {}
+    real = stage._reconstruct
+
+    def recording(net, scene_dir, *args, **kwargs):
+        seen[scene_dir.name] = torch.equal(first_weight(net), want_other)
+        return real(net, scene_dir, *args, **kwargs)
+
+    monkeypatch.setattr(stage, "_reconstruct", recording)
+    # The prefix is the whole name of one training scene, and of a validation scene:
+    # validation scenes are always the init network's.
+    cfg = _cfg(data, tmp_path / "run", init, max_steps=1, val_every=0,
+               scene_networks=((named, str(other)), *((v, str(other)) for v in val)))
+    train_refiner(cfg)
+    assert seen[named] is True
+    assert all(seen[n] is False for n in splits["train"][1:] + val)
+    with pytest.raises(ValueError, match="prefixes"):
+        _cfg(data, tmp_path, init, scene_networks=(("", str(other)),))
+    from eprecon.model.checkpoint import CheckpointError
+    with pytest.raises(CheckpointError):
+        train_refiner(_cfg(data, tmp_path / "bad", init,
+                           scene_networks=(("scene", str(tmp_path / "missing.safetensors")),)))
