@@ -390,6 +390,9 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
                         help="stage refiner: training scenes whose folder name starts with "
                              "PREFIX are reconstructed by CKPT instead of --init (e.g. an "
                              "earlier cue network that never saw them); repeatable")
+    parser.add_argument("--segment-colour", default=None, metavar="P",
+                        help="stage mono: the probability that a training view's regions "
+                             "of one class each get their own random colour (default: 0)")
     parser.add_argument("--steps", default=None, help="optimizer steps")
     parser.add_argument("--epochs", default=None, help="epochs (with --steps: the first "
                                                        "reached ends the run)")
@@ -506,6 +509,15 @@ def _run_train_mono(args: argparse.Namespace, data: object, out: object, steps: 
     if epochs is not None or steps is None:
         raise UserError("stage mono counts --steps (batches of single views), not --epochs")
     batch = _parse_int("batch-size", args.batch_size or "12", 1)
+    recolour = 0.0
+    if args.segment_colour is not None:
+        try:
+            recolour = float(args.segment_colour)
+        except ValueError:
+            recolour = -1.0
+        if not 0 <= recolour <= 1:
+            raise UserError(f"--segment-colour must be a probability in [0, 1], got "
+                            f"{args.segment_colour!r}")
     from eprecon.data.frames import DataError
     from eprecon.model.checkpoint import CheckpointError
     from eprecon.train.mono import MonoTrainConfig, train_mono
@@ -515,7 +527,7 @@ def _run_train_mono(args: argparse.Namespace, data: object, out: object, steps: 
                                  preset=args.preset, max_steps=steps, batch_size=batch,
                                  lr=lr, warmup_steps=warmup, val_every=val_every,
                                  checkpoint_every=ckpt_every, time_budget_s=budget,
-                                 threads=threads, seed=seed)
+                                 threads=threads, seed=seed, segment_colour=recolour)
         result = train_mono(config, progress=lambda msg: print(msg, file=sys.stderr,
                                                                flush=True))
     except (DataError, CheckpointError, ValueError) as err:

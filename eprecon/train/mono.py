@@ -11,6 +11,11 @@ the model (from `init`) is written back unchanged, so the result is a whole netw
     result = train_mono(MonoTrainConfig(data_dir="data/train", out_dir="runs/mono",
                                         init="weights/eprecon_cpu.safetensors", max_steps=4000))
 
+Augmentation: horizontal flips, brightness / contrast jitter and, optionally
+(`segment_colour`), every class's region of a view recoloured on its own
+(`segment_colours`), so that colours a room keeps in every view cannot stand in for
+shapes.
+
 Images are resized exactly as a fragment's are (`eprecon.inference.resize_view` to the
 model's image size; the cue network resizes on from there itself), and held in memory as
 uint8 (~230 KB a view at 240 x 320). Resumes from `out_dir/last.safetensors` (weights,
@@ -74,6 +79,12 @@ class MonoTrainConfig:
         semantic_balance: class balancing of that loss (`semantic_loss_2d`).
         flip: random horizontal flips; jitter: brightness / contrast factors drawn in
             1 +- jitter per view.
+        segment_colour: the probability that a training view's regions of one class
+            each get their own random colour (`segment_colours`), drawn anew every time
+            the view is drawn. Our generator's materials carry no class information, yet
+            a room keeps its materials in every view, so a network can learn a room's
+            colours instead of shapes (session 12: voxel mIoU 56 on its own training
+            rooms, 20 on new ones); recoloured views leave it only shape and shading.
         val_every, log_every, checkpoint_every: in steps (val_every 0: at the end only).
         val_frame_stride: validate on every this-many-th frame of the val scenes.
         time_budget_s: stop cleanly, with a checkpoint, before this many seconds.
@@ -96,6 +107,7 @@ class MonoTrainConfig:
     semantic_balance: float = 0.5
     flip: bool = True
     jitter: float = 0.2
+    segment_colour: float = 0.0
     val_every: int = 500
     log_every: int = 50
     checkpoint_every: int = 250
@@ -117,6 +129,8 @@ class MonoTrainConfig:
                              f"{self.min_lr_ratio}")
         if self.semantic_weight < 0 or not 0 <= self.jitter < 1:
             raise ValueError("semantic_weight must be >= 0 and jitter in [0, 1)")
+        if not 0 <= self.segment_colour <= 1:
+            raise ValueError(f"segment_colour must be in [0, 1], got {self.segment_colour}")
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
 
@@ -129,19 +143,24 @@ class ViewSet:
         images: (N, 3, H, W) uint8 RGB at the model's image size.
         depth_m: (N, h, w) float32 metres at the cue network's output size, 0 = unknown.
         labels: (N, h, w) int64 ScanNet-20 training ids there, IGNORE_INDEX = unknown.
+        segments: (N, H, W) uint8 the same ids at the image size (255 = unknown), for
+            `segment_colours`; None when not loaded.
     """
 
     images: Tensor
     depth_m: Tensor
     labels: Tensor
+    segments: Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
 
 
 def load_views(data_dir: Path, scenes: list[str], image_size: tuple[int, int],
-               target_size: tuple[int, int], frame_stride: int = 1) -> ViewSet:
-    """Every `frame_stride`-th frame of the scenes, resized as fragments are.
+               target_size: tuple[int, int], frame_stride: int = 1,
+               segments: bool = False) -> ViewSet:
+    """Every `frame_stride`-th frame of the scenes, resized as fragments are; with
+    `segments`, their class ids at the image size too (`ViewSet.segments`).
 
     Raises:
         DataError: a scene that is not a ScanNet layout with colour and pose files, or an
@@ -150,7 +169,7 @@ def load_views(data_dir: Path, scenes: list[str], image_size: tuple[int, int],
     from eprecon.inference import resize_view
     from eprecon.train.dataset import _SceneFrames
 
-    images, depths, labels = [], [], []
+    images, depths, labels, segs = [], [], [], []
     for name in scenes:
         scene_dir = data_dir / name
         frames = _SceneFrames(scene_dir, load_depth=True, load_labels=True)
@@ -170,9 +189,60 @@ def load_views(data_dir: Path, scenes: list[str], image_size: tuple[int, int],
                       else torch.zeros((n, *target_size), dtype=torch.float32))
         labels.append(torch.from_numpy(s) if s is not None
                       else torch.full((n, *target_size), IGNORE_INDEX, dtype=torch.int64))
+        if segments:
+            full = frames.semantics(ids, image_size)
+            segs.append(torch.from_numpy(np.where(full < 0, 255, full).astype(np.uint8))
+                        if full is not None
+                        else torch.full((n, *image_size), 255, dtype=torch.uint8))
     if not images:
         raise DataError(data_dir, f"no frames in scenes {scenes[:3]}")
-    return ViewSet(torch.stack(images), torch.cat(depths).float(), torch.cat(labels).long())
+    return ViewSet(torch.stack(images), torch.cat(depths).float(), torch.cat(labels).long(),
+                   torch.cat(segs) if segments else None)
+
+
+# The six orders of the three colour channels.
+_PERMUTATIONS = torch.tensor([[0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]])
+
+
+def segment_colours(images: Tensor, segments: Tensor, apply: Tensor,
+                    generator: torch.Generator, gain: float = 0.6) -> Tensor:
+    """Every region of one id of each chosen view recoloured on its own: its colour
+    channels permuted at random and each scaled by a factor drawn in 1 +- `gain`, so
+    that a region keeps its shading and pattern but not its colour.
+
+    Args:
+        images: (B, 3, H, W) float RGB in [0, 1].
+        segments: (B, H, W) integer region ids in 0..255 (e.g. `ViewSet.segments`).
+        apply: (B,) bool, the views to recolour (the others are returned as they are).
+        generator: the draws' generator. gain: in [0, 1).
+    Returns:
+        (B, 3, H, W) float in [0, 1].
+    """
+    if images.dim() != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
+    b, _, h, w = images.shape
+    if segments.shape != (b, h, w) or apply.shape != (b,):
+        raise ValueError(f"segments must be ({b}, {h}, {w}) and apply ({b},), got "
+                         f"{tuple(segments.shape)} and {tuple(apply.shape)}")
+    if not 0 <= gain < 1:
+        raise ValueError(f"gain must be in [0, 1), got {gain}")
+    seg = segments.long()
+    if seg.numel() and (int(seg.min()) < 0 or int(seg.max()) > 255):
+        raise ValueError("segments must hold ids in 0..255")
+    perm = _PERMUTATIONS[torch.randint(0, 6, (b, 256), generator=generator)]  # (B, 256, 3)
+    scale = 1.0 + gain * (2 * torch.rand(b, 256, 3, generator=generator) - 1)
+    pick = torch.nonzero(apply).squeeze(1)
+    out = images.clone()
+    if pick.numel() == 0:
+        return out
+    n = pick.numel()
+    idx = seg[pick].view(n, 1, h * w).expand(n, 3, h * w)
+    # Channel c of a pixel in region r becomes channel perm[r, c] times scale[r, c].
+    src = torch.gather(perm[pick].transpose(1, 2), 2, idx)              # (n, 3, HW)
+    fac = torch.gather(scale[pick].transpose(1, 2), 2, idx)
+    flat = images[pick].reshape(n, 3, h * w)
+    out[pick] = (torch.gather(flat, 1, src) * fac).clamp(0.0, 1.0).view(n, 3, h, w)
+    return out
 
 
 def mono_metrics(model: EPRecon, views: ViewSet, batch_size: int = 16) -> dict[str, float]:
@@ -333,7 +403,8 @@ def train_mono(cfg: MonoTrainConfig,
     mh, mw = mcfg.mono.image_size
     target = (mh // 4, mw // 4)
     t0 = time.perf_counter()
-    train_views = load_views(data_dir, train_scenes, (h, w), target)
+    train_views = load_views(data_dir, train_scenes, (h, w), target,
+                             segments=cfg.segment_colour > 0)
     val_views = (load_views(data_dir, val_scenes, (h, w), target, cfg.val_frame_stride)
                  if val_scenes else None)
     say(f"{len(train_views)} training views, {0 if val_views is None else len(val_views)} "
@@ -365,6 +436,10 @@ def train_mono(cfg: MonoTrainConfig,
         d_gt = train_views.depth_m[idx].unsqueeze(1)
         lab = train_views.labels[idx]
         u = torch.rand(cfg.batch_size, 3, generator=gen)
+        if cfg.segment_colour > 0:
+            assert train_views.segments is not None
+            pick = torch.rand(cfg.batch_size, generator=gen) < cfg.segment_colour
+            x = segment_colours(x, train_views.segments[idx], pick, gen)
         if cfg.jitter:
             bright = 1.0 + cfg.jitter * (2 * u[:, 0] - 1)
             contrast = 1.0 + cfg.jitter * (2 * u[:, 1] - 1)

@@ -15,7 +15,13 @@ from eprecon.model.checkpoint import load_checkpoint, save_checkpoint
 from eprecon.model.mono import MonoConfig
 from eprecon.model.network import EPRecon
 from eprecon.model.presets import get_preset
-from eprecon.train.mono import MonoTrainConfig, load_views, mono_metrics, train_mono
+from eprecon.train.mono import (
+    MonoTrainConfig,
+    load_views,
+    mono_metrics,
+    segment_colours,
+    train_mono,
+)
 from tests.train import tiny_dataset
 
 MONO = MonoConfig(image_size=(24, 32), width_mult=0.25, repeats=(1, 1, 1), hidden=8)
@@ -134,3 +140,83 @@ def test_stage_all_keeps_the_cue_network_as_trained(data, init, tmp_path, monkey
     assert all(torch.equal(v, sd_b[k]) for k, v in sd_a.items() if k.startswith("mono."))
     assert any(not torch.equal(v, sd_b[k]) for k, v in sd_a.items()
                if k.startswith("recon."))
+
+
+def test_segments_load_at_the_image_size_and_match_the_labels(data):
+    views = load_views(data, ["scene0000_00"], (48, 64), (6, 8), segments=True)
+    assert views.segments is not None and views.segments.dtype == torch.uint8
+    assert views.segments.shape == (len(views), 48, 64)
+    known = views.segments[views.segments != 255].long()
+    assert known.numel() > 0 and int(known.max()) < 20
+    # The same classes as the low-resolution targets, where those are known.
+    assert set(views.labels[views.labels >= 0].unique().tolist()) <= set(known.unique().tolist())
+    assert load_views(data, ["scene0000_00"], (48, 64), (6, 8)).segments is None
+
+
+def test_segment_colours_known_answer():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(3, 3, 4, 6) * 0.5
+    seg = torch.zeros(3, 4, 6, dtype=torch.uint8)
+    seg[:, :, 3:] = 7
+    apply = torch.tensor([True, False, True])
+    y = segment_colours(x, seg, apply, g, gain=0.5)
+    assert y.shape == x.shape and torch.equal(y[1], x[1])
+    for b in (0, 2):
+        for cols in (slice(0, 3), slice(3, 6)):
+            a, o = x[b, :, :, cols].reshape(3, -1), y[b, :, :, cols].reshape(3, -1)
+            # One region: one permutation and one gain per channel, for all its pixels.
+            ratios = []
+            for c in range(3):
+                src = [s for s in range(3) if torch.allclose(o[c] / a[s], (o[c] / a[s])[:1]
+                                                             .expand_as(o[c]), rtol=1e-4)]
+                assert src, "each output channel is one input channel, scaled"
+                ratios.append(float(o[c, 0] / a[src[0], 0]))
+            assert all(0.5 - 1e-5 <= r <= 1.5 + 1e-5 for r in ratios)
+    # The two regions of a view are drawn independently.
+    assert not torch.allclose(y[0, :, :, :3] / x[0, :, :, :3], y[0, :, :, 3:] / x[0, :, :, 3:])
+    # Gain 0 with the identity's draws changes nothing but the order of the channels.
+    z = segment_colours(x, seg, apply, torch.Generator().manual_seed(1), gain=0.0)
+    assert torch.allclose(z.sum(1), x.sum(1), atol=1e-6)
+
+
+def test_segment_colours_bad_input():
+    g = torch.Generator()
+    x = torch.rand(2, 3, 4, 4)
+    seg = torch.zeros(2, 4, 4, dtype=torch.uint8)
+    ok = torch.tensor([True, True])
+    with pytest.raises(ValueError, match="images"):
+        segment_colours(x[:, :2], seg, ok, g)
+    with pytest.raises(ValueError, match="segments"):
+        segment_colours(x, seg[:, :3], ok, g)
+    with pytest.raises(ValueError, match="gain"):
+        segment_colours(x, seg, ok, g, gain=1.0)
+    with pytest.raises(ValueError, match=r"0\.\.255"):
+        segment_colours(x, seg.long() - 1, ok, g)
+    with pytest.raises(ValueError, match="segment_colour"):
+        MonoTrainConfig("d", "o", segment_colour=1.5)
+
+
+def test_recoloured_training_runs_and_resumes_the_same(data, init, tmp_path):
+    whole = train_mono(_cfg(data, tmp_path / "a", init, segment_colour=1.0))
+    first = train_mono(_cfg(data, tmp_path / "b", init, segment_colour=1.0, max_steps=2))
+    assert first.step == 2
+    resumed = train_mono(_cfg(data, tmp_path / "b", init, segment_colour=1.0))
+    assert resumed.step == 4
+    a = load_checkpoint(whole.final)[0].state_dict()
+    b = load_checkpoint(resumed.final)[0].state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    plain = load_checkpoint(train_mono(_cfg(data, tmp_path / "c", init)).final)[0].state_dict()
+    assert any(not torch.equal(a[k], plain[k]) for k in a if k.startswith("mono."))
+
+
+def test_cli_segment_colour_bad_values_are_one_line_errors(data, init, tmp_path, capsys):
+    from pipeline.cli import main
+
+    for value in ("1.5", "-0.1", "often"):
+        code = main(["train", "--data", str(data), "--out", str(tmp_path / "x"), "--stage",
+                     "mono", "--init", str(init), "--steps", "2", "--segment-colour", value])
+        assert code == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("eprecon train: error: ") and "--segment-colour" in err
+        assert "\n" not in err
+    assert not (tmp_path / "x" / "last.safetensors").exists()
