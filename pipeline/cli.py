@@ -390,6 +390,9 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
                         help="stage refiner: training scenes whose folder name starts with "
                              "PREFIX are reconstructed by CKPT instead of --init (e.g. an "
                              "earlier cue network that never saw them); repeatable")
+    parser.add_argument("--fresh-refiner", action="store_true",
+                        help="stage refiner: start the refiner from its initial values "
+                             "even when --init has a trained one")
     parser.add_argument("--segment-colour", default=None, metavar="P",
                         help="stage mono: the probability that a training view's regions "
                              "of one class each get their own random colour (default: 0)")
@@ -567,7 +570,8 @@ def _run_train_refiner(args: argparse.Namespace, data: object, out: object,
                                     batch_size=batch, lr=lr,
                                     warmup_steps=warmup, val_every=val_every,
                                     checkpoint_every=ckpt_every, time_budget_s=budget,
-                                    threads=threads, seed=seed)
+                                    threads=threads, seed=seed,
+                                    fresh_refiner=args.fresh_refiner)
         result = train_refiner(config, progress=lambda msg: print(msg, file=sys.stderr,
                                                                   flush=True))
     except (DataError, CheckpointError, EvalInputError, ValueError) as err:

@@ -56,7 +56,7 @@ from eprecon.model.checkpoint import (
     save_checkpoint,
 )
 from eprecon.model.network import EPRecon
-from eprecon.model.refiner import RefinerConfig, class_index, refiner_features
+from eprecon.model.refiner import RefinerConfig, SceneRefiner, class_index, refiner_features
 from eprecon.train.logs import append_row, read_columns, truncate_after_step
 from eprecon.train.loop import CURVES_PNG, FINAL, LAST, TRAIN_CSV, VAL_CSV, warmup_cosine
 from eprecon.train.parts import PartTrainResult, part_optimizer, write_curves
@@ -79,6 +79,11 @@ class RefinerTrainConfig:
             starts with a prefix is reconstructed by that network instead of `init` (the
             first matching pair wins); validation scenes always by `init`.
         refiner: the refiner's sizes (None: init's own if it has one, else the default).
+        fresh_refiner: start the refiner from its initial values even when `init` has a
+            trained one (always so when it has none). The features are normalised anew
+            on the training scenes, which suits an init's refiner only when it learnt
+            from the same network's scenes; a network with a new cue network wants a
+            refiner of its own.
         max_steps: optimizer steps; batch_size: voxels per step.
         lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
             and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
@@ -97,6 +102,7 @@ class RefinerTrainConfig:
     init: str
     scene_networks: tuple[tuple[str, str], ...] = ()
     refiner: RefinerConfig | None = None
+    fresh_refiner: bool = False
     max_steps: int = 3000
     batch_size: int = 1024
     lr: float = 2e-3
@@ -130,6 +136,8 @@ class RefinerTrainConfig:
         if any(not p for p, _ in pairs):
             raise ValueError("scene_networks prefixes must not be empty")
         object.__setattr__(self, "scene_networks", pairs)
+        if not isinstance(self.fresh_refiner, bool):
+            raise ValueError(f"fresh_refiner must be a bool, got {self.fresh_refiner!r}")
         if self.class_balance < 0 or not self.label_radius_m > 0:
             raise ValueError("class_balance must be >= 0 and label_radius_m > 0")
         if self.max_frames is not None and self.max_frames < 1:
@@ -296,6 +304,7 @@ def train_refiner(cfg: RefinerTrainConfig,
     last = out / LAST
     resume = last.is_file()
     mcfg = read_checkpoint(last if resume else cfg.init).config
+    fresh = not resume and (cfg.fresh_refiner or mcfg.refiner is None)
     if not resume:
         mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or mcfg.refiner
                                    or RefinerConfig())
@@ -306,6 +315,10 @@ def train_refiner(cfg: RefinerTrainConfig,
     torch.manual_seed(cfg.seed)
     model = EPRecon(mcfg)
     load_weights(model, last if resume else cfg.init, allow_missing=not resume)
+    if fresh:
+        # The same initial values whether init had a refiner or not.
+        torch.manual_seed(cfg.seed)
+        model.refiner = SceneRefiner(rcfg)
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)

@@ -177,7 +177,8 @@ def test_cli_stage_refiner(data, init, cache, tmp_path, capsys):
     out = tmp_path / "cli"
     _with_cache(out, cache)
     code = main(["train", "--data", str(data), "--out", str(out), "--stage", "refiner",
-                 "--init", str(init), "--steps", "2", "--batch-size", "32", "--threads", "1"])
+                 "--init", str(init), "--steps", "2", "--batch-size", "32", "--threads", "1",
+                 "--fresh-refiner"])
     assert code == 0
     assert "stage refiner: step 2 of 2" in capsys.readouterr().out
     net, cfg, _ = load_checkpoint(out / "final.safetensors")
@@ -231,3 +232,18 @@ def test_scene_networks_reconstruct_the_training_scenes_they_name(data, init, tm
     with pytest.raises(CheckpointError):
         train_refiner(_cfg(data, tmp_path / "bad", init,
                            scene_networks=(("scene", str(tmp_path / "missing.safetensors")),)))
+
+
+def test_a_fresh_refiner_starts_as_from_an_init_without_one(data, init, cache, tmp_path):
+    for name in ("first", "plain", "fresh", "cont"):
+        _with_cache(tmp_path / name, cache)
+    trained = train_refiner(_cfg(data, tmp_path / "first", init, val_every=0, seed=3)).final
+    plain = train_refiner(_cfg(data, tmp_path / "plain", init, val_every=0)).final
+    fresh = train_refiner(_cfg(data, tmp_path / "fresh", trained, val_every=0,
+                               fresh_refiner=True)).final
+    cont = train_refiner(_cfg(data, tmp_path / "cont", trained, val_every=0)).final
+    a, b, c = (load_checkpoint(p)[0].refiner.state_dict() for p in (plain, fresh, cont))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+    with pytest.raises(ValueError, match="fresh_refiner"):
+        _cfg(data, tmp_path, init, fresh_refiner="yes")
