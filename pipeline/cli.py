@@ -444,6 +444,12 @@ def _run_train(args: argparse.Namespace) -> int:
     if args.stage not in ("depth_prior", "all", "semantic_cue", "mono", "refiner"):
         raise UserError(f"--stage must be depth_prior, all, semantic_cue, mono or refiner, "
                         f"got {args.stage!r}")
+    # A stage's own options given to another stage would be ignored without a word.
+    for flag, given, stage in (("--scenes-by", bool(args.scenes_by), "refiner"),
+                               ("--fresh-refiner", args.fresh_refiner, "refiner"),
+                               ("--segment-colour", args.segment_colour is not None, "mono")):
+        if given and args.stage != stage:
+            raise UserError(f"{flag} is an option of --stage {stage}, not {args.stage}")
     steps = None if args.steps is None else _parse_int("steps", args.steps, 1)
     epochs = None if args.epochs is None else _parse_int("epochs", args.epochs, 1)
     if steps is None and epochs is None:

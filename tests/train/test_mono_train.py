@@ -220,3 +220,11 @@ def test_cli_segment_colour_bad_values_are_one_line_errors(data, init, tmp_path,
         assert err.startswith("eprecon train: error: ") and "--segment-colour" in err
         assert "\n" not in err
     assert not (tmp_path / "x" / "last.safetensors").exists()
+    for argv in (["--stage", "all", "--segment-colour", "0.5"],
+                 ["--stage", "mono", "--fresh-refiner"],
+                 ["--stage", "mono", "--scenes-by", f"x={init}"]):
+        code = main(["train", "--data", str(data), "--out", str(tmp_path / "y"), "--init",
+                     str(init), "--steps", "2", *argv])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and "is an option of --stage" in err and "\n" not in err, err
+    assert not (tmp_path / "y").exists()
