@@ -9,7 +9,9 @@ never seen in training) with `eprecon.inference` and prints the metrics table; w
   every coarse voxel a view sees, as NeuralRecon does; `with_depth_prior`: from the depth
   prior's voxels above its threshold);
 - `classes_from_queries`: for a model with a per-voxel semantic head, voxels take their
-  query's class (Mask2Former's inference) instead of the head's;
+  query's class (Mask2Former's inference) instead of the head's (and the scene keeps the
+  newest fragment's class, as in `newest_classes`: the class votes sum the head's
+  probabilities);
 - `no_semantic_cue`: for a model with a semantic cue, the voxel semantic head alone (the
   views' classes not added);
 - `no_component_instances`: for a model that groups unclaimed thing voxels into
@@ -79,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     net = load_model(args.checkpoint)
     variants = {"full": net}
     # Variants that change the scene's settings, not the network.
-    scene_overrides = {"newest_classes": {"vote_classes": False}}
+    # The class votes sum the voxel head's probabilities whatever a fragment's classes
+    # came from, so the queries' classes reach the scene only without them.
+    scene_overrides = {"newest_classes": {"vote_classes": False},
+                       "classes_from_queries": {"vote_classes": False}}
     if args.ablations:
         from eprecon.model.network import EPRecon
 
