@@ -69,6 +69,41 @@ def class_votes(comp: np.ndarray, cls: np.ndarray, k: int) -> np.ndarray:
     return votes
 
 
+def neighbour_pairs(coords: Tensor, connectivity: int = 6) -> tuple[Tensor, Tensor]:
+    """Every pair of neighbouring voxels once, as two (E,) int64 index tensors.
+
+    Args:
+        coords: (N, 3) int64 voxel indices, unique.
+        connectivity: 6 (faces), 18 (and edges) or 26 (and corners) neighbours.
+    """
+    if connectivity not in CONNECTIVITY:
+        raise ValueError(f"connectivity must be 6, 18 or 26, got {connectivity}")
+    if coords.dim() != 2 or coords.shape[1] != 3:
+        raise ValueError(f"coords must be (N, 3), got {tuple(coords.shape)}")
+    if coords.shape[0] == 0:
+        z = torch.zeros(0, dtype=torch.int64)
+        return z, z
+    keys = encode_coords(coords.long())
+    sorted_keys, order = torch.sort(keys)
+    rows, cols = [], []
+    for off in CONNECTIVITY[connectivity]:
+        q = encode_coords(coords.long() + torch.tensor(off, dtype=torch.int64))
+        pos = find_keys(sorted_keys, q)
+        hit = pos >= 0
+        rows.append(torch.nonzero(hit).squeeze(1))
+        cols.append(order[pos[hit]])
+    return torch.cat(rows), torch.cat(cols)
+
+
+def _components(n: int, src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, int]:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(n, n))
+    k, labels = connected_components(graph, directed=False)
+    return labels.astype(np.int64), int(k)
+
+
 def voxel_components(coords: Tensor, connectivity: int = 26,
                      groups: Tensor | None = None) -> tuple[np.ndarray, int]:
     """Connected components of a set of voxels.
@@ -81,9 +116,6 @@ def voxel_components(coords: Tensor, connectivity: int = 26,
     Returns:
         (N,) int64 component of each voxel in 0..K-1, and K.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     if connectivity not in CONNECTIVITY:
         raise ValueError(f"connectivity must be 6, 18 or 26, got {connectivity}")
     n = int(coords.shape[0])
@@ -91,25 +123,60 @@ def voxel_components(coords: Tensor, connectivity: int = 26,
         raise ValueError(f"groups must be ({n},), got {tuple(groups.shape)}")
     if n == 0:
         return np.zeros(0, dtype=np.int64), 0
-    keys = encode_coords(coords.long())
-    sorted_keys, order = torch.sort(keys)
-    rows, cols = [], []
-    for off in CONNECTIVITY[connectivity]:
-        q = encode_coords(coords.long() + torch.tensor(off, dtype=torch.int64))
-        pos = find_keys(sorted_keys, q)
-        hit = pos >= 0
-        src = torch.nonzero(hit).squeeze(1)
-        dst = order[pos[hit]]
-        if groups is not None:
-            same = groups[src] == groups[dst]
-            src, dst = src[same], dst[same]
-        rows.append(src)
-        cols.append(dst)
-    r = torch.cat(rows).numpy()
-    c = torch.cat(cols).numpy()
-    graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(n, n))
-    k, labels = connected_components(graph, directed=False)
-    return labels.astype(np.int64), int(k)
+    src, dst = neighbour_pairs(coords, connectivity)
+    if groups is not None:
+        same = groups[src] == groups[dst]
+        src, dst = src[same], dst[same]
+    return _components(n, src.numpy(), dst.numpy())
+
+
+def absorb_islands(state: SceneState, max_voxels: int, rounds: int = 2) -> SceneState:
+    """The scene with its small class islands relabelled by their surroundings.
+
+    An island is a 6-connected set of voxels of one class (not 0); one of fewer than
+    `max_voxels` voxels takes the class most of the voxels bordering it (6-neighbours of
+    another class, not 0) hold; one with no such border keeps its class. `rounds` passes,
+    so that islands that merged in the first can still go. A voxel's class comes from
+    the views that saw it, so a patch of a few dozen voxels of another class inside an
+    object is far more often a mislabelled part of it than an object of its own.
+    Measured on 18 unseen rooms (session 14, shipped network, instances as the defaults
+    give them): islands under 100 voxels gave mIoU 40.6 -> 41.0 with refined classes and
+    33.4 -> 36.0 without the refiner; under 50, 40.5; under 200, 40.9.
+
+    Args:
+        state: the fused scene (not changed). max_voxels: >= 1. rounds: >= 1.
+    Returns:
+        A new `SceneState` with changed `semantic` (voxels, TSDF, instances unchanged).
+    """
+    if max_voxels < 1 or rounds < 1:
+        raise ValueError(f"max_voxels and rounds must be >= 1, got {max_voxels}, {rounds}")
+    if state.num_voxels == 0:
+        return state
+    src, dst = (t.numpy() for t in neighbour_pairs(state.coords(), 6))
+    # Both directions: an island's border is every neighbour of one of its voxels.
+    src, dst = np.concatenate([src, dst]), np.concatenate([dst, src])
+    sem = state.semantic.numpy().astype(np.int64)
+    n = sem.shape[0]
+    for _ in range(rounds):
+        same = sem[src] == sem[dst]
+        comp, k = _components(n, src[same], dst[same])
+        small = (np.bincount(comp, minlength=k) < max_voxels)[comp] & (sem > 0)
+        border = ~same & small[src] & (sem[dst] > 0)
+        if not border.any():
+            break
+        votes = np.unique(np.stack([comp[src[border]], sem[dst[border]]], 1), axis=0,
+                          return_counts=True)
+        (isl, cls), count = votes[0].T, votes[1]
+        # Per island the most common border class (ties: the smaller NYU40 id, as
+        # np.lexsort keeps the sorted order of equal keys).
+        order = np.lexsort((-count, isl))
+        isl, cls = isl[order], cls[order]
+        first = np.r_[True, isl[1:] != isl[:-1]]
+        new = np.zeros(k, dtype=np.int64)
+        new[isl[first]] = cls[first]
+        change = small & (new[comp] > 0)
+        sem = np.where(change, new[comp], sem)
+    return dataclasses.replace(state, semantic=torch.from_numpy(sem).to(state.semantic.dtype))
 
 
 def regroup_instances(state: SceneState, min_voxels: int, connectivity: int = 6,
@@ -274,9 +341,10 @@ def finished_scene(state: SceneState, refiner: SceneRefiner | None = None) -> Sc
     classes from the fragments' summed class probabilities (`vote_classes`, when the
     config's `vote_classes` is set), then refined by `refiner` (`refine_classes`, when one
     is given and the config's `refine_classes` is set), floor labels fixed by height
-    (`floor_by_height`, when its `floor_band_voxels` is set) and instances regrouped
-    (`regroup_instances`, when its `regroup_min_voxels` is; by class as its
-    `regroup_by_class` says); else the scene
+    (`floor_by_height`, when its `floor_band_voxels` is set), small class islands
+    relabelled (`absorb_islands`, when its `island_max_voxels` is) and instances regrouped
+    (`regroup_instances`, unless its `regroup_min_voxels` is 0; by class as its
+    `regroup_by_class` says, with `SceneConfig.regroup_settings`); else the scene
     itself."""
     cfg = state.config
     if cfg.vote_classes:
@@ -286,8 +354,10 @@ def finished_scene(state: SceneState, refiner: SceneRefiner | None = None) -> Sc
         state = refine_classes(state, refiner)
     if cfg.floor_band_voxels:
         state = floor_by_height(state, cfg.floor_band_voxels)
-    if cfg.regroup_min_voxels:
-        by_class = refined if cfg.regroup_by_class is None else cfg.regroup_by_class
-        state = regroup_instances(state, cfg.regroup_min_voxels, cfg.regroup_connectivity,
-                                  by_class=by_class)
+    if cfg.island_max_voxels:
+        state = absorb_islands(state, cfg.island_max_voxels)
+    by_class = refined if cfg.regroup_by_class is None else cfg.regroup_by_class
+    min_voxels, connectivity = cfg.regroup_settings(by_class)
+    if min_voxels:
+        state = regroup_instances(state, min_voxels, connectivity, by_class=by_class)
     return state

@@ -73,6 +73,12 @@ Combine = Literal["replace", "average"]
 # Fragments must keep this many voxels away from the key range's edge, so that cells,
 # block windows and their neighbours never wrap into a neighbouring key bit field.
 _COORD_MARGIN = 256
+# `SceneConfig.regroup_min_voxels` / `regroup_connectivity` when None, for components of
+# one class and of any thing class (measured in the field docs).
+REGROUP_MIN_VOXELS_BY_CLASS = 1000
+REGROUP_MIN_VOXELS = 200
+REGROUP_CONNECTIVITY_BY_CLASS = 26
+REGROUP_CONNECTIVITY = 6
 
 
 @dataclass(frozen=True)
@@ -106,12 +112,21 @@ class SceneConfig:
         regroup_min_voxels: at the end of a sequence the instances are rebuilt from the
             connected components of the scene's thing voxels of at least this many
             voxels (`eprecon.fusion.regroup`; beyond the paper); 0: the fragment-wise
-            instances stay (the paper). On 6 validation rooms (session 11) 80 -> 200 gave
-            PQ 14.0 -> 15.0 with the cue network's classes and 14.6 -> 16.3 with refined
-            ones, AP50 unchanged (0.186, 0.297); 400: PQ 16.9, AP50 0.292.
-        regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26 (on 6
-            validation rooms 6 gave AP50 0.051, 18 0.035, 26 0.028: fewer touching
-            objects join).
+            instances stay (the paper). None (default): `REGROUP_MIN_VOXELS_BY_CLASS`
+            (1000) when the components are of one class (refined classes, see
+            `regroup_by_class`), else `REGROUP_MIN_VOXELS` (200). Measured on 18 unseen
+            rooms (session 14, refined classes, 26 neighbours, `island_max_voxels` 100):
+            200 -> 1000 gave PQ 25.1 -> 30.9, AP50 0.397 -> 0.367: small components are
+            mostly pieces of objects (on 8 of those rooms, of the components of 200
+            voxels or more, 6 of the 37 that matched an object were under 1000 voxels,
+            68 of the 106 that matched none); 1500: PQ 32.6, AP50 0.355. With unrefined
+            classes (6 neighbours, no islands) 1000 lowered PQ 19.2 -> 18.1.
+        regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26; None
+            (default): 26 for components of one class, else 6. Measured on 18 unseen
+            rooms (session 14, 1000 voxels, islands 100): of one class 6 gave PQ 27.7 and
+            AP50 0.318, 26 PQ 30.9 and AP50 0.367 (an object's parts that touch only at
+            an edge join); of any class 6 gave PQ 18.1 and AP50 0.154, 26 PQ 14.4 and
+            0.117 (touching objects of different classes join).
         regroup_by_class: whether those components join voxels of one class only (True)
             or thing voxels of any class (False); None (default): of one class when the
             classes were refined (`refine_classes` and a model with a refiner), else of
@@ -136,6 +151,9 @@ class SceneConfig:
             voxel mIoU of the cue network's classes 20.1 (newest fragment) -> 21.5; with
             the shipped refiner after them, benchmark mIoU 25.8 -> 26.7, AP50 0.297 ->
             0.294, PQ 16.3 -> 16.0.
+        island_max_voxels: at the end of a sequence, after the floor rule, 6-connected
+            islands of one class smaller than this take the class of the voxels around
+            them (`eprecon.fusion.regroup.absorb_islands`); 0: off.
     """
 
     voxel_size_m: float = 0.04
@@ -148,12 +166,13 @@ class SceneConfig:
     occ_threshold: float = 0.0
     block_voxels: int = 16
     stuff_ids: tuple[int, ...] = STUFF_IDS
-    regroup_min_voxels: int = 200
-    regroup_connectivity: int = 6
+    regroup_min_voxels: int | None = None
+    regroup_connectivity: int | None = None
     regroup_by_class: bool | None = None
     floor_band_voxels: int = 2
     refine_classes: bool = True
     vote_classes: bool = True
+    island_max_voxels: int = 100
 
     def __post_init__(self) -> None:
         if not (self.voxel_size_m > 0 and math.isfinite(self.voxel_size_m)):
@@ -177,12 +196,13 @@ class SceneConfig:
         if isinstance(self.block_voxels, bool) or not isinstance(self.block_voxels, int) \
                 or self.block_voxels < 4:
             raise ValueError(f"block_voxels must be an int >= 4, got {self.block_voxels!r}")
-        if isinstance(self.regroup_min_voxels, bool) or not isinstance(
-                self.regroup_min_voxels, int) or self.regroup_min_voxels < 0:
-            raise ValueError(f"regroup_min_voxels must be an int >= 0, got "
+        if self.regroup_min_voxels is not None and (isinstance(
+                self.regroup_min_voxels, bool) or not isinstance(
+                self.regroup_min_voxels, int) or self.regroup_min_voxels < 0):
+            raise ValueError(f"regroup_min_voxels must be an int >= 0 or None, got "
                              f"{self.regroup_min_voxels!r}")
-        if self.regroup_connectivity not in (6, 18, 26):
-            raise ValueError(f"regroup_connectivity must be 6, 18 or 26, got "
+        if self.regroup_connectivity not in (None, 6, 18, 26):
+            raise ValueError(f"regroup_connectivity must be 6, 18, 26 or None, got "
                              f"{self.regroup_connectivity!r}")
         if self.regroup_by_class is not None and not isinstance(self.regroup_by_class, bool):
             raise ValueError(f"regroup_by_class must be True, False or None, got "
@@ -191,10 +211,25 @@ class SceneConfig:
                 self.floor_band_voxels, int) or self.floor_band_voxels < 0:
             raise ValueError(f"floor_band_voxels must be an int >= 0, got "
                              f"{self.floor_band_voxels!r}")
+        if isinstance(self.island_max_voxels, bool) or not isinstance(
+                self.island_max_voxels, int) or self.island_max_voxels < 0:
+            raise ValueError(f"island_max_voxels must be an int >= 0, got "
+                             f"{self.island_max_voxels!r}")
         for name in ("refine_classes", "vote_classes"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         object.__setattr__(self, "stuff_ids", tuple(int(i) for i in self.stuff_ids))
+
+    def regroup_settings(self, by_class: bool) -> tuple[int, int]:
+        """(smallest component, connectivity) of the end-of-sequence instances, for
+        components of one class (`by_class`) or of any thing class."""
+        size = self.regroup_min_voxels
+        if size is None:
+            size = REGROUP_MIN_VOXELS_BY_CLASS if by_class else REGROUP_MIN_VOXELS
+        conn = self.regroup_connectivity
+        if conn is None:
+            conn = REGROUP_CONNECTIVITY_BY_CLASS if by_class else REGROUP_CONNECTIVITY
+        return size, conn
 
     @classmethod
     def for_poses(cls, voxel_size_m: float, z_up: bool) -> SceneConfig:

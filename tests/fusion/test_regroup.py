@@ -10,9 +10,11 @@ import torch
 
 from eprecon.fusion.regroup import (
     MIN_FLOOR_VOXELS,
+    absorb_islands,
     finished_scene,
     floor_by_height,
     floor_height,
+    neighbour_pairs,
     refine_classes,
     regroup_instances,
     voxel_components,
@@ -125,14 +127,25 @@ def test_finished_scene_follows_the_config():
     parts = [floor_slab(), (chair, CHAIR, None)]
     on = scene_of(parts)
     assert len(finished_scene(on).instances) == 0  # 36 voxels < the default 200
-    small = scene_of(parts, SceneConfig(regroup_min_voxels=10))
+    small = scene_of(parts, SceneConfig(regroup_min_voxels=10, island_max_voxels=0))
     assert finished_scene(small).instances.labels.tolist() == [CHAIR]
+    # With the default islands (100 voxels) the 36-voxel chair on the floor becomes floor.
+    islands = scene_of(parts, SceneConfig(regroup_min_voxels=10))
+    assert len(finished_scene(islands).instances) == 0
+    assert (finished_scene(islands).semantic == CHAIR).sum() == 0
+    # The defaults: 1000 voxels and 26 neighbours for components of one class, else 200, 6.
+    assert SceneConfig().regroup_settings(True) == (1000, 26)
+    assert SceneConfig().regroup_settings(False) == (200, 6)
+    assert SceneConfig(regroup_min_voxels=5, regroup_connectivity=18).regroup_settings(
+        True) == (5, 18)
     assert SceneConfig.for_poses(0.05, z_up=True).floor_band_voxels == 2
     unknown_up = SceneConfig.for_poses(0.05, z_up=False)
     assert unknown_up.floor_band_voxels == 0 and unknown_up.voxel_size_m == 0.05
-    off = scene_of(parts, SceneConfig(regroup_min_voxels=0, floor_band_voxels=0))
+    off = scene_of(parts, SceneConfig(regroup_min_voxels=0, floor_band_voxels=0,
+                                      island_max_voxels=0))
     assert finished_scene(off) is off
     for bad in ({"regroup_min_voxels": -1}, {"regroup_connectivity": 4},
+                {"regroup_min_voxels": True}, {"island_max_voxels": 2.5},
                 {"floor_band_voxels": -2}, {"floor_band_voxels": 1.5}):
         with pytest.raises(ValueError):
             dataclasses.replace(SceneConfig(), **bad)
@@ -193,9 +206,61 @@ def test_components_within_groups_and_regroup_by_class():
     assert sorted(split.instances.labels.tolist()) == [CHAIR, TABLE]
     assert split.instances.voxels.tolist() == [64, 64]
     # finished_scene: by class when the refiner ran (None), or as the config says.
-    cfg = SceneConfig(regroup_min_voxels=10, floor_band_voxels=0)
+    cfg = SceneConfig(regroup_min_voxels=10, floor_band_voxels=0, island_max_voxels=0)
     assert len(finished_scene(dataclasses.replace(scene, config=cfg)).instances) == 1
     forced = dataclasses.replace(cfg, regroup_by_class=True)
     assert len(finished_scene(dataclasses.replace(scene, config=forced)).instances) == 2
     with pytest.raises(ValueError, match="regroup_by_class"):
         SceneConfig(regroup_by_class=1)
+
+
+def test_neighbour_pairs_list_each_pair_once():
+    coords = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 1, 0], [3, 3, 3]])
+    a, b = neighbour_pairs(coords, 6)
+    pairs = {tuple(sorted(p)) for p in zip(a.tolist(), b.tolist())}
+    assert pairs == {(0, 1), (1, 2)} and len(a) == 2
+    a26, _ = neighbour_pairs(coords, 26)
+    assert len(a26) == 3  # and the diagonal (0, 2)
+    z, _ = neighbour_pairs(torch.zeros(0, 3, dtype=torch.int64))
+    assert z.numel() == 0
+    with pytest.raises(ValueError, match="connectivity"):
+        neighbour_pairs(coords, 4)
+    with pytest.raises(ValueError, match="coords"):
+        neighbour_pairs(coords[:, :2])
+
+
+def test_absorb_islands_known_answer():
+    table = box((0, 0, 0), (10, 10, 2))            # 200 voxels of table
+    patch = box((4, 4, 0), (6, 6, 1))              # 4 of them called chair
+    sofa = box((20, 0, 0), (25, 5, 2))             # 50 voxels, touching nothing
+    wall = box((0, 10, 0), (10, 11, 4))            # 40 wall voxels along the table
+    unlabelled = box((4, 4, 2), (5, 5, 3))         # one voxel without a class on top
+    state = scene_of([(table, TABLE, None), (patch, CHAIR, None), (sofa, SOFA, None),
+                      (wall, WALL, None), (unlabelled, 0, None)])
+    out = absorb_islands(state, max_voxels=45)
+    coords = state.coords()
+
+    def cls_at(c):
+        return out.semantic[(coords == torch.tensor(c)).all(1)].item()
+
+    assert cls_at((4, 4, 0)) == TABLE and cls_at((5, 5, 0)) == TABLE  # the patch went
+    assert cls_at((20, 0, 0)) == SOFA          # an island with no labelled border stays
+    assert cls_at((0, 10, 3)) == TABLE         # 40 < 45 voxels, bordered by table only
+    assert cls_at((4, 4, 2)) == 0               # class 0 is never an island nor a vote
+    assert (out.semantic == WALL).sum() == 0
+    # With a smaller limit the wall stays, and so does everything but the 4-voxel patch.
+    kept = absorb_islands(state, max_voxels=10)
+    changed = kept.semantic != state.semantic
+    assert changed.sum() == len(patch) and (kept.semantic[changed] == TABLE).all()
+    assert torch.equal(out.keys, state.keys) and torch.equal(out.tsdf, state.tsdf)
+    assert torch.equal(state.semantic[(coords == torch.tensor((4, 4, 0))).all(1)],
+                       torch.tensor([CHAIR]))  # the input is not changed
+    empty = scene_of([(box((0, 0, 0), (0, 0, 0)), TABLE, None)])
+    assert absorb_islands(empty, 10) is empty
+    with pytest.raises(ValueError, match="max_voxels"):
+        absorb_islands(state, 0)
+    cfg = SceneConfig(regroup_min_voxels=0, floor_band_voxels=0, island_max_voxels=10)
+    fin = finished_scene(dataclasses.replace(state, config=cfg))
+    assert torch.equal(fin.semantic, kept.semantic)
+    with pytest.raises(ValueError, match="island_max_voxels"):
+        SceneConfig(island_max_voxels=-1)
