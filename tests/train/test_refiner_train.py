@@ -148,12 +148,13 @@ def test_the_trained_refiner_runs_at_the_end_of_a_sequence(data, init, cache, tm
     net, _, _ = load_checkpoint(result.final)
     reader = open_sequence(data / "scene0000_00", load_depth=False, load_labels=False)
     views = views_of_reader(reader, 12)
+    # Islands off: they would relabel after the refiner in one run and before it in the
+    # other.
     scene = SceneConfig(voxel_size_m=net.config.voxel_size_m, regroup_min_voxels=0,
-                        floor_band_voxels=0)
+                        floor_band_voxels=0, island_max_voxels=0)
     on = reconstruct_sequence(net, views, InferenceConfig(scene=scene))
     off = reconstruct_sequence(net, views, InferenceConfig(
-        scene=SceneConfig(voxel_size_m=net.config.voxel_size_m, regroup_min_voxels=0,
-                          floor_band_voxels=0, refine_classes=False)))
+        scene=dataclasses.replace(scene, refine_classes=False)))
     assert torch.equal(on.scene.keys, off.scene.keys)
     assert on.scene.num_voxels > 0
     with torch.no_grad():
