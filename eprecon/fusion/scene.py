@@ -123,10 +123,11 @@ class SceneConfig:
             classes (6 neighbours, no islands) 1000 lowered PQ 19.2 -> 18.1.
         regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26; None
             (default): 26 for components of one class, else 6. Measured on 18 unseen
-            rooms (session 14, 1000 voxels, islands 100): of one class 6 gave PQ 27.7 and
-            AP50 0.318, 26 PQ 30.9 and AP50 0.367 (an object's parts that touch only at
-            an edge join); of any class 6 gave PQ 18.1 and AP50 0.154, 26 PQ 14.4 and
-            0.117 (touching objects of different classes join).
+            rooms (session 14, 1000 voxels): of one class (islands 100) 6 gave PQ 27.7
+            and AP50 0.318, 26 PQ 30.9 and AP50 0.367 (an object's parts that touch only
+            at an edge join); of any class (no refiner, no islands) 6 gave PQ 18.1 and
+            AP50 0.154, 26 PQ 14.4 and 0.117 (touching objects of different classes
+            join).
         regroup_by_class: whether those components join voxels of one class only (True)
             or thing voxels of any class (False); None (default): of one class when the
             classes were refined (`refine_classes` and a model with a refiner), else of
