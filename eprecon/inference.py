@@ -142,15 +142,27 @@ class SceneOutput:
     fragments: int
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu") -> EPRecon:
+def load_model(path: str | Path, device: str | torch.device = "cpu",
+               cue_tta: bool = True) -> EPRecon:
     """The network of one of our checkpoints (safetensors + JSON config), in eval mode.
 
+    Args:
+        cue_tta: keep the cue network's test-time augmentation as the config sets it
+            (`MonoConfig.test_scales` / `test_flip`); False: each view once, at its size
+            (faster, lower mIoU).
     Raises:
         CheckpointError: a missing file or one that is not ours.
     """
+    import dataclasses
+
     from eprecon.model.checkpoint import load_checkpoint
 
     net, _, _ = load_checkpoint(path, map_location=device)
+    if not cue_tta and net.mono is not None:
+        # The augmentation has no weights: only the configs change.
+        mono = dataclasses.replace(net.mono.config, test_scales=(1.0,), test_flip=False)
+        net.mono.config = mono
+        net.config = dataclasses.replace(net.config, mono=mono)
     return net.eval()
 
 

@@ -96,6 +96,10 @@ def _configure_run(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-mvs", action="store_true",
                         help="monocular input without the keyframes' plane-sweep depth from "
                              "their neighbouring frames (the network's own depth cue alone)")
+    parser.add_argument("--no-cue-tta", action="store_true",
+                        help="run the cue network once per view, without its test-time "
+                             "augmentation (3 scales, mirrored): ~0.3 s a fragment faster "
+                             "on 2 cores, lower mIoU")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
                              "once (default: one at a time, each with every torch thread)")
@@ -126,7 +130,7 @@ def _run_run(args: argparse.Namespace) -> int:
                        threads=threads, rrd=not args.no_rrd, mcap=not args.no_mcap,
                        bf16=args.bf16, torch_profile=args.torch_profile,
                        overlap_model=args.overlap_model, sensor_depth=args.sensor_depth,
-                       mvs=not args.no_mvs)
+                       mvs=not args.no_mvs, cue_tta=not args.no_cue_tta)
     try:
         result = run(config)
     except RunError as err:

@@ -633,12 +633,12 @@ def run_facts(recording: Path) -> RunFacts:
                     summary.get("model") if isinstance(summary.get("model"), str) else None)
 
 
-def _load_net(checkpoint: Path, device: str) -> Any:
+def _load_net(checkpoint: Path, device: str, cue_tta: bool = True) -> Any:
     from eprecon.inference import load_model
     from eprecon.model.checkpoint import CheckpointError
 
     try:
-        return load_model(checkpoint, device)
+        return load_model(checkpoint, device, cue_tta=cue_tta)
     except CheckpointError as err:
         raise ReplayError(str(err)) from None
 
@@ -740,7 +740,9 @@ def replay(config: ReplayConfig) -> Report:
                 if facts.checkpoint_named else ""
             raise ReplayError(f"{rec.path}: no weights to replay with{named}: the shipped "
                               f"{checkpoint} is not there either; pass --checkpoint FILE")
-    net = _load_net(checkpoint, config.device)
+    # A run with `--no-cue-tta` says so in its run_config (runs with the default do not).
+    cue_tta = rec.metadata.get("run_config", {}).get("cue_tta") != "false"
+    net = _load_net(checkpoint, config.device, cue_tta)
     if facts.model is not None and net.config.name != facts.model:
         raise ReplayError(f"{checkpoint}: a {net.config.name!r} model, but {rec.path} was "
                           f"recorded with a {facts.model!r} model")

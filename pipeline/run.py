@@ -114,6 +114,9 @@ class RunConfig:
             neighbouring frames (`eprecon.geometry.mvs`, `KeyframeStage`), given to the
             network as measured depth (`--no-mvs`: the network's own depth cue alone).
             Not used with `sensor_depth`.
+        cue_tta: the cue network's test-time augmentation as the checkpoint's config
+            sets it (`MonoConfig.test_scales` / `test_flip`); False (`--no-cue-tta`): each
+            view once (faster, lower mIoU).
         overlap_model: let the model stages compute at the same time (threaded mode);
             by default they share one gate and take turns (`model_stages`).
         device: torch device of the network ("cpu", "cuda").
@@ -140,6 +143,7 @@ class RunConfig:
     bf16: bool = False
     sensor_depth: bool = False
     mvs: bool = True
+    cue_tta: bool = True
     overlap_model: bool = False
     device: str = "cpu"
     queue_size: int = 4
@@ -335,7 +339,7 @@ def _load_net(config: RunConfig) -> tuple[Any, Path]:
     else:
         path = Path(config.checkpoint)
     try:
-        net = load_model(path, config.device)
+        net = load_model(path, config.device, cue_tta=config.cue_tta)
     except CheckpointError as err:
         raise RunError(str(err)) from None
     return net, path
@@ -490,7 +494,9 @@ def run(config: RunConfig) -> RunSummary:
         "model": mc.name, "threads": threads_used, "bf16": bool(config.bf16),
         "sensor_depth": bool(config.sensor_depth),
         "mvs": json.dumps(None if mvs is None else dataclasses.asdict(mvs)),
-        "torch": torch.__version__, "input": str(config.input)})
+        "torch": torch.__version__, "input": str(config.input),
+        # Only when off, so that recordings of default runs stay as they were.
+        **({} if config.cue_tta else {"cue_tta": "false"})})
     graph = Graph(stages, queue_size=config.queue_size, observer=observer,
                   keep_outputs=False)
     t_graph = time.perf_counter()
@@ -581,6 +587,7 @@ def run(config: RunConfig) -> RunSummary:
             "bf16": config.bf16,
             "sensor_depth": config.sensor_depth,
             "mvs": mvs is not None,
+            "cue_tta": config.cue_tta,
             "device": config.device,
             "notes": list(cap_summary.notes) + list(pose_summary.notes),
         }

@@ -43,6 +43,12 @@ class MonoConfig:
         semantic: a per-pixel class head (`SemanticHead2D`, with stride-16 context): the
             semantic cue then comes from it.
         num_classes: classes of that head (ScanNet-20).
+        test_scales: in eval mode, the views are also run at these multiples of
+            `image_size` and the outputs averaged (class log-probabilities; depth),
+            resized to the output grid of `image_size` (test-time augmentation; (1.0,):
+            none). Training is unchanged.
+        test_flip: in eval mode, each of those runs also on the views mirrored left-right
+            (the output mirrored back), twice the cost.
     """
 
     image_size: tuple[int, int] = (180, 240)
@@ -52,6 +58,8 @@ class MonoConfig:
     depth: bool = True
     semantic: bool = True
     num_classes: int = 20
+    test_scales: tuple[float, ...] = (1.0,)
+    test_flip: bool = False
 
     def __post_init__(self) -> None:
         if not self.width_mult > 0 or any(r < 1 for r in self.repeats) or self.hidden < 1:
@@ -63,6 +71,18 @@ class MonoConfig:
             raise ValueError("MonoConfig needs the depth head, the class head or both")
         if self.num_classes < 2:
             raise ValueError(f"num_classes must be >= 2, got {self.num_classes}")
+        scales = tuple(self.test_scales)
+        if not scales or not all(isinstance(f, (int, float)) and not isinstance(f, bool)
+                                 and 0.25 <= f <= 4 for f in scales):
+            raise ValueError(f"test_scales must be factors in [0.25, 4], got {self.test_scales}")
+        if any(min(self.test_size(f)) < 16 for f in scales):
+            raise ValueError(f"test_scales {scales} make images under 16 pixels from "
+                             f"{self.image_size}")
+        object.__setattr__(self, "test_scales", tuple(float(f) for f in scales))
+
+    def test_size(self, factor: float) -> tuple[int, int]:
+        """(h, w) of the views at `factor` times `image_size`."""
+        return (round(self.image_size[0] * factor), round(self.image_size[1] * factor))
 
 
 class MonoNet(nn.Module):
@@ -91,9 +111,45 @@ class MonoNet(nn.Module):
     def forward(self, images: Tensor) -> tuple[Tensor | None, Tensor | None]:
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (V, 3, H, W), got {tuple(images.shape)}")
-        if tuple(images.shape[-2:]) != self.config.image_size:
-            images = F.interpolate(images, size=self.config.image_size, mode="bilinear",
-                                   align_corners=False, antialias=True)
+        cfg = self.config
+        runs = [(cfg.image_size, False)]
+        if not self.training:
+            runs = [(cfg.test_size(f), flip) for f in cfg.test_scales
+                    for flip in ((False, True) if cfg.test_flip else (False,))]
+        if len(runs) == 1 and runs[0] == (cfg.image_size, False):
+            return self._heads(_resized(images, cfg.image_size))
+        # Test-time augmentation. Measured on 2D views of 17 rooms no weight saw (session
+        # 15): scales 0.83 / 1 / 1.2 with mirroring raised the 2D mIoU by 2.3-3.3 points;
+        # the network errs differently at each scale and side, and the mean of its
+        # log-probabilities keeps what they agree on.
+        # The stride-4 grid of `image_size` (two stride-2 convolutions, padded: ceil).
+        out_size = (-(-cfg.image_size[0] // 4), -(-cfg.image_size[1] // 4))
+        depth_sum: Tensor | None = None
+        logp_sum: Tensor | None = None
+        for size, flip in runs:
+            x = _resized(images, size)
+            depth, logits = self._heads(x.flip(-1) if flip else x)
+            if depth is not None:
+                depth = F.interpolate(depth.flip(-1) if flip else depth, size=out_size,
+                                      mode="bilinear", align_corners=False)
+                depth_sum = depth if depth_sum is None else depth_sum + depth
+            if logits is not None:
+                logp = F.interpolate(logits.flip(-1) if flip else logits, size=out_size,
+                                     mode="bilinear", align_corners=False).log_softmax(1)
+                logp_sum = logp if logp_sum is None else logp_sum + logp
+        n = len(runs)
+        return (None if depth_sum is None else depth_sum / n,
+                None if logp_sum is None else logp_sum / n)
+
+    def _heads(self, images: Tensor) -> tuple[Tensor | None, Tensor | None]:
         f4, _, f16 = self.backbone(images)
         logits = None if self.semantic is None else self.semantic(f4, f16)
         return (None if self.depth is None else self.depth(f4)), logits
+
+
+def _resized(images: Tensor, size: tuple[int, int]) -> Tensor:
+    """(V, 3, H, W) images at `size` (area-like antialiased bilinear when smaller)."""
+    if tuple(images.shape[-2:]) == tuple(size):
+        return images
+    return F.interpolate(images, size=size, mode="bilinear", align_corners=False,
+                         antialias=True)

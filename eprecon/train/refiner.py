@@ -201,8 +201,10 @@ def _reconstruct(net: EPRecon, scene_dir: Path, radius_m: float, max_frames: int
         log.warning("%s: up axis unknown; skipped (the refiner needs +z up)", scene_dir)
         return None
     mesh = read_gt_mesh(find_gt_files(scene_dir))
+    # The classes the refiner sees at inference: the votes alone (the floor rule and the
+    # islands run after it there).
     scene_cfg = SceneConfig(voxel_size_m=net.config.voxel_size_m, regroup_min_voxels=0,
-                            floor_band_voxels=0, refine_classes=False)
+                            floor_band_voxels=0, island_max_voxels=0, refine_classes=False)
     out = reconstruct_sequence(net, views_of_reader(reader, max_frames),
                                InferenceConfig(fbv_z_min_m=-0.2, scene=scene_cfg))
     st = out.scene

@@ -48,6 +48,46 @@ def test_mono_bad_config_and_input():
         MonoNet(TINY_MONO)(torch.rand(3, 24, 32))
 
 
+def test_test_time_augmentation_known_answer_and_eval_only():
+    torch.manual_seed(0)
+    plain = MonoNet(TINY_MONO).eval()
+    tta = MonoNet(dataclasses.replace(TINY_MONO, test_scales=(1.0, 2.0), test_flip=True))
+    tta.load_state_dict(plain.state_dict())
+    tta.eval()
+    images = torch.rand(2, 3, 24, 32)
+    big = torch.nn.functional.interpolate(images, size=(48, 64), mode="bilinear",
+                                          align_corners=False, antialias=True)
+    # The heads at each size (a plain forward resizes its input to image_size first).
+    runs = [plain._heads(x) for x in (images, images.flip(-1), big, big.flip(-1))]
+    flipped = (False, True, False, True)
+
+    def back(x, f):
+        x = x.flip(-1) if f else x
+        return torch.nn.functional.interpolate(x, size=(6, 8), mode="bilinear",
+                                               align_corners=False)
+
+    want_d = sum(back(d, f) for (d, _), f in zip(runs, flipped)) / 4
+    want_l = sum(back(lg, f).log_softmax(1) for (_, lg), f in zip(runs, flipped)) / 4
+    depth, logits = tta(images)
+    assert depth.shape == (2, 1, 6, 8) and logits.shape == (2, 20, 6, 8)
+    assert torch.allclose(depth, want_d, atol=1e-5)
+    assert torch.allclose(logits, want_l, atol=1e-5)
+    # Any input size lands on the output grid of image_size.
+    assert tta(torch.rand(1, 3, 37, 53))[1].shape == (1, 20, 6, 8)
+    # Training sees the plain network.
+    tta.train()
+    plain.train()
+    assert torch.allclose(tta(images)[1], plain(images)[1], atol=1e-6)
+
+
+def test_test_time_augmentation_bad_config():
+    for bad in (dict(test_scales=()), dict(test_scales=(0.1,)), dict(test_scales=(True,)),
+                dict(image_size=(24, 32), test_scales=(0.5,))):
+        with pytest.raises(ValueError, match="test_scales"):
+            MonoConfig(**bad)
+    assert MonoConfig(test_scales=(1, 2)).test_scales == (1.0, 2.0)
+
+
 def test_mono_gradients_reach_the_first_layer():
     net = MonoNet(TINY_MONO)
     depth, logits = net(torch.rand(2, 3, 24, 32))
@@ -257,3 +297,20 @@ def test_cue_network_without_its_depth_head_leaves_the_depth_to_the_backbone_hea
         align_corners=False))
     with pytest.raises(ValueError, match="depth head"):
         MonoConfig(depth=False, semantic=False)
+
+
+def test_load_model_without_cue_tta_keeps_the_weights(tmp_path):
+    from eprecon.inference import load_model
+
+    mono = dataclasses.replace(TINY_MONO, test_scales=(1.0, 1.5), test_flip=True)
+    net = EPRecon(_tiny(mono)).eval()
+    path = save_checkpoint(tmp_path / "tta.safetensors", net, net.config)
+    kept = load_model(path)
+    assert kept.mono.config.test_scales == (1.0, 1.5) and kept.config.mono.test_flip
+    once = load_model(path, cue_tta=False)
+    assert once.mono.config.test_scales == (1.0,) and not once.mono.config.test_flip
+    assert once.config.mono == once.mono.config
+    for k, v in kept.state_dict().items():
+        assert torch.equal(v, once.state_dict()[k])
+    images = torch.rand(2, 3, 24, 32)
+    assert not torch.allclose(kept.mono(images)[1], once.mono(images)[1])

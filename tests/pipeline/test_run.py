@@ -435,6 +435,44 @@ def test_monocular_runs_sweep_the_keyframes_depth_unless_no_mvs(
     assert not np.array_equal(a["depth_m"], b["depth_m"])
 
 
+def test_no_cue_tta_runs_the_cue_network_once_and_replays_so(scene, tmp_path, capsys):
+    import dataclasses
+
+    import torch
+
+    from eprecon.model.checkpoint import save_checkpoint
+    from eprecon.model.mono import MonoConfig
+    from eprecon.model.network import EPRecon
+
+    # The tiny network with a small cue network whose config asks for augmentation.
+    base = tiny_network()
+    mono = MonoConfig(image_size=(24, 32), width_mult=0.25, repeats=(1, 1, 1), hidden=8,
+                      test_scales=(1.0, 1.5), test_flip=True)
+    net = EPRecon(dataclasses.replace(base.config, mono=mono)).eval()
+    torch.manual_seed(0)
+    net.load_state_dict(base.state_dict(), strict=False)
+    ckpt = tmp_path / "tta.safetensors"
+    save_checkpoint(ckpt, net, net.config)
+    outs = {}
+    for name, extra in (("tta", []), ("once", ["--no-cue-tta"])):
+        outs[name] = tmp_path / name
+        code, _, err = _run(capsys, scene, "--out", outs[name], "--checkpoint", ckpt,
+                            "--no-rrd", "--sync", "--threads", "1", *extra)
+        assert code == 0, err
+    assert _summary(outs["tta"])["cue_tta"] is True
+    assert _summary(outs["once"])["cue_tta"] is False
+    # The cue network's classes reach the panoptic head: the two runs differ there.
+    a, b = (next(iter(read_tensors(outs[n] / "recording.mcap",
+                                   paths.tensor_topic("panoptic")))).tensors
+            for n in ("tta", "once"))
+    assert any(not np.array_equal(a[k], b[k]) for k in a if k in b)
+    # The replay re-runs each as it was run (run_config says when the augmentation was off).
+    for name in ("tta", "once"):
+        code, rep, err = _run_cmd(capsys, "replay", outs[name] / "recording.mcap",
+                                  "--checkpoint", ckpt, "--report", tmp_path / f"{name}.json")
+        assert code == 0, rep + err
+
+
 def _run_cmd(capsys, *args: object) -> tuple[int, str, str]:
     code = main([str(a) for a in args])
     captured = capsys.readouterr()
