@@ -397,6 +397,10 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fresh-refiner", action="store_true",
                         help="stage refiner: start the refiner from its initial values "
                              "even when --init has a trained one")
+    parser.add_argument("--join-init-refiner", action="store_true",
+                        help="stage refiner, with --fresh-refiner: the final weights' "
+                             "refiner averages --init's and the one trained here (an "
+                             "ensemble)")
     parser.add_argument("--segment-colour", default=None, metavar="P",
                         help="stage mono: the probability that a training view's regions "
                              "of one class each get their own random colour (default: 0)")
@@ -451,6 +455,7 @@ def _run_train(args: argparse.Namespace) -> int:
     # A stage's own options given to another stage would be ignored without a word.
     for flag, given, stage in (("--scenes-by", bool(args.scenes_by), "refiner"),
                                ("--fresh-refiner", args.fresh_refiner, "refiner"),
+                               ("--join-init-refiner", args.join_init_refiner, "refiner"),
                                ("--segment-colour", args.segment_colour is not None, "mono")):
         if given and args.stage != stage:
             raise UserError(f"{flag} is an option of --stage {stage}, not {args.stage}")
@@ -581,7 +586,8 @@ def _run_train_refiner(args: argparse.Namespace, data: object, out: object,
                                     warmup_steps=warmup, val_every=val_every,
                                     checkpoint_every=ckpt_every, time_budget_s=budget,
                                     threads=threads, seed=seed,
-                                    fresh_refiner=args.fresh_refiner)
+                                    fresh_refiner=args.fresh_refiner,
+                                    join_init_refiner=args.join_init_refiner)
         result = train_refiner(config, progress=lambda msg: print(msg, file=sys.stderr,
                                                                   flush=True))
     except (DataError, CheckpointError, EvalInputError, ValueError) as err:

@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
 from eprecon.geometry.normals import tsdf_normals
 
-__all__ = ["RefinerConfig", "SceneRefiner", "class_index", "refiner_features"]
+__all__ = ["RefinerConfig", "SceneRefiner", "class_index", "join_refiners", "refiner_features"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,9 @@ class RefinerConfig:
         hidden: width of the MLP's two hidden layers.
         dropout: after each hidden layer, in training.
         num_classes: ScanNet-20.
+        members: MLPs of this shape, each with its own feature normalisation, whose class
+            log-probabilities are averaged at inference (an ensemble; `join_refiners`
+            makes one from trained refiners). Training trains single refiners (1).
     """
 
     cell_voxels: int = 2
@@ -62,8 +65,13 @@ class RefinerConfig:
     hidden: int = 256
     dropout: float = 0.3
     num_classes: int = NUM_CLASSES
+    members: int = 1
 
     def __post_init__(self) -> None:
+        if isinstance(self.members, bool) or not isinstance(self.members, int) \
+                or self.members < 1:
+            raise ValueError(f"RefinerConfig.members must be an integer >= 1, got "
+                             f"{self.members!r}")
         widths = (*self.box_cells, self.column_cells)
         if self.cell_voxels < 1 or any(w < 1 or w % 2 == 0 for w in widths):
             raise ValueError(f"RefinerConfig needs cell_voxels >= 1 and odd widths >= 1, got "
@@ -172,32 +180,63 @@ def refiner_features(coords: Tensor, tsdf: Tensor, semantic: Tensor, voxel_size_
     return torch.cat(feats, 1)
 
 
+def _mlp(config: RefinerConfig) -> nn.Sequential:
+    f, h = config.num_features, config.hidden
+    return nn.Sequential(nn.Linear(f, h), nn.ReLU(), nn.Dropout(config.dropout),
+                         nn.Linear(h, h), nn.ReLU(), nn.Dropout(config.dropout),
+                         nn.Linear(h, config.num_classes))
+
+
+class _Member(nn.Module):
+    """One more MLP of an ensemble, with its own feature normalisation."""
+
+    def __init__(self, config: RefinerConfig) -> None:
+        super().__init__()
+        self.register_buffer("feature_mean", torch.zeros(config.num_features))
+        self.register_buffer("feature_std", torch.ones(config.num_features))
+        self.mlp = _mlp(config)
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.mlp((features - self.feature_mean) / self.feature_std)
+
+
 class SceneRefiner(nn.Module):
     """Per-voxel MLP: `refiner_features` -> class logits (V, num_classes), benchmark
     order. The features are standardised by buffers set from the training data
-    (`set_normalisation`)."""
+    (`set_normalisation`). With `config.members` > 1, an ensemble: the first MLP keeps
+    the names of a single refiner (`mlp`, `feature_mean`, `feature_std`), the others are
+    `members.*`, and the output is the mean of their class log-probabilities."""
 
     def __init__(self, config: RefinerConfig = RefinerConfig()) -> None:
         super().__init__()
         self.config = config
-        f, h = config.num_features, config.hidden
+        f = config.num_features
         self.register_buffer("feature_mean", torch.zeros(f))
         self.register_buffer("feature_std", torch.ones(f))
-        self.mlp = nn.Sequential(nn.Linear(f, h), nn.ReLU(), nn.Dropout(config.dropout),
-                                 nn.Linear(h, h), nn.ReLU(), nn.Dropout(config.dropout),
-                                 nn.Linear(h, config.num_classes))
+        self.mlp = _mlp(config)
+        self.members = nn.ModuleList(_Member(config) for _ in range(config.members - 1))
 
     def set_normalisation(self, features: Tensor) -> None:
-        """Standardise by the mean and spread of (N, F) training features."""
+        """Standardise by the mean and spread of (N, F) training features (a single
+        refiner's: an ensemble is joined from trained ones)."""
+        if self.config.members != 1:
+            raise ValueError("set_normalisation is for a single refiner (members 1)")
         self.feature_mean.copy_(features.mean(0))
         self.feature_std.copy_(features.std(0).clamp(min=1e-3))
 
     def forward(self, features: Tensor) -> Tensor:
-        """(V, F) float features -> (V, num_classes) logits."""
+        """(V, F) float features -> (V, num_classes) logits (an ensemble's: the mean
+        log-probabilities of its members)."""
         if features.dim() != 2 or features.shape[1] != self.config.num_features:
             raise ValueError(f"features must be (V, {self.config.num_features}), got "
                              f"{tuple(features.shape)}")
-        return self.mlp((features - self.feature_mean) / self.feature_std)
+        out = self.mlp((features - self.feature_mean) / self.feature_std)
+        if not len(self.members):
+            return out
+        out = out.log_softmax(1)
+        for member in self.members:
+            out = out + member(features).log_softmax(1)
+        return out / (len(self.members) + 1)
 
     @torch.no_grad()
     def classes(self, features: Tensor, batch: int = 65536) -> Tensor:
@@ -208,3 +247,37 @@ class SceneRefiner(nn.Module):
         if not out:
             return torch.zeros(0, dtype=torch.int64)
         return ids[torch.cat(out)]
+
+
+def join_refiners(refiners: list[SceneRefiner]) -> SceneRefiner:
+    """An ensemble (`RefinerConfig.members`) of trained refiners of one shape, each with
+    its own normalisation; an ensemble given is taken apart into its members first.
+
+    Why: a refiner trained on the scenes its network reconstructs of its own training
+    rooms learns from classes cleaner than new rooms give, one trained on rooms the
+    network never saw learns their errors but from fewer rooms; measured in session 15,
+    the mean of the two beat either alone on 12 unseen rooms.
+
+    Raises:
+        ValueError: no refiner, or refiners of different shapes.
+    """
+    import dataclasses
+
+    if not refiners:
+        raise ValueError("join_refiners needs at least one refiner")
+    shape = dataclasses.replace(refiners[0].config, members=1)
+    parts: list[tuple[Tensor, Tensor, nn.Sequential]] = []
+    for r in refiners:
+        if dataclasses.replace(r.config, members=1) != shape:
+            raise ValueError(f"join_refiners needs refiners of one shape, got {shape} and "
+                             f"{r.config}")
+        parts.append((r.feature_mean, r.feature_std, r.mlp))
+        parts.extend((m.feature_mean, m.feature_std, m.mlp) for m in r.members)
+    out = SceneRefiner(dataclasses.replace(shape, members=len(parts)))
+    targets = [out, *out.members]
+    with torch.no_grad():
+        for target, (mean, std, mlp) in zip(targets, parts):
+            target.feature_mean.copy_(mean)
+            target.feature_std.copy_(std)
+            target.mlp.load_state_dict(mlp.state_dict())
+    return out.eval()

@@ -50,13 +50,20 @@ from eprecon.data.frames import DataError
 from eprecon.data.labels import NUM_CLASSES
 from eprecon.model.checkpoint import (
     CheckpointError,
+    load_checkpoint,
     load_optimizer_state,
     load_weights,
     read_checkpoint,
     save_checkpoint,
 )
 from eprecon.model.network import EPRecon
-from eprecon.model.refiner import RefinerConfig, SceneRefiner, class_index, refiner_features
+from eprecon.model.refiner import (
+    RefinerConfig,
+    SceneRefiner,
+    class_index,
+    join_refiners,
+    refiner_features,
+)
 from eprecon.train.logs import append_row, read_columns, truncate_after_step
 from eprecon.train.loop import CURVES_PNG, FINAL, LAST, TRAIN_CSV, VAL_CSV, warmup_cosine
 from eprecon.train.parts import PartTrainResult, part_optimizer, write_curves
@@ -84,6 +91,10 @@ class RefinerTrainConfig:
             on the training scenes, which suits an init's refiner only when it learnt
             from the same network's scenes; a network with a new cue network wants a
             refiner of its own.
+        join_init_refiner: the final checkpoint's refiner is an ensemble of `init`'s
+            refiner and the one trained here (`eprecon.model.refiner.join_refiners`);
+            needs `fresh_refiner` and an init with a refiner. `last.safetensors` keeps
+            the trained one alone.
         max_steps: optimizer steps; batch_size: voxels per step.
         lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
             and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
@@ -103,6 +114,7 @@ class RefinerTrainConfig:
     scene_networks: tuple[tuple[str, str], ...] = ()
     refiner: RefinerConfig | None = None
     fresh_refiner: bool = False
+    join_init_refiner: bool = False
     max_steps: int = 3000
     batch_size: int = 1024
     lr: float = 2e-3
@@ -138,6 +150,9 @@ class RefinerTrainConfig:
         object.__setattr__(self, "scene_networks", pairs)
         if not isinstance(self.fresh_refiner, bool):
             raise ValueError(f"fresh_refiner must be a bool, got {self.fresh_refiner!r}")
+        if self.join_init_refiner and not self.fresh_refiner:
+            raise ValueError("join_init_refiner needs fresh_refiner (a refiner of its own "
+                             "to join to init's)")
         if self.class_balance < 0 or not self.label_radius_m > 0:
             raise ValueError("class_balance must be >= 0 and label_radius_m > 0")
         if self.max_frames is not None and self.max_frames < 1:
@@ -307,6 +322,17 @@ def train_refiner(cfg: RefinerTrainConfig,
     resume = last.is_file()
     mcfg = read_checkpoint(last if resume else cfg.init).config
     fresh = not resume and (cfg.fresh_refiner or mcfg.refiner is None)
+    init_refiner = None
+    if cfg.join_init_refiner:
+        init_net, _, _ = load_checkpoint(cfg.init)
+        if init_net.refiner is None:
+            raise CheckpointError(cfg.init, "has no scene refiner to join "
+                                            "(join_init_refiner)")
+        init_refiner = init_net.refiner
+    if not resume and mcfg.refiner is not None and mcfg.refiner.members != 1:
+        raise CheckpointError(cfg.init, "its refiner is an ensemble "
+                                        f"({mcfg.refiner.members} members); train from a "
+                                        "network with a single refiner")
     if not resume:
         mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or mcfg.refiner
                                    or RefinerConfig())
@@ -481,9 +507,14 @@ def train_refiner(cfg: RefinerTrainConfig,
     if step >= cfg.max_steps:
         val = validate()
         model.eval()
-        final = save_checkpoint(out / FINAL, model, mcfg,
-                                extra={"train": {"stage": "refiner", "step": step,
-                                                 "complete": True, "val": val}})
+        extra = {"train": {"stage": "refiner", "step": step, "complete": True, "val": val}}
+        if init_refiner is not None:
+            joined = join_refiners([init_refiner, refiner])
+            model.refiner = joined
+            mcfg = dataclasses.replace(mcfg, refiner=joined.config)
+            model.config = mcfg
+            extra["train"]["joined_with_init_refiner"] = True
+        final = save_checkpoint(out / FINAL, model, mcfg, extra=extra)
     return RefinerTrainResult(step, steps_run, time.perf_counter() - start, ckpt_path,
                               final, val)
 

@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
-from eprecon.model.refiner import RefinerConfig, SceneRefiner, class_index, refiner_features
+from eprecon.model.refiner import (
+    RefinerConfig,
+    SceneRefiner,
+    class_index,
+    join_refiners,
+    refiner_features,
+)
 
 WALL, FLOOR, CHAIR = 1, 2, 5
 NC = NUM_CLASSES + 1
@@ -141,3 +147,52 @@ def test_refiner_gradients_and_classes():
     net.eval()
     ids = net.classes(f, batch=7)
     assert ids.tolist() == [CHAIR] * len(c)
+
+
+def test_join_refiners_known_answer_names_and_round_trip(tmp_path):
+    import dataclasses
+
+    from eprecon.model.checkpoint import load_checkpoint, save_checkpoint
+    from eprecon.model.network import EPRecon
+    from eprecon.model.presets import get_preset
+
+    cfg = RefinerConfig(hidden=8)
+    torch.manual_seed(0)
+    a, b, c = (SceneRefiner(cfg) for _ in range(3))
+    for i, r in enumerate((a, b, c)):
+        r.feature_mean.fill_(0.1 * i)  # each keeps its own normalisation
+        r.eval()
+    x = torch.randn(6, cfg.num_features)
+    ab = join_refiners([a, b])
+    want = (a(x).log_softmax(1) + b(x).log_softmax(1)) / 2
+    assert torch.allclose(ab(x), want, atol=1e-6)
+    # The first member keeps a single refiner's names: old weights load into member 0.
+    names = set(ab.state_dict())
+    assert set(a.state_dict()) <= names and any(n.startswith("members.0.") for n in names)
+    # An ensemble joined again is taken apart: three members, each once.
+    abc = join_refiners([ab, c])
+    assert abc.config.members == 3
+    want3 = sum(r(x).log_softmax(1) for r in (a, b, c)) / 3
+    assert torch.allclose(abc(x), want3, atol=1e-5)
+    # Through a checkpoint (the config's members rebuild the shape).
+    net_cfg = dataclasses.replace(get_preset("tiny"), refiner=abc.config)
+    net = EPRecon(net_cfg).eval()
+    net.refiner = abc
+    path = save_checkpoint(tmp_path / "ens.safetensors", net, net_cfg)
+    loaded = load_checkpoint(path)[0].refiner.eval()
+    assert torch.allclose(loaded(x), abc(x), atol=1e-6)
+    assert loaded.classes(x).shape == (6,)
+
+
+def test_join_refiners_bad_input():
+    with pytest.raises(ValueError, match="at least one"):
+        join_refiners([])
+    with pytest.raises(ValueError, match="one shape"):
+        join_refiners([SceneRefiner(RefinerConfig(hidden=8)),
+                       SceneRefiner(RefinerConfig(hidden=16))])
+    for bad in (0, True, 1.5):
+        with pytest.raises(ValueError, match="members"):
+            RefinerConfig(members=bad)
+    with pytest.raises(ValueError, match="single refiner"):
+        SceneRefiner(RefinerConfig(hidden=8, members=2)).set_normalisation(
+            torch.randn(4, RefinerConfig().num_features))

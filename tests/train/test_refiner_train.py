@@ -248,3 +248,30 @@ def test_a_fresh_refiner_starts_as_from_an_init_without_one(data, init, cache, t
     assert any(not torch.equal(a[k], c[k]) for k in a)
     with pytest.raises(ValueError, match="fresh_refiner"):
         _cfg(data, tmp_path, init, fresh_refiner="yes")
+
+
+def test_join_init_refiner_ships_the_mean_of_init_and_the_new_refiner(
+        data, init, cache, tmp_path):
+    from eprecon.model.refiner import SceneRefiner
+
+    for name in ("first", "joined", "again"):
+        _with_cache(tmp_path / name, cache)
+    trained = train_refiner(_cfg(data, tmp_path / "first", init, val_every=0, seed=3)).final
+    run = train_refiner(_cfg(data, tmp_path / "joined", trained, val_every=0,
+                             fresh_refiner=True, join_init_refiner=True))
+    joined = load_checkpoint(run.final)[0].refiner
+    first = load_checkpoint(trained)[0].refiner
+    alone = load_checkpoint(run.checkpoint)[0].refiner  # last.safetensors: the new one
+    assert joined.config.members == 2 and alone.config.members == 1
+    x = torch.randn(7, REFINER.num_features)
+    for r in (joined, first, alone):
+        r.eval()
+    want = (first(x).log_softmax(1) + alone(x).log_softmax(1)) / 2
+    assert torch.allclose(joined(x), want, atol=1e-5)
+    assert isinstance(joined, SceneRefiner)
+    # An ensemble is not a starting point for another refiner.
+    with pytest.raises(Exception, match="ensemble"):
+        train_refiner(_cfg(data, tmp_path / "again", run.final, val_every=0,
+                           fresh_refiner=True))
+    with pytest.raises(ValueError, match="join_init_refiner needs fresh_refiner"):
+        _cfg(data, tmp_path, init, join_init_refiner=True)
