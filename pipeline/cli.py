@@ -97,9 +97,10 @@ def _configure_run(parser: argparse.ArgumentParser) -> None:
                         help="monocular input without the keyframes' plane-sweep depth from "
                              "their neighbouring frames (the network's own depth cue alone)")
     parser.add_argument("--no-cue-tta", action="store_true",
-                        help="run the cue network once per view, without its test-time "
-                             "augmentation (3 scales, mirrored): ~0.3 s a fragment faster "
-                             "on 2 cores, lower mIoU")
+                        help="run the cue network once per view, without the test-time "
+                             "augmentation a checkpoint's config may set "
+                             "(MonoConfig.test_scales / test_flip; the shipped file sets "
+                             "none)")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
                              "once (default: one at a time, each with every torch thread)")
