@@ -37,6 +37,7 @@ import argparse
 import contextlib
 import dataclasses
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -202,6 +203,18 @@ def count_flops(net, sample, oracle: bool) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Prints the table; a scene that cannot be read (no `gt/`, a missing `splits.json`)
+    ends with a one-line error and exit code 2, not a traceback."""
+    from eprecon.data.frames import DataError
+
+    try:
+        return _main(argv)
+    except (DataError, FileNotFoundError) as err:
+        print(f"fragment_latency: {err}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("data/train"))
     parser.add_argument("--scene", default=None, help="scene name (default: first test scene)")
@@ -222,6 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     from eprecon.train.dataset import FragmentDataset, read_splits
 
     scene = args.scene or read_splits(args.data / "splits.json")["test"][0]
+    # Fail on unreadable input now, not after the peak measurements.
+    FragmentDataset(args.data, split=None, image_size=get_preset(args.presets[0]).image_size,
+                    augment=None, scenes=[scene])
     trained = None
     if args.checkpoint.is_file():
         trained = load_checkpoint(args.checkpoint)
