@@ -397,11 +397,12 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
                              "earlier cue network that never saw them); repeatable")
     parser.add_argument("--fresh-refiner", action="store_true",
                         help="stage refiner: start the refiner from its initial values "
-                             "even when --init has a trained one")
+                             "even when --init has a trained one (needed when --init's "
+                             "refiner is an ensemble, e.g. the shipped weights')")
     parser.add_argument("--join-init-refiner", action="store_true",
                         help="stage refiner, with --fresh-refiner: the final weights' "
-                             "refiner averages --init's and the one trained here (an "
-                             "ensemble)")
+                             "refiner averages --init's (each of its members) and the one "
+                             "trained here (an ensemble)")
     parser.add_argument("--segment-colour", default=None, metavar="P",
                         help="stage mono: the probability that a training view's regions "
                              "of one class each get their own random colour (default: 0)")

@@ -85,16 +85,18 @@ class RefinerTrainConfig:
         scene_networks: (prefix, checkpoint) pairs: a training scene whose folder name
             starts with a prefix is reconstructed by that network instead of `init` (the
             first matching pair wins); validation scenes always by `init`.
-        refiner: the refiner's sizes (None: init's own if it has one, else the default).
+        refiner: the refiner's sizes, a single one (members 1; None: init's own if it has
+            one, a member's of an ensemble, else the default).
         fresh_refiner: start the refiner from its initial values even when `init` has a
             trained one (always so when it has none). The features are normalised anew
             on the training scenes, which suits an init's refiner only when it learnt
             from the same network's scenes; a network with a new cue network wants a
-            refiner of its own.
+            refiner of its own. An init whose refiner is an ensemble needs it (an
+            ensemble does not train on).
         join_init_refiner: the final checkpoint's refiner is an ensemble of `init`'s
-            refiner and the one trained here (`eprecon.model.refiner.join_refiners`);
-            needs `fresh_refiner` and an init with a refiner. `last.safetensors` keeps
-            the trained one alone.
+            refiner (each member of an ensemble) and the one trained here
+            (`eprecon.model.refiner.join_refiners`); needs `fresh_refiner` and an init
+            with a refiner. `last.safetensors` keeps the trained one alone.
         max_steps: optimizer steps; batch_size: voxels per step.
         lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
             and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
@@ -150,6 +152,10 @@ class RefinerTrainConfig:
         object.__setattr__(self, "scene_networks", pairs)
         if not isinstance(self.fresh_refiner, bool):
             raise ValueError(f"fresh_refiner must be a bool, got {self.fresh_refiner!r}")
+        if self.refiner is not None and self.refiner.members != 1:
+            raise ValueError(f"the refiner stage trains a single refiner (members 1), got "
+                             f"members {self.refiner.members}; join_refiners joins trained "
+                             "ones")
         if self.join_init_refiner and not self.fresh_refiner:
             raise ValueError("join_init_refiner needs fresh_refiner (a refiner of its own "
                              "to join to init's)")
@@ -329,24 +335,30 @@ def train_refiner(cfg: RefinerTrainConfig,
             raise CheckpointError(cfg.init, "has no scene refiner to join "
                                             "(join_init_refiner)")
         init_refiner = init_net.refiner
-    if not resume and mcfg.refiner is not None and mcfg.refiner.members != 1:
+    ensemble_init = not resume and mcfg.refiner is not None and mcfg.refiner.members != 1
+    if ensemble_init and not fresh:
         raise CheckpointError(cfg.init, "its refiner is an ensemble "
-                                        f"({mcfg.refiner.members} members); train from a "
-                                        "network with a single refiner")
+                                        f"({mcfg.refiner.members} members), which does not "
+                                        "train on: train a fresh refiner from it "
+                                        "(fresh_refiner), or start from a network with a "
+                                        "single refiner")
+    # An ensemble init's weights load into its own shapes; its refiner is replaced below.
+    load_cfg = mcfg if ensemble_init else None
     if not resume:
-        mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or mcfg.refiner
-                                   or RefinerConfig())
+        own = dataclasses.replace(mcfg.refiner, members=1) if mcfg.refiner else None
+        mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or own or RefinerConfig())
     elif mcfg.refiner is None:
         raise CheckpointError(last, "holds a model without a scene refiner")
     assert mcfg.refiner is not None
     rcfg = mcfg.refiner
     torch.manual_seed(cfg.seed)
-    model = EPRecon(mcfg)
+    model = EPRecon(load_cfg or mcfg)
     load_weights(model, last if resume else cfg.init, allow_missing=not resume)
     if fresh:
         # The same initial values whether init had a refiner or not.
         torch.manual_seed(cfg.seed)
         model.refiner = SceneRefiner(rcfg)
+        model.config = mcfg
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)

@@ -269,9 +269,23 @@ def test_join_init_refiner_ships_the_mean_of_init_and_the_new_refiner(
     want = (first(x).log_softmax(1) + alone(x).log_softmax(1)) / 2
     assert torch.allclose(joined(x), want, atol=1e-5)
     assert isinstance(joined, SceneRefiner)
-    # An ensemble is not a starting point for another refiner.
+    # An ensemble does not train on ...
     with pytest.raises(Exception, match="ensemble"):
-        train_refiner(_cfg(data, tmp_path / "again", run.final, val_every=0,
-                           fresh_refiner=True))
+        train_refiner(_cfg(data, tmp_path / "again", run.final, val_every=0))
+    # ... but a fresh refiner trains from it, and joins its members.
+    third = train_refiner(_cfg(data, tmp_path / "again", run.final, val_every=0, seed=5,
+                               fresh_refiner=True, join_init_refiner=True))
+    three = load_checkpoint(third.final)[0].refiner.eval()
+    new = load_checkpoint(third.checkpoint)[0].refiner.eval()
+    assert three.config.members == 3 and new.config.members == 1
+    want = (first(x).log_softmax(1) + alone(x).log_softmax(1) + new(x).log_softmax(1)) / 3
+    assert torch.allclose(three(x), want, atol=1e-5)
+    # The rest of the network is the init's.
+    a, b = load_checkpoint(run.final)[0], load_checkpoint(third.final)[0]
+    sa, sb = a.state_dict(), b.state_dict()
+    rest = [k for k in sa if not k.startswith("refiner.")]
+    assert rest and all(torch.equal(sa[k], sb[k]) for k in rest)
+    with pytest.raises(ValueError, match="single refiner"):
+        _cfg(data, tmp_path, init, refiner=dataclasses.replace(REFINER, members=2))
     with pytest.raises(ValueError, match="join_init_refiner needs fresh_refiner"):
         _cfg(data, tmp_path, init, join_init_refiner=True)
