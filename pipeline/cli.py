@@ -398,7 +398,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fresh-refiner", action="store_true",
                         help="stage refiner: start the refiner from its initial values "
                              "even when --init has a trained one (needed when --init's "
-                             "refiner is an ensemble, e.g. the shipped weights')")
+                             "refiner is an ensemble, as the shipped weights' is)")
     parser.add_argument("--join-init-refiner", action="store_true",
                         help="stage refiner, with --fresh-refiner: the final weights' "
                              "refiner averages --init's (each of its members) and the one "
