@@ -14,6 +14,10 @@ never seen in training) with `eprecon.inference` and prints the metrics table; w
   probabilities);
 - `no_semantic_cue`: for a model with a semantic cue, the voxel semantic head alone (the
   views' classes not added);
+- `cue_classes_only`: for such a model, the other way round: the voxel semantic head's
+  logits zeroed, so each voxel's classes are the views' (the cue's) alone. With
+  `no_semantic_cue` it splits the classes into what the voxel features and what the
+  images give, at inference, with the same weights (Table V retrains instead);
 - `no_component_instances`: for a model that groups unclaimed thing voxels into
   instances, the query instances only (the paper's);
 - `no_refiner`: for a model with a scene refiner, the scene's classes as the fragments
@@ -86,33 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     scene_overrides = {"newest_classes": {"vote_classes": False},
                        "classes_from_queries": {"vote_classes": False}}
     if args.ablations:
-        from eprecon.model.network import EPRecon
-
-        def variant(cfg):
-            model = EPRecon(cfg)
-            state = net.state_dict()
-            # A variant without a head (the semantic cue's) leaves its weights out.
-            model.load_state_dict({k: v for k, v in state.items()
-                                   if k in model.state_dict()})
-            return model.eval()
-
-        pan = net.config.panoptic
-
-        name = "with_depth_prior" if not net.config.use_depth_prior else "no_depth_prior"
-        variants[name] = variant(dataclasses.replace(
-            net.config, use_depth_prior=not net.config.use_depth_prior))
-        if net.config.panoptic.semantic_from == "voxels":
-            variants["classes_from_queries"] = variant(dataclasses.replace(
-                net.config, panoptic=dataclasses.replace(pan, semantic_from="queries")))
-        if pan.semantic_cue:
-            variants["no_semantic_cue"] = variant(dataclasses.replace(
-                net.config, panoptic=dataclasses.replace(pan, semantic_cue=False)))
-        if net.config.refiner is not None:
-            variants["no_refiner"] = variant(dataclasses.replace(net.config, refiner=None))
-        variants["newest_classes"] = net
-        if pan.component_min_voxels > 0 and pan.semantic_from == "voxels":
-            variants["no_component_instances"] = variant(dataclasses.replace(
-                net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))
+        variants.update(ablation_variants(net))
     if args.only:
         wanted = [v.strip() for v in args.only.split(",") if v.strip()]
         unknown = sorted(set(wanted) - set(variants))
@@ -145,6 +123,47 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(results, indent=1, default=str))
     (args.out / "summary.json").write_text(json.dumps(results, indent=1, default=str))
     return 0
+
+
+def ablation_variants(net):
+    """The inference-time variants of `net` (an eval-mode `EPRecon`) that `--ablations`
+    scores, by name; each is a new model (or `net` itself where only the scene's settings
+    change), and `net` is left as it was."""
+    from eprecon.model.network import EPRecon
+
+    def variant(cfg):
+        model = EPRecon(cfg)
+        state = net.state_dict()
+        # A variant without a head (the semantic cue's) leaves its weights out.
+        model.load_state_dict({k: v for k, v in state.items()
+                               if k in model.state_dict()})
+        return model.eval()
+
+    pan = net.config.panoptic
+    variants = {}
+    name = "with_depth_prior" if not net.config.use_depth_prior else "no_depth_prior"
+    variants[name] = variant(dataclasses.replace(
+        net.config, use_depth_prior=not net.config.use_depth_prior))
+    if pan.semantic_from == "voxels":
+        variants["classes_from_queries"] = variant(dataclasses.replace(
+            net.config, panoptic=dataclasses.replace(pan, semantic_from="queries")))
+    if pan.semantic_cue and net.panoptic.uses_semantic_cue:
+        variants["no_semantic_cue"] = variant(dataclasses.replace(
+            net.config, panoptic=dataclasses.replace(pan, semantic_cue=False)))
+        # The other half of "no_semantic_cue": the voxel semantic head's logits zeroed,
+        # so every voxel's class distribution is the views' (the cue's) alone.
+        cue_only = variant(net.config)
+        with torch.no_grad():
+            cue_only.panoptic.semantic_head.weight.zero_()
+            cue_only.panoptic.semantic_head.bias.zero_()
+        variants["cue_classes_only"] = cue_only
+    if net.config.refiner is not None:
+        variants["no_refiner"] = variant(dataclasses.replace(net.config, refiner=None))
+    variants["newest_classes"] = net
+    if pan.component_min_voxels > 0 and pan.semantic_from == "voxels":
+        variants["no_component_instances"] = variant(dataclasses.replace(
+            net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))
+    return variants
 
 
 if __name__ == "__main__":

@@ -1,0 +1,77 @@
+"""`benchmarks/quality.py --ablations`: the variants it builds from one network."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import torch
+
+from eprecon.model.network import EPRecon
+from eprecon.model.types import ReconState
+from tests.model.test_mono import _tiny
+from tests.model.test_network import fragment
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "quality.py"
+
+
+def _quality():
+    spec = importlib.util.spec_from_file_location("quality_benchmark", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _net(**panoptic) -> EPRecon:
+    torch.manual_seed(0)
+    cfg = _tiny(semantic_cue=True, semantic_from="voxels", **panoptic)
+    # Every voxel in view is kept, so that there are voxels to label.
+    cfg = dataclasses.replace(cfg, use_depth_prior=False, recon=dataclasses.replace(
+        cfg.recon, child_thresholds=(-1e4, -1e4), fine_occ_threshold=-1e4))
+    net = EPRecon(cfg).eval()
+    with torch.no_grad():
+        # Random weights give a head whose logits are not already near zero.
+        net.panoptic.semantic_head.weight.normal_(0.0, 1.0)
+        net.panoptic.semantic_head.bias.normal_(0.0, 1.0)
+    return net
+
+
+def test_cue_classes_only_zeroes_the_voxel_head_and_nothing_else():
+    net = _net()
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    variants = _quality().ablation_variants(net)
+    assert {"cue_classes_only", "no_semantic_cue", "classes_from_queries",
+            "newest_classes"} <= set(variants)
+    assert variants["newest_classes"] is net
+    # The network it came from is untouched.
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    cue_only = variants["cue_classes_only"]
+    assert cue_only.config == net.config and cue_only is not net
+    for k, v in cue_only.state_dict().items():
+        if k.startswith("panoptic.semantic_head."):
+            assert not bool(v.any()), k
+        else:
+            assert torch.equal(v, before[k]), k
+    # What reaches the scene: the voxel head's logits are gone, the views' remain.
+    inp = fragment()
+    with torch.no_grad():
+        full, _ = net(inp, ReconState())
+        only, _ = cue_only(inp, ReconState())
+        cue_only.panoptic.cue_gain.zero_()
+        nothing, _ = cue_only(inp, ReconState())
+    full_logits = full.panoptic.semantic_logits
+    only_logits = only.panoptic.semantic_logits
+    assert full_logits is not None and full_logits.shape[0] > 0
+    assert only_logits is not None and only_logits.shape == full_logits.shape
+    assert not torch.allclose(only_logits, full_logits)
+    assert bool(only_logits.std(1).gt(1e-3).any())  # the views' classes
+    # Without the cue's term nothing is left: the head adds nothing.
+    assert not bool(nothing.panoptic.semantic_logits.any())
+    # Without the semantic cue there is nothing to take the classes from.
+    plain = _quality().ablation_variants(
+        EPRecon(dataclasses.replace(net.config, panoptic=dataclasses.replace(
+            net.config.panoptic, semantic_cue=False))).eval())
+    assert "cue_classes_only" not in plain and "no_semantic_cue" not in plain
