@@ -518,7 +518,24 @@ def _run_train(args: argparse.Namespace) -> int:
               + (f", last loss {loss:.4g}" if loss is not None else "") + ")")
         print(f"checkpoint {result.checkpoint}"
               + (f"; final weights {result.final}" if result.final else ""))
+        _record_run(out)
     return 130 if result.stopped == "signal" else 0
+
+
+def _record_run(out: object) -> None:
+    """`OUT/train.rrd`: the run's CSV logs as a Rerun recording (`pipeline.record.training`).
+    The CSVs are what counts, so a recording that cannot be written is a warning, not a
+    failed run."""
+    from pipeline.record.training import write_training_recording
+
+    try:
+        path = write_training_recording(out)
+    except Exception as err:  # rerun's errors vary; the run itself has succeeded
+        print(f"eprecon train: warning: no Rerun recording of the logs ({type(err).__name__}: "
+              f"{err})", file=sys.stderr)
+        return
+    if path is not None:
+        print(f"logs as a Rerun recording: {path} (rerun {path})")
 
 
 def _run_train_mono(args: argparse.Namespace, data: object, out: object, steps: int | None,
@@ -556,6 +573,7 @@ def _run_train_mono(args: argparse.Namespace, data: object, out: object, steps: 
           f"run, {result.seconds:.0f} s)")
     print(f"checkpoint {result.checkpoint}"
           + (f"; final weights {result.final}" if result.final else ""))
+    _record_run(out)
     return 0
 
 
@@ -598,6 +616,7 @@ def _run_train_refiner(args: argparse.Namespace, data: object, out: object,
           f"this run, {result.seconds:.0f} s)")
     print(f"checkpoint {result.checkpoint}"
           + (f"; final weights {result.final}" if result.final else ""))
+    _record_run(out)
     return 0
 
 

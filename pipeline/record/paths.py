@@ -17,6 +17,7 @@ APP_ID = "eprecon"
 # -- Rerun timelines
 TIMELINE_FRAME = "frame"
 TIMELINE_FRAGMENT = "fragment"
+TIMELINE_STEP = "step"  # training runs: the optimizer step
 
 # -- Rerun entities
 WORLD = "world"
@@ -28,6 +29,7 @@ MESH = "world/mesh"  # Mesh3D: the scene mesh so far
 BOXES = "world/instances"  # Boxes3D: instance boxes
 PERF = "perf"  # Scalars: perf/<stage>/<what>
 SUMMARY = "summary"  # TextDocument per summary: summary/<name>
+TRAINING = "training"  # Scalars of a training run: training/<log>/<column>
 
 
 def voxel_entity(name: str) -> str:
@@ -42,6 +44,11 @@ def perf_entity(stage: str, what: str = "process_ms") -> str:
 
 def summary_entity(name: str) -> str:
     return f"{SUMMARY}/{_clean(name)}"
+
+
+def training_entity(log: str, column: str) -> str:
+    """The entity of one column of a training log ("train" or "val")."""
+    return f"{TRAINING}/{_clean(log)}/{_clean(column)}"
 
 
 # -- MCAP: Foxglove frames and topics

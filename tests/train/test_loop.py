@@ -250,6 +250,8 @@ def test_cli_train(data, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "stage depth_prior: step 2 of 2 (done" in printed
     assert (out / "final.safetensors").is_file()
+    # The logs as a Rerun recording too.
+    assert (out / "train.rrd").is_file() and f"{out / 'train.rrd'}" in printed
     for argv in (["--out", str(out), "--steps", "1"],
                  ["--data", str(data), "--out", str(out)],
                  ["--data", str(data), "--out", str(out), "--steps", "0"],

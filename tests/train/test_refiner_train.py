@@ -181,7 +181,9 @@ def test_cli_stage_refiner(data, init, cache, tmp_path, capsys):
                  "--init", str(init), "--steps", "2", "--batch-size", "32", "--threads", "1",
                  "--fresh-refiner"])
     assert code == 0
-    assert "stage refiner: step 2 of 2" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "stage refiner: step 2 of 2" in printed
+    assert (out / "train.rrd").is_file() and "train.rrd" in printed
     net, cfg, _ = load_checkpoint(out / "final.safetensors")
     assert net.refiner is not None and cfg.refiner == RefinerConfig()
     for argv in (["--stage", "refiner", "--steps", "2"],  # no --init
