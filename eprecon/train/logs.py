@@ -4,9 +4,10 @@ first, resumable (rows past a resumed step are dropped, then written again)."""
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
-__all__ = ["append_row", "read_columns", "truncate_after_step"]
+__all__ = ["append_row", "read_columns", "read_series", "truncate_after_step"]
 
 
 def append_row(path: Path, row: dict[str, float | int]) -> None:
@@ -49,4 +50,31 @@ def read_columns(path: Path) -> dict[str, list[float]]:
                 continue
             for k, v in values.items():
                 out.setdefault(k, []).append(v)
+    return out
+
+
+def read_series(path: Path) -> dict[str, tuple[list[int], list[float]]]:
+    """Per column of a training CSV, its (steps, values), skipping cells that are empty or
+    not finite numbers (a metric a validation could not compute). Rows without an integer
+    `step` are skipped; a missing file gives {}."""
+    out: dict[str, tuple[list[int], list[float]]] = {}
+    if not path.is_file():
+        return out
+    with open(path, newline="", encoding="utf-8") as f:
+        for row in csv.DictReader(f):
+            try:
+                step = int(float(row.get("step") or ""))
+            except (ValueError, OverflowError):
+                continue
+            for key, cell in row.items():
+                if not key or key == "step" or cell is None:
+                    continue
+                try:
+                    value = float(cell)
+                except ValueError:
+                    continue
+                if math.isfinite(value):
+                    steps, values = out.setdefault(key, ([], []))
+                    steps.append(step)
+                    values.append(value)
     return out

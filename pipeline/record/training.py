@@ -10,43 +10,15 @@ a resumed run's recording holds exactly the rows its CSVs do.
 
 from __future__ import annotations
 
-import csv
-import math
 import os
 import uuid
 from pathlib import Path
 
+from eprecon.train.logs import read_series
 from pipeline.record import paths
 
 RECORDING_NAME = "train.rrd"
 LOGS = (("train", "train.csv"), ("val", "val.csv"))
-
-
-def read_series(path: Path) -> dict[str, tuple[list[int], list[float]]]:
-    """Per column of a training CSV, its (steps, values), skipping cells that are empty or
-    not finite numbers (a metric a validation could not compute). Rows without an integer
-    `step` are skipped; a missing file gives {}."""
-    out: dict[str, tuple[list[int], list[float]]] = {}
-    if not path.is_file():
-        return out
-    with open(path, newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            try:
-                step = int(float(row.get("step") or ""))
-            except ValueError:
-                continue
-            for key, cell in row.items():
-                if not key or key == "step" or cell is None:
-                    continue
-                try:
-                    value = float(cell)
-                except ValueError:
-                    continue
-                if math.isfinite(value):
-                    steps, values = out.setdefault(key, ([], []))
-                    steps.append(step)
-                    values.append(value)
-    return out
 
 
 def write_training_recording(run_dir: str | Path, path: str | Path | None = None,

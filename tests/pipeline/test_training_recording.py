@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipeline.record import paths
-from pipeline.record.training import read_series, write_training_recording
+from pipeline.record.training import write_training_recording
 
 
 def _series(rrd: Path) -> dict[str, tuple[list[int], list[float]]]:
@@ -56,9 +56,3 @@ def test_no_logs_no_recording(tmp_path: Path):
     _write(tmp_path / "train.csv", "step,total\n")
     assert write_training_recording(tmp_path) is None
     assert not (tmp_path / "train.rrd").exists()
-
-
-def test_read_series_skips_bad_rows_and_cells(tmp_path: Path):
-    _write(tmp_path / "val.csv", "step,a,b\nx,1,2\n5,nan,7\n6,inf,oops\n")
-    assert read_series(tmp_path / "val.csv") == {"b": ([5], [7.0])}
-    assert read_series(tmp_path / "missing.csv") == {}

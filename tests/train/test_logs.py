@@ -3,7 +3,7 @@ back as numeric columns."""
 
 from __future__ import annotations
 
-from eprecon.train.logs import append_row, read_columns, truncate_after_step
+from eprecon.train.logs import append_row, read_columns, read_series, truncate_after_step
 
 
 def test_append_truncate_read_known_answer(tmp_path):
@@ -21,3 +21,11 @@ def test_append_truncate_read_known_answer(tmp_path):
     assert path.read_text().splitlines()[-1] == "3,0.25"
     assert read_columns(tmp_path / "missing.csv") == {}
     truncate_after_step(tmp_path / "missing.csv", 1)  # nothing to do
+
+
+def test_read_series_skips_bad_rows_and_cells(tmp_path):
+    # A row without a usable step goes; so do cells that are not finite numbers.
+    (tmp_path / "val.csv").write_text("step,a,b\nx,1,2\n1e400,3,4\n5,nan,7\n6,inf,oops\n",
+                                      encoding="utf-8")
+    assert read_series(tmp_path / "val.csv") == {"b": ([5], [7.0])}
+    assert read_series(tmp_path / "missing.csv") == {}
