@@ -1,7 +1,8 @@
 """Quality of a checkpoint on held-out scenes, scored by `eprecon eval`.
 
 Reconstructs every scene of a split (default: `test` of the dataset's splits.json, rooms
-never seen in training) with `eprecon.inference` and prints the metrics table; with
+never seen in training) with `eprecon.inference` and prints the metrics table under each
+label protocol of `eprecon eval` (`--protocols`, default `seen` and `benchmark`); with
 `--ablations` also the inference-time Table V variants that need no retraining:
 
 - `no_depth_prior` / `with_depth_prior`: the other setting of the network's
@@ -65,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
                              "(InferenceConfig.mvs None: the network's own depth cue)")
     parser.add_argument("--only", default=None,
                         help="comma-separated variant names to run (default: all)")
+    parser.add_argument("--protocols", default="seen,benchmark",
+                        help="comma-separated label protocols of `eprecon eval` to score "
+                             "(default: seen,benchmark)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -98,7 +102,13 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--only: unknown variants {unknown}; this checkpoint has "
                          f"{sorted(variants)}")
         variants = {k: v for k, v in variants.items() if k in wanted}
-    config = EvalConfig()
+    protocols = [p.strip() for p in args.protocols.split(",") if p.strip()]
+    configs = {}
+    for protocol in protocols:
+        try:
+            configs[protocol] = EvalConfig(protocol=protocol)
+        except ValueError as err:
+            parser.error(f"--protocols: {err}")
     results = {}
     for name, model in variants.items():
         out = args.out / name
@@ -113,13 +123,17 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
             pairs.append((pred, scene))
         recon_s = time.perf_counter() - t0
-        evals, summary = evaluate_many(pairs, config)
-        print(f"== {name} ({len(scenes)} scenes, {recon_s:.0f} s reconstruction)")
-        print(format_table([e.row for e in evals], summary))
-        write_metrics(out / "metrics.json", evals, summary, config)
-        results[name] = {k: summary.get(k) for k in
-                         ("fscore", "precision", "recall", "acc_cm", "comp_cm", "miou",
-                          "ap50", "pq", "pq_things", "pq_stuff")}
+        results[name] = {}
+        for protocol, config in configs.items():
+            evals, summary = evaluate_many(pairs, config)
+            print(f"== {name} ({len(scenes)} scenes, {recon_s:.0f} s reconstruction; "
+                  f"protocol {protocol})")
+            print(format_table([e.row for e in evals], summary))
+            write_metrics(out / f"metrics_{protocol}.json", evals, summary, config)
+            results[name][protocol] = {k: summary.get(k) for k in
+                                       ("fscore", "precision", "recall", "acc_cm",
+                                        "comp_cm", "miou", "ap", "ap50", "ap25", "pq",
+                                        "pq_things", "pq_stuff")}
     print(json.dumps(results, indent=1, default=str))
     (args.out / "summary.json").write_text(json.dumps(results, indent=1, default=str))
     return 0

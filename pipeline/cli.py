@@ -309,8 +309,12 @@ def _configure_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", default="1",
                         help="use every n-th ground-truth frame (default: 1, all)")
     parser.add_argument("--min-region-vertices", default="100",
-                        help="smaller ground-truth instances are not scored by AP "
-                             "(default: 100, the benchmark's)")
+                        help="smaller ground-truth instances and predicted masks are not "
+                             "scored by AP (default: 100, the benchmark's)")
+    parser.add_argument("--protocol", default="benchmark",
+                        help="which ground-truth vertices the labels are scored on: "
+                             "benchmark (all of them, the ScanNet benchmark's rules; "
+                             "default) or seen (those some camera saw, for partial walks)")
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -324,15 +328,25 @@ def _run_eval(args: argparse.Namespace) -> int:
     min_region = _parse_int("min-region-vertices", args.min_region_vertices, 0)
 
     from eprecon.eval.evaluate import (
+        PROTOCOLS,
         EvalConfig,
         EvalInputError,
         evaluate_many,
+        find_gt_files,
         pair_folders,
+        read_gt_mesh,
         write_metrics,
     )
+
+    if args.protocol not in PROTOCOLS:
+        raise UserError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got "
+                        f"{args.protocol!r}")
     from eprecon.eval.raycast import RaycastUnavailable
     from eprecon.eval.report import format_class_table, format_table
-    from eprecon.eval.scannet_export import write_scannet_submission
+    from eprecon.eval.scannet_export import (
+        write_scannet_ground_truth,
+        write_scannet_submission,
+    )
 
     try:
         pairs = pair_folders(args.pred, args.gt)
@@ -351,12 +365,14 @@ def _run_eval(args: argparse.Namespace) -> int:
     export = Path(args.export) if args.export else None
     if export is not None and export.exists() and not export.is_dir():
         raise UserError(f"--export {export} exists and is not a folder")
-    config = EvalConfig(frame_stride=stride, min_region_vertices=min_region)
+    config = EvalConfig(frame_stride=stride, min_region_vertices=min_region,
+                        protocol=args.protocol)
     try:
         evaluations, summary = evaluate_many(
             pairs, config, progress=lambda line: print(line, file=sys.stderr))
     except (EvalInputError, RaycastUnavailable) as err:
         raise UserError(str(err)) from None
+    print(f"protocol: {PROTOCOLS[config.protocol]}")
     print(format_table([e.row for e in evaluations], summary))
     print()
     print(format_class_table(summary))
@@ -366,7 +382,10 @@ def _run_eval(args: argparse.Namespace) -> int:
         for ev in evaluations:
             write_scannet_submission(export, ev.name, ev.gt_labels, ev.gt_instances,
                                      ev.instance_info)
-        print(f"wrote ScanNet benchmark files of {len(evaluations)} scene(s) to {export}")
+            truth = read_gt_mesh(find_gt_files(ev.row["gt"]))
+            write_scannet_ground_truth(export, ev.name, truth.labels, truth.instances)
+        print(f"wrote ScanNet benchmark files (predictions; ground truth in gt_semantic/, "
+              f"gt_instance/) of {len(evaluations)} scene(s) to {export}")
     return 0
 
 

@@ -12,27 +12,41 @@ per-vertex NYU40 labels), `*.aggregation.json` + `*_vh_clean_2.0.010000.segs.jso
 thing class, 0 elsewhere), depth images, poses and intrinsics (frames whose pose is
 -inf are skipped).
 
-Protocol (Atlas / NeuralRecon for geometry, ScanNet for labels):
-1. Visibility. Both meshes are rendered to depth at every ground-truth camera
-   (`frame_stride` to thin them) at the depth images' resolution. A surface point counts
-   as seen when some camera sees it within `max_depth_m` (3 m) and its depth matches that
-   camera's rendering of its own mesh within `visibility_tolerance_m` (5 cm)
-   (`eprecon.eval.geometry.visible_points`). For the prediction this is what Atlas's
-   re-fusion of the rendered depth keeps, without the 4 cm re-meshing; for the ground
-   truth it removes what no camera saw, which ScanNet's meshes hold little of but a
-   generated scene's mesh holds a lot of (box bottoms, hidden walls, the far side of
-   furniture).
+Protocols. Geometry always follows Atlas / NeuralRecon; the labels follow one of two
+protocols, `EvalConfig.protocol`, named in metrics.json:
+
+- `benchmark` (the default): the ScanNet benchmark's. Every vertex of the ground-truth
+  `_vh_clean_2` mesh is scored, seen or not.
+- `seen`: what the walk could have seen. A ground-truth vertex is seen when, at some
+  ground-truth camera, it projects inside the depth image, lies in front of the camera
+  no farther than `seen_max_depth_m` (10 m: farther than any wall of a room; a camera
+  has no range of its own, so the bound only keeps the test finite) and within
+  `visibility_tolerance_m` (5 cm) of the ground-truth mesh's own rendered depth at that
+  pixel (not hidden behind another surface). Only seen vertices are scored, for the
+  ground truth and the prediction alike: the prediction is transferred onto ground-truth
+  vertices, so its masks are cut to the same vertices. On a walk that sees the whole
+  room the two protocols agree; on a partial walk `seen` does not count the part no
+  camera saw, which no method could reconstruct.
+
+1. Geometry visibility (Atlas / NeuralRecon). Both meshes are rendered to depth at every
+   ground-truth camera (`frame_stride` to thin them) at the depth images' resolution. A
+   surface point counts as seen when some camera sees it within `max_depth_m` (3 m) and
+   its depth matches that camera's rendering of its own mesh within
+   `visibility_tolerance_m` (5 cm) (`eprecon.eval.geometry.visible_points`). The 3 m
+   limit is the published protocol's (the depth range Atlas and NeuralRecon fuse and
+   trim at), kept so that F-scores compare with theirs. For the prediction this is what
+   Atlas's re-fusion of the rendered depth keeps, without the 4 cm re-meshing; for the
+   ground truth it removes what no camera saw within 3 m.
 2. Geometry. Both surfaces are sampled and thinned to one point per 2 cm voxel
    (`sample_surface`), the unseen points dropped; Acc, Comp, precision / recall at 5 cm
    and F-score (`surface_metrics`). Depth metrics compare the predicted mesh's rendering
    with the sensor depth of every frame (`eprecon.eval.depth`).
 3. Labels. Every ground-truth vertex takes the label and instance of the nearest
-   predicted vertex (`eprecon.eval.transfer`). Only the ground-truth vertices seen by the
-   cameras (the step-1 test on the vertices) are scored, for semantics, instances and
-   PQ alike: the benchmark labels every vertex, but a vertex no camera saw cannot be
-   reconstructed, so it counts neither as right nor as wrong. Then
-   `eprecon.eval.semantic` (IoU, mIoU), `eprecon.eval.instance` (AP, AP50, AP25) and
-   `eprecon.eval.panoptic` (PQ, SQ, RQ).
+   predicted vertex (`eprecon.eval.transfer`), as the benchmark export does; the
+   protocol's vertices are scored by `eprecon.eval.semantic` (IoU, mIoU: the benchmark's
+   rules), `eprecon.eval.instance` (AP, AP50, AP25: the benchmark's rules) and
+   `eprecon.eval.panoptic` (PQ, SQ, RQ: segments matched per class at IoU > 0.5, wall
+   and floor one segment each, on the same vertices).
 
 Several scenes: geometry and depth metrics are averaged over scenes (as Atlas reports
 them); mIoU, AP and PQ are pooled over scenes (one confusion matrix, one
@@ -53,6 +67,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -73,7 +88,14 @@ from eprecon.eval.semantic import confusion_matrix, semantic_metrics
 from eprecon.eval.transfer import mesh_vertex_normals, nearest_vertex
 from eprecon.geometry.mesh import Mesh
 
-METRICS_VERSION = 1
+METRICS_VERSION = 2
+Protocol = Literal["benchmark", "seen"]
+PROTOCOLS: dict[str, str] = {
+    "benchmark": "ScanNet benchmark: labels scored on every ground-truth vertex; "
+                 "geometry Atlas / NeuralRecon (3 m)",
+    "seen": "seen: labels scored on the ground-truth vertices a camera saw (up to 10 m, "
+            "not occluded); geometry Atlas / NeuralRecon (3 m)",
+}
 # The keys every result row has (besides per-class tables and counts).
 SUMMARY_KEYS = ("acc_cm", "comp_cm", "precision", "recall", "fscore", *DEPTH_KEYS[:5],
                 "miou", "ap", "ap50", "ap25", "pq", "sq", "rq", "pq_things", "sq_things",
@@ -93,9 +115,14 @@ class EvalConfig:
     Attributes:
         threshold_m: precision / recall distance (5 cm).
         spacing_m: surface sampling and down-sampling voxel (2 cm).
-        max_depth_m: farthest a camera sees for the trimming (3 m).
+        max_depth_m: farthest a camera sees for the geometry's trimming (3 m, Atlas /
+            NeuralRecon).
         visibility_tolerance_m: how far a point may lie from the rendered depth and still
             count as seen (5 cm).
+        protocol: which ground-truth vertices the labels are scored on: "benchmark"
+            (all, the ScanNet benchmark's) or "seen" (those a camera saw; module
+            docstring).
+        seen_max_depth_m: farthest a camera sees for the `seen` protocol (10 m).
         frame_stride: use every n-th ground-truth frame (1 = all, the protocol).
         min_region_vertices: ground-truth instances with fewer seen vertices are not
             scored by AP (the benchmark's 100; see `eprecon.eval.instance` for why it
@@ -108,13 +135,19 @@ class EvalConfig:
     spacing_m: float = 0.02
     max_depth_m: float = 3.0
     visibility_tolerance_m: float = 0.05
+    protocol: Protocol = "benchmark"
+    seen_max_depth_m: float = 10.0
     frame_stride: int = 1
     min_region_vertices: int = DEFAULT_MIN_REGION_VERTICES
     seed: int = 0
     view_chunk: int = 8
 
     def __post_init__(self) -> None:
-        for name in ("threshold_m", "spacing_m", "max_depth_m", "visibility_tolerance_m"):
+        if self.protocol not in get_args(Protocol):
+            raise ValueError(f"EvalConfig.protocol must be one of {get_args(Protocol)}, "
+                             f"got {self.protocol!r}")
+        for name in ("threshold_m", "spacing_m", "max_depth_m", "visibility_tolerance_m",
+                     "seen_max_depth_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"EvalConfig.{name} must be positive, got {value}")
@@ -284,7 +317,8 @@ class GroundTruth:
         name, path: the scene folder.
         mesh: the labelled mesh (`labels`, `instances` set).
         normals: (V, 3) vertex normals (for the transfer's tie-break).
-        vertex_seen: (V,) bool, vertices seen by the cameras (the scored ones).
+        vertex_seen: (V,) bool, vertices seen by the cameras (up to
+            `seen_max_depth_m`: the ones the `seen` protocol scores).
         points: (S, 3) surface samples; points_seen: (S,) bool.
         frames: number of cameras used.
     """
@@ -303,10 +337,11 @@ class _Visibility:
     """Accumulates `visible_points` over views, `chunk` depth maps at a time, testing
     only the points no earlier view saw."""
 
-    def __init__(self, points: np.ndarray, config: EvalConfig) -> None:
+    def __init__(self, points: np.ndarray, config: EvalConfig, max_depth_m: float) -> None:
         self.points = np.asarray(points, dtype=np.float64)
         self.seen = np.zeros(len(self.points), dtype=bool)
         self.config = config
+        self.max_depth_m = max_depth_m
         self._depths: list[np.ndarray] = []
         self._ks: list[np.ndarray] = []
         self._poses: list[np.ndarray] = []
@@ -325,7 +360,7 @@ class _Visibility:
         if todo.size:
             seen = visible_points(self.points[todo], np.stack(self._depths),
                                   np.stack(self._ks), np.stack(self._poses),
-                                  max_depth_m=self.config.max_depth_m,
+                                  max_depth_m=self.max_depth_m,
                                   tolerance_m=self.config.visibility_tolerance_m)
             self.seen[todo[seen]] = True
         self._depths, self._ks, self._poses = [], [], []
@@ -348,8 +383,8 @@ def load_ground_truth(scene_dir: str | Path, config: EvalConfig | None = None
     # The same seed as the prediction's samples: identical meshes give identical points,
     # so a mesh scored against itself is exactly perfect.
     points = sample_surface(mesh, config.spacing_m, seed=config.seed)
-    vis_points = _Visibility(points, config)
-    vis_vertices = _Visibility(mesh.vertices, config)
+    vis_points = _Visibility(points, config, config.max_depth_m)
+    vis_vertices = _Visibility(mesh.vertices, config, config.seen_max_depth_m)
     caster = MeshRaycaster(mesh)
     poses = reader.poses
     for pose in poses:
@@ -400,7 +435,7 @@ def evaluate_prediction(pred: Prediction, gt: GroundTruth, config: EvalConfig | 
     # Geometry: the prediction rendered at every camera gives its visibility and depth.
     reader = _open_frames(gt.path, config)
     pred_points = sample_surface(pred.mesh, config.spacing_m, seed=config.seed)
-    vis = _Visibility(pred_points, config)
+    vis = _Visibility(pred_points, config, config.max_depth_m)
     caster = MeshRaycaster(pred.mesh)
     depth_acc = DepthAccumulator()
     frames = 0
@@ -420,11 +455,13 @@ def evaluate_prediction(pred: Prediction, gt: GroundTruth, config: EvalConfig | 
     surface = surface_metrics(pred_points[vis.seen], gt_points, config.threshold_m)
 
     labels = evaluate_labels(pred, gt, config)
-    row = {"scene": gt.name, **surface.to_dict(), **depth_acc.result(), **labels.metrics}
+    row = {"scene": gt.name, "protocol": config.protocol, **surface.to_dict(),
+           **depth_acc.result(), **labels.metrics}
     row["counts"] = {
         "frames": frames,
         "gt_vertices": int(gt.mesh.num_vertices),
         "gt_vertices_seen": int(gt.vertex_seen.sum()),
+        "gt_vertices_scored": int(labels.scored.sum()),
         "gt_points_seen": int(gt_points.shape[0]),
         "pred_points": int(pred_points.shape[0]),
         "pred_points_seen": int(vis.seen.sum()),
@@ -447,6 +484,7 @@ class LabelEvaluation:
             tables, as in a result row.
         confusion, instance_stats, panoptic_stats: for pooling over scenes.
         gt_labels, gt_instances: (V,) the prediction on every ground-truth vertex.
+        scored: (V,) bool, the ground-truth vertices the protocol scores.
     """
 
     metrics: dict
@@ -455,15 +493,19 @@ class LabelEvaluation:
     panoptic_stats: PanopticStats
     gt_labels: np.ndarray
     gt_instances: np.ndarray
+    scored: np.ndarray
 
 
 def evaluate_labels(pred: Prediction, gt: GroundTruth, config: EvalConfig | None = None
                     ) -> LabelEvaluation:
-    """Semantic, instance and panoptic metrics on the seen ground-truth vertices
-    (step 3 of the module docstring), without the geometry."""
+    """Semantic, instance and panoptic metrics on the ground-truth vertices the protocol
+    scores (step 3 of the module docstring), without the geometry."""
     config = config or EvalConfig()
     labels_on_gt, inst_on_gt = transfer_to_gt(pred, gt)
-    seen = gt.vertex_seen
+    if config.protocol == "seen":
+        seen = gt.vertex_seen
+    else:
+        seen = np.ones(gt.mesh.num_vertices, dtype=bool)
     gl = gt.mesh.labels.astype(np.int64)[seen]
     gi = gt.mesh.instances.astype(np.int64)[seen]
     confusion = confusion_matrix(gl, labels_on_gt[seen])
@@ -473,7 +515,7 @@ def evaluate_labels(pred: Prediction, gt: GroundTruth, config: EvalConfig | None
                                     {i: c for i, (c, _) in pred.instances.items()})
     metrics = _label_metrics([confusion], [inst_stats], [pq_stats])
     return LabelEvaluation(metrics, confusion, inst_stats, pq_stats, labels_on_gt,
-                           inst_on_gt)
+                           inst_on_gt, seen)
 
 
 def _label_metrics(confusions: Sequence[np.ndarray], inst: Sequence[InstanceSceneStats],
@@ -496,8 +538,11 @@ def summarize(evaluations: Sequence[SceneEvaluation]) -> dict:
     label metrics pooled (module docstring). One scene: its own metrics."""
     if not evaluations:
         raise ValueError("no scene to summarize")
+    protocols = sorted({e.row.get("protocol", "benchmark") for e in evaluations})
+    if len(protocols) > 1:
+        raise ValueError(f"scenes scored under different protocols: {protocols}")
     out: dict = {"scene": "mean" if len(evaluations) > 1 else evaluations[0].name,
-                 "num_scenes": len(evaluations)}
+                 "num_scenes": len(evaluations), "protocol": protocols[0]}
     for key in GEOMETRY_KEYS:
         out[key] = float(np.mean([e.row[key] for e in evaluations]))
     out.update(_label_metrics([e.confusion for e in evaluations],
@@ -591,9 +636,11 @@ def _is_scene(path: Path) -> bool:
 
 def metrics_document(evaluations: Sequence[SceneEvaluation], summary: dict,
                      config: EvalConfig) -> dict:
-    """What metrics.json holds: the summary's keys at the top level, `scenes` (one row
-    per scene), `config` and `version`; NaN / inf written as null."""
+    """What metrics.json holds: the summary's keys at the top level (`protocol` among
+    them, with `protocol_description`), `scenes` (one row per scene), `config` and
+    `version`; NaN / inf written as null."""
     doc = {"version": METRICS_VERSION, **summary,
+           "protocol_description": PROTOCOLS[config.protocol],
            "scenes": [e.row for e in evaluations], "config": asdict(config)}
     return _jsonable(doc)
 

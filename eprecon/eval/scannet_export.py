@@ -8,6 +8,12 @@ For a scene named S (the ground-truth folder's name) under an output folder OUT:
                                             "predicted_masks/S_NNN.txt LABEL SCORE"
     OUT/instance/predicted_masks/S_NNN.txt  one 0/1 per line per mesh vertex
 
+and, with `write_scannet_ground_truth`, the ground truth in the form the official
+scripts read as `--gt_path`:
+
+    OUT/gt_semantic/S.txt                   one NYU40 label id per vertex
+    OUT/gt_instance/S.txt                   label * 1000 + instance id per vertex
+
 Labels and masks are the prediction transferred to *every* ground-truth vertex (nearest
 predicted vertex), seen or not, as the benchmark scores the whole mesh. Semantic ids are
 written as predicted (ids outside the 20 classes, e.g. 0 for "none", are the
@@ -73,6 +79,34 @@ def write_scannet_submission(
     inst_path.write_text("".join(lines))
     written.append(inst_path)
     return written
+
+
+def write_scannet_ground_truth(out_dir: str | Path, scene: str, labels: np.ndarray,
+                               instances: np.ndarray) -> list[Path]:
+    """Write one scene's ground truth in the official scripts' form (module docstring).
+
+    Args:
+        out_dir: the submission folder (created if missing).
+        scene: the scene name.
+        labels: (V,) NYU40 id per ground-truth vertex.
+        instances: (V,) instance id per ground-truth vertex (0 = none, < 1000).
+    Returns:
+        The two files written.
+    """
+    out = Path(out_dir)
+    lab = np.asarray(labels, dtype=np.int64).reshape(-1)
+    ins = np.asarray(instances, dtype=np.int64).reshape(-1)
+    if lab.shape != ins.shape:
+        raise ValueError(f"labels and instances differ in length: {lab.shape} vs "
+                         f"{ins.shape}")
+    if ins.size and (ins.min() < 0 or ins.max() >= 1000):
+        raise ValueError("instance ids must lie in 0..999 to be encoded as label * 1000 + "
+                         "instance")
+    paths = [out / "gt_semantic" / f"{scene}.txt", out / "gt_instance" / f"{scene}.txt"]
+    for path, values in zip(paths, (lab, lab * 1000 + ins)):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write_ints(path, values)
+    return paths
 
 
 def _write_ints(path: Path, values: np.ndarray) -> None:

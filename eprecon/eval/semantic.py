@@ -1,15 +1,17 @@
 """Semantic segmentation on ground-truth vertices: per-class IoU and mIoU (ScanNet-20).
 
-Definitions (the ScanNet benchmark's, on the vertices the caller passes in):
+Definitions (the ScanNet benchmark's, on the vertices the caller passes in: every vertex
+of the `_vh_clean_2` mesh on the benchmark protocol, the seen ones on `seen`):
 - Only the 20 benchmark classes (NYU40 ids in `SCANNET20_IDS`) are scored. A vertex
   whose ground-truth id is anything else (0 = unannotated, ceiling 22, other NYU40 ids)
   is ignored: it counts for no class, whatever was predicted there.
 - A predicted id outside the 20 (0, 22, ...) is never right: on a scored vertex of class
   c it is a false negative of c and a false positive of no class.
-- IoU_c = TP_c / (TP_c + FP_c + FN_c) over the scored vertices; NaN for a class with no
-  ground-truth vertex (whatever was predicted: such false positives already lower the
-  IoU of the classes whose vertices they took).
-- mIoU = mean of the IoUs that are not NaN ("over the classes present").
+- IoU_c = TP_c / (TP_c + FP_c + FN_c) over the scored vertices, a false positive of c
+  being a vertex of another of the 20 classes predicted c. A class predicted on such
+  vertices but absent from the ground truth scores 0; a class with neither ground truth
+  nor such a prediction is NaN.
+- mIoU = the mean of the 20 IoUs that are not NaN.
 
 Scenes are pooled by summing confusion matrices (as the benchmark does), not by
 averaging per-scene IoUs.
@@ -55,15 +57,16 @@ def confusion_matrix(gt_nyu40: np.ndarray, pred_nyu40: np.ndarray) -> np.ndarray
 
 @dataclass(frozen=True)
 class SemanticResult:
-    """iou: (20,) float in [0, 1], NaN for classes without ground truth; miou in [0, 1]
-    (NaN when no class is present); confusion: the (20, 21) counts it came from."""
+    """iou: (20,) float in [0, 1], NaN for classes with neither ground truth nor a false
+    positive; miou in [0, 1] (NaN when every class is); confusion: the (20, 21) counts
+    it came from."""
 
     iou: np.ndarray
     miou: float
     confusion: np.ndarray
 
     def per_class(self) -> dict[str, float]:
-        """{class name: IoU in percent} (NaN for absent classes)."""
+        """{class name: IoU in percent} (NaN for classes not scored)."""
         return {n: float(v) * 100 for n, v in zip(SCANNET20_NAMES, self.iou)}
 
 
@@ -77,7 +80,7 @@ def semantic_metrics(confusion: np.ndarray) -> SemanticResult:
     pred_count = conf[:, :NUM].sum(0).astype(np.float64)
     union = gt_count + pred_count - tp
     iou = np.full(NUM, np.nan)
-    present = gt_count > 0
+    present = union > 0
     iou[present] = tp[present] / union[present]
     miou = float(np.mean(iou[present])) if present.any() else float("nan")
     return SemanticResult(iou, miou, conf)

@@ -133,7 +133,8 @@ def test_split_instance_lowers_pq_and_ap_as_defined(gt):
     instances = mesh.instances.copy()
     instances[part_b] = new_id
     pred = as_prediction(mesh.replace(instances=instances), scores={new_id: 0.5})
-    metrics = evaluate_labels(pred, gt).metrics
+    # The seen protocol: only the seen vertices are scored.
+    metrics = evaluate_labels(pred, gt, EvalConfig(protocol="seen")).metrics
 
     iou_a = (members & seen & ~part_b).sum() / n_seen  # the larger part's IoU
     assert 0.55 < iou_a < 0.75 and all(abs(iou_a - t) > 1e-3 for t in AP_THRESHOLDS)
@@ -147,7 +148,8 @@ def test_split_instance_lowers_pq_and_ap_as_defined(gt):
     assert metrics["pq"] == pytest.approx((sum(others) + 100 * iou_a / 1.5)
                                           / (len(others) + 1))
     # AP: the larger part (score 0.9) is a true positive while IoU_a > t; the smaller
-    # part scores lower, so it costs nothing then; above IoU_a nothing is found (AP 0).
+    # part scores lower (or has under 100 vertices), so it costs nothing then; above
+    # IoU_a nothing is found (AP 0).
     ap = metrics["ap_per_class"][name]
     assert ap["ap50"] == 1.0 and ap["ap25"] == 1.0
     assert ap["ap"] == pytest.approx(np.mean([t < iou_a for t in AP_THRESHOLDS]))

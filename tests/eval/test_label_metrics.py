@@ -49,6 +49,25 @@ def test_semantic_non_benchmark_prediction_is_wrong():
     assert res.iou[0] == pytest.approx(0.5)  # TP 2 / (TP 2 + FN 2)
 
 
+def test_semantic_class_predicted_but_absent_scores_zero():
+    # 10 wall and 10 chair vertices; 2 of the wall's predicted table (absent from the
+    # ground truth), 3 ceiling vertices predicted table too (not scored).
+    gt = np.array([WALL] * 10 + [CHAIR] * 10 + [CEILING] * 3)
+    pred = gt.copy()
+    pred[:2] = TABLE
+    pred[-3:] = TABLE
+    res = semantic_metrics(confusion_matrix(gt, pred))
+    per = res.per_class()
+    # wall 8 / (8 + 0 + 2); chair 1; table 0 / (0 + 2 + 0) = 0, and it counts in the mean.
+    assert per["wall"] == pytest.approx(80.0) and per["chair"] == 100.0
+    assert per["table"] == 0.0
+    assert res.miou == pytest.approx((0.8 + 1.0 + 0.0) / 3)
+    # A class predicted only on vertices no class claims (ceiling) is not scored.
+    pred = gt.copy()
+    pred[-3:] = TABLE
+    assert math.isnan(semantic_metrics(confusion_matrix(gt, pred)).per_class()["table"])
+
+
 def test_semantic_iou_counts_false_positives():
     gt = np.array([WALL] * 6 + [CHAIR] * 4)
     pred = np.array([WALL] * 4 + [CHAIR] * 6)
@@ -61,21 +80,29 @@ def test_semantic_iou_counts_false_positives():
 # ----------------------------------------------------------------------------- AP
 
 
+def test_benchmark_thresholds():
+    # np.arange(0.5, 0.95, 0.05): nine thresholds, 0.50 ... 0.90, no 0.95.
+    assert len(AP_THRESHOLDS) == 9
+    assert AP_THRESHOLDS[0] == 0.5 and AP_THRESHOLDS[-1] == pytest.approx(0.9)
+
+
 def test_average_precision_curves():
     # One TP at the top: precision 1 up to recall 1.
-    assert average_precision(np.array([0.9]), np.array([True]), 1) == pytest.approx(1.0)
+    assert average_precision(np.array([0.9]), np.array([True]), 0) == pytest.approx(1.0)
     # An FP ranked first: (0, 1) -> (0, 0) -> (1, 0.5); trapezoid area 0.25.
-    assert average_precision(np.array([0.9, 0.5]), np.array([False, True]), 1) == \
+    assert average_precision(np.array([0.9, 0.5]), np.array([False, True]), 0) == \
         pytest.approx(0.25)
     # An FP ranked after the TP costs nothing.
-    assert average_precision(np.array([0.9, 0.5]), np.array([True, False]), 1) == 1.0
-    # Half the ground truth found: (0, 1) -> (0.5, 1).
-    assert average_precision(np.array([0.9]), np.array([True]), 2) == pytest.approx(0.5)
+    assert average_precision(np.array([0.9, 0.5]), np.array([True, False]), 0) == 1.0
+    # Half the ground truth found (one missed): (0, 1) -> (0.5, 1).
+    assert average_precision(np.array([0.9]), np.array([True]), 1) == pytest.approx(0.5)
     # Equal scores form one operating point: (0, 1) -> (1, 0.5).
-    assert average_precision(np.array([0.7, 0.7]), np.array([False, True]), 1) == \
+    assert average_precision(np.array([0.7, 0.7]), np.array([False, True]), 0) == \
         pytest.approx(0.75)
     assert average_precision(np.zeros(0), np.zeros(0, bool), 3) == 0.0
-    assert math.isnan(average_precision(np.array([0.9]), np.array([False]), 0))
+    assert math.isnan(average_precision(np.zeros(0), np.zeros(0, bool), 0))
+    with pytest.raises(ValueError, match="differ in shape"):
+        average_precision(np.zeros(2), np.zeros(3, bool), 0)
 
 
 def _two_chairs():
@@ -171,6 +198,67 @@ def test_instance_scenes_pool_into_one_curve():
     p = [1, 0, 0, 1 / 3, 0.5, 0.6]
     expected = sum((r[i] - r[i - 1]) * (p[i] + p[i - 1]) / 2 for i in range(1, 6))
     assert pooled.ap50 == pytest.approx(expected)
+
+
+def _chair_and_wall(chair: int = 200, wall: int = 300):
+    """A chair of `chair` vertices (instance 1) then a wall of `wall` vertices."""
+    labels = np.array([CHAIR] * chair + [WALL] * wall)
+    inst = np.array([1] * chair + [0] * wall)
+    return labels, inst
+
+
+def test_instance_mask_under_100_vertices_is_dropped():
+    labels, inst = _chair_and_wall()
+    info = {1: (CHAIR, 0.5), 2: (CHAIR, 0.9)}
+    # Prediction 2, the most confident: 50 chair vertices and 50 wall vertices, 100 in
+    # all. Its IoU with the chair is 50 / 250 and its void share 0.5 is not above 0.5:
+    # an FP ranked first. Prediction 1, the other 150 chair vertices, matches (IoU
+    # 0.75): (0, 1) (0, 0) (1, 1/2) at 0.5, area 1/4.
+    pred = inst.copy()
+    pred[:50] = 2
+    pred[200:250] = 2
+    res = instance_metrics([instance_scene_stats(labels, inst, pred, info)])
+    assert res.ap50 == pytest.approx(0.25)
+    # One wall vertex fewer: 99 vertices, dropped before anything else; AP50 1.
+    pred[249] = 0
+    res = instance_metrics([instance_scene_stats(labels, inst, pred, info)])
+    assert res.ap50 == 1.0
+    # A mask of 100 vertices wholly on the wall: kept, but with a void share of 1 it is
+    # left out of the curve, not an FP.
+    pred = inst.copy()
+    pred[200:300] = 2
+    assert instance_metrics([instance_scene_stats(labels, inst, pred, info)]).ap50 == 1.0
+    # The class's only prediction under 100 vertices: ground truth and no prediction,
+    # AP 0.
+    pred = np.zeros_like(inst)
+    pred[:99] = 1
+    res = instance_metrics([instance_scene_stats(labels, inst, pred, {1: (CHAIR, 0.9)})])
+    assert (res.ap, res.ap50, res.ap25) == (0.0, 0.0, 0.0)
+
+
+def test_instance_prediction_spilling_onto_the_wall():
+    labels, inst = _chair_and_wall()
+    # The whole chair (200) plus 100 wall vertices: IoU 200 / (200 + 300 - 200) = 2/3
+    # with the whole predicted mask, so it matches at 0.5, 0.55, 0.6, 0.65 and misses
+    # at 0.7 ... 0.9 (where it is an FP: its wall share 1/3 is not above t).
+    pred = inst.copy()
+    pred[200:300] = 1
+    res = instance_metrics([instance_scene_stats(labels, inst, pred, {1: (CHAIR, 0.8)})])
+    assert res.ap == pytest.approx(4 / 9)
+    assert res.ap50 == 1.0 and res.ap25 == 1.0
+
+
+def test_instance_iou_exactly_090_and_095():
+    labels, inst = _chair_and_wall()
+    # 180 of the chair's 200 vertices: IoU 0.9 exactly, not above the 0.90 threshold.
+    pred = np.zeros_like(inst)
+    pred[:180] = 1
+    res = instance_metrics([instance_scene_stats(labels, inst, pred, {1: (CHAIR, 0.8)})])
+    assert res.ap == pytest.approx(8 / 9)
+    # 190 of 200: IoU 0.95 passes every one of the nine thresholds.
+    pred[:190] = 1
+    res = instance_metrics([instance_scene_stats(labels, inst, pred, {1: (CHAIR, 0.8)})])
+    assert res.ap == 1.0
 
 
 def test_instance_rejects_unknown_ids():
