@@ -52,7 +52,7 @@ def _run_demo(args: argparse.Namespace) -> int:
     print(f"scene:   {result.scene_dir} ({s['frames']} frames, {s['keyframes']} keyframes, "
           f"{s['fragments']} fragments)")
     print(f"outputs: {out}/ (mesh.ply, instances.json, scannet/, poses.txt, summary.json, "
-          f"metrics.json, recording.rrd, recording.mcap)")
+          f"metrics.json, metrics_seen.json, recording.rrd, recording.mcap)")
     print(f"time:    scene {t['scene_s']:.0f} s, pipeline {t['run_s']:.0f} s "
           f"({s['keyframes_per_s']:.2f} keyframes/s), evaluation {t['eval_s']:.0f} s")
     print()

@@ -637,12 +637,13 @@ class DemoConfig:
 
 @dataclass
 class DemoResult:
-    """The demo's run, its scene and its metrics (a `metrics.json` row)."""
+    """The demo's run, its scene and its metrics: {protocol: its `metrics.json` row},
+    for the benchmark protocol (`metrics.json`) and the seen one (`metrics_seen.json`)."""
 
     run: RunSummary
     scene_dir: Path
-    metrics: dict[str, Any]
-    metrics_path: Path
+    metrics: dict[str, dict[str, Any]]
+    metrics_paths: dict[str, Path]
     seconds: dict[str, float]
 
 
@@ -699,27 +700,43 @@ def demo(config: DemoConfig, say: Any = None) -> DemoResult:
     seconds["run_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     say("evaluating against the scene's ground truth")
-    eval_config = EvalConfig()
-    try:
-        evaluations, pooled = evaluate_many([(out, scene)], eval_config)
-    except EvalInputError as err:
-        raise RunError(str(err)) from None
-    metrics_path = write_metrics(out / "metrics.json", evaluations, pooled, eval_config)
+    # The walk sees about half of the room's surfaces: the seen protocol scores what it
+    # could have reconstructed, the benchmark protocol the whole room.
+    rows, paths = {}, {}
+    for protocol, name in (("benchmark", "metrics.json"), ("seen", "metrics_seen.json")):
+        eval_config = EvalConfig(protocol=protocol)
+        try:
+            evaluations, pooled = evaluate_many([(out, scene)], eval_config)
+        except EvalInputError as err:
+            raise RunError(str(err)) from None
+        paths[protocol] = write_metrics(out / name, evaluations, pooled, eval_config)
+        rows[protocol] = evaluations[0].row
     seconds["eval_s"] = time.perf_counter() - t0
-    return DemoResult(summary, scene, evaluations[0].row, metrics_path, seconds)
+    return DemoResult(summary, scene, rows, paths, seconds)
 
 
-def metrics_line(row: dict[str, Any]) -> str:
-    """The demo's table: F-score, mIoU, AP50, PQ (and the geometry behind F)."""
-    def fmt(key: str, spec: str) -> str:
+def metrics_line(rows: dict[str, dict[str, Any]]) -> str:
+    """The demo's table: one line per label protocol ({protocol: metrics row}) with
+    F-score (and the precision and recall behind it), mIoU, AP50 and PQ."""
+    def fmt(row: dict[str, Any], key: str, spec: str) -> str:
         v = row.get(key)
         return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) \
             else spec.format(v)
 
-    cols = [("F-score", fmt("fscore", "{:.3f}")), ("Prec", fmt("precision", "{:.3f}")),
-            ("Rec", fmt("recall", "{:.3f}")), ("mIoU", fmt("miou", "{:.1f}")),
-            ("AP50", fmt("ap50", "{:.3f}")), ("PQ", fmt("pq", "{:.1f}"))]
-    widths = [max(len(h), len(v)) for h, v in cols]
-    head = "  ".join(h.rjust(w) for (h, _), w in zip(cols, widths))
-    body = "  ".join(v.rjust(w) for (_, v), w in zip(cols, widths))
-    return f"{head}\n{body}\n(mIoU, PQ in percent; F-score at 5 cm)"
+    keys = [("F-score", "fscore", "{:.3f}"), ("Prec", "precision", "{:.3f}"),
+            ("Rec", "recall", "{:.3f}"), ("mIoU", "miou", "{:.1f}"),
+            ("AP50", "ap50", "{:.3f}"), ("PQ", "pq", "{:.1f}")]
+    header = ["protocol", *(h for h, _, _ in keys)]
+    body = [[protocol, *(fmt(row, k, spec) for _, k, spec in keys)]
+            for protocol, row in rows.items()]
+    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
+
+    def line(cells: list[str]) -> str:
+        return "  ".join([cells[0].ljust(widths[0]),
+                          *(c.rjust(w) for c, w in zip(cells[1:], widths[1:]))])
+
+    head = line(header)
+    body_text = "\n".join(line(r) for r in body)
+    return (f"{head}\n{body_text}\n(mIoU, PQ in percent; F-score at 5 cm, Atlas protocol; "
+            f"labels on every ground-truth vertex (benchmark) or on those the walk saw "
+            f"(seen))")

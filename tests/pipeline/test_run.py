@@ -363,13 +363,18 @@ def test_demo_generates_runs_scores_and_says_where(checkpoint, tmp_path, capsys,
     scene = out / "scene" / "scene0000_00"
     assert (scene / "scene.json").is_file() and (scene / "video.mp4").is_file()
     for name in ("mesh.ply", "instances.json", "summary.json", "metrics.json",
-                 "recording.rrd", "recording.mcap"):
+                 "metrics_seen.json", "recording.rrd", "recording.mcap"):
         assert (out / name).is_file(), name
     assert str(out) in text and f"rerun {out / 'recording.rrd'}" in text
-    header = next(line for line in text.splitlines() if "F-score" in line)
-    assert header.split() == ["F-score", "Prec", "Rec", "mIoU", "AP50", "PQ"]
+    lines = text.splitlines()
+    at = next(i for i, line in enumerate(lines) if "F-score" in line)
+    assert lines[at].split() == ["protocol", "F-score", "Prec", "Rec", "mIoU", "AP50", "PQ"]
+    assert lines[at + 1].split()[0] == "benchmark" and lines[at + 2].split()[0] == "seen"
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"fscore", "miou", "ap50", "pq"} <= set(metrics)
+    assert metrics["protocol"] == "benchmark"
+    seen = json.loads((out / "metrics_seen.json").read_text())
+    assert seen["protocol"] == "seen" and seen["fscore"] == metrics["fscore"]
 
 
 def test_demo_without_shipped_weights_fails_before_generating(tmp_path, capsys, monkeypatch):
