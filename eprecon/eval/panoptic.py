@@ -1,6 +1,8 @@
 """Panoptic quality (Kirillov et al., "Panoptic Segmentation", CVPR 2019) on mesh vertices.
 
-Segments are sets of ground-truth vertices (the caller transfers predictions onto them):
+Segments are sets of ground-truth vertices: the caller transfers predictions onto them
+and passes the protocol's vertices (every vertex on the benchmark protocol, the seen ones
+on `seen`; `eprecon.eval.evaluate`):
 
 - Ground truth: each thing instance (thing label, instance id > 0) is one segment of the
   instance's class (its most common label); the vertices labelled wall form one segment,
