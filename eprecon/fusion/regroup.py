@@ -4,9 +4,9 @@ thing voxels (beyond the paper).
 The paper builds instances fragment by fragment: each fragment's mask queries give
 fragment-local instances, merged into the scene's by same-class voxel IoU
 (`eprecon.fusion.scene`). With the shipped network that yields no usable object (measured
-on 6 validation rooms: AP50 0.00; the queries were trained on the poor geometry of
-session 4, and a fragment sees only part of an object). The fused scene, though, holds
-every object whole. So when the sequence ends, the scene's thing voxels (a class that is
+on 6 validation rooms: AP50 0.00; the queries were trained on the early, poor geometry,
+and a fragment sees only part of an object). The fused scene, though, holds every object
+whole. So when the sequence ends, the scene's thing voxels (a class that is
 not wall or floor) are split into connected components (6-connected by default),
 whatever their classes; each component of at least `min_voxels` voxels becomes one
 instance and takes the most common class of its voxels. The voxels keep their own
@@ -139,7 +139,7 @@ def absorb_islands(state: SceneState, max_voxels: int, rounds: int = 2) -> Scene
     so that islands that merged in the first can still go. A voxel's class comes from
     the views that saw it, so a patch of a few dozen voxels of another class inside an
     object is far more often a mislabelled part of it than an object of its own.
-    Measured on 18 unseen rooms (session 14, shipped network, instances as the defaults
+    Measured on 18 unseen rooms (2026-12-18, the shipped network, instances as the defaults
     give them): islands under 100 voxels gave mIoU 40.6 -> 41.0 with refined classes and
     33.4 -> 36.0 without the refiner; under 50, 40.5; under 200, 40.9.
 

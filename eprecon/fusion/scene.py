@@ -115,7 +115,7 @@ class SceneConfig:
             instances stay (the paper). None (default): `REGROUP_MIN_VOXELS_BY_CLASS`
             (1000) when the components are of one class (refined classes, see
             `regroup_by_class`), else `REGROUP_MIN_VOXELS` (200). Measured on 18 unseen
-            rooms (session 14, refined classes, 26 neighbours, `island_max_voxels` 100):
+            rooms (2026-12-18, refined classes, 26 neighbours, `island_max_voxels` 100):
             200 -> 1000 gave PQ 25.1 -> 30.9, AP50 0.397 -> 0.367: small components are
             mostly pieces of objects (on 8 of those rooms, of the components of 200
             voxels or more, 6 of the 37 that matched an object were under 1000 voxels,
@@ -123,7 +123,7 @@ class SceneConfig:
             classes (6 neighbours, no islands) 1000 lowered PQ 19.2 -> 18.1.
         regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26; None
             (default): 26 for components of one class, else 6. Measured on 18 unseen
-            rooms (session 14, 1000 voxels): of one class (islands 100) 6 gave PQ 27.7
+            rooms (2026-12-18, 1000 voxels): of one class (islands 100) 6 gave PQ 27.7
             and AP50 0.318, 26 PQ 30.9 and AP50 0.367 (an object's parts that touch only
             at an edge join); of any class (no refiner, no islands) 6 gave PQ 18.1 and
             AP50 0.154, 26 PQ 14.4 and 0.117 (touching objects of different classes
@@ -131,7 +131,7 @@ class SceneConfig:
         regroup_by_class: whether those components join voxels of one class only (True)
             or thing voxels of any class (False); None (default): of one class when the
             classes were refined (`refine_classes` and a model with a refiner), else of
-            any. Measured on 6 validation rooms (session 11, 80 voxels a component): with
+            any. Measured on 6 validation rooms (2026-12-18, 80 voxels a component): with
             the cue network's classes one class only gave AP50 0.186 -> 0.189 but PQ
             14.0 -> 7.8 (noisy classes break objects into pieces); with refined classes
             AP50 0.151 -> 0.297 and PQ 15.5 -> 14.6 (touching objects of different
@@ -148,7 +148,7 @@ class SceneConfig:
         vote_classes: at the end of a sequence, first of all, each voxel takes the class
             of its summed class probabilities (`SceneState.class_votes`) instead of the
             newest fragment's (`eprecon.fusion.regroup.vote_classes`; voxels no fragment
-            gave probabilities keep theirs). Measured on 6 validation rooms (session 12):
+            gave probabilities keep theirs). Measured on 6 validation rooms (2026-12-18):
             voxel mIoU of the cue network's classes 20.1 (newest fragment) -> 21.5; with
             the shipped refiner after them, benchmark mIoU 25.8 -> 26.7, AP50 0.297 ->
             0.294, PQ 16.3 -> 16.0.

@@ -1,12 +1,12 @@
 """Depth of a keyframe from its neighbouring video frames: a plane sweep with ZNCC.
 
 Beyond the paper. The network's depth cues are learnt from 33 generated rooms and do not
-generalise (measured in session 7: log-depth L1 0.22-0.25 on held-out rooms, a constant
+generalise (measured 2026-12-17: log-depth L1 0.22-0.25 on held-out rooms, a constant
 2 m scoring 0.25), while the reconstruction, handed a good depth map, reaches F 0.75
-(session 7, depth images). The frames between keyframes are a stereo rig that is already
+(with the rooms' depth images). The frames between keyframes are a stereo rig that is already
 there: the keyframes pan ~15 degrees apart, but neighbouring frames overlap almost
 entirely with a baseline of several centimetres. Measured on the two validation rooms
-(60 x 80, 48 planes, two frames either side, session 8): 88-92 % of the pixels get a
+(60 x 80, 48 planes, two frames either side, 2026-12-17): 88-92 % of the pixels get a
 depth, and of those 95-96 % are within 25 % (median error 2 %; the learnt head: 69 %
 within 25 %). Frames on both sides matter: with past frames only, the image's leading
 edge (where new content enters a panning view) has no match (log-depth L1 0.35 against

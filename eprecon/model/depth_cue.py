@@ -6,7 +6,7 @@ implies, averaged over the views that see it. An extension beyond the paper, off
 Why: the paper's back-projection gives a voxel the mean of its views' features, and the 3D
 network must infer from that mean where along each ray the surface lies. With an
 ImageNet-pretrained backbone and days of GPU training that works; with a backbone trained
-from scratch in a CPU session it does not (measured on held-out rooms: occupancy AUC
+from scratch in a few CPU hours it does not (measured on held-out rooms: occupancy AUC
 0.66-0.69 at every level, the fine TSDF ~0.45 wherever the truth is 1). A view's depth map
 says directly where its rays end, and depth is a dense 2D target (every pixel of every
 view supervises the backbone), which trains in minutes where the 3D losses take hours.

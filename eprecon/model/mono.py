@@ -3,7 +3,7 @@
 Beyond the paper (`ModelConfig.mono`, off in the `paper` preset). The depth cue
 (`eprecon.model.depth_cue`) and the semantic cue (`eprecon.model.semantic_cue`) began as
 small heads on the main backbone's stride-4 features. Measured on a validation room
-(session 7): the reconstruction's occupancy AUC is 0.71 / 0.60 / 0.78 at the three levels,
+(2026-12-17): the reconstruction's occupancy AUC is 0.71 / 0.60 / 0.78 at the three levels,
 and the TSDF that ground-truth depth implies separates occupied from free voxels with AUC
 0.91 / 0.88 / 0.90, but the head's depth (log-depth L1 0.21) only with 0.62 / 0.53 / 0.55.
 The cue is where the geometry is, and its quality is the depth map's. Trained from
@@ -118,8 +118,8 @@ class MonoNet(nn.Module):
                     for flip in ((False, True) if cfg.test_flip else (False,))]
         if len(runs) == 1 and runs[0] == (cfg.image_size, False):
             return self._heads(_resized(images, cfg.image_size))
-        # Test-time augmentation. Measured on 2D views of 17 rooms no weight saw (session
-        # 15): scales 0.83 / 1 / 1.2 with mirroring raised the 2D mIoU by 2.3-3.3 points;
+        # Test-time augmentation. Measured on 2D views of 17 rooms no weight saw
+        # (2026-12-18): scales 0.83 / 1 / 1.2 with mirroring raised the 2D mIoU by 2.3-3.3 points;
         # the network errs differently at each scale and side, and the mean of its
         # log-probabilities keeps what they agree on.
         # The stride-4 grid of `image_size` (two stride-2 convolutions, padded: ceil).

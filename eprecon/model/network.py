@@ -277,7 +277,7 @@ class EPRecon(nn.Module):
             raise ValueError(f"sensor depth of shape {tuple(sensor.shape)} for predicted "
                              f"depth maps of {tuple(depth_m.shape)}")
         # Holes stay unknown (0): the cue's prediction there measured worse than nothing
-        # with plane-sweep depth (session 8, val F 0.464 -> 0.51).
+        # with plane-sweep depth (validation F 0.464 with it, 0.51 without).
         return torch.where(sensor > MIN_DEPTH_M, sensor, torch.zeros_like(sensor)), True
 
     def view_depth(self, features: list[Tensor], images: Tensor | None = None

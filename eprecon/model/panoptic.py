@@ -535,7 +535,7 @@ def component_instances(coords: Tensor, semantic: Tensor, instance: Tensor,
     of one thing class (`by_class`), or of any thing classes, each component then taking
     the most common class of its voxels (and its voxels that class: a segment has one).
 
-    Why: the Hungarian-matched queries of a head trained in a CPU session rarely reach
+    Why: the Hungarian-matched queries of a head trained for a few CPU hours rarely reach
     the score threshold (measured: no instance at all on held-out rooms), while the
     per-voxel classes are dense; a class's connected voxels are the classic stand-in for
     an object (as bottom-up 3D instance methods start from). Query instances keep

@@ -4,7 +4,7 @@
   24 / 40 / 80, recon channels 96 / 48 / 24, 80 queries, 6 decoder blocks, hidden 48).
 - `cpu`: the preset we ship, sized to train on a 2-core CPU and run in real time there.
   Changes from `paper`, and why: images at 320 x 240 (the backbone's cost is ~4x lower and
-  decides whether training fits a session; anchors.md: 0.3 s vs 2.0 s per step); recon
+  decides whether training fits a few CPU hours: 0.3 s vs 2.0 s per step); recon
   channels 48 / 24 / 16 (the fine level's sparse convs dominate inference); 40 queries
   and 3 decoder blocks, one per scale (a room fragment holds far fewer than 80 segments,
   and the fine-scale masked attention is the head's main cost); 16 similarity channels
@@ -16,10 +16,10 @@
   unobserved voxels, as empty (`ReconConfig.unobserved_as_empty`: fewer voxels behind
   walls, so fewer children); an auxiliary per-voxel semantic head whose classes label the
   voxels (`PanopticConfig.semantic_weight` / `semantic_from`: the set loss alone trains
-  the voxel features too slowly for a session's training); a depth cue, beyond the paper
+  the voxel features too slowly for a few CPU hours of training); a depth cue, beyond the paper
   (`ReconConfig.depth_cue`, `eprecon.model.depth_cue`: per-view depth from a small head on
   the stride-4 features, supervised by the training set's depth images, gives each voxel
-  the TSDF the views' depths imply; a backbone trained from scratch in a session does not
+  the TSDF the views' depths imply; a backbone trained from scratch in a few CPU hours does not
   learn geometry from the 3D losses alone); a semantic cue, beyond the paper
   (`PanopticConfig.semantic_cue`, `eprecon.model.semantic_cue`: per-pixel classes from a
   small head on the stride-4 features, supervised by the training set's label images,
@@ -27,19 +27,19 @@
   semantic head's logits: with the 3D losses alone the head labelled almost every voxel
   wall or floor, mIoU 1.6 on held-out rooms); instances also from connected components
   of one thing class among the voxels no query claims (`component_min_voxels`: the
-  queries, trained in a session, gave no instance at all on held-out rooms); both
+  queries, trained for a few CPU hours, gave no instance at all on held-out rooms); both
   semantic losses class-balanced (`semantic_balance` 0.5: with plain cross-entropy the
   heads learn walls and floor only); the semantic cue's image head also reads the
   stride-16 features (`semantic_cue_context`, zero-initialised: the stride-4 map's
-  receptive field is smaller than a chair; no gain measured yet: session 6's head-only
-  run, 600 steps on frozen features, val 2D mIoU 5.9 -> 6.9, 3D mIoU unchanged); at
+  receptive field is smaller than a chair; no gain measured: a head-only
+  run of 600 steps on frozen features, val 2D mIoU 5.9 -> 6.9, 3D mIoU unchanged); at
   inference a voxel passes children only where its own predicted |TSDF| is below 0.54
   (coarse) / 0.6 (medium) of its truncation (`ReconConfig.child_max_abs_tsdf`: a coarse
   voxel whose TSDF puts the surface more than 26 cm away cannot hold the medium level's
   12 cm band; the medium limit is tighter than its geometric bound, 0.79, chosen on a
-  validation room at the same F-score; on session 5's weights the fine voxels a fragment
-  fell from ~64k to 31-45k, 3.1 s -> 1.6-1.8 s); the semantic cue's classes come from a
-  separate small image network (`mono`, `eprecon.model.mono`: MnasNet-0.5 FPN at
+  validation room at the same F-score; on the semantic-cue weights of 2026-12-17 the fine
+  voxels a fragment fell from ~64k to 31-45k, 3.1 s -> 1.6-1.8 s); the semantic cue's
+  classes come from a separate small image network (`mono`, `eprecon.model.mono`: MnasNet-0.5 FPN at
   180 x 240, trained on single views' label images, `eprecon train --stage mono`; the
   main backbone's head labelled only walls and floor), whose depth head is left out
   (trained on the same views its depth did not generalise: validation log-depth L1
@@ -49,7 +49,7 @@
   measured depth votes in every level's occupancy (`sensor_cue_gain`) and every
   level's TSDF moves 3/4 of the way to the one it implies (`sensor_tsdf_weight`): the
   trained levels barely read the depth cue, so without the vote a perfect depth changes
-  little. Both were chosen on the validation rooms (session 8: plane-sweep depth, F 0.51
+  little. Both were chosen on the validation rooms (2026-12-17: plane-sweep depth, F 0.51
   without the TSDF blend, 0.659 with it at the fine level alone; gains (32, 64, 8)
   0.659, (16, 32, 8) 0.664, (8, 16, 8) 0.669, (4, 8, 8) 0.613; with the depth images,
   (32, 64, 4) 0.873 and (8, 16, 8) 0.864); the blend at the coarse and medium levels

@@ -131,11 +131,11 @@ class ReconConfig:
             there (`depth_cue_features`) and band the level's occupancy band: the
             sensor's own vote, occupied where the views' depths put the surface within
             the band. None (or 0): none. Predicted depth never votes (its vote did not
-            separate occupied from free voxels better than the network: session 7). Not a
-            weight: a knob chosen on validation rooms, as the thresholds are.
+            separate occupied from free voxels better than the network's own, measured
+            2026-12-17). Not a weight: a knob chosen on validation rooms, as the thresholds are.
         sensor_tsdf_weight: per level, with measured depth, the level's TSDF becomes
             `(1 - w) * tsdf + w * m` where some view knows the voxel's depth
-            (`blend_cue_tsdf`): the trained TSDF heads ignore the cue (session 7), and the
+            (`blend_cue_tsdf`): the trained TSDF heads ignore the cue (measured 2026-12-17), and the
             mesh's surface lies where the fine TSDF crosses zero. None: unchanged.
     """
 

@@ -12,10 +12,11 @@ one below it (`column_cells` wide, `column_height_cells` tall); its height above
 floor, its TSDF normal, its horizontal distance from the edge of the scene's extent and
 its TSDF. It predicts the voxel's class again.
 
-Why these and not more: in a prototype on 6 validation rooms (session 9's classes),
+Why these and not more: in a prototype on 6 validation rooms (the cue network's classes
+of 2026-12-17),
 adding boxes 15 and 31 cells wide and no dropout let the MLP memorise the training rooms
 (training loss 0.12, validation voxel mIoU 19.4) where this set with dropout reached
-22.0 (16.5 before it); see `weights/README.md`, session 11.
+22.0 (16.5 before it); see `docs/findings.md`.
 
     feats = refiner_features(coords, tsdf, semantic, 0.04, floor_z, RefinerConfig())
     logits = SceneRefiner(RefinerConfig())(feats)       # (V, 20)
@@ -255,7 +256,7 @@ def join_refiners(refiners: list[SceneRefiner]) -> SceneRefiner:
 
     Why: a refiner trained on the scenes its network reconstructs of its own training
     rooms learns from classes cleaner than new rooms give, one trained on rooms the
-    network never saw learns their errors but from fewer rooms; measured in session 15,
+    network never saw learns their errors but from fewer rooms; measured 2026-12-18,
     the mean of the two beat either alone on 12 unseen rooms.
 
     Raises:

@@ -5,7 +5,7 @@ paper, off in the `paper` preset (`PanopticConfig.semantic_cue`).
 
 Why: the panoptic head learns classes from 3D losses on the occupied fine voxels of a
 fragment (a few thousand voxels a step, one Hungarian-matched mask per segment); trained
-from scratch in a CPU session it labels nearly every voxel "wall" or "floor" (measured:
+from scratch in a few CPU hours it labels nearly every voxel "wall" or "floor" (measured:
 mIoU 1.6 on held-out rooms). Label images are a dense 2D target: every pixel of every view
 supervises the backbone, as the depth images do for `depth_cue`. The voxel head still
 decides: its logits get the views' log-probabilities added (a product of experts with a
@@ -140,7 +140,7 @@ def balanced_cross_entropy(logits: Tensor, target: Tensor, power: float = 0.5,
     """Cross-entropy with each class weighted by (its count in `target`) ** -power.
 
     Why: walls and floor cover most pixels and voxels of a room; with plain cross-entropy
-    a head trained in a session predicts only those two (measured: the semantic cue's
+    a head trained for a few CPU hours predicts only those two (measured: the semantic cue's
     head after 620 steps, IoU 0 for every other class on validation rooms), and mIoU
     averages over classes. power 0 is plain cross-entropy, 1 equalises the classes.
 

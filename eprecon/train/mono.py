@@ -83,7 +83,7 @@ class MonoTrainConfig:
             each get their own random colour (`segment_colours`), drawn anew every time
             the view is drawn. Our generator's materials carry no class information, yet
             a room keeps its materials in every view, so a network can learn a room's
-            colours instead of shapes (session 12: voxel mIoU 56 on its own training
+            colours instead of shapes (2026-12-18: voxel mIoU 56 on its own training
             rooms, 20 on new ones); recoloured views leave it only shape and shading.
         val_every, log_every, checkpoint_every: in steps (val_every 0: at the end only).
         val_frame_stride: validate on every this-many-th frame of the val scenes.

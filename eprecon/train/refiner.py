@@ -16,7 +16,7 @@ weight of `init` is written back unchanged.
                                               init="weights/eprecon_cpu.safetensors"))
 
 A network reconstructs its training rooms better than rooms it never saw: on its own 93
-training rooms the shipped cue network's classes reach a voxel mIoU of ~56 (session 12),
+training rooms the shipped cue network's classes reach a voxel mIoU of ~56 (2026-12-18),
 on validation rooms ~20, so a refiner trained on those scenes learns to trust classes
 that at test time are wrong. `scene_networks` names other networks for some training
 scenes (by folder-name prefix), e.g. an earlier cue network that never saw those rooms,

@@ -11,7 +11,7 @@ visibility (a render at every pose) is computed once per scene and kept by the c
 With several `fine_thresholds` the scenes are reconstructed once per threshold (the fine
 level's `fine_occ_threshold`, a knob on trained weights) and the figures of the threshold
 with the best mean F-score are returned, with that threshold as `fine_threshold`: a
-network trained with many negatives calls too little occupied at threshold 0 (session 5's:
+network trained with many negatives calls too little occupied at threshold 0 (measured 2026-12-17:
 F 0.009 at 0, 0.23 at -4 on a validation room), so a validation at 0 alone ranks
 checkpoints by noise. The trainer stores the chosen threshold in the best checkpoint's
 config.

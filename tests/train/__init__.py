@@ -1,4 +1,4 @@
-"""Training tests: a tiny generated dataset shared by all of them (made once per session).
+"""Training tests: a tiny generated dataset shared by all of them (made once per test run).
 
 Four 160 x 120 scenes of 24 frames with ground truth at 8 cm, a 16^3 FBV (1.28 m) and
 fragments of 3 keyframes, so that every scene has one or more fragments and the tiny
