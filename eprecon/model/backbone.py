@@ -1,4 +1,10 @@
-"""A MnasNet-style image backbone with a feature pyramid, features at strides 4 / 8 / 16.
+"""Image backbones with a feature pyramid, features at strides 4 / 8 / 16.
+
+Two encoders under one FPN (`BackboneConfig.encoder`):
+- "mnasnet": MnasNet-style, trained from scratch (below);
+- "efficientnet_lite0": the first 8 blocks of EfficientNet-Lite0 (`eprecon.model.efficientnet`),
+  whose outputs at strides 4 / 8 / 16 have MnasNet-1.0's channels (24 / 40 / 80), with
+  ImageNet weights from the registry (`load_pretrained_encoder`).
 
 MnasNet-1.0 (Tan et al., 2019) is what EPRecon and NeuralRecon use, ImageNet-pretrained;
 no weights can be downloaded here, so it is written out and trained from scratch. The
@@ -16,9 +22,19 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
+
+from eprecon.model.efficientnet import (
+    STRIDE_BLOCKS,
+    EfficientNetLite0,
+    Lite0Config,
+    LoadReport,
+    load_imagenet_weights,
+    normalize_imagenet,
+)
 
 # (expansion, out channels, repeats, first stride, kernel) of MnasNet-1.0's stages that
 # reach stride 16.
@@ -38,15 +54,26 @@ class BackboneConfig:
         repeats: blocks per stage (MnasNet-1.0: 3, 3, 3).
         norm: "batch" (as MnasNet) or "group" (batch-size independent: a fragment is one
             batch of 9 views, and statistics over 9 views of one room are poor).
+        encoder: "mnasnet" (the three fields above size it) or "efficientnet_lite0"
+            (fixed sizes, frozen ImageNet batch-norm statistics; the fields above are
+            not used).
     """
 
     width_mult: float = 1.0
     repeats: tuple[int, int, int] = (3, 3, 3)
     norm: str = "group"
+    encoder: Literal["mnasnet", "efficientnet_lite0"] = "mnasnet"
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ("mnasnet", "efficientnet_lite0"):
+            raise ValueError(f"BackboneConfig.encoder must be 'mnasnet' or "
+                             f"'efficientnet_lite0', got {self.encoder!r}")
 
     @property
     def channels(self) -> tuple[int, int, int]:
         """Output channels at strides 4, 8, 16."""
+        if self.encoder == "efficientnet_lite0":
+            return (24, 40, 80)
         return tuple(_round8(c * self.width_mult) for _, c, _, _, _ in _MNASNET_STAGES)
 
 
@@ -118,10 +145,7 @@ class MnasNetFPN(nn.Module):
             stages.append(nn.Sequential(*blocks))
             c_in = c_out
         self.stages = nn.ModuleList(stages)
-        c4, c8, c16 = config.channels
-        self.lateral = nn.ModuleList([nn.Conv2d(c4, c16, 1), nn.Conv2d(c8, c16, 1)])
-        self.smooth = nn.ModuleList([nn.Conv2d(c16, c4, 3, padding=1),
-                                     nn.Conv2d(c16, c8, 3, padding=1)])
+        self.lateral, self.smooth = _fpn_layers(config.channels)
         self.register_buffer("mean", torch.tensor(self._MEAN).view(1, 3, 1, 1),
                              persistent=False)
         self.register_buffer("std", torch.tensor(self._STD).view(1, 3, 1, 1), persistent=False)
@@ -134,12 +158,64 @@ class MnasNetFPN(nn.Module):
         f4 = self.stages[0](x)
         f8 = self.stages[1](f4)
         f16 = self.stages[2](f8)
-        top = f16
-        mid = self.lateral[1](f8) + nn.functional.interpolate(top, size=f8.shape[-2:],
-                                                              mode="nearest")
-        low = self.lateral[0](f4) + nn.functional.interpolate(mid, size=f4.shape[-2:],
-                                                              mode="nearest")
-        return [self.smooth[0](low), self.smooth[1](mid), top]
+        return _top_down(f4, f8, f16, self.lateral, self.smooth)
+
+
+def _fpn_layers(channels: tuple[int, int, int]) -> tuple[nn.ModuleList, nn.ModuleList]:
+    """The FPN's 1x1 laterals (strides 4 and 8 to the stride-16 width) and 3x3 smoothing
+    convolutions back to each level's width."""
+    c4, c8, c16 = channels
+    lateral = nn.ModuleList([nn.Conv2d(c4, c16, 1), nn.Conv2d(c8, c16, 1)])
+    smooth = nn.ModuleList([nn.Conv2d(c16, c4, 3, padding=1), nn.Conv2d(c16, c8, 3, padding=1)])
+    return lateral, smooth
+
+
+def _top_down(f4: Tensor, f8: Tensor, f16: Tensor, lateral: nn.ModuleList,
+              smooth: nn.ModuleList) -> list[Tensor]:
+    """FPN top-down pass: stride-16 context added to the stride-8 and stride-4 maps."""
+    mid = lateral[1](f8) + nn.functional.interpolate(f16, size=f8.shape[-2:], mode="nearest")
+    low = lateral[0](f4) + nn.functional.interpolate(mid, size=f4.shape[-2:], mode="nearest")
+    return [smooth[0](low), smooth[1](mid), f16]
+
+
+class EfficientLiteFPN(nn.Module):
+    """Images to features at strides 4, 8 and 16 with EfficientNet-Lite0's first 8 blocks.
+
+    forward(images: (V, 3, H, W) float, RGB in [0, 1]) -> [(V, 24, ceil(H/4), ceil(W/4)),
+    (V, 40, ceil(H/8), ceil(W/8)), (V, 80, ceil(H/16), ceil(W/16))], as `MnasNetFPN`.
+    """
+
+    def __init__(self, config: BackboneConfig = BackboneConfig(encoder="efficientnet_lite0")
+                 ) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = EfficientNetLite0(Lite0Config(num_blocks=STRIDE_BLOCKS[16] + 1,
+                                                     classifier=False))
+        self.lateral, self.smooth = _fpn_layers(config.channels)
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (V, 3, H, W), got {tuple(images.shape)}")
+        f4, f8, f16 = self.encoder.features(normalize_imagenet(images), (4, 8, 16))
+        return _top_down(f4, f8, f16, self.lateral, self.smooth)
+
+
+def build_backbone(config: BackboneConfig) -> nn.Module:
+    """The backbone `config.encoder` names (`MnasNetFPN` or `EfficientLiteFPN`)."""
+    if config.encoder == "efficientnet_lite0":
+        return EfficientLiteFPN(config)
+    return MnasNetFPN(config)
+
+
+def load_pretrained_encoder(backbone: nn.Module,
+                            state: Mapping[str, Tensor] | None = None) -> LoadReport | None:
+    """ImageNet weights into a backbone's encoder where it has them (`EfficientLiteFPN`:
+    every encoder tensor, from the installed registry package unless `state` is given);
+    None for a backbone without pretrained weights (`MnasNetFPN`). The FPN layers keep
+    their initial values."""
+    if isinstance(backbone, EfficientLiteFPN):
+        return load_imagenet_weights(backbone.encoder, state)
+    return None
 
 
 def torchvision_name(name: str) -> str | None:

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from eprecon.geometry.volume import VoxelGrid
-from eprecon.model.backbone import BackboneConfig, MnasNetFPN
+from eprecon.model.backbone import BackboneConfig, build_backbone
 from eprecon.model.depth_cue import MIN_DEPTH_M, DepthHead, depth_loss
 from eprecon.model.depth_prior import (
     DepthPrior,
@@ -179,7 +179,7 @@ class EPRecon(nn.Module):
     def __init__(self, config: ModelConfig = ModelConfig()) -> None:
         super().__init__()
         self.config = config
-        self.backbone = MnasNetFPN(config.backbone)
+        self.backbone = build_backbone(config.backbone)
         channels = config.backbone.channels
         coarse_factor = config.recon.level_factors[0]
         self.depth_prior = DepthPrior(channels, coarse_factor, config.depth_prior)

@@ -57,3 +57,32 @@ def test_torchvision_weight_mapping_round_trip():
     assert len(loaded) == len(state)
     for k in loaded:
         torch.testing.assert_close(dst.state_dict()[k], src.state_dict()[k])
+
+
+def test_efficientnet_lite0_encoder_shapes_weights_and_independence():
+    from eprecon.model.backbone import EfficientLiteFPN, build_backbone, load_pretrained_encoder
+
+    cfg = BackboneConfig(encoder="efficientnet_lite0")
+    m = build_backbone(cfg)
+    assert isinstance(m, EfficientLiteFPN) and cfg.channels == (24, 40, 80)
+    out = m(torch.rand(2, 3, 64, 96))
+    assert [tuple(o.shape) for o in out] == [(2, 24, 16, 24), (2, 40, 8, 12), (2, 80, 4, 6)]
+    out = m(torch.rand(1, 3, 50, 70))
+    assert [tuple(o.shape[-2:]) for o in out] == [(13, 18), (7, 9), (4, 5)]
+    report = load_pretrained_encoder(m)
+    # The first 8 blocks: every tensor of the encoder comes from ImageNet.
+    assert set(report.loaded) == set(m.encoder.state_dict())
+    assert load_pretrained_encoder(MnasNetFPN()) is None
+    # Frozen batch-norm statistics keep views independent, in training mode too.
+    m.train()
+    x = torch.rand(3, 3, 32, 48)
+    together = m(x)
+    alone = m(x[1:2])
+    for a, b in zip(together, alone):
+        # (ImageNet weights give larger activations: float round-off differs by batch size)
+        torch.testing.assert_close(a[1:2], b, atol=1e-4, rtol=1e-3)
+    sum(o.square().mean() for o in together).backward()
+    missing = [n for n, p in m.named_parameters() if p.grad is None]
+    assert missing == []
+    with pytest.raises(ValueError, match="encoder"):
+        BackboneConfig(encoder="resnet")
