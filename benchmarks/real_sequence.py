@@ -1,0 +1,154 @@
+"""A real sequence, monocular with given poses: `eprecon run` on it as a ScanNet folder and
+as a video + poses file, scored against its depth.
+
+Default input: `../shared/data/7scenes_redkitchen` (7-Scenes "redkitchen", Kinect v1, 100
+frames, +z up, floor at z = 0; its README says what is where; never part of the product).
+Per input it prints:
+
+- F-score, precision and recall at 5 cm (and Acc / Comp, cm) of the predicted mesh against
+  `gt_points.npz`, the surface its depth maps saw (0.1-3 m, one point per 2 cm cell). The
+  predicted surface is sampled 2 cm apart and culled to what the cameras saw within 3 m
+  (rendered at every pose, 5 cm tolerance), the Atlas / NeuralRecon protocol of
+  `eprecon eval`;
+- the keyframes' plane-sweep depth against the depth images (abs rel, delta < 1.25, the
+  share of depth pixels it covers), monocular: the depth images are only read to score;
+- the floor's share labelled floor: of the predicted mesh's surface within 5 cm of the
+  floor plane (z = 0), the fraction whose vertices carry the floor class.
+
+    python benchmarks/real_sequence.py [--data DIR] [--out out/real] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / \
+    "7scenes_redkitchen"
+FLOOR = 2  # NYU40 id
+
+
+def score_mesh(mesh, gt_points: np.ndarray, frames: list, threshold_m: float = 0.05
+               ) -> dict[str, float]:
+    """Atlas-protocol surface metrics of `mesh` against `gt_points` ((N, 3) metres), the
+    prediction culled to what the frames' cameras saw within 3 m."""
+    from eprecon.eval.geometry import sample_surface, surface_metrics, visible_points
+    from eprecon.eval.raycast import MeshRaycaster
+
+    points = sample_surface(mesh, 0.02, seed=0)
+    if points.shape[0] == 0:
+        return {"fscore": 0.0, "precision": 0.0, "recall": 0.0, "acc_cm": float("inf"),
+                "comp_cm": float("inf")}
+    caster = MeshRaycaster(mesh)
+    seen = np.zeros(len(points), bool)
+    for frame in frames:
+        k = frame.intrinsics
+        km = k.matrix().numpy().astype(np.float64)
+        depth = caster.render_depth(km, frame.world_from_cam, k.height, k.width)
+        todo = np.nonzero(~seen)[0]
+        hit = visible_points(points[todo], depth[None], km, frame.world_from_cam[None],
+                             max_depth_m=3.0, tolerance_m=0.05)
+        seen[todo[hit]] = True
+    return surface_metrics(points[seen], gt_points.astype(np.float64), threshold_m).to_dict()
+
+
+def floor_share(mesh, band_m: float = 0.05) -> float:
+    """Of the mesh's vertices within `band_m` of z = 0 (the floor), the share labelled
+    floor; NaN without such vertices."""
+    near = np.abs(mesh.vertices[:, 2]) < band_m
+    if not near.any() or mesh.labels is None:
+        return float("nan")
+    return float(np.mean(mesh.labels[near] == FLOOR))
+
+
+def keyframe_depth(scene_dir: Path) -> dict[str, float]:
+    """The plane sweep's depth at every keyframe (as `eprecon run` computes it, monocular)
+    against the sequence's depth images."""
+    from eprecon.data.readers import open_sequence
+    from eprecon.eval.depth import DepthAccumulator
+    from eprecon.inference import (
+        InferenceConfig,
+        keyframe_windows,
+        views_of_reader,
+        with_plane_sweep_depth,
+    )
+
+    config = InferenceConfig()
+    views = views_of_reader(open_sequence(scene_dir, load_depth=False))
+    windows = with_plane_sweep_depth(views, keyframe_windows(views, config), config.mvs)
+    truth = {f.index: f.depth_m for f in open_sequence(scene_dir, load_depth=True)}
+    acc = DepthAccumulator()
+    import cv2
+
+    for window in windows:
+        for view in window:
+            gt = truth.get(view.index)
+            if gt is None or view.depth_m is None:
+                continue
+            pred = np.asarray(view.depth_m, dtype=np.float32)
+            if pred.shape != gt.shape:
+                pred = cv2.resize(pred, (gt.shape[1], gt.shape[0]),
+                                  interpolation=cv2.INTER_NEAREST)
+            acc.add(pred, gt)
+    return acc.result()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--out", type=Path, default=Path("out/real"))
+    parser.add_argument("--threads", default="2")
+    parser.add_argument("--checkpoint", default=None)
+    args = parser.parse_args(argv)
+
+    from eprecon.data.readers import open_sequence
+    from eprecon.geometry.ply import read_ply
+    from pipeline.cli import main as cli
+
+    data = args.data
+    scene = next(p for p in sorted(data.iterdir()) if (p / "color").is_dir())
+    gt_points = np.load(data / "gt_points.npz")["points"]
+    frames = list(open_sequence(scene, load_depth=False))
+    common = ["--threads", args.threads] + (["--checkpoint", args.checkpoint]
+                                            if args.checkpoint else [])
+    inputs = {
+        "folder": [str(scene)],
+        "video": [str(data / "video.mp4"), "--poses", str(data / "poses.txt"),
+                  "--intrinsics", str(data / "intrinsics.txt")],
+    }
+    rows = {}
+    for name, given in inputs.items():
+        out = args.out / name
+        t0 = time.perf_counter()
+        code = cli(["run", *given, "--out", str(out), "--no-rrd", *common])
+        if code != 0:
+            raise SystemExit(f"eprecon run {name} exited {code}")
+        mesh = read_ply(out / "mesh.ply")
+        summary = json.loads((out / "summary.json").read_text())
+        rows[name] = {**score_mesh(mesh, gt_points, frames),
+                      "floor_share": floor_share(mesh),
+                      "keyframes_per_s": summary["keyframes_per_s"],
+                      "up_from": summary["pose"]["up_from"],
+                      "run_s": round(time.perf_counter() - t0, 1)}
+    depth = keyframe_depth(scene)
+
+    print(f"{'input':<8} {'F':>6} {'Prec':>6} {'Rec':>6} {'Acc cm':>7} {'Comp cm':>8} "
+          f"{'floor':>6} {'kf/s':>5}  up")
+    for name, r in rows.items():
+        print(f"{name:<8} {r['fscore']:6.3f} {r['precision']:6.3f} {r['recall']:6.3f} "
+              f"{r['acc_cm']:7.2f} {r['comp_cm']:8.2f} {r['floor_share']:6.3f} "
+              f"{r['keyframes_per_s']:5.2f}  {r['up_from']}")
+    print(f"keyframe depth (plane sweep vs depth images): abs rel {depth['abs_rel']:.3f}, "
+          f"delta<1.25 {depth['delta_1_25']:.3f}, covers {depth['depth_complete']:.3f} of "
+          f"the depth pixels")
+    (args.out / "real_sequence.json").write_text(json.dumps(
+        {"runs": rows, "keyframe_depth": depth}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
