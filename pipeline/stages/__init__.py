@@ -11,20 +11,13 @@
 
 from __future__ import annotations
 
+from eprecon.data.readers.poses import PoseTrack, load_poses
 from pipeline.stages.capture import CaptureStage, CaptureSummary
 from pipeline.stages.fusion import FusionStage
 from pipeline.stages.keyframes import KeyframeStage
 from pipeline.stages.model import DepthPriorStage, PanopticStage, ReconStage
-from pipeline.stages.pose import (
-    GivenPoseStage,
-    IncrementalSfm,
-    PoseSummary,
-    PoseTrack,
-    SfmConfig,
-    SfmPoseStage,
-    load_poses,
-    make_pose_stage,
-)
+from pipeline.stages.pose import GivenPoseStage, PoseSummary, SfmPoseStage, make_pose_stage
+from pipeline.stages.sfm import IncrementalSfm, SfmConfig
 
 __all__ = [
     "CaptureStage",

@@ -26,7 +26,6 @@ from eprecon.data.readers.common import (
     UP_AXES,
     ReadSummary,
     SequenceReader,
-    camera_up_estimate,
     parse_intrinsics,
     z_up_from_axis,
     z_up_rotation,
@@ -47,6 +46,7 @@ from eprecon.data.readers.tum import (
     tum_camera,
 )
 from eprecon.data.readers.video import VideoReader, looks_like_video
+from eprecon.geometry.floor import camera_up_estimate
 
 __all__ = [
     "FORMATS",

@@ -609,18 +609,3 @@ def z_up_from_axis(up_axis: str) -> np.ndarray:
     up = np.zeros(3)
     up["xyz".index(up_axis[1])] = 1.0 if up_axis[0] == "+" else -1.0
     return z_up_rotation(up)
-
-
-def camera_up_estimate(world_from_cam: np.ndarray) -> np.ndarray:
-    """(3,) float64 unit vector: the mean "up" of cameras held upright, in world axes.
-
-    People and robots mostly keep cameras level, so the image's up direction (camera -y
-    in OpenCV axes) averaged over a sequence approximates gravity's up.
-
-    Args:
-        world_from_cam: (N, 4, 4) poses.
-    """
-    ups = -np.asarray(world_from_cam, dtype=np.float64)[:, :3, 1]
-    mean = ups.mean(axis=0)
-    norm = np.linalg.norm(mean)
-    return mean / norm if norm > 0 else mean

@@ -26,7 +26,6 @@ from eprecon.data.frames import DataError
 from eprecon.data.readers.common import (
     FrameRecord,
     SequenceReader,
-    camera_up_estimate,
     numbered_files,
     parse_intrinsics,
     probe_size,
@@ -35,6 +34,7 @@ from eprecon.data.readers.common import (
     validated_pose,
 )
 from eprecon.geometry.camera import Intrinsics
+from eprecon.geometry.floor import camera_up_estimate
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,87 @@
+"""Rigid and similarity transforms of poses and point sets (numpy, float64).
+
+    s, r, t = align_sim3(src, dst)          # dst ~ s R src + t (Umeyama)
+    err = trajectory_error(estimated, truth)  # ATE after Sim(3), scale and up errors
+
+Poses are (4, 4) homogeneous matrices; `cam_from_world` / `world_from_cam` name their
+direction as everywhere in eprecon.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def to_4x4(m34: np.ndarray) -> np.ndarray:
+    """(3, 4) [R | t] -> (4, 4) float64 with the row [0, 0, 0, 1] below."""
+    out = np.eye(4)
+    out[:3] = m34
+    return out
+
+
+def invert_pose(pose: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid transform (rotation transposed, not a general inverse):
+    (4, 4) float64."""
+    out = np.eye(4)
+    r = pose[:3, :3]
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ pose[:3, 3]
+    return out
+
+
+def align_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity dst ~ s R src + t (Umeyama).
+
+    Args:
+        src, dst: (N, 3) float corresponding points, N >= 3, not collinear.
+    Returns:
+        s (float), R (3, 3) float64 rotation, t (3,) float64.
+    """
+    a = np.asarray(src, dtype=np.float64)
+    b = np.asarray(dst, dtype=np.float64)
+    ma, mb = a.mean(0), b.mean(0)
+    da, db = a - ma, b - mb
+    cov = db.T @ da / len(a)
+    u, d, vt = np.linalg.svd(cov)
+    sign = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        sign[2, 2] = -1.0
+    r = u @ sign @ vt
+    var = (da ** 2).sum() / len(a)
+    s = float(np.trace(np.diag(d) @ sign) / var) if var > 0 else 1.0
+    return s, r, mb - s * r @ ma
+
+
+def trajectory_error(estimated: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Absolute trajectory error after Sim(3) alignment, and the scale and up errors.
+
+    Args:
+        estimated, truth: (N, 4, 4) camera-to-world poses of the same frames.
+    Returns:
+        ate_rmse_m: RMS camera-centre error after aligning `estimated` onto `truth` with
+            the best similarity; scale_error: |s - 1| of that similarity (0 when the
+            estimate is metric); up_error_deg: angle between the estimate's +z mapped by
+            the rotation that best aligns the camera orientations and truth's +z;
+            ate_se3_rmse_m: RMS error after the best rigid alignment (scale kept, so
+            metric errors count).
+    """
+    e = np.asarray(estimated)[:, :3, 3]
+    g = np.asarray(truth)[:, :3, 3]
+    s, r, t = align_sim3(e, g)
+    aligned = (s * (r @ e.T)).T + t
+    ate = float(np.sqrt(((aligned - g) ** 2).sum(1).mean()))
+    # Best rigid alignment: Umeyama without scale.
+    ma, mb = e.mean(0), g.mean(0)
+    u, _, vt = np.linalg.svd((g - mb).T @ (e - ma))
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    r2 = u @ sign @ vt
+    rigid = (r2 @ (e - ma).T).T + mb
+    # Gravity error from the orientations (the chordal mean rotation truth <- estimate):
+    # camera centres alone leave the roll about a straight path undetermined.
+    m = sum(gp[:3, :3] @ ep[:3, :3].T for ep, gp in zip(estimated, truth))
+    u2, _, vt2 = np.linalg.svd(m)
+    r_rot = u2 @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u2 @ vt2))]) @ vt2
+    up = r_rot @ np.array([0.0, 0.0, 1.0])
+    return {"ate_rmse_m": ate, "scale_error": abs(s - 1.0),
+            "ate_se3_rmse_m": float(np.sqrt(((rigid - g) ** 2).sum(1).mean())),
+            "up_error_deg": float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))))}

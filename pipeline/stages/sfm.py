@@ -1,0 +1,653 @@
+"""Incremental structure from motion (`IncrementalSfm`, pycolmap), streaming: every
+frame in, the frames whose pose is decided out:
+
+1. features (SIFT) of each frame, matched to a few earlier frames (mutual nearest
+   neighbours + ratio test, then pycolmap's two-view verification) and stored in a
+   COLMAP database in a work folder;
+2. bootstrap: once `bootstrap_frames` (12) frames are in, pycolmap's incremental mapper
+   builds a first map from them (retried as frames arrive);
+3. register: each new frame's pose from 2D-3D matches against the map
+   (`estimate_and_refine_absolute_pose`), then new points are triangulated against
+   earlier frames, so the map grows with the camera;
+4. settle: when `align_frames` (24) frames are registered, all of them are re-mapped
+   with bundle adjustment (and the focal length, when the intrinsics were a guess), and
+   the world is fixed (below); only then do the first frames go out;
+5. refine: every `refine_every` registered frames, when registrations get thin, or
+   after a run of failures, the mapper re-maps the last `refine_window` frames and the
+   new map is aligned (Sim(3), on the most recent shared camera centres) onto the
+   running one.
+Monocular SfM has neither scale nor gravity. Gravity (`eprecon.geometry.floor.fit_floor`):
+the direction the cameras' x axes are perpendicular to (little roll), walls are parallel
+to and floors and tables are perpendicular to (planes found by sequential RANSAC). The
+floor is the lowest horizontal plane with nothing under it, else the lowest map points.
++z becomes up, z = 0 the floor, and the scale puts the cameras' median height at
+`camera_height_m` (1.5 m), unless `scale` (metres per SfM unit) is given. That
+similarity is fixed for the rest of the run, so poses already sent downstream stay
+consistent. `scale_from`, `up_from` and `notes` record which of these was used.
+
+Poses are emitted once and never revised (later stages have already used them);
+refinement only improves the poses of frames still to come. Cost on 2 CPU cores: about
+0.2-0.4 s per 640x480 frame plus a few seconds per refinement; the work database grows
+by ~0.3 MB per frame (features), in a temporary folder removed by `close()`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import tempfile
+import weakref
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from eprecon.data.frames import DataError
+from eprecon.data.readers import z_up_rotation
+from eprecon.geometry.alignment import align_sim3, invert_pose, to_4x4
+from eprecon.geometry.camera import Intrinsics
+from eprecon.geometry.floor import fit_floor
+from eprecon.geometry.two_view import (
+    mutual_matches,
+    normalise_pixels,
+    triangulate,
+    triangulation_ok,
+)
+from pipeline.messages import FrameMsg
+
+
+@dataclass(frozen=True)
+class SfmConfig:
+    """Incremental structure from motion.
+
+    Attributes:
+        bootstrap_frames: frames gathered before the first map is tried.
+        bootstrap_retry_every: frames between further tries while there is no map.
+        max_bootstrap_frames: frames held while there is no map; beyond, the oldest go
+            out without a pose (the map then starts later in the video).
+        min_bootstrap_registered: frames a first map must hold.
+        align_frames: registered frames the map holds before gravity, floor and scale
+            are fixed (frames are held until then: a bigger map, a better floor).
+        refine_every: registered frames between refinements.
+        refine_window: frames re-mapped by a refinement (the most recent).
+        relocalize_after: failed registrations in a row that trigger a refinement.
+        match_offsets: earlier frames (by distance) each frame is matched against.
+        max_features: SIFT features per frame; peak_threshold: SIFT's (lower finds more
+            on weak texture); max_image_size: longer side features are computed at;
+            upsample: detect on a 2x upsampled first octave too (finer, 4x slower);
+            upsample_bootstrap: do so for the frames of the first map only.
+        fast_mapping: fewer and shorter bundle adjustments in the mapper.
+        min_inliers: 2D-3D inliers for a registration.
+        max_error_px: RANSAC threshold of registration, pixels.
+        max_reproj_px: triangulated points must reproject this well in both views.
+        min_tri_angle_deg: triangulation angle of a new point.
+        thin_inliers: a registration with fewer inliers means the map is thinning out
+            ahead of the camera: refine early (at least 5 frames after the last).
+        floor_inlier_frac: plane distance threshold, as a fraction of the median
+            camera-to-point distance.
+        num_threads: pycolmap threads; seed: its random seed.
+    """
+
+    bootstrap_frames: int = 12
+    bootstrap_retry_every: int = 4
+    max_bootstrap_frames: int = 48
+    min_bootstrap_registered: int = 5
+    align_frames: int = 24
+    refine_every: int = 30
+    refine_window: int = 60
+    relocalize_after: int = 8
+    match_offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 9)
+    max_features: int = 2048
+    peak_threshold: float = 0.002
+    max_image_size: int = 1024
+    upsample: bool = False
+    upsample_bootstrap: bool = False
+    fast_mapping: bool = True
+    min_inliers: int = 25
+    max_error_px: float = 4.0
+    max_reproj_px: float = 3.0
+    min_tri_angle_deg: float = 1.5
+    thin_inliers: int = 120
+    floor_inlier_frac: float = 0.015
+    num_threads: int = 2
+    seed: int = 0
+
+
+@dataclass
+class _Features:
+    """One frame's features and its state in the map (internal SfM world, COLMAP pixels).
+
+    Attributes:
+        keypoints: (N, 2) float64 pixel positions, COLMAP convention (image corner at 0).
+        unit: (N, 128) float32 unit-length descriptors (dropped once out of match range).
+        point_ids: (N,) int64 map point of each keypoint, -1 for none.
+        cam_from_world: (4, 4) float64 in the SfM world, None until registered.
+    """
+
+    index: int
+    image_id: int
+    keypoints: np.ndarray
+    unit: torch.Tensor | None
+    point_ids: np.ndarray
+    cam_from_world: np.ndarray | None = None
+    matches: dict[int, np.ndarray] = field(default_factory=dict)  # j -> (M, 2) [kj, ki]
+
+
+@contextlib.contextmanager
+def _quiet_colmap() -> Iterator[None]:
+    """Silence pycolmap's INFO logging (hundreds of lines per mapping) for a while."""
+    import pycolmap
+
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 2
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before
+
+
+class IncrementalSfm:
+    """Streaming pycolmap SfM (see the module docstring). Not thread-safe: one stage.
+
+    Args:
+        config: the options.
+        camera_height_m: the cameras' median height above the floor, for the scale.
+        scale: metres per SfM unit instead (the floor still gives gravity).
+        refine_focal: let the bootstrap and the settle step refine the focal length
+            (for guessed intrinsics); it is fixed afterwards and emitted frames carry it.
+        work_dir: folder for the COLMAP database (default: a temporary one, removed by
+            `close()`).
+    """
+
+    def __init__(self, config: SfmConfig | None = None, *, camera_height_m: float = 1.5,
+                 scale: float | None = None, refine_focal: bool = False,
+                 work_dir: str | Path | None = None) -> None:
+        import pycolmap
+
+        self._pc = pycolmap
+        self.config = config or SfmConfig()
+        if not (np.isfinite(camera_height_m) and camera_height_m > 0):
+            raise ValueError(f"camera_height_m must be positive, got {camera_height_m}")
+        if scale is not None and not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale must be positive, got {scale}")
+        self.camera_height_m = float(camera_height_m)
+        self.user_scale = scale
+        self.refine_focal = refine_focal
+        self._own_dir = work_dir is None
+        self.work_dir = Path(tempfile.mkdtemp(prefix="eprecon-sfm-")) if work_dir is None \
+            else Path(work_dir)
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        # A temporary folder goes away with the object even if close() is never called.
+        self._cleanup = weakref.finalize(self, shutil.rmtree, str(self.work_dir), True) \
+            if self._own_dir else None
+        self.db_path = self.work_dir / "database.db"
+        if self.db_path.exists():
+            self.db_path.unlink()
+        pycolmap.set_random_seed(self.config.seed)
+        self._extractor = self._make_extractor(self.config.upsample)
+        # The first map decides the accuracy of everything after it: its frames may get
+        # finer (2x upsampled, 4x dearer) features than later frames; descriptors of both
+        # kinds match each other.
+        self._bootstrap_extractor = self._make_extractor(
+            self.config.upsample or self.config.upsample_bootstrap)
+        self._db = pycolmap.Database.open(self.db_path)
+        self._camera = None  # pycolmap.Camera, set by the first frame
+        self._intrinsics: Intrinsics | None = None
+        self._feats: dict[int, _Features] = {}
+        self._order: list[int] = []
+        self._xyz = np.zeros((0, 3))
+        self._buffer: list[FrameMsg] = []  # frames before the first map
+        self._held: list[FrameMsg] = []  # frames after it, until the world is fixed
+        self.bootstrapped = False
+        self.aligned = False
+        self._since_refine = 0
+        self._fail_streak = 0
+        self._last_inliers = 0
+        # world_from_sfm similarity, fixed by the settle step (`_release`).
+        self._sim_s = 1.0
+        self._sim_r = np.eye(3)
+        self._sim_t = np.zeros(3)
+        self.scale_from = ""
+        self.up_from = ""
+        self.notes: list[str] = []
+        self.refinements = 0
+        self.rejected_refinements = 0
+        self.focal_px: float | None = None  # the refined focal length, when refined
+        self.unposed: Counter = Counter()
+        self.posed = 0
+
+    # -- camera and features
+
+    def _make_extractor(self, upsample: bool):
+        pc = self._pc
+        opts = pc.FeatureExtractionOptions(num_threads=self.config.num_threads,
+                                           max_image_size=self.config.max_image_size)
+        opts.sift.max_num_features = self.config.max_features
+        opts.sift.peak_threshold = self.config.peak_threshold
+        # No upsampled first octave unless asked (4x the work); one orientation per
+        # keypoint.
+        opts.sift.first_octave = -1 if upsample else 0
+        opts.sift.max_num_orientations = 1
+        return pc.FeatureExtractor.create(opts, device=pc.Device.cpu)
+
+    def _set_camera(self, k: Intrinsics) -> None:
+        # COLMAP's pixel origin is the image corner, eprecon's the first pixel's centre.
+        cam = self._pc.Camera(model="PINHOLE", width=k.width, height=k.height,
+                              params=[k.fx, k.fy, k.cx + 0.5, k.cy + 0.5])
+        # Without a prior the mapper treats the focal length as a guess and changes it.
+        cam.has_prior_focal_length = True
+        cam.camera_id = self._db.write_camera(cam)
+        self._camera = cam
+        self._intrinsics = k
+
+    def _output_intrinsics(self) -> Intrinsics:
+        assert self._camera is not None and self._intrinsics is not None
+        p = np.asarray(self._camera.params, dtype=np.float64)
+        k = self._intrinsics
+        return Intrinsics(float(p[0]), float(p[1]), float(p[2]) - 0.5, float(p[3]) - 0.5,
+                          k.width, k.height)
+
+    def _add_features(self, frame: FrameMsg) -> _Features:
+        gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+        extractor = self._extractor if self.bootstrapped else self._bootstrap_extractor
+        kp, desc = extractor.extract_from_uint8_array(gray)
+        kpm = self._pc.keypoints_to_matrix(kp)
+        image = self._pc.Image(name=f"{frame.index:08d}", camera_id=self._camera.camera_id)
+        image_id = self._db.write_image(image)
+        self._db.write_keypoints(image_id, kpm)
+        self._db.write_descriptors(image_id, desc)
+        d = torch.from_numpy(np.asarray(desc.data).astype(np.float32))
+        d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        feats = _Features(frame.index, image_id, kpm[:, :2].astype(np.float64), d,
+                          np.full(len(kpm), -1, dtype=np.int64))
+        self._feats[frame.index] = feats
+        self._order.append(frame.index)
+        self._match_previous(feats)
+        # Frames further back than every match offset are never matched again, and
+        # frames before the refinement window are never used again once the world is
+        # fixed (until then every frame may still be emitted): memory stays bounded.
+        far = len(self._order) - 1 - max(self.config.match_offsets)
+        if far >= 0:
+            self._feats[self._order[far]].unit = None
+        if self.aligned:
+            keep = max(self.config.refine_window, max(self.config.match_offsets)) + 1
+            while len(self._order) > keep:
+                del self._feats[self._order.pop(0)]
+        return feats
+
+    def _match_previous(self, feats: _Features) -> None:
+        opts = self._pc.TwoViewGeometryOptions()
+        opts.ransac.random_seed = self.config.seed
+        n = len(self._order) - 1
+        for off in self.config.match_offsets:
+            if off > n:
+                break
+            other = self._feats[self._order[n - off]]
+            if other.unit is None:
+                continue
+            m = mutual_matches(other.unit, feats.unit)
+            if len(m) < 15:
+                continue
+            geom = self._pc.estimate_calibrated_two_view_geometry(
+                self._camera, other.keypoints[m[:, 0]], self._camera, feats.keypoints[m[:, 1]],
+                np.stack([np.arange(len(m)), np.arange(len(m))], 1).astype(np.uint32), opts)
+            inl = np.asarray(geom.inlier_matches, dtype=np.int64).reshape(-1, 2)
+            if len(inl) < 15:
+                continue
+            verified = m[inl[:, 0]]
+            geom.inlier_matches = verified.astype(np.uint32)
+            self._db.write_matches(other.image_id, feats.image_id, m.astype(np.uint32))
+            self._db.write_two_view_geometry(other.image_id, feats.image_id, geom)
+            feats.matches[other.index] = verified
+
+    # -- map building with pycolmap's mapper
+
+    def _map(self, indices: list[int], refine_focal: bool):
+        """Run the incremental mapper on some frames; the largest model, or None."""
+        pc = self._pc
+        opts = pc.IncrementalPipelineOptions(
+            ba_refine_focal_length=refine_focal, ba_refine_principal_point=False,
+            ba_refine_extra_params=False, num_threads=self.config.num_threads,
+            extract_colors=False, random_seed=self.config.seed, multiple_models=True,
+            min_model_size=3)
+        # Registration inside the mapper refines the focal length unless told not to.
+        opts.mapper.abs_pose_refine_focal_length = refine_focal
+        opts.mapper.abs_pose_refine_extra_params = False
+        opts.mapper.init_min_tri_angle = 4.0
+        opts.mapper.init_min_num_inliers = 50
+        if self.config.fast_mapping:
+            # Fewer, shorter bundle adjustments: the window is small and re-mapped often.
+            opts.ba_global_frames_ratio = 1.4
+            opts.ba_global_points_ratio = 1.4
+            opts.ba_global_max_num_iterations = 30
+            opts.ba_global_max_refinements = 2
+            opts.ba_local_max_num_iterations = 15
+            opts.ba_local_max_refinements = 1
+        opts.image_names = [f"{i:08d}" for i in indices]
+        out = self.work_dir / "mapper"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir()
+        # The mapper reads the database itself: make this connection's writes visible.
+        self._db.close()
+        try:
+            with _quiet_colmap():
+                models = pc.incremental_mapping(self.db_path, self.work_dir, out, opts)
+        finally:
+            self._db = pc.Database.open(self.db_path)
+        if not models:
+            return None
+        return max(models.values(), key=lambda r: r.num_reg_images())
+
+    def _load_model(self, rec, frames: list[int], drop_missing: bool = False
+                    ) -> dict[int, np.ndarray]:
+        """Replace the map by a model (in the running SfM world): poses of its frames,
+        its points, and keypoint links; every other frame loses its links, and with
+        `drop_missing` the frames of `frames` that the model lacks lose their pose too.
+        Returns frame index -> cam_from_world of the model's frames."""
+        by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+        ids = {pid: k for k, pid in enumerate(rec.point3D_ids())}
+        xyz = np.zeros((len(ids), 3))
+        for pid, k in ids.items():
+            xyz[k] = rec.point3D(pid).xyz
+        self._xyz = xyz
+        for f in self._feats.values():
+            f.point_ids[:] = -1
+        poses = {}
+        for i in frames:
+            im = by_name.get(f"{i:08d}")
+            if im is None:
+                if drop_missing:
+                    self._feats[i].cam_from_world = None
+                continue
+            f = self._feats[i]
+            cfw = to_4x4(np.asarray(im.cam_from_world().matrix()))
+            f.cam_from_world = cfw
+            poses[i] = cfw
+            for k, p2 in enumerate(im.points2D):
+                if p2.has_point3D():
+                    f.point_ids[k] = ids[p2.point3D_id]
+        return poses
+
+    def _bootstrap(self) -> bool:
+        """Try to build the first map from the buffered frames; they move to `_held`."""
+        indices = [f.index for f in self._buffer]
+        rec = self._map(indices, self.refine_focal)
+        if rec is None or rec.num_reg_images() < min(self.config.min_bootstrap_registered,
+                                                     len(indices)):
+            return False
+        if self.refine_focal:
+            self._adopt_camera(rec)
+        self._load_model(rec, indices)
+        self.bootstrapped = True
+        for frame in self._buffer:
+            f = self._feats[frame.index]
+            if f.cam_from_world is None and self._register(f):
+                self._grow(f)
+        self._held = self._buffer
+        self._buffer = []
+        self._since_refine = 0
+        return True
+
+    def _release(self, force: bool = False) -> list[FrameMsg]:
+        """The held frames, once the world is fixed: that waits for `align_frames`
+        registered frames (a bigger map gives a better floor), or for `force`."""
+        if not self.bootstrapped:
+            return []
+        if not self.aligned:
+            registered = [i for i in self._order if self._feats[i].cam_from_world is not None]
+            # Also when registration keeps failing: frames are not held without bound.
+            waiting = len(self._held) >= 2 * self.config.align_frames
+            if len(registered) < self.config.align_frames and not (force or waiting):
+                return []
+            self._settle()
+            registered = [i for i in self._order if self._feats[i].cam_from_world is not None]
+            self._set_world(registered)
+            self.aligned = True
+        out = [self._emit(f) for f in self._held]
+        self._held = []
+        return out
+
+    def _settle(self) -> None:
+        """Before anything is emitted: re-map every frame so far (at most
+        `max_bootstrap_frames` + `align_frames` or so) with bundle adjustment, and the
+        focal length when it is a guess; the model replaces the running map outright
+        (its gauge does not matter yet). Kept only if it registers most of the frames
+        the running map has."""
+        indices = list(self._order)
+        before = sum(self._feats[i].cam_from_world is not None for i in indices)
+        rec = self._map(indices, self.refine_focal)
+        if rec is None or rec.num_reg_images() < 0.8 * before:
+            return
+        if self.refine_focal:
+            self._adopt_camera(rec)
+        self._load_model(rec, indices, drop_missing=True)
+
+    def _adopt_camera(self, rec) -> None:
+        """Take the model's (refined) camera as the running one."""
+        cam = rec.cameras[self._camera.camera_id]
+        self._camera.params = np.asarray(cam.params)
+        self._db.update_camera(self._camera)
+        self.focal_px = float(self._output_intrinsics().fx)
+
+    def _set_world(self, registered: list[int]) -> None:
+        """Fix world_from_sfm from gravity and the floor of the map (`fit_floor`)."""
+        world_from_cam = np.stack([invert_pose(self._feats[i].cam_from_world) for i in registered])
+        centers = world_from_cam[:, :3, 3]
+        floor = fit_floor(self._xyz, world_from_cam, inlier_frac=self.config.floor_inlier_frac,
+                          seed=self.config.seed)
+        h = float(np.median(centers @ floor.normal - floor.offset))
+        self.up_from = floor.up_from
+        where = "the floor plane" if floor.found else "the lowest map points"
+        if not floor.found:
+            self.notes.append("no floor plane in the map: floor height from the lowest map "
+                              "points")
+        if self.user_scale is not None:
+            s = self.user_scale
+            self.scale_from = "--scale"
+        elif h > 0:
+            s = self.camera_height_m / h
+            self.scale_from = f"camera height {self.camera_height_m:g} m above {where}"
+        else:
+            s = 1.0
+            self.scale_from = "unknown (cameras not above the floor): SfM units"
+            self.notes.append("scale unknown")
+        r = z_up_rotation(floor.normal)[:3, :3]
+        c0 = s * (r @ centers[0])
+        t = np.array([-c0[0], -c0[1], -s * floor.offset])
+        self._sim_s, self._sim_r, self._sim_t = float(s), r, t
+
+    def _metric_pose(self, cam_from_world: np.ndarray) -> np.ndarray:
+        wfc = invert_pose(cam_from_world)
+        out = np.eye(4)
+        out[:3, :3] = self._sim_r @ wfc[:3, :3]
+        out[:3, 3] = self._sim_s * (self._sim_r @ wfc[:3, 3]) + self._sim_t
+        return out
+
+    def _emit(self, frame: FrameMsg) -> FrameMsg:
+        f = self._feats.get(frame.index)
+        k = self._output_intrinsics()
+        if f is None or f.cam_from_world is None:
+            reason = "not registered" if self.bootstrapped else "before the map was built"
+            self.unposed[reason] += 1
+            return FrameMsg(frame.index, frame.timestamp_s, frame.image, k, None,
+                            frame.source, frame.source_id)
+        self.posed += 1
+        return FrameMsg(frame.index, frame.timestamp_s, frame.image, k,
+                        self._metric_pose(f.cam_from_world), frame.source, frame.source_id)
+
+    # -- registration and triangulation
+
+    def _register(self, f: _Features) -> bool:
+        kis, pids = [], []
+        for j, m in f.matches.items():
+            other = self._feats.get(j)
+            if other is None or other.cam_from_world is None:
+                continue
+            p = other.point_ids[m[:, 0]]
+            keep = p >= 0
+            kis.append(m[keep, 1])
+            pids.append(p[keep])
+        if not kis:
+            return False
+        ki = np.concatenate(kis)
+        pid = np.concatenate(pids)
+        # One 3D point per keypoint and one keypoint per 3D point.
+        _, first = np.unique(ki, return_index=True)
+        ki, pid = ki[first], pid[first]
+        _, first = np.unique(pid, return_index=True)
+        ki, pid = ki[first], pid[first]
+        if len(ki) < self.config.min_inliers:
+            return False
+        est = self._pc.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = self.config.max_error_px
+        est.ransac.random_seed = self.config.seed
+        result = self._pc.estimate_and_refine_absolute_pose(
+            f.keypoints[ki], self._xyz[pid], self._camera, est)
+        if result is None:
+            return False
+        mask = np.asarray(result["inlier_mask"], dtype=bool)
+        n = int(result["num_inliers"])
+        if n < self.config.min_inliers or n < 0.25 * len(ki):
+            return False
+        f.cam_from_world = to_4x4(np.asarray(result["cam_from_world"].matrix()))
+        f.point_ids[ki[mask]] = pid[mask]
+        self._last_inliers = n
+        return True
+
+    def _grow(self, f: _Features) -> None:
+        """Triangulate new points between a registered frame and its registered matches,
+        widest baseline first."""
+        assert f.cam_from_world is not None
+        k = np.asarray(self._camera.calibration_matrix())
+        kinv = np.linalg.inv(k)
+        center = invert_pose(f.cam_from_world)[:3, 3]
+        partners = [j for j in f.matches
+                    if j in self._feats and self._feats[j].cam_from_world is not None]
+        partners.sort(key=lambda j: -np.linalg.norm(
+            invert_pose(self._feats[j].cam_from_world)[:3, 3] - center))
+        new_points = []
+        for j in partners:
+            other = self._feats[j]
+            m = f.matches[j]
+            free = (other.point_ids[m[:, 0]] < 0) & (f.point_ids[m[:, 1]] < 0)
+            m = m[free]
+            if len(m) == 0:
+                continue
+            xj = normalise_pixels(other.keypoints[m[:, 0]], kinv)
+            xi = normalise_pixels(f.keypoints[m[:, 1]], kinv)
+            pj, pi = other.cam_from_world[:3], f.cam_from_world[:3]
+            x = triangulate(pj, pi, xj, xi)
+            ok = triangulation_ok(x, k, (pj, other.keypoints[m[:, 0]]),
+                                  (pi, f.keypoints[m[:, 1]]),
+                                  max_reproj_px=self.config.max_reproj_px,
+                                  min_angle_deg=self.config.min_tri_angle_deg)
+            if not ok.any():
+                continue
+            start = len(self._xyz) + sum(len(p) for p in new_points)
+            new_points.append(x[ok])
+            ids = np.arange(start, start + int(ok.sum()))
+            other.point_ids[m[ok, 0]] = ids
+            f.point_ids[m[ok, 1]] = ids
+        if new_points:
+            self._xyz = np.concatenate([self._xyz, *new_points])
+
+    # -- refinement
+
+    def _refine(self) -> None:
+        window = self._order[-self.config.refine_window:]
+        rec = self._map(window, False)
+        self._since_refine = 0
+        self._fail_streak = 0
+        if rec is None:
+            if "a refinement found no model" not in self.notes:
+                self.notes.append("a refinement found no model")
+            return
+        by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+        src, dst = [], []
+        for i in window:
+            im = by_name.get(f"{i:08d}")
+            f = self._feats[i]
+            if im is None or f.cam_from_world is None:
+                continue
+            src.append(np.asarray(im.projection_center()))
+            dst.append(invert_pose(f.cam_from_world)[:3, 3])
+        if len(src) < 4:
+            return
+        src_all, dst_all = np.array(src), np.array(dst)
+        spread = float(np.linalg.norm(dst_all - dst_all.mean(0), axis=1).mean())
+        # Align on the most recent shared frames (continuity where the next frame joins),
+        # unless they barely moved (a pause): then on all of them.
+        src, dst = src_all[-20:], dst_all[-20:]
+        if float(np.linalg.norm(dst - dst.mean(0), axis=1).mean()) < 0.25 * spread:
+            src, dst = src_all, dst_all
+        if spread < 1e-9:
+            return
+        s, r, t = align_sim3(src, dst)
+        resid = np.linalg.norm((s * (r @ src.T)).T + t - dst, axis=1)
+        if not np.isfinite(s) or s <= 0 or float(np.median(resid)) > 0.1 * spread:
+            self.rejected_refinements += 1
+            return  # the new model disagrees with the running one: keep the running one
+        m = np.eye(4)
+        m[:3, :3] = s * r
+        m[:3, 3] = t
+        rec.transform(self._pc.Sim3d(m[:3]))
+        self._load_model(rec, window)
+        self.refinements += 1
+
+    # -- the stream
+
+    def add(self, frame: FrameMsg) -> list[FrameMsg]:
+        """Feed one frame; returns the frames whose pose is now decided (in order)."""
+        if self._camera is None:
+            self._set_camera(frame.intrinsics)
+        elif frame.intrinsics != self._intrinsics:
+            raise DataError(frame.source or f"frame {frame.index}",
+                            "structure from motion needs one camera, but the intrinsics "
+                            "changed")
+        with _quiet_colmap():
+            f = self._add_features(frame)
+        if not self.bootstrapped:
+            self._buffer.append(frame)
+            n = len(self._buffer)
+            out: list[FrameMsg] = []
+            if n >= self.config.bootstrap_frames and \
+                    (n - self.config.bootstrap_frames) % self.config.bootstrap_retry_every == 0:
+                self._bootstrap()
+            if not self.bootstrapped and len(self._buffer) > self.config.max_bootstrap_frames:
+                out.append(self._emit(self._buffer.pop(0)))
+            return out + self._release()
+        with _quiet_colmap():
+            if self._register(f):
+                self._grow(f)
+                self._fail_streak = 0
+                self._since_refine += 1
+            else:
+                self._fail_streak += 1
+            self._held.append(frame)
+            thin = self._last_inliers < self.config.thin_inliers and self._since_refine >= 5
+            # Before the world is fixed the settle step re-maps everything anyway.
+            if self.aligned and (self._since_refine >= self.config.refine_every or thin
+                                 or self._fail_streak >= self.config.relocalize_after):
+                self._refine()
+        return self._release()
+
+    def finish(self) -> list[FrameMsg]:
+        """End of stream: a last bootstrap try on what is buffered; everything goes out."""
+        if not self.bootstrapped and len(self._buffer) >= 3:
+            self._bootstrap()
+        if not self.bootstrapped:
+            out = [self._emit(f) for f in self._buffer]
+            self._buffer = []
+            self.notes.append("structure from motion never built a map")
+            return out
+        return self._release(force=True)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._db.close()
+        if self._cleanup is not None:
+            self._cleanup()
