@@ -51,6 +51,7 @@ from eprecon.data.frames import DataError
 from eprecon.geometry.mvs import MvsConfig
 from pipeline.graph import Graph, StageError, Timings
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
+from pipeline.trace import FragmentTrace
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +127,7 @@ class RunConfig:
         handle_sigint: Ctrl-C drains the graph (main thread only).
         torch_profile: also write `trace.json`, a Chrome trace (torch.profiler) of one
             fragment (the second, else the only one) through the model stages, re-run
-            after the graph (`pipeline.profile.FragmentTrace`).
+            after the graph (`pipeline.trace.FragmentTrace`).
     """
 
     input: str | Path
@@ -480,8 +481,6 @@ def run(config: RunConfig) -> RunSummary:
     progress = sys.stderr.isatty() if config.progress is None else config.progress
     trace = None
     if config.torch_profile:
-        from pipeline.profile import FragmentTrace
-
         trace = FragmentTrace()
     observer = _RunObserver(recorder, progress, capture.frames_listed, trace)
     threads_before = torch.get_num_threads()
