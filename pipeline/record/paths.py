@@ -31,6 +31,10 @@ PERF = "perf"  # Scalars: perf/<stage>/<what>
 SUMMARY = "summary"  # TextDocument per summary: summary/<name>
 TRAINING = "training"  # Scalars of a training run: training/<log>/<column>
 
+# Logged, but hidden in the default blueprint's 3D view (the viewer toggles them on):
+# voxels as large points, the FBV and the instance boxes would cover the mesh.
+HIDDEN_IN_3D = (VOXELS, FBV, BOXES)
+
 
 def voxel_entity(name: str) -> str:
     """The entity of a named voxel set (e.g. "depth_prior", "occupancy")."""

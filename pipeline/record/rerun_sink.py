@@ -6,8 +6,10 @@ are per thread in Rerun, so every method sets the timelines it logs on itself
 (`frame` and/or `fragment`, as sequences) after clearing the thread's others.
 
 What is logged (entity paths in `pipeline.record.paths`):
-- static: world axes (+z up), an AnnotationContext of the ScanNet-20 classes keyed by
-  NYU40 id (so `class_ids` colour voxels, boxes and points), and a default blueprint.
+- static: world axes (+z up) and an AnnotationContext of the ScanNet-20 classes keyed
+  by NYU40 id (so `class_ids` colour voxels, boxes and points).
+- the default blueprint (`default_blueprint`), sent to the sink's own stream: it opens
+  on the labelled mesh, with the voxels, FBV and instance boxes hidden.
 - per frame: the camera (Pinhole; Transform3D once the pose is known) and its image.
 - per fragment: the FBV, named voxel sets, the scene mesh, instance boxes.
 - timings: Scalars under `perf/<stage>/...` on the stage's own timeline.
@@ -35,16 +37,33 @@ from pipeline.record import paths
 
 
 def default_blueprint() -> rrb.Blueprint:
-    """The scene in 3D on the left; the camera image and the stage timings on the right."""
+    """Two tabs: "scene" (the labelled mesh and the camera with its image in 3D, the
+    current image in 2D beside it) and "stage latency" (the `perf/` series).
+
+    In the 3D view the voxel sets, the FBV and the instance boxes (`paths.HIDDEN_IN_3D`)
+    are hidden by an `EntityBehavior(visible=False)` override, which the viewer's eye
+    toggle undoes per entity. The frame timeline is selected (the camera lives on it,
+    the mesh is on it too) with the cursor following the latest frame. The latency plot
+    shows the stages timed per frame there; those timed per fragment are on the
+    fragment timeline.
+    """
+    hidden = {path: rrb.EntityBehavior(visible=False) for path in paths.HIDDEN_IN_3D}
+    scene = rrb.Horizontal(
+        rrb.Spatial3DView(name="scene (3D)", origin=paths.WORLD, overrides=hidden),
+        rrb.Spatial2DView(name="camera image", origin=paths.CAMERA),
+        column_shares=[3, 1],
+        name="scene",
+    )
+    latency = rrb.TimeSeriesView(name="stage latency (ms)", origin=paths.PERF)
     return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="scene", origin=paths.WORLD),
-            rrb.Vertical(
-                rrb.Spatial2DView(name="camera", origin=paths.CAMERA),
-                rrb.TimeSeriesView(name="stage latency (ms)", origin=paths.PERF),
-            ),
-            column_shares=[3, 2],
-        ),
+        rrb.Tabs(scene, latency, active_tab=0),
+        # Collapsed panels leave the room to the views; the blueprint panel stays open
+        # for the eye toggles of the hidden entities.
+        rrb.SelectionPanel(state=rrb.PanelState.Collapsed),
+        # Following: the time cursor sits on the latest frame, where the mesh is the
+        # whole scene so far (a file otherwise plays from frame 0, before any mesh).
+        rrb.TimePanel(timeline=paths.TIMELINE_FRAME, state=rrb.PanelState.Collapsed,
+                      play_state="following"),
     )
 
 
@@ -104,7 +123,10 @@ class RerunSink:
         stream.set_log_time_enabled(False)
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            stream.save(self.path, default_blueprint=default_blueprint())
+            stream.save(self.path)
+        # Active as well as default: a viewer that kept another layout for this app id
+        # from an earlier recording still opens this one on the mesh.
+        stream.send_blueprint(default_blueprint(), make_active=True, make_default=True)
         with self._lock:
             stream.reset_time()
             stream.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)

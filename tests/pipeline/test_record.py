@@ -249,6 +249,103 @@ def test_rrd_is_written_and_readable(tmp_path):
         assert proc.returncode == 0, proc.stderr
 
 
+def _blueprint_rows(path: Path) -> dict[str, dict[str, list]]:
+    """The .rrd's one blueprint store: entity path -> component column -> values."""
+    import rerun as rr
+
+    reader = rr.chunk.RrdReader(str(path))
+    stores = reader.blueprints()
+    assert [s.application_id for s in stores] == [paths.APP_ID]
+    rows: dict[str, dict[str, list]] = {}
+    for chunk in reader.stream(store=stores[0]).to_chunks():
+        batch = chunk.to_record_batch()
+        cols = rows.setdefault(str(chunk.entity_path).lstrip("/"), {})
+        for i, field in enumerate(batch.schema):
+            if ":" in field.name:  # components ("Archetype:field"), not index columns
+                cols.setdefault(field.name, []).extend(batch.column(i).to_pylist())
+    return rows
+
+
+def _views(rows: dict[str, dict[str, list]]) -> dict[str, dict[str, object]]:
+    """View kind ("3D", "2D", "TimeSeries") -> {"path", "origin", "query", "hidden"}, where
+    hidden maps every entity with a visibility override to whether it is hidden."""
+    out = {}
+    for path, cols in rows.items():
+        kinds = cols.get("ViewBlueprint:class_identifier")
+        if not kinds:
+            continue
+        prefix = f"{path}/ViewContents/overrides/"
+        hidden = {k[len(prefix):-len("/visualizers")]: not v["EntityBehavior:visible"][0][0]
+                  for k, v in rows.items()
+                  if k.startswith(prefix) and "EntityBehavior:visible" in v}
+        out[kinds[0][0]] = {"path": path, "origin": cols["ViewBlueprint:space_origin"][0][0],
+                            "query": rows[f"{path}/ViewContents"]["ViewContents:query"][0],
+                            "hidden": hidden}
+    return out
+
+
+def _shown_in(view: dict[str, object], entity: str) -> bool:
+    """Whether `entity` is drawn by default in `view`: under its origin (the queries are
+    `$origin/**`) and not under a hidden override (the nearest overridden ancestor,
+    itself included, decides, as the viewer propagates visibility down the tree)."""
+    assert view["query"] == ["$origin/**"]
+    if entity != view["origin"] and not entity.startswith(f"{view['origin']}/"):
+        return False
+    parts = entity.split("/")
+    for n in range(len(parts), 0, -1):
+        hidden = view["hidden"].get("/".join(parts[:n]))
+        if hidden is not None:
+            return not hidden
+    return True
+
+
+def test_a_run_records_the_default_blueprint(tmp_path):
+    scene = fx.make_scannet(tmp_path, n=6)
+    recorder = Recorder.open(tmp_path / "run", mcap=False, recording_id="bp-run")
+    capture = CaptureStage(scene, recorder=recorder)
+    pose = make_pose_stage(capture, recorder=recorder)
+    keyframes = KeyframeStage(recorder=recorder, fragment_size=3)
+    Graph([capture, pose, keyframes], observer=recorder).run(sync=True)
+    recorder.close()
+    rows = _blueprint_rows(tmp_path / "run" / "recording.rrd")
+    views = _views(rows)
+    assert set(views) == {"3D", "2D", "TimeSeries"}
+    scene_3d, image_2d, latency = views["3D"], views["2D"], views["TimeSeries"]
+    # The 3D view: the labelled mesh and the camera with its image shown; every voxel
+    # set, the FBV and the instance boxes logged under it but hidden.
+    for entity in (paths.MESH, paths.CAMERA, paths.CAMERA_IMAGE):
+        assert _shown_in(scene_3d, entity), entity
+    for entity in (paths.voxel_entity("tsdf_4cm"), paths.voxel_entity("depth_prior"),
+                   paths.voxel_entity("panoptic"), paths.FBV, paths.BOXES):
+        assert not _shown_in(scene_3d, entity), entity
+    assert set(scene_3d["hidden"]) == set(paths.HIDDEN_IN_3D)
+    assert _shown_in(image_2d, paths.CAMERA_IMAGE) and not _shown_in(image_2d, paths.MESH)
+    assert _shown_in(latency, paths.perf_entity("pose"))
+    assert not _shown_in(latency, paths.MESH)
+    # Tabs: the first (active) holds the 3D and the 2D view, the second the plots.
+    (tabs,) = [c for c in rows.values() if c.get("ContainerBlueprint:container_kind",
+                                                   [[None]])[0][0] == 1]
+    first, second = tabs["ContainerBlueprint:contents"][0]
+    assert tabs["ContainerBlueprint:active_tab"][0][0] == first
+    assert rows[first]["ContainerBlueprint:contents"][0] == [scene_3d["path"],
+                                                             image_2d["path"]]
+    assert second == latency["path"]
+    assert rows["time_panel"]["TimePanelBlueprint:timeline"] == [[paths.TIMELINE_FRAME]]
+
+
+def test_a_callers_stream_gets_the_blueprint_too(tmp_path):
+    import rerun as rr
+
+    stream = rr.RecordingStream(paths.APP_ID, recording_id="callers-stream")
+    stream.save(tmp_path / "own.rrd")
+    sink = RerunSink(None, stream=stream)
+    sink.log_voxels(0, "occupancy", np.zeros((4, 3)))
+    sink.close()
+    views = _views(_blueprint_rows(tmp_path / "own.rrd"))
+    assert not _shown_in(views["3D"], paths.voxel_entity("occupancy"))
+    assert _shown_in(views["3D"], paths.MESH)
+
+
 @pytest.mark.skipif(not RERUN.exists(), reason="the rerun CLI is not installed")
 def test_sync_and_threaded_runs_record_the_same(tmp_path):
     scene = fx.make_scannet(tmp_path, n=24)
