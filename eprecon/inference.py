@@ -25,10 +25,12 @@ import contextlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 
+from eprecon.config import check_choices
 from eprecon.data.keyframes import make_fragments, select_keyframes
 from eprecon.fusion.mesh import extract_scene_mesh
 from eprecon.fusion.regroup import finished_scene
@@ -82,9 +84,16 @@ class InferenceConfig:
     """How a sequence is cut and fused.
 
     Attributes:
-        min_rotation_deg, min_translation_m, keyframe_rule: the keyframe rule.
-        fragment_size, min_fragment_size: keyframes per fragment; shortest last one kept.
-        fbv_z_min_m: world height of the FBV's floor when +z is up (None: centred).
+        min_rotation_deg, min_translation_m: a frame is a keyframe when the camera
+            turned by at least this many degrees or (`keyframe_rule` "and": and) moved
+            by at least this many metres since the last keyframe (`select_keyframes`).
+        keyframe_rule: "or" (the released code) or "and" (the paper's text).
+        fragment_size: keyframes per fragment (the paper: 9).
+        min_fragment_size: a shorter last fragment is kept when it has at least this
+            many keyframes (`make_fragments`).
+        fbv_z_min_m: world height of the FBV's floor, metres, when +z is up (None: the
+            FBV centred on what the views see, for poses whose up axis is unknown; an
+            option, not a default that depends on other fields).
         scene: the global scene's settings (voxel size must be the model's).
         bf16: run the network under bfloat16 autocast (CPU or CUDA).
         sensor_depth: give the network the views' sensor depth where they have one
@@ -98,7 +107,7 @@ class InferenceConfig:
 
     min_rotation_deg: float = 15.0
     min_translation_m: float = 0.1
-    keyframe_rule: str = "or"
+    keyframe_rule: Literal["or", "and"] = "or"
     fragment_size: int = 9
     min_fragment_size: int = 3
     fbv_z_min_m: float | None = -0.2
@@ -106,6 +115,9 @@ class InferenceConfig:
     bf16: bool = False
     sensor_depth: bool = False
     mvs: MvsConfig | None = field(default_factory=MvsConfig)
+
+    def __post_init__(self) -> None:
+        check_choices(self)
 
     @property
     def measured_depth(self) -> bool:

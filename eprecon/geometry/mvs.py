@@ -40,7 +40,8 @@ class MvsConfig:
     """Settings of the plane sweep.
 
     Attributes:
-        size: (h, w) the depth map is computed at (the images are resized to it).
+        size: (h, w) pixels the depth map is computed at (the images are resized to
+            it), each >= 8.
         min_depth_m, max_depth_m: the swept depth range; planes are uniform in inverse
             depth (equal steps in disparity).
         num_planes: depth hypotheses (a plane step is ~7 % of depth at 2 m with 48
@@ -52,9 +53,11 @@ class MvsConfig:
             (unknown): textureless or occluded, where a wrong depth does more harm than
             none.
         min_baseline_m, max_baseline_m, max_rotation_deg: which neighbouring frames may
-            serve as sources (`pick_sources`).
+            serve as sources (`pick_sources`): camera centres between these many metres
+            from the keyframe's, turned by at most this many degrees from it.
         sources_per_side: up to this many source frames before and after the keyframe.
-        max_frame_gap: neighbours are searched this many frames away at most.
+        max_frame_gap: neighbours are searched this many frames away at most (frames of
+            the sequence, not keyframes).
     """
 
     size: tuple[int, int] = (60, 80)

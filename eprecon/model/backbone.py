@@ -27,6 +27,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from eprecon.config import check_choices
 from eprecon.model.efficientnet import (
     STRIDE_BLOCKS,
     EfficientNetLite0,
@@ -50,8 +51,10 @@ class BackboneConfig:
     """Sizes of the image backbone.
 
     Attributes:
-        width_mult: channel multiplier of MnasNet (1.0 = the paper's 24 / 40 / 80).
-        repeats: blocks per stage (MnasNet-1.0: 3, 3, 3).
+        width_mult: channel multiplier of MnasNet (1.0 = the paper's 24 / 40 / 80
+            channels at strides 4 / 8 / 16); a factor, > 0.
+        repeats: inverted-residual blocks in each of the three stages (MnasNet-1.0:
+            3, 3, 3), each >= 1.
         norm: "batch" (as MnasNet) or "group" (batch-size independent: a fragment is one
             batch of 9 views, and statistics over 9 views of one room are poor).
         encoder: "mnasnet" (the three fields above size it) or "efficientnet_lite0"
@@ -61,13 +64,14 @@ class BackboneConfig:
 
     width_mult: float = 1.0
     repeats: tuple[int, int, int] = (3, 3, 3)
-    norm: str = "group"
+    norm: Literal["batch", "group"] = "group"
     encoder: Literal["mnasnet", "efficientnet_lite0"] = "mnasnet"
 
     def __post_init__(self) -> None:
-        if self.encoder not in ("mnasnet", "efficientnet_lite0"):
-            raise ValueError(f"BackboneConfig.encoder must be 'mnasnet' or "
-                             f"'efficientnet_lite0', got {self.encoder!r}")
+        check_choices(self)
+        if not self.width_mult > 0 or len(self.repeats) != 3 or any(r < 1 for r in self.repeats):
+            raise ValueError(f"BackboneConfig needs width_mult > 0 and three repeats >= 1, "
+                             f"got {self.width_mult}, {self.repeats}")
 
     @property
     def channels(self) -> tuple[int, int, int]:

@@ -18,15 +18,20 @@ released behaviour).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from eprecon.config import check_choices
 from eprecon.geometry.sparse import SparseVoxelTensor
 from eprecon.geometry.sparse_conv import SparseSequential, SubmanifoldConv3d
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.model.projection import masked_mean_var, project_to_views, sample_features
+
+# The depth prior's losses (`DepthPriorConfig.loss`, `depth_prior_loss`).
+PriorLoss = Literal["log_l1", "bce"]
 
 
 @dataclass(frozen=True)
@@ -35,17 +40,22 @@ class DepthPriorConfig:
 
     Attributes:
         channels: similarity feature channels (official code: 32).
-        merge_stride: stride the three scales are merged at (official: 8).
-        level_factor: depth-prior voxel size over the fine voxel size (2: 8 cm at 4 cm).
+        merge_stride: image pixels per merged-feature pixel, where the three scales are
+            merged (official: 8).
+        level_factor: depth-prior voxel size over the fine voxel size (2: 8 cm at 4 cm);
+            must be one of `ReconConfig.level_factors` (its loss reads that level's
+            targets).
         num_points: deformable sampling points per view (1 = plain projection).
         max_offset_px: largest sampling offset, in merged-feature pixels.
         min_views: a voxel needs this many views to get a variance (official: 2).
-        conv_channels: channels of the sparse conv layers.
-        threshold: occupancy probability above which a voxel is kept (official: 0.3).
+        conv_channels: channels of the sparse conv layers, one entry a layer.
+        threshold: occupancy probability (0..1) above which a voxel is kept (official:
+            0.3).
         dilations: 3x3x3 dilations of the kept voxels on the coarse grid (official: 2,
             after one erosion; erosion is left out because with a recall-oriented
             threshold it removes thin structures).
-        max_depth_m: views do not see voxels farther than this.
+        max_depth_m: views do not see voxels farther than this, metres along the
+            camera's +z.
         inputs: what the 3D convolutions see per voxel: "var" (the paper: the variance of
             the views' similarity features) or "mean_var" (also their mean and log1p of
             the view count). On our generated rooms the variance alone hardly separates
@@ -69,14 +79,11 @@ class DepthPriorConfig:
     threshold: float = 0.3
     dilations: int = 1
     max_depth_m: float = 3.0
-    inputs: str = "var"
-    loss: str = "log_l1"
+    inputs: Literal["var", "mean_var"] = "var"
+    loss: PriorLoss = "log_l1"
 
     def __post_init__(self) -> None:
-        if self.inputs not in ("var", "mean_var"):
-            raise ValueError(f"inputs must be 'var' or 'mean_var', got {self.inputs!r}")
-        if self.loss not in ("log_l1", "bce"):
-            raise ValueError(f"loss must be 'log_l1' or 'bce', got {self.loss!r}")
+        check_choices(self)
 
 
 @dataclass
@@ -234,7 +241,7 @@ class DepthPrior(nn.Module):
 
 
 def depth_prior_loss(logits: Tensor, target_tsdf: Tensor, observed: Tensor,
-                     kind: str = "log_l1") -> Tensor:
+                     kind: PriorLoss = "log_l1") -> Tensor:
     """EPRecon eq. 3: |log(sigmoid(O) + 1) - log(2 - |T|)|, averaged over voxels; or, with
     `kind="bce"`, the binary cross-entropy of O against 1 - |T| (see DepthPriorConfig).
 

@@ -33,20 +33,22 @@ class MonoConfig:
     """Sizes of the cue network.
 
     Attributes:
-        image_size: (h, w) the views are resized to first (area / bilinear, antialiased);
-            its outputs are at a quarter of it. Smaller than the main network's: measured
-            on 2 threads, 9 views take 54 ms at 180 x 240 and 163 ms at 240 x 320.
-        width_mult, repeats: its MnasNet FPN (`BackboneConfig`); smaller than the main
-            backbone (it runs on every view of every fragment, inside the latency budget).
-        hidden: channels of its heads.
+        image_size: (h, w) pixels the views are resized to first (area / bilinear,
+            antialiased), each >= 16; its outputs are at a quarter of it. Smaller than
+            the main network's: measured on 2 threads, 9 views take 54 ms at 180 x 240
+            and 163 ms at 240 x 320.
+        width_mult, repeats: its MnasNet FPN (`BackboneConfig`: channel multiplier > 0,
+            blocks per stage >= 1); smaller than the main backbone (it runs on every view
+            of every fragment, inside the latency budget).
+        hidden: channels of its heads' hidden layers.
         depth: a per-pixel depth head (`DepthHead`): the depth cue then comes from it.
         semantic: a per-pixel class head (`SemanticHead2D`, with stride-16 context): the
             semantic cue then comes from it.
-        num_classes: classes of that head (ScanNet-20).
-        test_scales: in eval mode, the views are also run at these multiples of
-            `image_size` and the outputs averaged (class log-probabilities; depth),
-            resized to the output grid of `image_size` (test-time augmentation; (1.0,):
-            none). Training is unchanged.
+        num_classes: classes of that head (ScanNet-20: 20).
+        test_scales: in eval mode, the views are run at these multiples of `image_size`
+            (factors in [0.25, 4]) and the outputs averaged (class log-probabilities;
+            depth), resized to the output grid of `image_size` (test-time augmentation;
+            (1.0,): none). Training is unchanged.
         test_flip: in eval mode, each of those runs also on the views mirrored left-right
             (the output mirrored back), twice the cost.
     """

@@ -43,11 +43,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from eprecon.config import check_choices
 from eprecon.data.labels import SCANNET20_IDS, STUFF_IDS
 from eprecon.geometry.volume import VoxelGrid, parent_coords
 from eprecon.model.matcher import hungarian_match, match_cost
@@ -59,7 +61,10 @@ from eprecon.model.semantic_cue import (
 )
 from eprecon.model.types import FragmentInput, LevelOutput, PanopticOutput, ReconOutput
 
-FEATURES_FROM = ("both", "voxels", "images")
+# What the panoptic features are made of (`PanopticConfig.features_from`).
+FeaturesFrom = Literal["both", "voxels", "images"]
+# Where a voxel's class comes from (`PanopticConfig.semantic_from`).
+SemanticFrom = Literal["queries", "voxels"]
 # Backbone strides the coarse / medium / fine scales read image features from.
 SCALE_STRIDES: tuple[int, int, int] = (16, 8, 4)
 _BACKBONE_STRIDES: tuple[int, int, int] = (4, 8, 16)
@@ -74,27 +79,32 @@ class PanopticConfig:
         num_blocks: L decoder blocks (paper: 6); block b attends scale b % 3.
         hidden: D, feature width of queries, voxel features and mask embeddings
             (reference code: 48).
-        heads: attention heads of the decoder and of the deformable attention (8).
+        heads: attention heads of the decoder and of the deformable attention (8);
+            must divide `hidden`.
         ffn: hidden width of the decoder FFN (192).
         num_classes: C classes without "no object"; the vocabulary is ScanNet-20
             (`labels.SCANNET20_IDS`), so this must be 20. Class C is "no object".
         num_points: deformable sampling points per head and view.
         max_offset_px: largest deformable offset, in pixels of the sampled feature map.
-        max_depth_m: views do not see voxels farther than this (paper: 3 m).
-        pe_dims: Fourier features of a position (sin and cos of pe_dims / 2 projections).
+        max_depth_m: views do not see voxels farther than this, metres along the
+            camera's +z (paper: 3 m).
+        pe_dims: Fourier features of a position (sin and cos of pe_dims / 2 projections);
+            even, >= 2.
         pe_scale: standard deviation of the Gaussian frequency matrix, in cycles per FBV
             extent (Mask3D: 1.0).
         pe_seed: seed of the Gaussian frequency matrix.
         mask_threshold: masked attention attends where sigmoid(mask) >= this (0.5); also
-            the binarisation threshold of masks at inference.
-        score_threshold: inference keeps queries with score > this (0.3).
+            the binarisation threshold of masks at inference; a probability in (0, 1).
+        score_threshold: inference keeps queries with score > this (0.3); a query's
+            score is its class probability times its mean mask probability over its
+            binary mask, 0..1 (`panoptic_inference`).
         min_kept_fraction: inference drops a segment that keeps less than this fraction
             of its own mask after voxels go to their best query (0.5).
         features_from: "both" | "voxels" | "images": what the panoptic features are made
             of (Table V ablation).
         mask_weight: lambda_M of the mask loss (BCE + dice), 0.6.
         class_weight: lambda_C of the classification loss, 0.24.
-        no_object_weight: CE weight of the no-object class, 0.1.
+        no_object_weight: CE weight of the no-object class, 0.1 (the other classes' is 1).
         cost_bce, cost_class, cost_dice: Hungarian matching cost weights (0.8, 0.2, 0.8).
         semantic_weight: weight of an auxiliary per-voxel semantic loss (cross-entropy
             of a linear head on the fused fine voxel features); 0: no such head (the
@@ -118,7 +128,8 @@ class PanopticConfig:
             they did (`SemanticHead2D`).
         semantic_balance: class balancing of the semantic losses (the voxel head's and
             the semantic cue's): each class weighted by its count in the batch to the
-            power -semantic_balance (`balanced_cross_entropy`); 0: plain cross-entropy.
+            power -semantic_balance (`balanced_cross_entropy`), in [0, 1]; 0: plain
+            cross-entropy.
         component_min_voxels: with semantic_from "voxels", thing voxels no query claims
             are grouped into instances by connected components of one class
             (`component_instances`) of at least this many fine voxels; 0: off (the
@@ -142,7 +153,7 @@ class PanopticConfig:
     mask_threshold: float = 0.5
     score_threshold: float = 0.3
     min_kept_fraction: float = 0.5
-    features_from: str = "both"
+    features_from: FeaturesFrom = "both"
     mask_weight: float = 0.6
     class_weight: float = 0.24
     no_object_weight: float = 0.1
@@ -150,7 +161,7 @@ class PanopticConfig:
     cost_class: float = 0.2
     cost_dice: float = 0.8
     semantic_weight: float = 0.0
-    semantic_from: str = "queries"
+    semantic_from: SemanticFrom = "queries"
     semantic_cue: bool = False
     semantic_cue_context: bool = False
     component_min_voxels: int = 0
@@ -158,6 +169,7 @@ class PanopticConfig:
     component_by_class: bool = True
 
     def __post_init__(self) -> None:
+        check_choices(self)
         if not 0.0 <= self.semantic_balance <= 1.0:
             raise ValueError(f"semantic_balance must be in [0, 1], got "
                              f"{self.semantic_balance}")
@@ -167,16 +179,10 @@ class PanopticConfig:
         if self.semantic_cue and self.semantic_weight <= 0:
             raise ValueError("semantic_cue needs semantic_weight > 0 (the voxel semantic head "
                              "it adds to)")
-        if self.semantic_from not in ("queries", "voxels"):
-            raise ValueError(f"semantic_from must be 'queries' or 'voxels', got "
-                             f"{self.semantic_from!r}")
         if self.semantic_weight < 0 or (self.semantic_from == "voxels"
                                         and self.semantic_weight <= 0):
             raise ValueError("semantic_from='voxels' needs semantic_weight > 0 (a trained "
                              "semantic head); semantic_weight must be >= 0")
-        if self.features_from not in FEATURES_FROM:
-            raise ValueError(f"features_from must be one of {FEATURES_FROM}, "
-                             f"got {self.features_from!r}")
         if self.num_classes != len(SCANNET20_IDS):
             raise ValueError(f"num_classes must be {len(SCANNET20_IDS)} (ScanNet-20), "
                              f"got {self.num_classes}")

@@ -45,14 +45,17 @@ class RefinerConfig:
     """Sizes of the scene refiner.
 
     Attributes:
-        cell_voxels: voxels per cell side for the context counts (2: 8 cm cells).
-        box_cells: odd widths, in cells, of the cubes centred on a voxel's cell.
+        cell_voxels: fine voxels per cell side for the context counts (2: 8 cm cells at
+            4 cm voxels).
+        box_cells: odd widths, in cells, of the cubes centred on a voxel's cell (1, 3, 7:
+            8, 24, 56 cm).
         column_cells: odd width, in cells, of the columns above and below a voxel.
         column_height_cells: their height, in cells (8: 64 cm for 8 cm cells).
         edge_clip_m: the distance-to-edge feature is clipped here, metres.
         hidden: width of the MLP's two hidden layers.
-        dropout: after each hidden layer, in training.
-        num_classes: ScanNet-20.
+        dropout: probability of zeroing a hidden unit, after each hidden layer, in
+            training; in [0, 1).
+        num_classes: classes predicted (ScanNet-20: 20).
         members: MLPs of this shape, each with its own feature normalisation, whose class
             log-probabilities are averaged at inference (an ensemble; `join_refiners`
             makes one from trained refiners). Training trains single refiners (1).

@@ -55,15 +55,19 @@ class SyntheticConfig:
         name: the preset's registry name (recorded in scene.json).
         frames: default frames per scene.
         width, height: image size, pixels (ScanNet: 640 x 480).
-        focal_px: nominal fx = fy at 640 px width (scaled with `width`).
-        focal_jitter: relative standard deviation of the focal length per scene.
-        principal_jitter_px: standard deviation of cx, cy from the image centre.
+        focal_px: nominal fx = fy, pixels at 640 px width (scaled with `width`).
+        focal_jitter: relative standard deviation of the focal length per scene (a
+            fraction: 0.01 is 1 %).
+        principal_jitter_px: standard deviation of cx, cy from the image centre, pixels
+            at 640 px width (scaled with `width`).
         mesh_max_edge_m: longest mesh edge, metres (vertex label density).
         video: write video.mp4.
         keyframes_only: walk `frames` frames but render and write only those the keyframe
             rule (15 deg / 0.1 m) selects, under their original frame ids (ScanNet exports
             number frames with gaps too). Training reads only keyframes, so this makes a
             training set about 4x faster to make and smaller, with the same camera motion.
+        layout, trajectory, render: how rooms are drawn (`LayoutConfig`), how the camera
+            moves (`TrajectoryConfig`), how images are formed (`RenderConfig`).
     """
 
     name: str

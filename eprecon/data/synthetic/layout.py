@@ -42,10 +42,11 @@ class LayoutConfig:
     """How rooms are drawn.
 
     Attributes:
-        side_m: range of the room's bounding-box sides, metres.
-        height_m: range of the ceiling height, metres.
-        l_shape_prob: probability of an L-shaped room.
-        objects: range of the number of thing objects (doors and windows included).
+        side_m: range (low, high) of the room's bounding-box sides, metres.
+        height_m: range (low, high) of the ceiling height, metres.
+        l_shape_prob: probability of an L-shaped room, 0..1.
+        objects: range (low, high) of the number of thing objects (doors and windows
+            included).
         max_attempts: placement tries per object before giving up on it.
     """
 

@@ -31,14 +31,16 @@ class Light:
 
 @dataclass(frozen=True)
 class RenderConfig:
-    """Image formation.
+    """Image formation. Each (low, high) pair is a range: a scene draws its value
+    uniformly from it (`draw_camera_look`), and every view of the scene uses that value.
 
     Attributes:
-        ambient: ambient light level, relative to albedo.
+        ambient: ambient light level, a factor of the albedo.
         shadows: cast hard shadows from the first light (one extra ray per pixel).
-        noise_sigma: sensor noise, in 8-bit levels.
-        vignetting: brightness loss at the image corners, 0..1.
-        blur_sigma_px: Gaussian blur of the rendered image, pixels.
+        noise_sigma: standard deviation of the Gaussian sensor noise, in 8-bit levels.
+        vignetting: brightness loss at the image corners, a fraction 0..1.
+        blur_sigma_px: standard deviation of the Gaussian blur of the rendered image,
+            pixels.
         exposure_target: mean brightness (0..1) auto exposure aims for.
     """
 

@@ -30,15 +30,19 @@ class TrajectoryConfig:
     """Camera motion.
 
     Attributes:
-        clearance_m: minimum distance of the camera's footprint from walls and objects.
+        clearance_m: minimum distance of the camera's footprint from walls and objects,
+            metres.
         step_m: mean distance walked per frame, metres.
-        height_m: range of the mean camera height, metres.
-        height_jitter_m: amplitude of slow height changes.
-        pitch_deg: (mean range, amplitude of variation); negative looks down.
-        roll_deg: amplitude of roll.
-        look_around_deg: amplitude of the view's wander around the walking direction.
-        pause_prob: fraction of time spent standing (looking around).
-        grid_m: walkable-grid cell size.
+        height_m: range (low, high) the scene's mean camera height is drawn from, metres.
+        height_jitter_m: amplitude of slow height changes, metres.
+        pitch_deg: (low, high, amplitude), degrees: the scene's mean pitch is drawn from
+            [low, high], and the amplitude scales its slow variation around that mean;
+            negative looks down.
+        roll_deg: amplitude of slow roll, degrees.
+        look_around_deg: amplitude of the view's wander around the walking direction,
+            degrees.
+        pause_prob: fraction of time spent standing (looking around), 0..1.
+        grid_m: walkable-grid cell size, metres.
         min_area_m2: smallest walkable area accepted (else furniture is removed), so
             the camera walks rather than staring at the nearest wall.
     """
