@@ -344,8 +344,8 @@ def finished_scene(state: SceneState, refiner: SceneRefiner | None = None) -> Sc
     (`floor_by_height`, when its `floor_band_voxels` is set), small class islands
     relabelled (`absorb_islands`, when its `island_max_voxels` is) and instances regrouped
     (`regroup_instances`, unless its `regroup_min_voxels` is 0; by class as its
-    `regroup_by_class` says, with `SceneConfig.regroup_settings`); else the scene
-    itself."""
+    `regroup_by_class` says; the `regroup_*` settings as `SceneConfig.resolved` spells
+    them out for refined classes or not); else the scene itself."""
     cfg = state.config
     if cfg.vote_classes:
         state = vote_classes(state)
@@ -356,8 +356,9 @@ def finished_scene(state: SceneState, refiner: SceneRefiner | None = None) -> Sc
         state = floor_by_height(state, cfg.floor_band_voxels)
     if cfg.island_max_voxels:
         state = absorb_islands(state, cfg.island_max_voxels)
-    by_class = refined if cfg.regroup_by_class is None else cfg.regroup_by_class
-    min_voxels, connectivity = cfg.regroup_settings(by_class)
-    if min_voxels:
-        state = regroup_instances(state, min_voxels, connectivity, by_class=by_class)
+    regroup = cfg.resolved(refined)
+    if regroup.regroup_min_voxels:
+        state = regroup_instances(state, regroup.regroup_min_voxels,
+                                  regroup.regroup_connectivity,
+                                  by_class=regroup.regroup_by_class)
     return state

@@ -43,6 +43,7 @@ as no overlap at all; coarser cells make the rule robust to that.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -50,6 +51,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from eprecon.config import check_choices
 from eprecon.data.labels import NUM_CLASSES, STUFF_IDS
 from eprecon.geometry.sparse import COORD_LIMIT, decode_keys, encode_coords, find_keys
 from eprecon.geometry.volume import VoxelGrid
@@ -69,12 +71,14 @@ __all__ = [
 ]
 
 Combine = Literal["replace", "average"]
+# Neighbours that connect two voxels: faces, faces and edges, faces, edges and corners.
+Connectivity = Literal[6, 18, 26]
 
 # Fragments must keep this many voxels away from the key range's edge, so that cells,
 # block windows and their neighbours never wrap into a neighbouring key bit field.
 _COORD_MARGIN = 256
 # `SceneConfig.regroup_min_voxels` / `regroup_connectivity` when None, for components of
-# one class and of any thing class (measured in the field docs).
+# one class and of any thing class (measured in the field docs; `SceneConfig.resolved`).
 REGROUP_MIN_VOXELS_BY_CLASS = 1000
 REGROUP_MIN_VOXELS = 200
 REGROUP_CONNECTIVITY_BY_CLASS = 26
@@ -90,31 +94,35 @@ class SceneConfig:
         trunc_voxels: truncation distance in voxels; the scene's TSDF is in units of
             `trunc_voxels * voxel_size_m` (as the fine level predicts it), in [-1, 1].
         merge_iou: a fragment instance merges into a scene instance of the same class when
-            their IoU exceeds this (paper: 0.05).
-        merge_containment: ... or when at least this fraction of the fragment instance's
-            cells lie on the scene instance (None: the paper's IoU rule alone). A fragment
+            their IoU (of cells, see `iou_factor`) exceeds this, in [0, 1) (paper: 0.05).
+        merge_containment: ... or when at least this fraction (0, 1] of the fragment
+            instance's cells lie on the scene instance (None: off, the paper's IoU rule
+            alone; not a default that depends on other fields). A fragment
             that sees only the edge of a large object predicts a sliver whose IoU with the
             whole object is tiny although every voxel of it lies on the object; the
             paper's rule makes it a new instance (6 of 24 objects split so in a benchmark
             scene). Among the candidates that pass, the highest IoU wins.
-        iou_factor: IoU is counted on cells of this many fine voxels per axis (1: fine).
+        iou_factor: IoU is counted on cells of this many fine voxels per axis, 1..8
+            (1: fine voxels).
         combine: "replace": the newest fragment's values replace the scene's at every voxel
             it predicts (occupied: set, free: removed). The fine level's GRU has already
             fused the scene's history at these voxels into its prediction (and was trained
             so), so averaging again would count history twice and pull towards stale
             estimates; this is NeuralRecon's behaviour. "average": running weighted mean of
             the TSDF over fragments, for predictions that were not fused with history.
-        max_weight: cap of the per-voxel weight (fragments seen) in "average", so the scene
-            stays able to change; also caps the count kept in "replace".
-        occ_threshold: a fragment voxel is occupied when its occupancy logit exceeds this.
-        block_voxels: edge of the mesh blocks, voxels (see `eprecon.fusion.mesh`).
+        max_weight: cap of the per-voxel weight (fragments seen, >= 1) in "average", so the
+            scene stays able to change; also caps the count kept in "replace".
+        occ_threshold: a fragment voxel is occupied when its occupancy logit exceeds this
+            (0: probability 0.5).
+        block_voxels: edge of the mesh blocks, voxels, >= 4 (see `eprecon.fusion.mesh`).
         stuff_ids: NYU40 ids that never become instances (wall, floor).
         regroup_min_voxels: at the end of a sequence the instances are rebuilt from the
             connected components of the scene's thing voxels of at least this many
             voxels (`eprecon.fusion.regroup`; beyond the paper); 0: the fragment-wise
-            instances stay (the paper). None (default): `REGROUP_MIN_VOXELS_BY_CLASS`
-            (1000) when the components are of one class (refined classes, see
-            `regroup_by_class`), else `REGROUP_MIN_VOXELS` (200). Measured on 18 unseen
+            instances stay (the paper). None (default; `resolved`):
+            `REGROUP_MIN_VOXELS_BY_CLASS` (1000) when the components are of one class
+            (refined classes, see `regroup_by_class`), else `REGROUP_MIN_VOXELS` (200).
+            Measured on 18 unseen
             rooms (2026-12-18, refined classes, 26 neighbours, `island_max_voxels` 100):
             200 -> 1000 gave PQ 25.1 -> 30.9, AP50 0.397 -> 0.367: small components are
             mostly pieces of objects (on 8 of those rooms, of the components of 200
@@ -122,16 +130,17 @@ class SceneConfig:
             68 of the 106 that matched none); 1500: PQ 32.6, AP50 0.355. With unrefined
             classes (6 neighbours, no islands) 1000 lowered PQ 19.2 -> 18.1.
         regroup_connectivity: neighbours that connect voxels there: 6, 18 or 26; None
-            (default): 26 for components of one class, else 6. Measured on 18 unseen
+            (default; `resolved`): 26 for components of one class, else 6. Measured on
+            18 unseen
             rooms (2026-12-18, 1000 voxels): of one class (islands 100) 6 gave PQ 27.7
             and AP50 0.318, 26 PQ 30.9 and AP50 0.367 (an object's parts that touch only
             at an edge join); of any class (no refiner, no islands) 6 gave PQ 18.1 and
             AP50 0.154, 26 PQ 14.4 and 0.117 (touching objects of different classes
             join).
         regroup_by_class: whether those components join voxels of one class only (True)
-            or thing voxels of any class (False); None (default): of one class when the
-            classes were refined (`refine_classes` and a model with a refiner), else of
-            any. Measured on 6 validation rooms (2026-12-18, 80 voxels a component): with
+            or thing voxels of any class (False); None (default; `resolved`): of one class
+            when the classes were refined (`refine_classes` and a model with a refiner),
+            else of any. Measured on 6 validation rooms (2026-12-18, 80 voxels a component): with
             the cue network's classes one class only gave AP50 0.186 -> 0.189 but PQ
             14.0 -> 7.8 (noisy classes break objects into pieces); with refined classes
             AP50 0.151 -> 0.297 and PQ 15.5 -> 14.6 (touching objects of different
@@ -153,8 +162,12 @@ class SceneConfig:
             the shipped refiner after them, benchmark mIoU 25.8 -> 26.7, AP50 0.297 ->
             0.294, PQ 16.3 -> 16.0.
         island_max_voxels: at the end of a sequence, after the floor rule, 6-connected
-            islands of one class smaller than this take the class of the voxels around
-            them (`eprecon.fusion.regroup.absorb_islands`); 0: off.
+            islands of one class smaller than this (voxels) take the class of the voxels
+            around them (`eprecon.fusion.regroup.absorb_islands`); 0: off.
+
+    The three `regroup_*` fields may be None for "depends": on each other and on
+    whether the scene's classes were refined, which only a sequence's end knows;
+    `resolved(refined)` spells them out, and the end of a sequence reads that.
     """
 
     voxel_size_m: float = 0.04
@@ -168,7 +181,7 @@ class SceneConfig:
     block_voxels: int = 16
     stuff_ids: tuple[int, ...] = STUFF_IDS
     regroup_min_voxels: int | None = None
-    regroup_connectivity: int | None = None
+    regroup_connectivity: Connectivity | None = None
     regroup_by_class: bool | None = None
     floor_band_voxels: int = 2
     refine_classes: bool = True
@@ -176,6 +189,7 @@ class SceneConfig:
     island_max_voxels: int = 100
 
     def __post_init__(self) -> None:
+        check_choices(self)
         if not (self.voxel_size_m > 0 and math.isfinite(self.voxel_size_m)):
             raise ValueError(f"voxel_size_m must be positive, got {self.voxel_size_m}")
         if not (self.trunc_voxels > 0 and math.isfinite(self.trunc_voxels)):
@@ -188,8 +202,6 @@ class SceneConfig:
         if isinstance(self.iou_factor, bool) or not isinstance(self.iou_factor, int) \
                 or not 1 <= self.iou_factor <= 8:
             raise ValueError(f"iou_factor must be an int in [1, 8], got {self.iou_factor!r}")
-        if self.combine not in ("replace", "average"):
-            raise ValueError(f"combine must be 'replace' or 'average', got {self.combine!r}")
         if not self.max_weight >= 1.0:
             raise ValueError(f"max_weight must be >= 1, got {self.max_weight}")
         if not math.isfinite(self.occ_threshold):
@@ -202,9 +214,6 @@ class SceneConfig:
                 self.regroup_min_voxels, int) or self.regroup_min_voxels < 0):
             raise ValueError(f"regroup_min_voxels must be an int >= 0 or None, got "
                              f"{self.regroup_min_voxels!r}")
-        if self.regroup_connectivity not in (None, 6, 18, 26):
-            raise ValueError(f"regroup_connectivity must be 6, 18, 26 or None, got "
-                             f"{self.regroup_connectivity!r}")
         if self.regroup_by_class is not None and not isinstance(self.regroup_by_class, bool):
             raise ValueError(f"regroup_by_class must be True, False or None, got "
                              f"{self.regroup_by_class!r}")
@@ -221,16 +230,21 @@ class SceneConfig:
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         object.__setattr__(self, "stuff_ids", tuple(int(i) for i in self.stuff_ids))
 
-    def regroup_settings(self, by_class: bool) -> tuple[int, int]:
-        """(smallest component, connectivity) of the end-of-sequence instances, for
-        components of one class (`by_class`) or of any thing class."""
+    def resolved(self, refined: bool) -> SceneConfig:
+        """This config with the `regroup_*` fields spelled out for a scene whose classes
+        were refined (`refined`: the model's scene refiner ran, `refine_classes`) or
+        not: `regroup_by_class` `refined` when None, then `regroup_min_voxels` and
+        `regroup_connectivity` those of components of one class or of any thing class
+        when None. A resolved config resolves to itself."""
+        by_class = refined if self.regroup_by_class is None else self.regroup_by_class
         size = self.regroup_min_voxels
         if size is None:
             size = REGROUP_MIN_VOXELS_BY_CLASS if by_class else REGROUP_MIN_VOXELS
         conn = self.regroup_connectivity
         if conn is None:
             conn = REGROUP_CONNECTIVITY_BY_CLASS if by_class else REGROUP_CONNECTIVITY
-        return size, conn
+        return dataclasses.replace(self, regroup_by_class=by_class, regroup_min_voxels=size,
+                                   regroup_connectivity=conn)
 
     @classmethod
     def for_poses(cls, voxel_size_m: float, z_up: bool) -> SceneConfig:

@@ -44,17 +44,28 @@ from eprecon.model.types import (
 
 @dataclass(frozen=True)
 class LossWeights:
-    """The paper's {lambda_D, lambda_O, lambda_T, lambda_M, lambda_C}."""
+    """The weights of the losses in a fragment's total (`EPRecon.losses`): the paper's
+    {lambda_D, lambda_O, lambda_T, lambda_M, lambda_C} and two beyond it. Unitless
+    factors; each multiplies a loss that is itself a mean over its voxels or pixels.
+
+    Attributes:
+        depth: lambda_D, the depth prior's loss (`depth_prior_loss`).
+        occupancy: lambda_O, the levels' occupancy BCE (`recon_losses`' `occ`).
+        tsdf: lambda_T, the levels' log-L1 TSDF loss (`recon_losses`' `tsdf`).
+        mask: lambda_M, the panoptic masks' BCE + dice.
+        cls: lambda_C, the panoptic classes' cross-entropy.
+        depth_cue: not in the paper: the per-view depth of the depth cue
+            (`ReconConfig.depth_cue`, `depth_loss`).
+        semantic_cue: not in the paper: the per-pixel classes of the semantic cue
+            (`PanopticConfig.semantic_cue`, `semantic_loss_2d`).
+    """
 
     depth: float = 0.5
     occupancy: float = 1.0
     tsdf: float = 1.0
     mask: float = 0.6
     cls: float = 0.24
-    # Not in the paper: the per-view depth of the depth cue (`ReconConfig.depth_cue`).
     depth_cue: float = 1.0
-    # Not in the paper: the per-pixel classes of the semantic cue
-    # (`PanopticConfig.semantic_cue`).
     semantic_cue: float = 0.5
 
 
@@ -63,12 +74,22 @@ class ModelConfig:
     """Everything that defines a network; saved as JSON beside its weights.
 
     Attributes:
-        name: preset name.
-        image_size: (H, W) the network sees; inputs are resized to it.
-        voxel_size_m: fine voxel size; fbv_dims: fine voxels per FBV side.
-        max_depth_m: views see voxels up to this depth.
+        name: preset name (`eprecon.model.presets`), or "custom".
+        image_size: (H, W) pixels the network sees; inputs are resized to it.
+        voxel_size_m: edge of a fine voxel, metres (the scene's voxel too).
+        fbv_dims: fine voxels along each axis of a fragment's bounding volume (FBV):
+            96^3 at 4 cm is 3.84 m a side.
+        max_depth_m: the FBV is fitted to what the views see up to this depth, metres
+            along the camera's +z (`fragment_volume`), and without the depth prior the
+            coarse level starts from the voxels in view up to it (the parts have their
+            own `max_depth_m`).
         use_depth_prior: False is the Table V ablation "without depth prior": the coarse
             level starts from every coarse voxel some view sees (NeuralRecon's start).
+        backbone: the image backbone (`BackboneConfig`).
+        depth_prior: the depth prior (`DepthPriorConfig`).
+        recon: the coarse-to-fine reconstruction (`ReconConfig`).
+        panoptic: the panoptic head (`PanopticConfig`).
+        loss: the weights of the training losses (`LossWeights`).
         mono: the cue network (`eprecon.model.mono`, beyond the paper), or None. With it,
             the depth cue's per-view depth (with `ReconConfig.depth_cue` and
             `MonoConfig.depth`) and the semantic cue's per-view classes (with
@@ -81,6 +102,9 @@ class ModelConfig:
             sequence ends (`eprecon.fusion.regroup.finished_scene`). Trained last, on the
             scenes this network reconstructs (`eprecon train --stage refiner`); no other
             stage trains it.
+
+    `mono` and `refiner` None mean "no such part", not "depends on other fields"; the
+    fields that do depend on others are spelled out by `resolved()`.
     """
 
     name: str = "custom"
@@ -115,16 +139,32 @@ class ModelConfig:
         return bool(self.mono is not None and self.mono.semantic and self.panoptic.semantic_cue
                     and self.panoptic.features_from in ("both", "images"))
 
+    def resolved(self) -> ModelConfig:
+        """This config with every field whose None means "depends on other fields"
+        made explicit (`ReconConfig.resolved`); the network computes the same with
+        either. What `eprecon config show` prints."""
+        return dataclasses.replace(self, recon=self.recon.resolved())
+
     def to_dict(self) -> dict[str, Any]:
+        """Every field, nested configs as dicts, tuples as tuples (JSON: lists)."""
         return dataclasses.asdict(self)
 
     def to_json(self) -> str:
+        """`to_dict` as JSON, keys sorted, indent 2 (what a checkpoint stores)."""
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of `to_dict`; unknown keys are an error (a config from elsewhere)."""
-        return _from_dict(cls, data)
+    def from_dict(cls, data: dict[str, Any], complete: bool = False) -> ModelConfig:
+        """Inverse of `to_dict`; unknown keys are an error (a config from elsewhere).
+
+        Args:
+            complete: every field of every part present must be given too (a
+                checkpoint's config once migrated to the current schema,
+                `eprecon.model.migrate`); False: a missing field takes its default.
+        Raises:
+            ValueError: one line naming the class and the keys, or a bad value.
+        """
+        return _from_dict(cls, data, complete)
 
 
 def _resize_map(x: Tensor, size: tuple[int, int]) -> Tensor:
@@ -138,21 +178,24 @@ def _resize_map(x: Tensor, size: tuple[int, int]) -> Tensor:
 _OPTIONAL_PARTS: dict[str, type] = {"mono": MonoConfig, "refiner": RefinerConfig}
 
 
-def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+def _from_dict(cls: type, data: dict[str, Any], complete: bool = False) -> Any:
     if not isinstance(data, dict):
         raise ValueError(f"{cls.__name__}: expected an object, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+    missing = set(fields) - set(data)
+    if complete and missing:
+        raise ValueError(f"{cls.__name__}: missing keys {sorted(missing)}")
     kwargs = {}
     for name, value in data.items():
         ftype = fields[name].default_factory if fields[name].default_factory is not \
             dataclasses.MISSING else None
         if ftype is not None and dataclasses.is_dataclass(ftype):
-            kwargs[name] = _from_dict(ftype, value)
+            kwargs[name] = _from_dict(ftype, value, complete)
         elif name in _OPTIONAL_PARTS and isinstance(value, dict):
-            kwargs[name] = _from_dict(_OPTIONAL_PARTS[name], value)
+            kwargs[name] = _from_dict(_OPTIONAL_PARTS[name], value, complete)
         elif isinstance(value, list):
             kwargs[name] = tuple(value)
         else:

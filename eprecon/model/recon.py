@@ -30,6 +30,7 @@ a sort of the whole scene (an unsorted state from elsewhere is sorted once).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -76,14 +77,16 @@ class ReconConfig:
         occ_threshold: a voxel's children go to the next level where its occupancy logit
             exceeds this (0: probability 0.5).
         child_thresholds: per level but the last (coarse first), the logit above which a
-            voxel's children go to the next level; None: `occ_threshold` at every level.
+            voxel's children go to the next level; None: `occ_threshold` at every level
+            (`resolved`).
             A voxel a coarse level drops loses all its children, so a lower (more
             recall) threshold at the coarse levels trades time for completeness; the
             fine level's own occupancy (logit > 0) still decides the surface. Shapes do
             not depend on it: it can be changed on trained weights.
         child_max_abs_tsdf: per level but the last (coarse first), the predicted |TSDF|
             (in that level's truncation) at or above which a voxel passes no children,
-            whatever its occupancy logit; None (or a None entry): no such limit. A voxel
+            whatever its occupancy logit; a None entry: no such limit at that level;
+            None: no limit at any level (`resolved`: None at every level). A voxel
             whose own TSDF puts the surface at least `limit * trunc` away cannot hold the
             finer level's surface band when `limit * trunc` exceeds the finer band plus
             half the voxel's diagonal; an occupancy head that calls many voxels occupied
@@ -97,18 +100,20 @@ class ReconConfig:
             head's logit exceeds it. 0: as trained. Like `child_thresholds`, a knob for
             trained weights (a net trained with many negatives is conservative); training
             mode never shifts (the loss sees the head's logits).
-        max_depth_m: views do not see voxels farther than this (paper: 3 m).
+        max_depth_m: views do not see voxels farther than this, metres along the
+            camera's +z (paper: 3 m).
         train_with_gt_occupancy: teacher forcing: in training mode and with targets
             given, the children of ground-truth occupied voxels go to the next level too.
             Never used at inference (no targets) nor in eval mode.
         occupancy_band: per level, the |TSDF| (in that level's truncation) below which a
             voxel counts as occupied, for the occupancy loss and teacher forcing; None:
-            1.0 at every level (NeuralRecon's band). A level's band decides how many
-            children the next level gets: a medium band of 0.5 (+-12 cm at 8 cm) still
+            1.0 at every level (NeuralRecon's band; `resolved`). A level's band decides
+            how many children the next level gets: a medium band of 0.5 (+-12 cm at 8 cm) still
             covers every fine voxel within ~8 cm of the surface (a child's centre is at
             most 3.5 cm from its parent's), and halves the fine level's voxels.
         train_max_voxels: per level, a cap on the voxels that level works on in training
-            mode (None: no cap; NeuralRecon's TRAIN_NUM_SAMPLE). The parents are chosen
+            mode (a None entry: no cap at that level; None: no cap at any level, as
+            `resolved` spells it; NeuralRecon's TRAIN_NUM_SAMPLE). The parents are chosen
             deterministically (no RNG in forward): up to a quarter of the budget goes to
             predicted-occupied voxels that the ground truth says are free, highest logit
             first (the hardest false positives), the rest to ground-truth occupied
@@ -132,11 +137,17 @@ class ReconConfig:
             sensor's own vote, occupied where the views' depths put the surface within
             the band. None (or 0): none. Predicted depth never votes (its vote did not
             separate occupied from free voxels better than the network's own, measured
-            2026-12-17). Not a weight: a knob chosen on validation rooms, as the thresholds are.
+            2026-12-17). Not a weight: a knob chosen on validation rooms, as the thresholds
+            are. None: 0 at every level (`resolved`).
         sensor_tsdf_weight: per level, with measured depth, the level's TSDF becomes
             `(1 - w) * tsdf + w * m` where some view knows the voxel's depth
-            (`blend_cue_tsdf`): the trained TSDF heads ignore the cue (measured 2026-12-17), and the
-            mesh's surface lies where the fine TSDF crosses zero. None: unchanged.
+            (`blend_cue_tsdf`): the trained TSDF heads ignore the cue (measured
+            2026-12-17), and the mesh's surface lies where the fine TSDF crosses zero.
+            None: 0 at every level, the TSDF unchanged (`resolved`).
+
+    The fields that may be None for "the same at every level" are spelled out per level
+    by `resolved()`, which the reconstruction reads; the config as given is what a
+    checkpoint stores.
     """
 
     level_factors: tuple[int, ...] = (4, 2, 1)
@@ -183,6 +194,8 @@ class ReconConfig:
                 or any(not 0.0 < b <= 1.0 for b in self.occupancy_band)):
             raise ValueError(f"occupancy_band needs one value in (0, 1] per level, got "
                              f"{self.occupancy_band}")
+        if not math.isfinite(self.occ_threshold):
+            raise ValueError(f"occ_threshold must be finite, got {self.occ_threshold}")
         if not math.isfinite(self.fine_occ_threshold):
             raise ValueError(f"fine_occ_threshold must be finite, got "
                              f"{self.fine_occ_threshold}")
@@ -223,7 +236,31 @@ class ReconConfig:
     @property
     def bands(self) -> tuple[float, ...]:
         """The occupancy band of every level (see `occupancy_band`)."""
-        return self.occupancy_band or (1.0,) * self.num_levels
+        return self.resolved().occupancy_band
+
+    def resolved(self) -> ReconConfig:
+        """This config with every per-level field that None leaves to the others spelled
+        out, one entry per level (`child_thresholds` and `child_max_abs_tsdf`: per
+        level but the last): `child_thresholds` `occ_threshold` at every level,
+        `child_max_abs_tsdf` and `train_max_voxels` None (no limit, no cap) at every
+        level, `occupancy_band` 1.0, `sensor_cue_gain` and `sensor_tsdf_weight` 0.
+        The reconstruction computes the same with either; a resolved config resolves
+        to itself."""
+        n = self.num_levels
+        return dataclasses.replace(
+            self,
+            child_thresholds=(self.child_thresholds if self.child_thresholds is not None
+                              else (self.occ_threshold,) * (n - 1)),
+            child_max_abs_tsdf=(self.child_max_abs_tsdf if self.child_max_abs_tsdf
+                                is not None else (None,) * (n - 1)),
+            occupancy_band=(self.occupancy_band if self.occupancy_band is not None
+                            else (1.0,) * n),
+            train_max_voxels=(self.train_max_voxels if self.train_max_voxels is not None
+                              else (None,) * n),
+            sensor_cue_gain=(self.sensor_cue_gain if self.sensor_cue_gain is not None
+                             else (0.0,) * n),
+            sensor_tsdf_weight=(self.sensor_tsdf_weight if self.sensor_tsdf_weight
+                                is not None else (0.0,) * n))
 
 
 # ----------------------------------------------------------------------------- functions
@@ -719,7 +756,7 @@ class CoarseToFineRecon(nn.Module):
                 state: ReconState, targets: list[LevelTargets] | None = None,
                 depth_m: Tensor | None = None, depth_from_sensor: bool = False
                 ) -> tuple[ReconOutput, ReconState]:
-        cfg = self.config
+        cfg = self.config.resolved()
         if cfg.depth_cue and depth_m is None:
             raise ValueError("this reconstruction takes a depth cue (ReconConfig.depth_cue): "
                              "pass depth_m")
@@ -746,21 +783,19 @@ class CoarseToFineRecon(nn.Module):
             else:
                 factor = cfg.level_factors[i - 1] // cfg.level_factors[i]
                 with torch.no_grad():
-                    threshold = (cfg.child_thresholds[i - 1] if cfg.child_thresholds
-                                 else cfg.occ_threshold)
-                    keep = prev.occ_logits > threshold
-                    limit = (cfg.child_max_abs_tsdf[i - 1] if cfg.child_max_abs_tsdf
-                             else None)
+                    keep = prev.occ_logits > cfg.child_thresholds[i - 1]
+                    limit = cfg.child_max_abs_tsdf[i - 1]
                     if limit is not None and not self.training:
                         keep = keep & (prev.tsdf.abs() < limit)
                     c = prev.coords
                     gt = torch.zeros_like(keep)
                     if targets is not None and self.training:
-                        gt = targets[i - 1].occupied_within(cfg.bands[i - 1]).to(device)
+                        gt = targets[i - 1].occupied_within(
+                            cfg.occupancy_band[i - 1]).to(device)
                         gt = gt[c[:, 0], c[:, 1], c[:, 2]]
                     if teacher:
                         keep = keep | gt
-                    cap = cfg.train_max_voxels[i] if cfg.train_max_voxels else None
+                    cap = cfg.train_max_voxels[i]
                     if cap is not None and self.training:
                         keep = cap_parents(keep, gt, prev.occ_logits, c + lattice_offset(
                             prev.grid).to(device), max(1, cap // factor ** 3))
@@ -777,8 +812,7 @@ class CoarseToFineRecon(nn.Module):
                 raise ValueError(f"state level {i} has {old.feats.shape[1]} channels, the "
                                  f"model {level.channels}")
             global_coords = coords + lattice_offset(grid).to(device)
-            gain = (cfg.sensor_cue_gain[i] if cfg.sensor_cue_gain and depth_from_sensor
-                    else 0.0)
+            gain = cfg.sensor_cue_gain[i] if depth_from_sensor else 0.0
             if coords.shape[0] == 0:
                 h, logits, tsdf = level(global_coords, img, parent, old.feats[:0])
                 new_levels.append(old)
@@ -788,9 +822,8 @@ class CoarseToFineRecon(nn.Module):
                 h, logits, tsdf = level(global_coords, img, parent, hidden)
                 new_levels.append(indexed.merge(global_coords, h))
                 if gain:
-                    logits = logits + gain * cue_vote(img, cfg.bands[i])
-                blend = (cfg.sensor_tsdf_weight[i] if cfg.sensor_tsdf_weight
-                         and depth_from_sensor else 0.0)
+                    logits = logits + gain * cue_vote(img, cfg.occupancy_band[i])
+                blend = cfg.sensor_tsdf_weight[i] if depth_from_sensor else 0.0
                 if blend:
                     tsdf = blend_cue_tsdf(tsdf, img, blend)
             if i == len(self.levels) - 1 and cfg.fine_occ_threshold and not self.training:

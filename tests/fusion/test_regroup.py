@@ -133,11 +133,19 @@ def test_finished_scene_follows_the_config():
     islands = scene_of(parts, SceneConfig(regroup_min_voxels=10))
     assert len(finished_scene(islands).instances) == 0
     assert (finished_scene(islands).semantic == CHAIR).sum() == 0
-    # The defaults: 1000 voxels and 26 neighbours for components of one class, else 200, 6.
-    assert SceneConfig().regroup_settings(True) == (1000, 26)
-    assert SceneConfig().regroup_settings(False) == (200, 6)
-    assert SceneConfig(regroup_min_voxels=5, regroup_connectivity=18).regroup_settings(
-        True) == (5, 18)
+    # The defaults: of one class when the classes were refined, then 1000 voxels and 26
+    # neighbours for components of one class, else 200 and 6; given values stay.
+    def settings(cfg, refined):
+        r = cfg.resolved(refined)
+        assert r.resolved(not refined) == r  # nothing left to resolve
+        return r.regroup_by_class, r.regroup_min_voxels, r.regroup_connectivity
+
+    assert settings(SceneConfig(), True) == (True, 1000, 26)
+    assert settings(SceneConfig(), False) == (False, 200, 6)
+    assert settings(SceneConfig(regroup_by_class=True), False) == (True, 1000, 26)
+    assert settings(SceneConfig(regroup_by_class=False), True) == (False, 200, 6)
+    assert settings(SceneConfig(regroup_min_voxels=5, regroup_connectivity=18),
+                    True) == (True, 5, 18)
     assert SceneConfig.for_poses(0.05, z_up=True).floor_band_voxels == 2
     unknown_up = SceneConfig.for_poses(0.05, z_up=False)
     assert unknown_up.floor_band_voxels == 0 and unknown_up.voxel_size_m == 0.05
@@ -145,6 +153,7 @@ def test_finished_scene_follows_the_config():
                                       island_max_voxels=0))
     assert finished_scene(off) is off
     for bad in ({"regroup_min_voxels": -1}, {"regroup_connectivity": 4},
+                {"regroup_connectivity": 6.0}, {"combine": "sum"},
                 {"regroup_min_voxels": True}, {"island_max_voxels": 2.5},
                 {"floor_band_voxels": -2}, {"floor_band_voxels": 1.5}):
         with pytest.raises(ValueError):
