@@ -15,8 +15,11 @@ pickled, so loading a file cannot run code):
     - `extra.<name>`: other tensors the caller keeps with the run (the training loop's
       carried `ReconState`).
 - metadata (str -> str)
-    - `format`: "eprecon-checkpoint", `format_version`: "1";
+    - `format`: "eprecon-checkpoint", `format_version`: "1" (this layout);
     - `eprecon_config`: `ModelConfig.to_json()`;
+    - `eprecon_config_version`: the schema version that config follows
+      (`eprecon.model.migrate.CONFIG_VERSION`; a file without it is version 1): an older
+      file's config is migrated to the current schema when read (`migrate`);
     - `eprecon_extra`: JSON of the caller's `extra` (step, epoch, stage, RNG states as
       lists of ints, losses, ...);
     - `eprecon_optim` (with an optimizer): JSON {"type", "param_groups", "scalars"}:
@@ -40,6 +43,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from eprecon.model.migrate import CONFIG_VERSION, migrate
 from eprecon.model.network import EPRecon, ModelConfig
 
 log = logging.getLogger(__name__)
@@ -47,6 +51,7 @@ log = logging.getLogger(__name__)
 FORMAT = "eprecon-checkpoint"
 FORMAT_VERSION = "1"
 CONFIG_KEY = "eprecon_config"
+CONFIG_VERSION_KEY = "eprecon_config_version"
 EXTRA_KEY = "eprecon_extra"
 OPTIM_KEY = "eprecon_optim"
 OPTIM_PREFIX = "optim."
@@ -155,7 +160,7 @@ def save_checkpoint(path: str | Path, model: nn.Module, config: ModelConfig,
             raise ValueError(f"state-dict key {k!r} uses a reserved checkpoint prefix")
         tensors[k] = _plain(v, seen)
     metadata = {"format": FORMAT, "format_version": FORMAT_VERSION,
-                CONFIG_KEY: config.to_json()}
+                CONFIG_KEY: config.to_json(), CONFIG_VERSION_KEY: str(CONFIG_VERSION)}
     try:
         metadata[EXTRA_KEY] = json.dumps(extra or {}, allow_nan=False, sort_keys=True)
     except (TypeError, ValueError) as err:
@@ -193,12 +198,47 @@ def _json_meta(path: Path, metadata: dict[str, str], key: str) -> Any:
         raise CheckpointError(path, f"bad {key} metadata: {err}") from None
 
 
+def config_version(metadata: dict[str, str]) -> int:
+    """The config schema version of a checkpoint's metadata (1 without the key).
+
+    Raises:
+        ValueError: a value that is not a positive integer.
+    """
+    raw = metadata.get(CONFIG_VERSION_KEY)
+    if raw is None:
+        return 1
+    if not (isinstance(raw, str) and raw.isdigit() and int(raw) >= 1):
+        raise ValueError(f"bad {CONFIG_VERSION_KEY} metadata {raw!r}: not an integer >= 1")
+    return int(raw)
+
+
+def config_of_metadata(path: object, metadata: dict[str, str]) -> ModelConfig:
+    """The `ModelConfig` a checkpoint's metadata holds, migrated from its schema version
+    to the current one; every field must then be named.
+
+    Raises:
+        CheckpointError: one line naming `path`: no config, bad JSON, an unknown
+            version, a missing, unknown or bad field.
+    """
+    if CONFIG_KEY not in metadata:
+        raise CheckpointError(path, f"not an eprecon checkpoint (no {CONFIG_KEY} metadata)")
+    try:
+        data = json.loads(metadata[CONFIG_KEY])
+        return ModelConfig.from_dict(migrate(data, config_version(metadata)), complete=True)
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(path, f"bad {CONFIG_KEY} metadata: {err}") from None
+
+
 def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Everything in a checkpoint file (see the module docstring).
 
+    Its config is migrated from the file's schema version to the current one
+    (`eprecon.model.migrate`); the weights are as stored.
+
     Raises:
         CheckpointError: missing or unreadable file, not safetensors, or not ours (no
-            `eprecon_config` metadata, or one that is not a `ModelConfig`).
+            `eprecon_config` metadata, or one that is not a `ModelConfig` of a schema
+            version this code reads).
     """
     from safetensors import safe_open
 
@@ -218,10 +258,7 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     except Exception as err:  # safetensors raises its own error types for bad headers
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise CheckpointError(path, f"not a safetensors file ({first})") from None
-    try:
-        config = ModelConfig.from_dict(json.loads(metadata[CONFIG_KEY]))
-    except (TypeError, ValueError) as err:
-        raise CheckpointError(path, f"bad {CONFIG_KEY} metadata: {err}") from None
+    config = config_of_metadata(path, metadata)
     extra = _json_meta(path, metadata, EXTRA_KEY) if EXTRA_KEY in metadata else {}
     optim_meta = _json_meta(path, metadata, OPTIM_KEY) if OPTIM_KEY in metadata else None
     ckpt = Checkpoint(path, config, {}, extra, optim_meta=optim_meta)
