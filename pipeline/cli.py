@@ -813,12 +813,53 @@ def _run_profile(args: argparse.Namespace) -> int:
     return 0
 
 
+def _configure_config(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("action", nargs="?", default=None, metavar="show",
+                        help="show: print a network's configuration as JSON (sorted keys, "
+                             "every default that depends on other fields spelled out)")
+    parser.add_argument("--preset", default=None, metavar="P",
+                        help="a model preset (paper, cpu, tiny)")
+    parser.add_argument("--checkpoint", default=None, metavar="F",
+                        help="a checkpoint's configuration, migrated to the current schema "
+                             "(default, without --preset: the shipped "
+                             "weights/eprecon_cpu.safetensors)")
+
+
+def _run_config(args: argparse.Namespace) -> int:
+    if args.action != "show":
+        raise UserError("ACTION is required: show" if args.action is None
+                        else f"unknown action {args.action!r}; the one action is show")
+    if args.preset is not None and args.checkpoint is not None:
+        raise UserError("give --preset or --checkpoint, not both")
+
+    from eprecon.model.checkpoint import CheckpointError, read_checkpoint
+    from eprecon.model.presets import PRESETS
+
+    if args.preset is not None:
+        if args.preset not in PRESETS:
+            raise UserError(f"unknown --preset {args.preset!r}; choose from "
+                            f"{', '.join(PRESETS)}")
+        config = PRESETS[args.preset]
+    else:
+        from pipeline.run import shipped_checkpoint
+
+        path = args.checkpoint if args.checkpoint is not None else shipped_checkpoint()
+        try:
+            config = read_checkpoint(path).config
+        except CheckpointError as err:
+            raise UserError(str(err)) from None
+    print(config.resolved().to_json())
+    return 0
+
+
 _SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "run the whole pipeline on a generated room and score it",
                _configure_demo, _run_demo),
     Subcommand("run", "reconstruct a video, dataset folder or recording into a labelled mesh",
                _configure_run, _run_run),
     Subcommand("info", "print versions, threads and devices", _configure_info, _run_info),
+    Subcommand("config", "print a network's resolved configuration (a preset's or a "
+               "checkpoint's) as JSON", _configure_config, _run_config),
     Subcommand("make-data", "generate synthetic scenes in ScanNet's layout",
                _configure_make_data, _run_make_data),
     Subcommand("make-gt", "make training ground truth (TSDF, labels, fragments) per scene",

@@ -42,6 +42,45 @@ def test_info_runs(capsys):
     assert "torch" in capsys.readouterr().out
 
 
+def test_config_show_prints_the_resolved_config(capsys, tmp_path):
+    import json
+
+    from eprecon.model.network import EPRecon, ModelConfig
+    from eprecon.model.presets import get_preset
+    from pipeline.run import shipped_checkpoint
+
+    def shown(*argv):
+        code = main(["config", "show", *argv])
+        out = capsys.readouterr().out
+        assert code == 0
+        data = json.loads(out)
+        assert out == json.dumps(data, indent=2, sort_keys=True) + "\n"
+        return ModelConfig.from_dict(data, complete=True)
+
+    tiny = get_preset("tiny")
+    got = shown("--preset", "tiny")
+    assert got == tiny.resolved() and got.recon.child_thresholds == (0.0, 0.0)
+    assert tiny.recon.child_thresholds is None
+    # Without a flag: the shipped weights' config.
+    from eprecon.model.checkpoint import read_checkpoint, save_checkpoint
+
+    assert shown() == read_checkpoint(shipped_checkpoint()).config.resolved()
+    assert shown().name == "cpu"
+    path = save_checkpoint(tmp_path / "t.safetensors", EPRecon(tiny), tiny)
+    assert shown("--checkpoint", str(path)) == tiny.resolved()
+    # Bad input: one line, exit 2.
+    (tmp_path / "bad.safetensors").write_bytes(b"not a checkpoint")
+    for argv, says in ((["--preset", "huge"], "unknown --preset 'huge'"),
+                       (["--checkpoint", str(tmp_path / "bad.safetensors")], "bad.safetensors"),
+                       (["--checkpoint", str(tmp_path / "none.safetensors")], "no such"),
+                       (["--preset", "tiny", "--checkpoint", str(path)], "not both")):
+        assert main(["config", "show", *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and says in err, err
+    assert main(["config"]) == 2
+    assert "show" in capsys.readouterr().err
+
+
 def test_console_script_entry_point():
     # The installed `eprecon` script and `python -m pipeline.cli` agree.
     out = subprocess.run([sys.executable, "-m", "pipeline.cli", "--help"],
