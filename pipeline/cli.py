@@ -484,61 +484,132 @@ def _run_train(args: argparse.Namespace) -> int:
     epochs = None if args.epochs is None else _parse_int("epochs", args.epochs, 1)
     if steps is None and epochs is None:
         raise UserError("give --steps or --epochs")
-    lr = _parse_positive_float("lr", args.lr or ("2e-3" if args.stage in ("mono", "refiner")
-                                                 else "1e-3"))
-    threads = None if args.threads is None else _parse_int("threads", args.threads, 1)
-    budget = (None if args.time_budget_s is None
-              else _parse_positive_float("time-budget-s", args.time_budget_s))
-    seed = _parse_int("seed", args.seed, 0)
-    warmup = _parse_int("warmup-steps", args.warmup_steps, 0)
+    common = {
+        "data_dir": str(data), "out_dir": str(out),
+        "lr": _parse_positive_float("lr", args.lr or ("2e-3" if args.stage in
+                                                      ("mono", "refiner") else "1e-3")),
+        "threads": None if args.threads is None else _parse_int("threads", args.threads, 1),
+        "time_budget_s": (None if args.time_budget_s is None
+                          else _parse_positive_float("time-budget-s", args.time_budget_s)),
+        "seed": _parse_int("seed", args.seed, 0),
+        "warmup_steps": _parse_int("warmup-steps", args.warmup_steps, 0),
+    }
     ckpt_every = _parse_int("checkpoint-every", args.checkpoint_every, 1)
     val_every = _parse_int("val-every", args.val_every, 0)
-    val_max = (None if args.val_max_fragments is None
-               else _parse_int("val-max-fragments", args.val_max_fragments, 1))
-    val_scenes = _parse_int("val-scenes", args.val_scenes, 0)
-    val_thresholds = _parse_float_list("val-fine-thresholds", args.val_fine_thresholds)
+    validation = {
+        "max_fragments": (None if args.val_max_fragments is None
+                          else _parse_int("val-max-fragments", args.val_max_fragments, 1)),
+        "scenes": _parse_int("val-scenes", args.val_scenes, 0),
+        "thresholds": _parse_float_list("val-fine-thresholds", args.val_fine_thresholds),
+    }
     if args.init is not None and not Path(args.init).is_file():
         raise UserError(f"--init {args.init} is not a file")
 
     from eprecon.data.frames import DataError
+    from eprecon.eval.evaluate import EvalInputError
     from eprecon.model.checkpoint import CheckpointError
     from eprecon.model.presets import PRESETS
 
     if args.preset not in PRESETS:
         raise UserError(f"unknown --preset {args.preset!r}; choose from {', '.join(PRESETS)}")
-    if args.stage == "refiner":
-        return _run_train_refiner(args, data, out, steps, epochs, lr, threads, budget, seed,
-                                  warmup, ckpt_every, val_every)
-    if args.stage == "mono":
-        return _run_train_mono(args, data, out, steps, epochs, lr, threads, budget, seed,
-                               warmup, ckpt_every, val_every)
-    from eprecon.train.loop import TrainConfig, train
+    if args.stage in ("mono", "refiner"):
+        if epochs is not None or steps is None:
+            what = "single views" if args.stage == "mono" else "voxels"
+            raise UserError(f"stage {args.stage} counts --steps (batches of {what}), not "
+                            f"--epochs")
+        common.update(max_steps=steps, checkpoint_every=ckpt_every, val_every=val_every)
+        job = (_train_mono_job if args.stage == "mono" else _train_refiner_job)(args, common)
+    else:
+        common.update(epochs=epochs, max_steps=steps, checkpoint_every_steps=ckpt_every,
+                      val_every_steps=val_every)
+        job = _train_fragments_job(args, common, **validation)
+
+    def say(line: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(line, file=sys.stderr)  # above a progress bar, if one is drawn
 
     try:
-        config = TrainConfig(data_dir=str(data), out_dir=str(out), preset=args.preset,
-                             stage=args.stage, init=args.init, epochs=epochs, max_steps=steps,
-                             lr=lr, threads=threads, time_budget_s=budget, seed=seed,
-                             warmup_steps=warmup, checkpoint_every_steps=ckpt_every,
-                             val_every_steps=val_every, val_max_fragments=val_max,
-                             use_depth_prior=False if args.no_depth_prior else None,
-                             progress=sys.stderr.isatty())
-        hook = None
-        if config.stage == "all" and val_scenes > 0:
-            from eprecon.train.validate import scene_metrics
-
-            hook = scene_metrics(val_scenes, val_thresholds)
-        result = train(config, hook)
-    except (DataError, CheckpointError, ValueError) as err:
+        result = job(say)
+    except (DataError, CheckpointError, EvalInputError, ValueError) as err:
         raise UserError(str(err)) from None
-    if result.rank == 0:
-        loss = result.last_losses.get("total")
-        print(f"stage {config.stage}: step {result.step} of {result.total_steps} "
-              f"({result.stopped}; {result.steps_run} this run, {result.seconds:.0f} s"
-              + (f", last loss {loss:.4g}" if loss is not None else "") + ")")
-        print(f"checkpoint {result.checkpoint}"
-              + (f"; final weights {result.final}" if result.final else ""))
-        _record_run(out)
+    if result.rank != 0:
+        print(f"rank {result.rank} of {result.world_size}: step {result.step} "
+              f"({result.stopped}), weights sha256 {result.weights_sha256}")
+        return 130 if result.stopped == "signal" else 0
+    loss = result.last_losses.get("total", result.last_losses.get("loss"))
+    print(f"stage {result.stage}: step {result.step} of {result.total_steps} "
+          f"({result.stopped}; {result.steps_run} this run, {result.seconds:.0f} s"
+          + (f", last loss {loss:.4g}" if loss is not None else "") + ")")
+    print(f"checkpoint {result.checkpoint}"
+          + (f"; final weights {result.final}" if result.final else "")
+          + f"; weights sha256 {result.weights_sha256}")
+    _record_run(out)
     return 130 if result.stopped == "signal" else 0
+
+
+def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: int | None,
+                         scenes: int, thresholds: tuple[float, ...]) -> Callable:
+    """Stages depth_prior, all and semantic_cue (`eprecon.train.fragments`)."""
+    from eprecon.train.fragments import TrainConfig, train
+
+    try:
+        config = TrainConfig(preset=args.preset, stage=args.stage, init=args.init,
+                             val_max_fragments=max_fragments,
+                             use_depth_prior=False if args.no_depth_prior else None,
+                             progress=sys.stderr.isatty(), **common)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    hook = None
+    if config.stage == "all" and scenes > 0:
+        from eprecon.train.validate import scene_metrics
+
+        hook = scene_metrics(scenes, thresholds)
+    return lambda say: train(config, hook, say)
+
+
+def _train_mono_job(args: argparse.Namespace, common: dict) -> Callable:
+    """Stage mono: the cue network on single views (`eprecon.train.mono`)."""
+    batch = _parse_int("batch-size", args.batch_size or "12", 1)
+    recolour = 0.0
+    if args.segment_colour is not None:
+        try:
+            recolour = float(args.segment_colour)
+        except ValueError:
+            recolour = -1.0
+        if not 0 <= recolour <= 1:
+            raise UserError(f"--segment-colour must be a probability in [0, 1], got "
+                            f"{args.segment_colour!r}")
+    from eprecon.train.mono import MonoTrainConfig, train_mono
+
+    try:
+        config = MonoTrainConfig(init=args.init, preset=args.preset, batch_size=batch,
+                                 segment_colour=recolour, **common)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    return lambda say: train_mono(config, say)
+
+
+def _train_refiner_job(args: argparse.Namespace, common: dict) -> Callable:
+    """Stage refiner: the scene refiner on reconstructed scenes (`eprecon.train.refiner`)."""
+    if args.init is None:
+        raise UserError("stage refiner needs --init (the network whose scenes it refines)")
+    batch = _parse_int("batch-size", args.batch_size or "1024", 1)
+    pairs = []
+    for item in args.scenes_by:
+        prefix, eq, path = item.partition("=")
+        if not eq or not prefix or not path:
+            raise UserError(f"--scenes-by {item!r}: expected PREFIX=CKPT")
+        pairs.append((prefix, path))
+    from eprecon.train.refiner import RefinerTrainConfig, train_refiner
+
+    try:
+        config = RefinerTrainConfig(init=args.init, scene_networks=tuple(pairs),
+                                    batch_size=batch, fresh_refiner=args.fresh_refiner,
+                                    join_init_refiner=args.join_init_refiner, **common)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    return lambda say: train_refiner(config, say)
 
 
 def _record_run(out: object) -> None:
@@ -555,88 +626,6 @@ def _record_run(out: object) -> None:
         return
     if path is not None:
         print(f"logs as a Rerun recording: {path} (rerun {path})")
-
-
-def _run_train_mono(args: argparse.Namespace, data: object, out: object, steps: int | None,
-                    epochs: int | None, lr: float, threads: int | None,
-                    budget: float | None, seed: int, warmup: int, ckpt_every: int,
-                    val_every: int) -> int:
-    """`eprecon train --stage mono`: the cue network on single views (`eprecon.train.mono`)."""
-    if epochs is not None or steps is None:
-        raise UserError("stage mono counts --steps (batches of single views), not --epochs")
-    batch = _parse_int("batch-size", args.batch_size or "12", 1)
-    recolour = 0.0
-    if args.segment_colour is not None:
-        try:
-            recolour = float(args.segment_colour)
-        except ValueError:
-            recolour = -1.0
-        if not 0 <= recolour <= 1:
-            raise UserError(f"--segment-colour must be a probability in [0, 1], got "
-                            f"{args.segment_colour!r}")
-    from eprecon.data.frames import DataError
-    from eprecon.model.checkpoint import CheckpointError
-    from eprecon.train.mono import MonoTrainConfig, train_mono
-
-    try:
-        config = MonoTrainConfig(data_dir=str(data), out_dir=str(out), init=args.init,
-                                 preset=args.preset, max_steps=steps, batch_size=batch,
-                                 lr=lr, warmup_steps=warmup, val_every=val_every,
-                                 checkpoint_every=ckpt_every, time_budget_s=budget,
-                                 threads=threads, seed=seed, segment_colour=recolour)
-        result = train_mono(config, progress=lambda msg: print(msg, file=sys.stderr,
-                                                               flush=True))
-    except (DataError, CheckpointError, ValueError) as err:
-        raise UserError(str(err)) from None
-    print(f"stage mono: step {result.step} of {config.max_steps} ({result.steps_run} this "
-          f"run, {result.seconds:.0f} s)")
-    print(f"checkpoint {result.checkpoint}"
-          + (f"; final weights {result.final}" if result.final else ""))
-    _record_run(out)
-    return 0
-
-
-def _run_train_refiner(args: argparse.Namespace, data: object, out: object,
-                       steps: int | None, epochs: int | None, lr: float,
-                       threads: int | None, budget: float | None, seed: int, warmup: int,
-                       ckpt_every: int, val_every: int) -> int:
-    """`eprecon train --stage refiner`: the scene refiner on reconstructed scenes
-    (`eprecon.train.refiner`)."""
-    if epochs is not None or steps is None:
-        raise UserError("stage refiner counts --steps (batches of voxels), not --epochs")
-    if args.init is None:
-        raise UserError("stage refiner needs --init (the network whose scenes it refines)")
-    batch = _parse_int("batch-size", args.batch_size or "1024", 1)
-    pairs = []
-    for item in args.scenes_by:
-        prefix, eq, path = item.partition("=")
-        if not eq or not prefix or not path:
-            raise UserError(f"--scenes-by {item!r}: expected PREFIX=CKPT")
-        pairs.append((prefix, path))
-    from eprecon.data.frames import DataError
-    from eprecon.eval.evaluate import EvalInputError
-    from eprecon.model.checkpoint import CheckpointError
-    from eprecon.train.refiner import RefinerTrainConfig, train_refiner
-
-    try:
-        config = RefinerTrainConfig(data_dir=str(data), out_dir=str(out), init=args.init,
-                                    scene_networks=tuple(pairs), max_steps=steps,
-                                    batch_size=batch, lr=lr,
-                                    warmup_steps=warmup, val_every=val_every,
-                                    checkpoint_every=ckpt_every, time_budget_s=budget,
-                                    threads=threads, seed=seed,
-                                    fresh_refiner=args.fresh_refiner,
-                                    join_init_refiner=args.join_init_refiner)
-        result = train_refiner(config, progress=lambda msg: print(msg, file=sys.stderr,
-                                                                  flush=True))
-    except (DataError, CheckpointError, EvalInputError, ValueError) as err:
-        raise UserError(str(err)) from None
-    print(f"stage refiner: step {result.step} of {config.max_steps} ({result.steps_run} "
-          f"this run, {result.seconds:.0f} s)")
-    print(f"checkpoint {result.checkpoint}"
-          + (f"; final weights {result.final}" if result.final else ""))
-    _record_run(out)
-    return 0
 
 
 def _parse_tolerance(args: argparse.Namespace) -> object:

@@ -1,5 +1,8 @@
-"""Training: fragment datasets with augmentation, the two-stage training loop, checkpoints
-(`eprecon.model.checkpoint`) and data-parallel runs.
+"""Training: fragment datasets with augmentation, one training loop for every stage
+(`eprecon.train.trainer`: resume, checkpoints, schedule, logs, curves, time budget,
+signals, data-parallel runs), and the stages: the fragment stages depth_prior / all /
+semantic_cue (`eprecon.train.fragments`), the cue network (`eprecon.train.mono`) and the
+scene refiner (`eprecon.train.refiner`).
 
     from eprecon.train import TrainConfig, train
     result = train(TrainConfig(data_dir="data/train", out_dir="runs/a", stage="depth_prior",
@@ -8,6 +11,7 @@
 
 from __future__ import annotations
 
+from eprecon.train.curves import plot_curves
 from eprecon.train.dataset import (
     AugmentConfig,
     ColorJitter,
@@ -17,13 +21,14 @@ from eprecon.train.dataset import (
     draw_color_jitter,
     draw_scene_transform,
 )
-from eprecon.train.loop import (
-    TrainConfig,
+from eprecon.train.fragments import TrainConfig, train, validation_losses
+from eprecon.train.trainer import (
+    LrSchedule,
+    RunSettings,
+    Stage,
     TrainResult,
     learning_rate,
-    plot_curves,
-    train,
-    validation_losses,
+    run_training,
     weights_sha256,
 )
 
@@ -32,13 +37,17 @@ __all__ = [
     "ColorJitter",
     "FragmentDataset",
     "FragmentSample",
+    "LrSchedule",
+    "RunSettings",
     "SceneTransform",
+    "Stage",
     "TrainConfig",
     "TrainResult",
     "draw_color_jitter",
     "draw_scene_transform",
     "learning_rate",
     "plot_curves",
+    "run_training",
     "train",
     "validation_losses",
     "weights_sha256",

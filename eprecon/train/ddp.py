@@ -1,21 +1,19 @@
-"""Data-parallel training helpers, and an entry point for `torchrun`.
+"""Data-parallel training helpers (`eprecon.train.trainer` uses them).
 
-`train()` runs data-parallel by itself when started by torchrun (it reads WORLD_SIZE,
-RANK, LOCAL_RANK, MASTER_ADDR and MASTER_PORT from the environment), so either of
+A run started by torchrun trains data-parallel by itself (the process group is read from
+WORLD_SIZE, RANK, LOCAL_RANK, MASTER_ADDR and MASTER_PORT in the environment):
 
     torchrun --nproc_per_node 2 -m pipeline.cli train --data DATA --out OUT ...
-    torchrun --nproc_per_node 2 -m eprecon.train.ddp train_config.json
 
-trains with DistributedDataParallel: gloo on CPU, nccl on CUDA; scenes are split across
-ranks, gradients averaged, rank 0 alone writes checkpoints and logs. Every rank keeps a
-full replica; the replicas stay identical (same initial weights, same averaged
-gradients, BatchNorm buffers broadcast from rank 0).
+trains the fragment stages with DistributedDataParallel: gloo on CPU, nccl on CUDA; scenes
+are split across ranks, gradients averaged, rank 0 alone writes checkpoints and logs.
+Every rank keeps a full replica; the replicas stay identical (same initial weights, same
+averaged gradients, BatchNorm buffers broadcast from rank 0).
 """
 
 from __future__ import annotations
 
 import os
-import sys
 from dataclasses import dataclass
 
 import torch
@@ -116,26 +114,3 @@ def gather_to_main(obj: object, info: DistInfo) -> list | None:
     out: list | None = [None] * info.world_size if info.is_main else None
     dist.gather_object(obj, out, dst=0)
     return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    """`python -m eprecon.train.ddp CONFIG.json`: train with a `TrainConfig` JSON file."""
-    import json
-
-    from eprecon.train.loop import TrainConfig, train
-
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) != 1:
-        print("usage: torchrun --nproc_per_node N -m eprecon.train.ddp TRAIN_CONFIG.json",
-              file=sys.stderr)
-        return 2
-    with open(args[0], encoding="utf-8") as f:
-        config = TrainConfig.from_dict(json.load(f))
-    result = train(config)
-    if result.rank == 0:
-        print(f"{result.stopped}: {result.steps} steps, checkpoint {result.checkpoint}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

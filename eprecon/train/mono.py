@@ -18,9 +18,11 @@ shapes.
 
 Images are resized exactly as a fragment's are (`eprecon.inference.resize_view` to the
 model's image size; the cue network resizes on from there itself), and held in memory as
-uint8 (~230 KB a view at 240 x 320). Resumes from `out_dir/last.safetensors` (weights,
-optimizer, step and the batch generator's state); `train.csv` and `val.csv` log every
-`log_every` steps and every validation.
+uint8 (~230 KB a view at 240 x 320). The shared training loop (`eprecon.train.trainer`)
+runs the stage: it resumes from `out_dir/last.safetensors` (weights, optimizer, step and
+the batch generator's state); `train.csv` logs the losses' means every `log_every` steps,
+`val.csv` every validation (`mono_metrics`); best.safetensors holds the weights of the
+lowest validation loss.
 """
 
 from __future__ import annotations
@@ -33,27 +35,28 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from eprecon.data.frames import DataError
-from eprecon.model.checkpoint import (
-    CheckpointError,
-    load_optimizer_state,
-    load_weights,
-    read_checkpoint,
-    save_checkpoint,
-)
+from eprecon.model.checkpoint import CheckpointError, load_weights, read_checkpoint
 from eprecon.model.depth_cue import MIN_DEPTH_M, depth_loss
 from eprecon.model.mono import MonoConfig
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
-from eprecon.train.logs import append_row, read_columns, truncate_after_step
-from eprecon.train.loop import CURVES_PNG, FINAL, LAST, TRAIN_CSV, VAL_CSV, warmup_cosine
-from eprecon.train.parts import PartTrainResult, part_optimizer, write_curves
+from eprecon.train.dataset import _SceneFrames, read_splits
+from eprecon.train.trainer import (
+    LrSchedule,
+    RunSettings,
+    Stage,
+    StageContext,
+    TrainResult,
+    run_training,
+)
 
 log = logging.getLogger(__name__)
 
@@ -134,6 +137,16 @@ class MonoTrainConfig:
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
 
+    def run_settings(self) -> RunSettings:
+        """The trainer's settings of this run (warm-up and cosine decay; one process)."""
+        return RunSettings(
+            out_dir=self.out_dir, stage="mono",
+            schedule=LrSchedule(self.lr, self.warmup_steps, "cosine", self.min_lr_ratio),
+            weight_decay=self.weight_decay, grad_clip=self.grad_clip,
+            checkpoint_every=self.checkpoint_every, val_every=self.val_every,
+            log_every=self.log_every, time_budget_s=self.time_budget_s,
+            threads=self.threads, config=json.loads(json.dumps(dataclasses.asdict(self))))
+
 
 @dataclass(frozen=True)
 class ViewSet:
@@ -167,7 +180,6 @@ def load_views(data_dir: Path, scenes: list[str], image_size: tuple[int, int],
             unreadable image.
     """
     from eprecon.inference import resize_view
-    from eprecon.train.dataset import _SceneFrames
 
     images, depths, labels, segs = [], [], [], []
     for name in scenes:
@@ -307,10 +319,6 @@ def mono_losses(depth_m: Tensor, logits: Tensor | None, depth_gt: Tensor, labels
     return out
 
 
-def _lr(step: int, cfg: MonoTrainConfig) -> float:
-    return warmup_cosine(step, cfg.lr, cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio)
-
-
 def _model_config(cfg: MonoTrainConfig) -> ModelConfig:
     preset = get_preset(cfg.preset)
     base = preset if cfg.init is None else read_checkpoint(cfg.init).config
@@ -318,128 +326,75 @@ def _model_config(cfg: MonoTrainConfig) -> ModelConfig:
     return dataclasses.replace(base, mono=mono)
 
 
-def _jsonable(cfg: MonoTrainConfig) -> dict:
-    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+class MonoStage(Stage):
+    """Stage mono: random batches of single views, the cue network alone trained."""
 
+    title = "EPRecon cue network, stage mono"
+    val_curves = (("depth", "val depth", 1.0), ("semantic", "val classes", 1.0),
+                  ("miou_2d", "val 2D mIoU / 100", 0.01))
 
+    def __init__(self, cfg: MonoTrainConfig, ctx: StageContext) -> None:
+        self.cfg, self.say = cfg, ctx.say
+        data_dir = Path(cfg.data_dir)
+        splits = read_splits(data_dir / "splits.json")
+        train_scenes, val_scenes = splits["train"], splits["val"]
+        ckpt = ctx.resume
+        mcfg = ckpt.config if ckpt is not None else _model_config(cfg)
+        if mcfg.mono is None:
+            assert ckpt is not None  # `_model_config` always adds one
+            raise CheckpointError(ckpt.path, "holds a model without a cue network")
+        self.model_config = mcfg
+        torch.manual_seed(cfg.seed)
+        model = EPRecon(mcfg)
+        if ckpt is not None:
+            load_weights(model, ckpt.path)
+        elif cfg.init is not None:
+            load_weights(model, cfg.init, allow_missing=True)
+        assert model.mono is not None
+        model.requires_grad_(False)
+        model.mono.requires_grad_(True)
+        self.model = model
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        h, w = mcfg.image_size
+        mh, mw = mcfg.mono.image_size
+        target = (mh // 4, mw // 4)
+        t0 = time.perf_counter()
+        self.train_views = load_views(data_dir, train_scenes, (h, w), target,
+                                      segments=cfg.segment_colour > 0)
+        self.val_views = (load_views(data_dir, val_scenes, (h, w), target,
+                                     cfg.val_frame_stride) if val_scenes else None)
+        ctx.say(f"{len(self.train_views)} training views, "
+                f"{0 if self.val_views is None else len(self.val_views)} validation views "
+                f"({time.perf_counter() - t0:.0f} s to load)")
 
+    def total_steps(self) -> int:
+        return self.cfg.max_steps
 
+    def train_mode(self) -> None:
+        assert self.model.mono is not None
+        self.model.eval()
+        self.model.mono.train()
 
+    def state_tensors(self) -> dict[str, Tensor]:
+        return {"rng": self.gen.get_state()}
 
+    def restore(self, meta: dict[str, Any], tensors: dict[str, Tensor]) -> None:
+        if "rng" in tensors:
+            self.gen.set_state(tensors["rng"])
 
-
-def plot_mono_curves(out_dir: Path) -> Path | None:
-    """`curves.png` of a run folder: the training losses and the validation class loss
-    and 2D mIoU (as a fraction, so that one log axis holds them all)."""
-    train, val = read_columns(out_dir / TRAIN_CSV), read_columns(out_dir / VAL_CSV)
-    series = []
-    for key in ("depth", "semantic"):
-        if train and any(v > 0 for v in train.get(key, [])):
-            series.append((f"train {key}", train["step"], train[key]))
-    for key, name, scale in (("depth", "val depth", 1.0), ("semantic", "val classes", 1.0),
-                             ("miou_2d", "val 2D mIoU / 100", 0.01)):
-        if val and any(v > 0 for v in val.get(key, [])):
-            series.append((name, val["step"], [v * scale for v in val[key]]))
-    return write_curves(out_dir / CURVES_PNG, series, "EPRecon cue network, stage mono")
-
-
-MonoTrainResult = PartTrainResult
-
-
-def train_mono(cfg: MonoTrainConfig,
-               progress: Callable[[str], None] | None = None) -> MonoTrainResult:
-    """Train the cue network; see the module docstring.
-
-    Raises:
-        DataError: unusable data; CheckpointError: an unusable init or resume file;
-        ValueError: a preset without a backbone-compatible config.
-    """
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    data_dir, out = Path(cfg.data_dir), Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    splits_path = data_dir / "splits.json"
-    try:
-        splits = json.loads(splits_path.read_text(encoding="utf-8"))
-        train_scenes, val_scenes = list(splits["train"]), list(splits.get("val", []))
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise DataError(splits_path, f"unreadable splits ({err})") from None
-    last = out / LAST
-    resume = last.is_file()
-    mcfg = read_checkpoint(last).config if resume else _model_config(cfg)
-    if mcfg.mono is None:
-        raise CheckpointError(last, "holds a model without a cue network")
-    torch.manual_seed(cfg.seed)
-    model = EPRecon(mcfg)
-    if resume:
-        load_weights(model, last)
-    elif cfg.init is not None:
-        load_weights(model, cfg.init, allow_missing=True)
-    assert model.mono is not None
-    model.eval()
-    model.mono.train()
-    for p in model.parameters():
-        p.requires_grad_(False)
-    params = list(model.mono.parameters())
-    for p in params:
-        p.requires_grad_(True)
-    opt = part_optimizer(params, cfg.lr, cfg.weight_decay)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    step = 0
-    if resume:
-        ckpt = read_checkpoint(last)
-        load_optimizer_state(opt, ckpt)
-        meta = ckpt.extra.get("train", {})
-        if meta.get("stage") != "mono":
-            raise CheckpointError(last, f"holds a stage {meta.get('stage')!r} run, not "
-                                        "'mono': use another out_dir")
-        step = int(meta.get("step", 0))
-        if "rng" in ckpt.extra_tensors:
-            gen.set_state(ckpt.extra_tensors["rng"])
-        for name in (TRAIN_CSV, VAL_CSV):
-            truncate_after_step(out / name, step)
-    say = progress or (lambda msg: log.info("%s", msg))
-    h, w = mcfg.image_size
-    mh, mw = mcfg.mono.image_size
-    target = (mh // 4, mw // 4)
-    t0 = time.perf_counter()
-    train_views = load_views(data_dir, train_scenes, (h, w), target,
-                             segments=cfg.segment_colour > 0)
-    val_views = (load_views(data_dir, val_scenes, (h, w), target, cfg.val_frame_stride)
-                 if val_scenes else None)
-    say(f"{len(train_views)} training views, {0 if val_views is None else len(val_views)} "
-        f"validation views ({time.perf_counter() - t0:.0f} s to load)")
-
-    def checkpoint(path: Path) -> Path:
-        return save_checkpoint(path, model, mcfg, opt,
-                               extra={"train": {"stage": "mono", "step": step,
-                                                "config": _jsonable(cfg)}},
-                               extra_tensors={"rng": gen.get_state()})
-
-    def validate() -> dict[str, float]:
-        if val_views is None:
-            return {}
-        m = mono_metrics(model, val_views)
-        append_row(out / VAL_CSV, {"step": step, **m})
-        plot_mono_curves(out)
-        say(f"step {step}: val depth log-L1 {m['depth_log_l1']:.3f}, within 25 % "
-            f"{m['depth_d125']:.3f}, 2D mIoU {m['miou_2d']:.1f}")
-        return m
-
-    start, steps_run, window = time.perf_counter(), 0, []
-    val: dict[str, float] = {}
-    while step < cfg.max_steps:
-        if cfg.time_budget_s is not None and time.perf_counter() - start > cfg.time_budget_s:
-            break
-        idx = torch.randint(0, len(train_views), (cfg.batch_size,), generator=gen)
-        x = train_views.images[idx].float() / 255.0
-        d_gt = train_views.depth_m[idx].unsqueeze(1)
-        lab = train_views.labels[idx]
+    def step(self, step: int) -> tuple[dict[str, Tensor], bool]:
+        """A batch of `batch_size` random training views, augmented."""
+        cfg, gen, views, mono = self.cfg, self.gen, self.train_views, self.model.mono
+        assert mono is not None
+        idx = torch.randint(0, len(views), (cfg.batch_size,), generator=gen)
+        x = views.images[idx].float() / 255.0
+        d_gt = views.depth_m[idx].unsqueeze(1)
+        lab = views.labels[idx]
         u = torch.rand(cfg.batch_size, 3, generator=gen)
         if cfg.segment_colour > 0:
-            assert train_views.segments is not None
+            assert views.segments is not None
             pick = torch.rand(cfg.batch_size, generator=gen) < cfg.segment_colour
-            x = segment_colours(x, train_views.segments[idx], pick, gen)
+            x = segment_colours(x, views.segments[idx], pick, gen)
         if cfg.jitter:
             bright = 1.0 + cfg.jitter * (2 * u[:, 0] - 1)
             contrast = 1.0 + cfg.jitter * (2 * u[:, 1] - 1)
@@ -451,44 +406,39 @@ def train_mono(cfg: MonoTrainConfig,
             x = torch.where(f.view(-1, 1, 1, 1), x.flip(-1), x)
             d_gt = torch.where(f.view(-1, 1, 1, 1), d_gt.flip(-1), d_gt)
             lab = torch.where(f.view(-1, 1, 1), lab.flip(-1), lab)
-        for g in opt.param_groups:
-            g["lr"] = _lr(step, cfg)
-        depth, logits = model.mono(x)
+        depth, logits = mono(x)
         losses = mono_losses(depth, logits, d_gt, lab, cfg.semantic_balance)
         zero = torch.zeros(())
         total = losses.get("depth", zero) + cfg.semantic_weight * losses.get("semantic", zero)
-        if not torch.isfinite(total):
-            raise ValueError(f"non-finite loss at step {step}: {float(total)}")
-        opt.zero_grad(set_to_none=True)
         total.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        step += 1
-        steps_run += 1
-        window.append([float(total.detach()), float(losses.get("depth", zero).detach()),
-                       float(losses.get("semantic", zero).detach())])
-        if step % cfg.log_every == 0 or step == cfg.max_steps:
-            mean = np.mean(window, axis=0)
-            append_row(out / TRAIN_CSV, {
-                "step": step, "lr": _lr(step - 1, cfg), "total": float(mean[0]),
-                "depth": float(mean[1]), "semantic": float(mean[2]),
-                "s_per_step": (time.perf_counter() - start) / steps_run})
-            say(f"step {step}/{cfg.max_steps}: loss {mean[0]:.4f} (depth {mean[1]:.4f}, "
-                f"classes {mean[2]:.4f})")
-            window = []
-        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.max_steps:
-            val = validate()
-        if step % cfg.checkpoint_every == 0:
-            checkpoint(last)
-    ckpt_path = checkpoint(last)
-    plot_mono_curves(out)
-    final = None
-    if step >= cfg.max_steps:
-        val = validate()
-        model.eval()
-        final = save_checkpoint(out / FINAL, model, mcfg,
-                                extra={"train": {"stage": "mono", "step": step,
-                                                 "complete": True, "val": val}})
-    return MonoTrainResult(step, steps_run, time.perf_counter() - start, ckpt_path, final,
-                           val)
+        return {"total": total.detach(), "depth": losses.get("depth", zero).detach(),
+                "semantic": losses.get("semantic", zero).detach()}, False
+
+    def validate(self, step: int) -> dict[str, float] | None:
+        if self.val_views is None:
+            return None
+        m = mono_metrics(self.model, self.val_views)
+        self.say(f"step {step}: val depth log-L1 {m['depth_log_l1']:.3f}, within 25 % "
+                 f"{m['depth_d125']:.3f}, 2D mIoU {m['miou_2d']:.1f}")
+        return m
+
+    def best_score(self, row: dict[str, float]) -> float | None:
+        """Minus the validation views' loss, weighted as in training (the class loss
+        unbalanced)."""
+        if "depth" not in row or "semantic" not in row:
+            return None
+        return -(row["depth"] + self.cfg.semantic_weight * row["semantic"])
+
+
+def train_mono(cfg: MonoTrainConfig, say: Callable[[str], None] | None = None
+               ) -> TrainResult:
+    """Train the cue network; see the module docstring.
+
+    Args:
+        say: progress messages (loading, a line per log row, validations; default:
+            logging at INFO).
+    Raises:
+        DataError: unusable data; CheckpointError: an unusable init or resume file;
+        ValueError: a preset without a backbone-compatible config.
+    """
+    return run_training(cfg.run_settings(), lambda ctx: MonoStage(cfg, ctx), say)

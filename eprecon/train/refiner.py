@@ -25,9 +25,10 @@ folder may link one room in twice, under two names, for both).
 
 Validation reports the voxel mIoU and accuracy of the refined classes on the validation
 scenes' labelled voxels, beside those of the classes the scene had before (`miou_before`),
-in `val.csv`; `train.csv` logs the loss. Resumes from `out_dir/last.safetensors`. Needs
-scenes with +z up (the features include heights above the floor); others are skipped
-with a warning.
+in `val.csv`; `train.csv` logs the loss; best.safetensors keeps the weights of the best
+refined mIoU. The shared training loop (`eprecon.train.trainer`) runs the stage and
+resumes it from `out_dir/last.safetensors`. Needs scenes with +z up (the features include
+heights above the floor); others are skipped with a warning.
 """
 
 from __future__ import annotations
@@ -39,24 +40,23 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from scipy.spatial import cKDTree
-from torch import Tensor
+from torch import Tensor, nn
 
 from eprecon.data.frames import DataError
 from eprecon.data.labels import NUM_CLASSES
 from eprecon.model.checkpoint import (
     CheckpointError,
     load_checkpoint,
-    load_optimizer_state,
     load_weights,
     read_checkpoint,
-    save_checkpoint,
 )
-from eprecon.model.network import EPRecon
+from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.refiner import (
     RefinerConfig,
     SceneRefiner,
@@ -64,9 +64,15 @@ from eprecon.model.refiner import (
     join_refiners,
     refiner_features,
 )
-from eprecon.train.logs import append_row, read_columns, truncate_after_step
-from eprecon.train.loop import CURVES_PNG, FINAL, LAST, TRAIN_CSV, VAL_CSV, warmup_cosine
-from eprecon.train.parts import PartTrainResult, part_optimizer, write_curves
+from eprecon.train.dataset import read_splits
+from eprecon.train.trainer import (
+    LrSchedule,
+    RunSettings,
+    Stage,
+    StageContext,
+    TrainResult,
+    run_training,
+)
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +102,8 @@ class RefinerTrainConfig:
         join_init_refiner: the final checkpoint's refiner is an ensemble of `init`'s
             refiner (each member of an ensemble) and the one trained here
             (`eprecon.model.refiner.join_refiners`); needs `fresh_refiner` and an init
-            with a refiner. `last.safetensors` keeps the trained one alone.
+            with a refiner. `last.safetensors` and `best.safetensors` keep the trained
+            one alone.
         max_steps: optimizer steps; batch_size: voxels per step.
         lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
             and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
@@ -165,6 +172,17 @@ class RefinerTrainConfig:
             raise ValueError(f"max_frames must be >= 1 or None, got {self.max_frames}")
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
+
+    def run_settings(self) -> RunSettings:
+        """The trainer's settings of this run (warm-up and cosine decay; one process)."""
+        return RunSettings(
+            out_dir=self.out_dir, stage="refiner",
+            schedule=LrSchedule(self.lr, self.warmup_steps, "cosine", self.min_lr_ratio),
+            weight_decay=self.weight_decay, grad_clip=self.grad_clip,
+            checkpoint_every=self.checkpoint_every, val_every=self.val_every,
+            log_every=self.log_every, time_budget_s=self.time_budget_s,
+            threads=self.threads,
+            config=json.loads(json.dumps(dataclasses.asdict(self), default=str)))
 
 
 @dataclass(frozen=True)
@@ -276,261 +294,202 @@ def voxel_miou(pred: Tensor, target: Tensor, num_classes: int = NUM_CLASSES) -> 
     return 100.0 * float(np.mean(ious)) if ious else 0.0
 
 
+class RefinerStage(Stage):
+    """Stage refiner: random batches of labelled voxels of the reconstructed training
+    scenes, the scene refiner alone trained."""
 
+    title = "EPRecon scene refiner"
+    val_curves = (("miou", "val voxel mIoU / 100", 0.01),
+                  ("miou_before", "val before / 100", 0.01))
 
-
-
-
-
-
-
-def plot_refiner_curves(out_dir: Path) -> Path | None:
-    """`curves.png` of the run's training loss and validation voxel mIoU."""
-    train, val = read_columns(out_dir / TRAIN_CSV), read_columns(out_dir / VAL_CSV)
-    series = []
-    if train.get("loss"):
-        series.append(("train loss", train["step"], train["loss"]))
-    for key, name in (("miou", "val voxel mIoU / 100"), ("miou_before", "val before / 100")):
-        if val.get(key):
-            series.append((name, val["step"], [v / 100 for v in val[key]]))
-    return write_curves(out_dir / CURVES_PNG, series, "EPRecon scene refiner")
-
-
-RefinerTrainResult = PartTrainResult
-
-
-def _scene_list(data_dir: Path) -> tuple[list[str], list[str]]:
-    path = data_dir / "splits.json"
-    try:
-        splits = json.loads(path.read_text(encoding="utf-8"))
-        return list(splits["train"]), list(splits.get("val", []))
-    except (OSError, ValueError, KeyError, TypeError) as err:
-        raise DataError(path, f"unreadable splits ({err})") from None
-
-
-def train_refiner(cfg: RefinerTrainConfig,
-                  progress: Callable[[str], None] | None = None) -> RefinerTrainResult:
-    """Train the scene refiner; see the module docstring.
-
-    Raises:
-        DataError: unusable data (no usable training scene included);
-        CheckpointError: an unusable init or resume file.
-    """
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    say = progress or (lambda msg: log.info("%s", msg))
-    data_dir, out = Path(cfg.data_dir), Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    train_names, val_names = _scene_list(data_dir)
-    for _, path in cfg.scene_networks:
-        read_checkpoint(path)  # a bad file fails now, not after hours of reconstruction
-    last = out / LAST
-    resume = last.is_file()
-    mcfg = read_checkpoint(last if resume else cfg.init).config
-    fresh = not resume and (cfg.fresh_refiner or mcfg.refiner is None)
-    init_refiner = None
-    if cfg.join_init_refiner:
-        init_net, _, _ = load_checkpoint(cfg.init)
-        if init_net.refiner is None:
-            raise CheckpointError(cfg.init, "has no scene refiner to join "
-                                            "(join_init_refiner)")
-        init_refiner = init_net.refiner
-    ensemble_init = not resume and mcfg.refiner is not None and mcfg.refiner.members != 1
-    if ensemble_init and not fresh:
-        raise CheckpointError(cfg.init, "its refiner is an ensemble "
-                                        f"({mcfg.refiner.members} members), which does not "
-                                        "train on: train a fresh refiner from it "
-                                        "(fresh_refiner), or start from a network with a "
-                                        "single refiner")
-    # An ensemble init's weights load into its own shapes; its refiner is replaced below.
-    load_cfg = mcfg if ensemble_init else None
-    if not resume:
-        own = dataclasses.replace(mcfg.refiner, members=1) if mcfg.refiner else None
-        mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or own or RefinerConfig())
-    elif mcfg.refiner is None:
-        raise CheckpointError(last, "holds a model without a scene refiner")
-    assert mcfg.refiner is not None
-    rcfg = mcfg.refiner
-    torch.manual_seed(cfg.seed)
-    model = EPRecon(load_cfg or mcfg)
-    load_weights(model, last if resume else cfg.init, allow_missing=not resume)
-    if fresh:
-        # The same initial values whether init had a refiner or not.
+    def __init__(self, cfg: RefinerTrainConfig, ctx: StageContext) -> None:
+        self.cfg, self.say = cfg, ctx.say
+        say = ctx.say
+        data_dir, out = Path(cfg.data_dir), Path(cfg.out_dir)
+        splits = read_splits(data_dir / "splits.json")
+        train_names, val_names = splits["train"], splits["val"]
+        for _, path in cfg.scene_networks:
+            read_checkpoint(path)  # a bad file fails now, not after hours of reconstruction
+        ckpt = ctx.resume
+        resume = ckpt is not None
+        mcfg = ckpt.config if ckpt is not None else read_checkpoint(cfg.init).config
+        fresh = not resume and (cfg.fresh_refiner or mcfg.refiner is None)
+        self.init_refiner = None
+        if cfg.join_init_refiner:
+            init_net, _, _ = load_checkpoint(cfg.init)
+            if init_net.refiner is None:
+                raise CheckpointError(cfg.init, "has no scene refiner to join "
+                                                "(join_init_refiner)")
+            self.init_refiner = init_net.refiner
+        ensemble_init = not resume and mcfg.refiner is not None and mcfg.refiner.members != 1
+        if ensemble_init and not fresh:
+            raise CheckpointError(cfg.init, "its refiner is an ensemble "
+                                            f"({mcfg.refiner.members} members), which does "
+                                            "not train on: train a fresh refiner from it "
+                                            "(fresh_refiner), or start from a network with "
+                                            "a single refiner")
+        # An ensemble init's weights load into its own shapes; its refiner is replaced
+        # below.
+        load_cfg = mcfg if ensemble_init else None
+        if ckpt is None:
+            own = dataclasses.replace(mcfg.refiner, members=1) if mcfg.refiner else None
+            mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or own or RefinerConfig())
+        elif mcfg.refiner is None:
+            raise CheckpointError(ckpt.path, "holds a model without a scene refiner")
+        assert mcfg.refiner is not None
+        rcfg = mcfg.refiner
+        self.model_config = mcfg
         torch.manual_seed(cfg.seed)
-        model.refiner = SceneRefiner(rcfg)
-        model.config = mcfg
-    model.eval()
-    for p in model.parameters():
-        p.requires_grad_(False)
-    assert model.refiner is not None
-    refiner = model.refiner
+        model = EPRecon(load_cfg or mcfg)
+        load_weights(model, ckpt.path if ckpt is not None else cfg.init,
+                     allow_missing=not resume)
+        if fresh:
+            # The same initial values whether init had a refiner or not.
+            torch.manual_seed(cfg.seed)
+            model.refiner = SceneRefiner(rcfg)
+            model.config = mcfg
+        model.eval()
+        model.requires_grad_(False)
+        assert model.refiner is not None
+        self.model, self.refiner = model, model.refiner
 
-    # Scenes: reconstructed by the network as it is (the refiner plays no part there).
-    cache = out / SCENES
-    t0 = time.perf_counter()
+        # Scenes: reconstructed by the network as it is (the refiner plays no part there).
+        cache = out / SCENES
+        t0 = time.perf_counter()
+        others: dict[str, EPRecon] = {}
 
-    others: dict[str, EPRecon] = {}
+        def network_of(name: str, training: bool) -> EPRecon:
+            for prefix, path in cfg.scene_networks if training else ():
+                if name.startswith(prefix):
+                    if path not in others:
+                        from eprecon.inference import load_model
 
-    def network_of(name: str, training: bool) -> EPRecon:
-        for prefix, path in cfg.scene_networks if training else ():
-            if name.startswith(prefix):
-                if path not in others:
-                    from eprecon.inference import load_model
+                        others[path] = load_model(path)
+                    return others[path]
+            return model
 
-                    others[path] = load_model(path)
-                return others[path]
-        return model
+        def scenes(names: list[str], training: bool) -> list[tuple[str, CachedScene]]:
+            got = []
+            for i, name in enumerate(names):
+                t = time.perf_counter()
+                with torch.no_grad():
+                    sc = cached_scene(network_of(name, training), data_dir / name, cache,
+                                      cfg.label_radius_m, cfg.max_frames)
+                if sc is not None:
+                    got.append((name, sc))
+                    say(f"scene {i + 1}/{len(names)} {name}: {sc.coords.shape[0]} voxels, "
+                        f"{int((sc.target >= 0).sum())} labelled "
+                        f"({time.perf_counter() - t:.1f} s)")
+            return got
 
-    def scenes(names: list[str], training: bool) -> list[tuple[str, CachedScene]]:
-        got = []
-        for i, name in enumerate(names):
-            t = time.perf_counter()
-            with torch.no_grad():
-                sc = cached_scene(network_of(name, training), data_dir / name, cache,
-                                  cfg.label_radius_m, cfg.max_frames)
-            if sc is not None:
-                got.append((name, sc))
-                say(f"scene {i + 1}/{len(names)} {name}: {sc.coords.shape[0]} voxels, "
-                    f"{int((sc.target >= 0).sum())} labelled ({time.perf_counter() - t:.1f} s)")
-        return got
+        train_scenes = scenes(train_names, True)
+        val_scenes = scenes(val_names, False)
+        others.clear()
+        if not train_scenes:
+            raise DataError(data_dir, "no usable training scene for the refiner (+z up and "
+                                      "a ground-truth mesh needed)")
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        xs, ys = [], []
+        for _, sc in train_scenes:
+            f = sc.features(rcfg)
+            keep = torch.nonzero(sc.target >= 0).squeeze(1)
+            if keep.numel() > cfg.max_voxels_per_scene:
+                keep = keep[torch.randperm(keep.numel(),
+                                           generator=self.gen)[:cfg.max_voxels_per_scene]]
+            xs.append(f[keep])
+            ys.append(sc.target[keep])
+        self.x_train, self.y_train = torch.cat(xs), torch.cat(ys)
+        self.val_sets = []
+        for _, sc in val_scenes:
+            keep = sc.target >= 0
+            self.val_sets.append((sc.features(rcfg)[keep], sc.target[keep],
+                                  class_index(sc.semantic[keep]) - 1))
+        say(f"{len(self.y_train)} training voxels of {len(train_scenes)} scenes, "
+            f"{sum(len(v[1]) for v in self.val_sets)} validation voxels of "
+            f"{len(self.val_sets)} ({time.perf_counter() - t0:.0f} s)")
+        if len(self.y_train) == 0:
+            raise DataError(data_dir, "no training voxel lies near the ground-truth mesh")
+        freq = torch.bincount(self.y_train, minlength=rcfg.num_classes).double() + 1.0
+        prior = freq / freq.sum()
+        weight = prior ** -cfg.class_balance
+        self.weight = (weight / (weight * prior).sum()).float()
+        self.refiner.requires_grad_(True)
+        if ckpt is None:
+            self.refiner.set_normalisation(self.x_train)
 
-    train_scenes = scenes(train_names, True)
-    val_scenes = scenes(val_names, False)
-    others.clear()
-    if not train_scenes:
-        raise DataError(data_dir, "no usable training scene for the refiner (+z up and a "
-                                  "ground-truth mesh needed)")
-    gen = torch.Generator().manual_seed(cfg.seed)
-    xs, ys = [], []
-    for _, sc in train_scenes:
-        f = sc.features(rcfg)
-        keep = torch.nonzero(sc.target >= 0).squeeze(1)
-        if keep.numel() > cfg.max_voxels_per_scene:
-            keep = keep[torch.randperm(keep.numel(), generator=gen)[:cfg.max_voxels_per_scene]]
-        xs.append(f[keep])
-        ys.append(sc.target[keep])
-    x_train, y_train = torch.cat(xs), torch.cat(ys)
-    val_sets = []
-    for _, sc in val_scenes:
-        keep = sc.target >= 0
-        val_sets.append((sc.features(rcfg)[keep], sc.target[keep],
-                         class_index(sc.semantic[keep]) - 1))
-    say(f"{len(y_train)} training voxels of {len(train_scenes)} scenes, "
-        f"{sum(len(v[1]) for v in val_sets)} validation voxels of {len(val_sets)} "
-        f"({time.perf_counter() - t0:.0f} s)")
-    if len(y_train) == 0:
-        raise DataError(data_dir, "no training voxel lies near the ground-truth mesh")
+    def total_steps(self) -> int:
+        return self.cfg.max_steps
 
-    freq = torch.bincount(y_train, minlength=rcfg.num_classes).double() + 1.0
-    prior = freq / freq.sum()
-    weight = prior ** -cfg.class_balance
-    weight = (weight / (weight * prior).sum()).float()
-    params = list(refiner.parameters())
-    for p in params:
-        p.requires_grad_(True)
-    opt = part_optimizer(params, cfg.lr, cfg.weight_decay)
-    step = 0
-    if resume:
-        ckpt = read_checkpoint(last)
-        meta = ckpt.extra.get("train", {})
-        if meta.get("stage") != "refiner":
-            raise CheckpointError(last, f"holds a stage {meta.get('stage')!r} run, not "
-                                        "'refiner': use another out_dir")
-        load_optimizer_state(opt, ckpt)
-        step = int(meta.get("step", 0))
-        if "rng" in ckpt.extra_tensors:
-            gen.set_state(ckpt.extra_tensors["rng"])
-        if "dropout_rng" in ckpt.extra_tensors:
-            # Dropout draws from torch's global generator.
-            torch.set_rng_state(ckpt.extra_tensors["dropout_rng"])
-        for name in (TRAIN_CSV, VAL_CSV):
-            truncate_after_step(out / name, step)
-    else:
-        refiner.set_normalisation(x_train)
+    def train_mode(self) -> None:
+        self.model.eval()
+        self.refiner.train()
 
-    def lr_at(s: int) -> float:
-        return warmup_cosine(s, cfg.lr, cfg.warmup_steps, cfg.max_steps, cfg.min_lr_ratio)
+    def state_tensors(self) -> dict[str, Tensor]:
+        return {"rng": self.gen.get_state()}
 
-    def checkpoint(path: Path) -> Path:
-        return save_checkpoint(path, model, mcfg, opt,
-                               extra={"train": {"stage": "refiner", "step": step,
-                                                "config": _jsonable(cfg)}},
-                               extra_tensors={"rng": gen.get_state(),
-                                              "dropout_rng": torch.get_rng_state()})
+    def restore(self, meta: dict[str, Any], tensors: dict[str, Tensor]) -> None:
+        if "rng" in tensors:
+            self.gen.set_state(tensors["rng"])
+        if "dropout_rng" in tensors:
+            # Checkpoints that keep torch's generator (which dropout draws from) as a
+            # tensor rather than in their metadata.
+            torch.set_rng_state(tensors["dropout_rng"])
 
-    def validate() -> dict[str, float]:
-        if not val_sets:
-            return {}
-        refiner.eval()
+    def step(self, step: int) -> tuple[dict[str, Tensor], bool]:
+        """A batch of `batch_size` random labelled training voxels."""
+        idx = torch.randint(0, len(self.y_train), (self.cfg.batch_size,), generator=self.gen)
+        loss = torch.nn.functional.cross_entropy(self.refiner(self.x_train[idx]),
+                                                 self.y_train[idx], weight=self.weight)
+        loss.backward()
+        return {"loss": loss.detach()}, False
+
+    def validate(self, step: int) -> dict[str, float] | None:
+        if not self.val_sets:
+            return None
+        self.refiner.eval()
         with torch.no_grad():
-            pred = torch.cat([torch.cat([refiner(f[i:i + 65536]).argmax(1)
+            pred = torch.cat([torch.cat([self.refiner(f[i:i + 65536]).argmax(1)
                                          for i in range(0, len(f), 65536)])
                               if len(f) else torch.zeros(0, dtype=torch.int64)
-                              for f, _, _ in val_sets])
-        refiner.train()
-        target = torch.cat([t for _, t, _ in val_sets])
-        before = torch.cat([b for _, _, b in val_sets])
-        m = {"step": step, "miou": voxel_miou(pred, target),
+                              for f, _, _ in self.val_sets])
+        target = torch.cat([t for _, t, _ in self.val_sets])
+        before = torch.cat([b for _, _, b in self.val_sets])
+        m = {"miou": voxel_miou(pred, target),
              "accuracy": float((pred == target).float().mean()) if len(target) else 0.0,
              "miou_before": voxel_miou(before, target),
              "accuracy_before": float((before == target).float().mean())
              if len(target) else 0.0}
-        append_row(out / VAL_CSV, m)
-        plot_refiner_curves(out)
-        say(f"step {step}: val voxel mIoU {m['miou']:.1f} (before {m['miou_before']:.1f}), "
-            f"accuracy {m['accuracy']:.3f} ({m['accuracy_before']:.3f})")
+        self.say(f"step {step}: val voxel mIoU {m['miou']:.1f} (before "
+                 f"{m['miou_before']:.1f}), accuracy {m['accuracy']:.3f} "
+                 f"({m['accuracy_before']:.3f})")
         return m
 
-    refiner.train()
-    start, steps_run, window = time.perf_counter(), 0, []
-    val: dict[str, float] = {}
-    while step < cfg.max_steps:
-        if cfg.time_budget_s is not None and time.perf_counter() - start > cfg.time_budget_s:
-            break
-        idx = torch.randint(0, len(y_train), (cfg.batch_size,), generator=gen)
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step)
-        loss = torch.nn.functional.cross_entropy(refiner(x_train[idx]), y_train[idx],
-                                                 weight=weight)
-        if not torch.isfinite(loss):
-            raise ValueError(f"non-finite loss at step {step}: {float(loss)}")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        step += 1
-        steps_run += 1
-        window.append(float(loss.detach()))
-        if step % cfg.log_every == 0 or step == cfg.max_steps:
-            append_row(out / TRAIN_CSV, {"step": step, "lr": lr_at(step - 1),
-                                          "loss": float(np.mean(window)),
-                                          "s_per_step": (time.perf_counter() - start)
-                                          / steps_run})
-            say(f"step {step}/{cfg.max_steps}: loss {np.mean(window):.4f}")
-            window = []
-        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.max_steps:
-            val = validate()
-        if step % cfg.checkpoint_every == 0:
-            checkpoint(last)
-    ckpt_path = checkpoint(last)
-    plot_refiner_curves(out)
-    final = None
-    if step >= cfg.max_steps:
-        val = validate()
-        model.eval()
-        extra = {"train": {"stage": "refiner", "step": step, "complete": True, "val": val}}
-        if init_refiner is not None:
-            joined = join_refiners([init_refiner, refiner])
-            model.refiner = joined
-            mcfg = dataclasses.replace(mcfg, refiner=joined.config)
-            model.config = mcfg
-            extra["train"]["joined_with_init_refiner"] = True
-        final = save_checkpoint(out / FINAL, model, mcfg, extra=extra)
-    return RefinerTrainResult(step, steps_run, time.perf_counter() - start, ckpt_path,
-                              final, val)
+    def best_score(self, row: dict[str, float]) -> float | None:
+        """The validation voxels' mIoU of the refined classes."""
+        return row.get("miou")
+
+    def final_model(self) -> tuple[nn.Module, ModelConfig, dict[str, Any]]:
+        """With `join_init_refiner`: the network with init's refiner and the trained one
+        joined (`join_refiners`; the stage's model becomes that network: the trainer asks
+        once, after the last checkpoint); else the trained network."""
+        if self.init_refiner is None:
+            return self.model, self.model_config, {}
+        joined = join_refiners([self.init_refiner, self.refiner])
+        self.model.refiner = joined
+        self.model_config = dataclasses.replace(self.model_config, refiner=joined.config)
+        self.model.config = self.model_config
+        return self.model, self.model_config, {"joined_with_init_refiner": True}
 
 
-def _jsonable(cfg: RefinerTrainConfig) -> dict:
-    d = dataclasses.asdict(cfg)
-    return json.loads(json.dumps(d, default=str))
+def train_refiner(cfg: RefinerTrainConfig, say: Callable[[str], None] | None = None
+                  ) -> TrainResult:
+    """Train the scene refiner; see the module docstring.
+
+    Args:
+        say: progress messages (scenes, a line per log row, validations; default:
+            logging at INFO).
+    Raises:
+        DataError: unusable data (no usable training scene included);
+        CheckpointError: an unusable init or resume file.
+    """
+    return run_training(cfg.run_settings(), lambda ctx: RefinerStage(cfg, ctx), say)

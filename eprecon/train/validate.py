@@ -77,7 +77,7 @@ def with_fine_threshold(model: Any, threshold: float) -> Any:
 
 
 def scene_metrics(max_scenes: int = 2, fine_thresholds: Sequence[float] = (0.0,)):
-    """A `val_metrics_fn` for `eprecon.train.loop.train` (see the module docstring).
+    """A `val_metrics_fn` for `eprecon.train.fragments.train` (see the module docstring).
 
     Raises:
         ValueError: `max_scenes` < 1, or `fine_thresholds` empty or not finite.

@@ -12,7 +12,8 @@ import pytest
 
 from eprecon.model.checkpoint import read_checkpoint
 from eprecon.model.network import EPRecon
-from eprecon.train.loop import TrainConfig, weights_sha256
+from eprecon.train.fragments import TrainConfig
+from eprecon.train.trainer import weights_sha256
 from tests.train import tiny_dataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -31,7 +32,8 @@ from eprecon.model.network import EPRecon
 from eprecon.model.presets import get_preset
 from eprecon.model.types import ReconState
 from eprecon.train.ddp import broadcast_buffers, init_distributed, shutdown
-from eprecon.train.loop import TrainConfig, train, weights_sha256
+from eprecon.train.fragments import TrainConfig, train
+from eprecon.train.trainer import weights_sha256
 from tests.model.test_network import FBV, fragment, plane_targets
 
 out = sys.argv[2]
@@ -65,7 +67,7 @@ _TRAIN_SCRIPT = """
 import json, os, sys
 import torch
 torch.set_num_threads(1)
-from eprecon.train.loop import TrainConfig, train
+from eprecon.train.fragments import TrainConfig, train
 
 out = sys.argv[2]
 cfg = TrainConfig.from_dict(json.loads(sys.argv[1]))

@@ -1,26 +1,35 @@
 """The runs' CSV logs: rows appended with a header, truncated at a resumed step, read
-back as numeric columns."""
+back as series."""
 
 from __future__ import annotations
 
-from eprecon.train.logs import append_row, read_columns, read_series, truncate_after_step
+from eprecon.train.logs import CsvLog, read_series
 
 
 def test_append_truncate_read_known_answer(tmp_path):
     path = tmp_path / "train.csv"
+    log = CsvLog(path)
+    log.load(None)
     for step in (1, 2, 3):
-        append_row(path, {"step": step, "loss": 1.0 / step})
+        log.append({"step": step, "loss": 1.0 / step})
     assert path.read_text().splitlines() == ["step,loss", "1,1", "2,0.5", "3,0.333333"]
-    truncate_after_step(path, 2)
-    append_row(path, {"step": 3, "loss": 0.25})
+    # A resumed run at step 2: the later row goes, the columns stay.
     with open(path, "a") as f:
         f.write("oops,not a number\n")
-    cols = read_columns(path)
-    assert cols == {"step": [1.0, 2.0, 3.0], "loss": [1.0, 0.5, 0.25]}
-    truncate_after_step(path, 10)  # the unparsable row goes
+    resumed = CsvLog(path)
+    resumed.load(2)
+    assert path.read_text().splitlines() == ["step,loss", "1,1", "2,0.5"]
+    resumed.append({"step": 3, "loss": 0.25, "new": 7})  # a key the header lacks: left out
     assert path.read_text().splitlines()[-1] == "3,0.25"
-    assert read_columns(tmp_path / "missing.csv") == {}
-    truncate_after_step(tmp_path / "missing.csv", 1)  # nothing to do
+    assert resumed.series("loss") == ([1.0, 2.0, 3.0], [1.0, 0.5, 0.25])
+    assert resumed.series("missing") == ([], [])
+    assert read_series(path) == {"loss": ([1, 2, 3], [1.0, 0.5, 0.25])}
+    # A fresh start removes the old log.
+    CsvLog(path).load(None)
+    assert not path.exists()
+    missing = CsvLog(tmp_path / "missing.csv")
+    missing.load(5)  # nothing to resume: nothing written
+    assert not (tmp_path / "missing.csv").exists() and missing.columns is None
 
 
 def test_read_series_skips_bad_rows_and_cells(tmp_path):

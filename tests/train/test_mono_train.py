@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from eprecon.data.frames import DataError
-from eprecon.model.checkpoint import load_checkpoint, save_checkpoint
+from eprecon.model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from eprecon.model.mono import MonoConfig
 from eprecon.model.network import EPRecon
 from eprecon.model.presets import get_preset
@@ -76,7 +76,12 @@ def test_only_the_cue_network_trains_and_logs(data, init, tmp_path):
     val = list(csv.DictReader(open(tmp_path / "val.csv")))
     assert [int(r["step"]) for r in val] == [2, 4]
     assert 0 <= float(val[-1]["depth_d125"]) <= 1 and float(val[-1]["depth_log_l1"]) > 0
-    assert result.val["miou_2d"] >= 0
+    assert result.last_val["miou_2d"] >= 0 and result.last_val["step"] == 4
+    # The best weights: the lowest validation loss, weighted as in training.
+    losses = {int(r["step"]): float(r["depth"]) + 0.5 * float(r["semantic"]) for r in val}
+    best = read_checkpoint(tmp_path / "best.safetensors").extra
+    assert best["train"]["step"] == min(losses, key=losses.get)
+    assert best["best_score"] == pytest.approx(-min(losses.values()), rel=1e-5)
     png = cv2.imread(str(tmp_path / "curves.png"))
     assert png is not None and png.shape[2] == 3 and (png < 250).any()
 
@@ -90,7 +95,7 @@ def test_a_killed_run_resumes_to_the_same_weights(data, init, tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         train_mono(_cfg(data, tmp_path / "split", init, checkpoint_every=1),
-                   progress=kill_at_step_3)
+                   say=kill_at_step_3)
     assert not (tmp_path / "split" / "final.safetensors").exists()
     second = train_mono(_cfg(data, tmp_path / "split", init, checkpoint_every=1))
     assert second.step == 4 and second.steps_run == 2
@@ -100,7 +105,7 @@ def test_a_killed_run_resumes_to_the_same_weights(data, init, tmp_path):
         assert torch.equal(v, b.state_dict()[k]), k
     rows_a = list(csv.DictReader(open(tmp_path / "whole" / "train.csv")))
     rows_b = list(csv.DictReader(open(tmp_path / "split" / "train.csv")))
-    drop = ("s_per_step",)
+    drop = ("seconds",)
     assert ([{k: v for k, v in r.items() if k not in drop} for r in rows_a]
             == [{k: v for k, v in r.items() if k not in drop} for r in rows_b])
 
@@ -124,7 +129,7 @@ def test_bad_data_is_a_data_error(tmp_path, init):
 
 def test_stage_all_keeps_the_cue_network_as_trained(data, init, tmp_path, monkeypatch):
     from eprecon.model import presets
-    from eprecon.train.loop import TrainConfig, train
+    from eprecon.train.fragments import TrainConfig, train
 
     mono_run = train_mono(_cfg(data, tmp_path / "mono", init, max_steps=2, val_every=0))
     cfg = dataclasses.replace(get_preset("tiny"), mono=MONO,

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from eprecon.data.frames import DataError
-from eprecon.model.checkpoint import load_checkpoint, save_checkpoint
+from eprecon.model.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from eprecon.model.network import EPRecon
 from eprecon.model.presets import get_preset
 from eprecon.model.refiner import RefinerConfig
@@ -106,6 +106,8 @@ def test_only_the_refiner_trains_and_logs(data, init, cache, tmp_path):
     val = list(csv.DictReader(open(tmp_path / "val.csv")))
     assert [int(r["step"]) for r in val] == [2, 4]
     assert 0 <= float(val[-1]["miou"]) <= 100 and 0 <= float(val[-1]["accuracy"]) <= 1
+    best = read_checkpoint(tmp_path / "best.safetensors").extra
+    assert best["best_score"] == pytest.approx(max(float(r["miou"]) for r in val), abs=1e-4)
     png = cv2.imread(str(tmp_path / "curves.png"))
     assert png is not None and (png < 250).any()
     assert len(list(cache.glob("*.safetensors"))) >= 2
@@ -128,7 +130,7 @@ def test_a_killed_run_resumes_to_the_same_weights_without_reconstructing(
 
     with pytest.raises(KeyboardInterrupt):
         train_refiner(_cfg(data, tmp_path / "split", init, checkpoint_every=1),
-                      progress=kill_at_step_3)
+                      say=kill_at_step_3)
     assert not (tmp_path / "split" / "final.safetensors").exists()
     second = train_refiner(_cfg(data, tmp_path / "split", init, checkpoint_every=1))
     assert second.step == 4 and second.steps_run == 2

@@ -1,10 +1,10 @@
-"""The training loop: two stages, logs and curves, exact resume after a stop or a kill."""
+"""The fragment stages in the shared training loop: two stages, logs and curves, the best
+weights, exact resume after a stop, a kill or a time budget."""
 
 from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import signal
 import subprocess
@@ -19,13 +19,8 @@ import torch
 from eprecon.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
-from eprecon.train.loop import (
-    TrainConfig,
-    learning_rate,
-    plot_curves,
-    train,
-    weights_sha256,
-)
+from eprecon.train.fragments import TrainConfig, train
+from eprecon.train.trainer import learning_rate, weights_sha256
 from tests.train import tiny_dataset
 
 # Five train fragments (3 + 2) per epoch, two per step: steps 1-3 are epoch 0 (the third
@@ -45,7 +40,8 @@ def baseline(data, tmp_path_factory):
     """The uninterrupted run every resumed run must reproduce bit for bit."""
     out = tmp_path_factory.mktemp("baseline")
     result = train(TrainConfig(str(data), str(out), **RUN))
-    assert result.stopped == "done" and result.step == 5 and result.epoch == 1
+    assert result.stopped == "done" and result.step == 5
+    assert result.order == {"epoch": 1, "position": 4}
     return result
 
 
@@ -65,17 +61,19 @@ def _same_run(a, b) -> None:
 
 
 def test_learning_rate_schedules():
-    cfg = TrainConfig("d", "o", max_steps=100, warmup_steps=10, lr=1e-3, min_lr_ratio=0.0)
+    cfg = TrainConfig("d", "o", max_steps=100, warmup_steps=10, lr=1e-3,
+                      min_lr_ratio=0.0).lr_schedule()
     assert learning_rate(0, cfg, 100) == pytest.approx(1e-4)
     assert learning_rate(9, cfg, 100) == pytest.approx(1e-3)
     assert learning_rate(10, cfg, 100) == pytest.approx(1e-3)
     assert learning_rate(55, cfg, 100) == pytest.approx(0.5e-3)
     assert learning_rate(100, cfg, 100) == pytest.approx(0.0, abs=1e-12)
-    step = TrainConfig("d", "o", max_steps=90, warmup_steps=0, schedule="step", step_gamma=0.5)
+    step = TrainConfig("d", "o", max_steps=90, warmup_steps=0, schedule="step",
+                       step_gamma=0.5).lr_schedule()
     assert [learning_rate(s, step, 90) for s in (0, 29, 30, 60)] == pytest.approx(
         [1e-3, 1e-3, 5e-4, 2.5e-4])
     const = TrainConfig("d", "o", epochs=1, warmup_steps=0, schedule="constant")
-    assert learning_rate(1000, const, 5) == 1e-3
+    assert learning_rate(1000, const.lr_schedule(), 5) == 1e-3
 
 
 def test_config_validation_and_json_round_trip():
@@ -89,19 +87,6 @@ def test_config_validation_and_json_round_trip():
             TrainConfig("d", "o", **bad)
     with pytest.raises(ValueError, match="unknown"):
         TrainConfig.from_dict({"data_dir": "d", "out_dir": "o", "max_steps": 1, "x": 1})
-
-
-def test_plot_curves_draws_a_png(tmp_path):
-    xs = list(range(1, 51))
-    path = plot_curves(tmp_path / "c.png", [
-        ("train", xs, [math.exp(-x / 10) + 0.1 for x in xs]),
-        ("with zeros", xs, [0.0] * 10 + [0.5] * 40),
-        ("val", [10, 20], [0.5, float("nan")]),
-        ("empty", [], [])], title="t")
-    img = cv2.imread(str(path))
-    assert img.shape == (540, 960, 3) and (img < 250).any()
-    assert list(tmp_path.iterdir()) == [path]
-    plot_curves(tmp_path / "empty.png", [])  # no data: still a valid (empty) chart
 
 
 def test_two_stages_freeze_the_depth_prior(data, tmp_path):
@@ -180,7 +165,7 @@ _KILL_SCRIPT = """
 import json, os, signal, sys
 import torch
 torch.set_num_threads(1)
-from eprecon.train.loop import TrainConfig, train
+from eprecon.train.fragments import TrainConfig, train
 
 def die(model, dataset, step):
     if step == 3:
