@@ -1,9 +1,11 @@
-"""Data-parallel training: two CPU processes (gloo) under torchrun keep identical replicas."""
+"""Data-parallel training: two CPU processes (gloo) under torchrun keep identical replicas,
+in DDP itself and in `eprecon train` end to end."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -12,15 +14,14 @@ import pytest
 
 from eprecon.model.checkpoint import read_checkpoint
 from eprecon.model.network import EPRecon
-from eprecon.train.fragments import TrainConfig
 from eprecon.train.trainer import weights_sha256
 from tests.train import tiny_dataset
 
 REPO = Path(__file__).resolve().parents[2]
 
-# Each rank: (1) two DDP steps where rank 0's cameras look away from the FBV (its depth
-# prior, recon and panoptic parts get no voxels, so their parameters are unused on that
-# rank only: find_unused_parameters), then (2) `train()` itself, detecting WORLD_SIZE.
+# Each rank: two DDP steps where rank 0's cameras look away from the FBV (its depth prior,
+# recon and panoptic parts get no voxels, so their parameters are unused on that rank
+# only: find_unused_parameters).
 _SCRIPT = """
 import dataclasses, json, os, sys
 import torch
@@ -32,11 +33,10 @@ from eprecon.model.network import EPRecon
 from eprecon.model.presets import get_preset
 from eprecon.model.types import ReconState
 from eprecon.train.ddp import broadcast_buffers, init_distributed, shutdown
-from eprecon.train.fragments import TrainConfig, train
 from eprecon.train.trainer import weights_sha256
 from tests.model.test_network import FBV, fragment, plane_targets
 
-out = sys.argv[2]
+out = sys.argv[1]
 info = init_distributed("cpu")
 torch.manual_seed(0)
 net = EPRecon(get_preset("tiny")).train()
@@ -61,68 +61,60 @@ with open(os.path.join(out, f"mixed{info.rank}.json"), "w") as f:
 shutdown(info)
 """
 
-# train() in a process of its own: re-initialising a process group in the process that
-# just destroyed one can race on the rendezvous store's port and hang.
-_TRAIN_SCRIPT = """
-import json, os, sys
-import torch
-torch.set_num_threads(1)
-from eprecon.train.fragments import TrainConfig, train
-
-out = sys.argv[2]
-cfg = TrainConfig.from_dict(json.loads(sys.argv[1]))
-r = train(cfg)
-with open(os.path.join(out, f"rank{r.rank}.json"), "w") as f:
-    json.dump({"hash": r.weights_sha256, "rank": r.rank, "world": r.world_size,
-               "step": r.step, "stopped": r.stopped, "checkpoint": str(r.checkpoint),
-               "final": str(r.final)}, f)
-"""
-
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     return tiny_dataset(tmp_path_factory)
 
 
-def test_two_processes_keep_identical_replicas(data, tmp_path):
-    run = tmp_path / "run"
-    run.mkdir()
-    cfg = TrainConfig(str(data), str(run), preset="tiny", stage="all", max_steps=3,
-                      warmup_steps=1, checkpoint_every_steps=1, progress=False, seed=0)
+def _torchrun(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
+    """Two CPU processes under torchrun, one torch thread each."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    for name, text in (("ddp_mixed.py", _SCRIPT), ("ddp_train.py", _TRAIN_SCRIPT)):
-        script = tmp_path / name
-        script.write_text(text)
-        proc = subprocess.run(
-            [sys.executable, "-m", "torch.distributed.run", "--standalone",
-             "--nproc_per_node", "2", str(script), json.dumps(cfg.to_dict()), str(run)],
-            env=env, cwd=REPO, capture_output=True, text=True, timeout=300)
-        assert proc.returncode == 0, (name, proc.stdout[-3000:], proc.stderr[-3000:])
-    ranks = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
+    return subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+         "2", *args], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=180)
 
-    # (1) Parameters unused on one rank only still get the averaged gradient there.
-    m0, m1 = (json.loads((run / f"mixed{r}.json").read_text()) for r in (0, 1))
+
+def test_parameters_unused_on_one_rank_get_the_averaged_gradient(tmp_path):
+    script = tmp_path / "ddp_mixed.py"
+    script.write_text(_SCRIPT)
+    proc = _torchrun([str(script), str(tmp_path)], tmp_path)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
+    m0, m1 = (json.loads((tmp_path / f"mixed{r}.json").read_text()) for r in (0, 1))
     assert m0["prior_voxels"] == 0 and m1["prior_voxels"] > 0
     assert m0["grad_none"] == m1["grad_none"]
     assert m0["hash"] == m1["hash"]
 
-    # (2) train(): same weights on both ranks, and in rank 0's checkpoint.
-    assert [r["rank"] for r in ranks] == [0, 1] and {r["world"] for r in ranks} == {2}
-    assert ranks[0]["hash"] == ranks[1]["hash"]
-    assert all(r["step"] == 3 and r["stopped"] == "done" for r in ranks)
-    assert ranks[1]["checkpoint"] == "None" and ranks[1]["final"] == "None"
+
+def test_torchrun_trains_with_the_cli_on_two_processes(data, tmp_path):
+    run = tmp_path / "run"
+    proc = _torchrun(["-m", "pipeline.cli", "train", "--data", str(data), "--out", str(run),
+                      "--preset", "tiny", "--stage", "all", "--steps", "2",
+                      "--warmup-steps", "1", "--checkpoint-every", "1", "--threads", "1",
+                      "--val-scenes", "0"], tmp_path)
+    assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
+    # Both ranks finished the run, with the same weights.
+    main = re.search(r"stage all: step 2 of 2 \(done;.*\n.*weights sha256 ([0-9a-f]{64})",
+                     proc.stdout)
+    other = re.search(r"rank 1 of 2: step 2 \(done\), weights sha256 ([0-9a-f]{64})",
+                      proc.stdout)
+    assert main and other, proc.stdout[-3000:]
+    assert main.group(1) == other.group(1)
+    assert proc.stdout.count("weights sha256") == 2
+    # Rank 0 alone wrote the run folder: one checkpoint of both ranks' state, one log.
     ckpt = read_checkpoint(run / "last.safetensors")
     meta = ckpt.extra["train"]
-    assert meta["world_size"] == 2 and len(meta["recon_levels"]) == 2
+    assert meta["world_size"] == 2 and meta["step"] == 2 and len(meta["recon_levels"]) == 2
     net = EPRecon(ckpt.config)
     net.load_state_dict(ckpt.weights)
-    assert weights_sha256(net) == ranks[0]["hash"]
+    assert weights_sha256(net) == main.group(1)
+    assert (run / "final.safetensors").is_file() and (run / "train.rrd").is_file()
     rows = (run / "train.csv").read_text().strip().splitlines()
-    assert len(rows) == 1 + 3  # one writer: rank 0
+    assert len(rows) == 1 + 2
     assert not list(run.glob(".*.tmp"))
     # The two ranks trained on different scenes of the same epoch.
     from eprecon.train.dataset import FragmentDataset
 
-    ds = FragmentDataset(data, "train", (48, 64), cfg.augment, seed=0)
+    ds = FragmentDataset(data, "train", ckpt.config.image_size, seed=0)
     a, b = ds.epoch_sequence(0, 0, 2), ds.epoch_sequence(0, 1, 2)
-    assert {s for s, _ in a}.isdisjoint({s for s, _ in b})
+    assert a and b and {s for s, _ in a}.isdisjoint({s for s, _ in b})
