@@ -185,7 +185,9 @@ def content_digest(path: str | Path) -> str:
       left out (they name the temporary folder the scene was generated in);
     - a checkpoint (.safetensors): every tensor (name, dtype, shape, bytes) by name and
       the metadata as sorted JSON (safetensors writes its metadata map in no fixed
-      order, so the bytes of two saves of one network differ);
+      order, so the bytes of two saves of one network differ), with the model config
+      as it loads (migrated to the current schema, defaults filled in) and without its
+      schema version, so that files meaning the same network digest equal;
     - anything else: its bytes.
     """
     path = Path(path)
@@ -207,8 +209,14 @@ def content_digest(path: str | Path) -> str:
     elif path.suffix == ".safetensors":
         from safetensors import safe_open
 
+        from eprecon.model.checkpoint import CONFIG_KEY, CONFIG_VERSION_KEY, config_of_metadata
+
         with safe_open(str(path), framework="np") as f:
-            h.update(json.dumps(f.metadata() or {}, sort_keys=True).encode())
+            meta = dict(f.metadata() or {})
+            if CONFIG_KEY in meta:
+                meta[CONFIG_KEY] = config_of_metadata(path, meta).to_json()
+            meta.pop(CONFIG_VERSION_KEY, None)
+            h.update(json.dumps(meta, sort_keys=True).encode())
             for name in sorted(f.keys()):
                 a = np.ascontiguousarray(f.get_tensor(name))
                 h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
