@@ -2,6 +2,7 @@
 as structure from motion leaves them).
 
     up = camera_up_estimate(world_from_cam)         # the cameras' mean up direction
+    level = level_camera_up(world_from_cam)         # up from cameras held without roll
     planes = detect_planes(points, threshold)       # sequential RANSAC
     fit = fit_floor(points, world_from_cam)         # up, the floor's offset, walls
 
@@ -30,6 +31,62 @@ def camera_up_estimate(world_from_cam: np.ndarray) -> np.ndarray:
     mean = ups.mean(axis=0)
     norm = np.linalg.norm(mean)
     return mean / norm if norm > 0 else mean
+
+
+@dataclass(frozen=True)
+class LevelUp:
+    """Up from cameras held without roll (`level_camera_up`).
+
+    Attributes:
+        up: (3,) unit vector, world axes.
+        spread: the middle over the largest eigenvalue of the cameras' x-axis scatter:
+            near 0 when the cameras all faced one way (the x axes then leave up free to
+            turn about them), larger the more they turned.
+        roll: the smallest over the middle eigenvalue: near 0 when the x axes lie in one
+            plane (cameras held without roll).
+        axis: the world axis ("+x" ... "-z") within `max_axis_deg` of `up`, else None.
+        off_axis_deg: the angle between `up` and the nearest world axis.
+    """
+
+    up: np.ndarray
+    spread: float
+    roll: float
+    axis: str | None
+    off_axis_deg: float
+
+    @property
+    def reliable(self) -> bool:
+        """Whether the cameras turned (spread > 0.05: about +-13 deg of heading) and kept
+        level (roll < 0.25) enough for `up` to mean something."""
+        return self.spread > 0.05 and self.roll < 0.25
+
+
+def level_camera_up(world_from_cam: np.ndarray, max_axis_deg: float = 10.0) -> LevelUp:
+    """Gravity's up from the camera poses alone: the direction the cameras' x axes are
+    perpendicular to (people and robots hold cameras with little roll), i.e. the smallest
+    eigenvector of sum x x^T, signed along the cameras' mean up.
+
+    Unlike the mean up (`camera_up_estimate`) it does not tilt with a camera that keeps
+    looking down: on the shared real kitchen (the camera pitched ~25 deg at the counter)
+    the mean up is 24.6 deg from the true +z, this 2.4 deg; on generated walks 0.4-1.5 deg.
+
+    Args:
+        world_from_cam: (N, 4, 4) poses, N >= 1.
+        max_axis_deg: how close to a world axis `up` must be for `axis` to name it.
+    """
+    poses = np.asarray(world_from_cam, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise ValueError(f"world_from_cam must be (N, 4, 4) with N >= 1, got {poses.shape}")
+    xs = poses[:, :3, 0]
+    scatter = xs.T @ xs / len(xs)
+    eig = np.linalg.eigvalsh((scatter + scatter.T) / 2)
+    up = _smallest_eigvec(scatter, camera_up_estimate(poses))
+    spread = float(eig[1] / max(eig[2], 1e-12))
+    roll = float(eig[0] / max(eig[1], 1e-12))
+    k = int(np.argmax(np.abs(up)))
+    off = float(np.degrees(np.arccos(np.clip(abs(up[k]), -1.0, 1.0))))
+    axis = ("+" if up[k] > 0 else "-") + "xyz"[k] if off <= max_axis_deg else None
+    return LevelUp(up, spread, roll, axis, off)
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ import numpy as np
 from eprecon.data.frames import DataError
 from eprecon.data.readers import z_up_from_axis
 from eprecon.data.readers.poses import PoseTrack, load_poses
+from eprecon.geometry.floor import level_camera_up
 from pipeline.graph import Stage
 from pipeline.messages import FrameMsg
 from pipeline.record.tee import Recorder
@@ -213,11 +214,13 @@ def make_pose_stage(capture: object, *, poses: str | Path | None = None,
     source = str(getattr(capture, "source", ""))
     if poses is not None:
         track = load_poses(poses, getattr(capture, "frames_listed", None))
-        up_axis = track.up_axis
+        up_axis, up_from = track.up_axis, _up_text(track.up_axis)
+        if up_axis == "unknown":
+            up_axis, up_from = _level_axis(track)
         return GivenPoseStage(
             track, up_from_world=z_up_from_axis(up_axis), scale=scale,
             z_up=up_axis != "unknown", method="file",
-            source=f"{track.source} ({track.format})", up_from=_up_text(up_axis),
+            source=f"{track.source} ({track.format})", up_from=up_from,
             scale_from="--scale" if scale is not None
             else ("metric source" if track.metric else "none (units of the pose file)"),
             recorder=recorder)
@@ -235,6 +238,22 @@ def make_pose_stage(capture: object, *, poses: str | Path | None = None,
                          refine_focal=bool(getattr(capture, "intrinsics_guessed", False)),
                          work_dir=work_dir)
     return SfmPoseStage(sfm, recorder=recorder, source=source)
+
+
+def _level_axis(track: PoseTrack) -> tuple[str, str]:
+    """The up axis of a pose file that does not say it, from its cameras' roll
+    (`level_camera_up`): a world axis when the estimate lies within 10 deg of one and the
+    cameras turned enough to pin it down, else "unknown"; and the summary's words."""
+    poses = None if track.poses is None else np.asarray(track.poses)[np.asarray(track.ok)]
+    if poses is None or len(poses) < 2:
+        return "unknown", _up_text("unknown")
+    level = level_camera_up(poses)
+    if level.axis is None or not level.reliable:
+        why = (f"{level.off_axis_deg:.0f} deg from the nearest axis" if level.reliable
+               else "the cameras did not turn enough, or rolled")
+        return "unknown", f"unknown (poses used as given; level cameras: {why})"
+    return level.axis, (f"level cameras: {level.axis} ({level.off_axis_deg:.1f} deg off the "
+                        f"axis)")
 
 
 def _up_text(up_axis: str) -> str:

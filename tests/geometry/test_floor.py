@@ -56,3 +56,33 @@ def test_fit_floor_finds_gravity_and_the_floor_under_a_table():
     assert np.degrees(np.arccos(fit.normal @ true_up)) < 1.0
     assert fit.found and fit.walls >= 2
     assert abs(fit.offset / scale) < 0.02  # the floor, not the table top
+
+
+def test_level_camera_up_ignores_a_camera_that_keeps_looking_down():
+    from eprecon.geometry.floor import level_camera_up
+
+    # Cameras pitched 25 deg down at a counter, turning about +z: the mean image up tilts
+    # with the pitch, the level estimate does not.
+    cams = np.stack([look_at([np.cos(a), np.sin(a), 1.5],
+                             [np.cos(a) + 0.9 * np.cos(a + 2), np.sin(a) + 0.9 * np.sin(a + 2),
+                              1.5 - 0.9 * np.tan(np.radians(25))]).numpy()
+                     for a in np.linspace(0.0, 1.5, 12)])
+    mean_off = np.degrees(np.arccos(camera_up_estimate(cams)[2]))
+    assert 20 < mean_off < 30
+    level = level_camera_up(cams)
+    np.testing.assert_allclose(level.up, [0.0, 0.0, 1.0], atol=1e-6)
+    assert level.axis == "+z" and level.reliable and level.off_axis_deg < 1e-3
+    # The same walk in a +y-up world.
+    rot = np.linalg.inv(z_up_from_axis("+y"))
+    level = level_camera_up(rot @ cams)
+    assert level.axis == "+y" and level.reliable
+    # Cameras that all face one way leave up free to turn about their x axis.
+    slide = np.stack([look_at([0.1 * i, -2.0, 1.5], [0.1 * i, 0.0, 1.0]).numpy()
+                      for i in range(6)])
+    assert not level_camera_up(slide).reliable
+    # A world tilted 30 deg: up is found, but no axis is named.
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    tilt = np.eye(4)
+    tilt[:3, :3] = [[1, 0, 0], [0, c, -s], [0, s, c]]
+    level = level_camera_up(tilt @ cams)
+    assert level.axis is None and abs(level.off_axis_deg - 30) < 1e-3

@@ -10,7 +10,7 @@ import pytest
 
 from eprecon.data.readers import z_up_from_axis
 from eprecon.geometry.alignment import trajectory_error
-from eprecon.geometry.camera import Intrinsics
+from eprecon.geometry.camera import Intrinsics, look_at
 from pipeline.graph import Graph
 from pipeline.messages import FrameMsg
 from pipeline.stages.capture import CaptureStage
@@ -73,7 +73,15 @@ def test_make_pose_stage_picks_file_then_dataset_then_sfm(tmp_path):
     frames = Graph([cap, stage]).run().outputs
     np.testing.assert_allclose(frames[2].world_from_cam, shifted[2], atol=1e-7)
     assert "matrix-lines" in stage.summary().source
-    assert not stage.z_up  # a bare pose file does not say where up is
+    # A bare pose file does not say where up is, and these cameras all face one way, so
+    # their roll cannot tell either.
+    assert not stage.z_up and "did not turn" in stage.summary().up_from
+    # Cameras that turn about +z, held level: up is +z, as the summary says.
+    turning = np.stack([look_at([np.cos(a), np.sin(a), 1.5], [0.0, 0.0, 1.0]).numpy()
+                        for a in np.linspace(0.0, 1.0, N)])
+    p = _write(tmp_path, [_row(m) for m in turning])
+    stage = make_pose_stage(cap, poses=p)
+    assert stage.z_up and stage.summary().up_from.startswith("level cameras: +z")
     video = CaptureStage(fx.make_video(tmp_path / "v.avi", n=3))
     sfm = make_pose_stage(video)
     assert isinstance(sfm, SfmPoseStage) and sfm.sfm.refine_focal
