@@ -155,7 +155,7 @@ def screenshot(rrd: Path, out: Path, *, window: tuple[int, int] = (1600, 1000),
                wait_s: float = 60.0, width: int = 1200, chromium: str = "chromium") -> None:
     """Write `out` (PNG, `width` pixels wide) of `rrd` in Rerun's web viewer."""
     rerun = Path(sys.executable).with_name("rerun")
-    grpc_port, web_port, debug_port = _free_port(), _free_port(), _free_port()
+    web_port, debug_port = _free_port(), _free_port()
     files = http.server.ThreadingHTTPServer(
         ("127.0.0.1", 0), functools.partial(_FileHandler, directory=str(rrd.parent)))
     threading.Thread(target=files.serve_forever, daemon=True).start()
@@ -163,9 +163,9 @@ def screenshot(rrd: Path, out: Path, *, window: tuple[int, int] = (1600, 1000),
     procs: list[subprocess.Popen] = []
     with tempfile.TemporaryDirectory(prefix="eprecon-shot-") as profile:
         try:
-            # A URL argument: rerun hosts the viewer only (its gRPC server stays idle).
+            # Given a URL, rerun hosts the viewer only and starts no gRPC server.
             procs.append(subprocess.Popen(
-                [str(rerun), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                [str(rerun), "--serve-web", "--bind", "127.0.0.1",
                  "--web-viewer-port", str(web_port), rrd_url],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
             _wait_for_port(web_port, 60)
