@@ -12,17 +12,20 @@ install chromium`).
 
 Chromium is driven through its DevTools protocol over a WebSocket, spoken here with the
 standard library (a few frames each way) so that nothing beyond the project's own
-environment is needed. Only the two processes started here are stopped, by their ids.
+environment is needed. Only the two process groups started here are stopped, by
+their ids.
 """
 
 from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import functools
 import http.server
 import json
 import os
+import signal
 import socket
 import struct
 import subprocess
@@ -142,13 +145,25 @@ class _FileHandler(http.server.SimpleHTTPRequestHandler):
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
+    """End the process group `proc` leads (started with `start_new_session`): the
+    `rerun` entry point runs the viewer binary as a child, which outlives a signal to
+    the entry point alone."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        proc.poll()
         try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
 
 
 def screenshot(rrd: Path, out: Path, *, window: tuple[int, int] = (1600, 1000),
@@ -167,7 +182,7 @@ def screenshot(rrd: Path, out: Path, *, window: tuple[int, int] = (1600, 1000),
             procs.append(subprocess.Popen(
                 [str(rerun), "--serve-web", "--bind", "127.0.0.1",
                  "--web-viewer-port", str(web_port), rrd_url],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
             _wait_for_port(web_port, 60)
             # WebGL: SwiftShader gives Chromium no WebGPU adapter.
             url = (f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(rrd_url, safe='')}"
@@ -180,7 +195,7 @@ def screenshot(rrd: Path, out: Path, *, window: tuple[int, int] = (1600, 1000),
                  "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
                  "--remote-debugging-address=127.0.0.1",
                  f"--remote-debugging-port={debug_port}", url],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
             _wait_for_port(debug_port, 60)
             pages: list[dict] = []
             deadline = time.monotonic() + 30
