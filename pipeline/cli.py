@@ -101,6 +101,11 @@ def _configure_run(parser: argparse.ArgumentParser) -> None:
                              "augmentation a checkpoint's config may set "
                              "(MonoConfig.test_scales / test_flip; the shipped file sets "
                              "none)")
+    parser.add_argument("--keep-intrinsics", action="store_true",
+                        help="use the focal length as given; by default a run with metric "
+                             "poses and monocular depth checks it against the first "
+                             "frames' photo-consistency and uses a clearly better one "
+                             "(summary.json: focal_check)")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
                              "once (default: one at a time, each with every torch thread)")
@@ -131,7 +136,8 @@ def _run_run(args: argparse.Namespace) -> int:
                        threads=threads, rrd=not args.no_rrd, mcap=not args.no_mcap,
                        bf16=args.bf16, torch_profile=args.torch_profile,
                        overlap_model=args.overlap_model, sensor_depth=args.sensor_depth,
-                       mvs=not args.no_mvs, cue_tta=not args.no_cue_tta)
+                       mvs=not args.no_mvs, cue_tta=not args.no_cue_tta,
+                       check_focal=not args.keep_intrinsics)
     try:
         result = run(config)
     except RunError as err:

@@ -118,6 +118,9 @@ class RunConfig:
         cue_tta: the cue network's test-time augmentation as the checkpoint's config
             sets it (`MonoConfig.test_scales` / `test_flip`); False (`--no-cue-tta`): each
             view once (faster, lower mIoU).
+        check_focal: with metric poses and monocular depth, check the focal length
+            against the first frames' photo-consistency and use the better one
+            (`pipeline.calibrate`; False: the intrinsics as given).
         overlap_model: let the model stages compute at the same time (threaded mode);
             by default they share one gate and take turns (`model_stages`).
         device: torch device of the network ("cpu", "cuda").
@@ -146,6 +149,7 @@ class RunConfig:
     mvs: bool = True
     cue_tta: bool = True
     overlap_model: bool = False
+    check_focal: bool = True
     device: str = "cpu"
     queue_size: int = 4
     progress: bool | None = None
@@ -454,6 +458,17 @@ def run(config: RunConfig) -> RunSummary:
     net, checkpoint = _load_net(config)
     mc = net.config
     mvs = MvsConfig() if config.mvs and not config.sensor_depth else None
+    focal = None
+    if mvs is not None and config.check_focal:
+        from pipeline.calibrate import check_focal
+
+        try:
+            focal = check_focal(config.input, intrinsics=config.intrinsics,
+                                poses=config.poses, scale=config.scale, mvs=mvs)
+        except DataError as err:
+            raise RunError(str(err)) from None
+        if focal is not None and focal.estimate.used:
+            capture.focal_scale = focal.estimate.scale
     # One gate for the model stages and the keyframe stage's sweeps (all compute-bound).
     gate = None if config.overlap_model else threading.Lock()
     # The FBV floor and the scene's floor rule need +z up.
@@ -536,6 +551,8 @@ def run(config: RunConfig) -> RunSummary:
                         + ", ".join(f"{n} {r}" for r, n in sorted(
                             pose_summary.unposed.items())) + ")")
     warnings += [f"{config.input}: {n}" for n in cap_summary.notes]
+    if focal is not None and focal.estimate.used:
+        warnings.append(f"{config.input}: {focal.describe()}")
     if result.interrupted:
         warnings.append(f"interrupted: the outputs hold the first {scene.fragments} "
                         f"fragment(s)")
@@ -586,6 +603,7 @@ def run(config: RunConfig) -> RunSummary:
             "bf16": config.bf16,
             "sensor_depth": config.sensor_depth,
             "mvs": mvs is not None,
+            "focal_check": None if focal is None else focal.as_dict(),
             "cue_tta": config.cue_tta,
             "device": config.device,
             "notes": list(cap_summary.notes) + list(pose_summary.notes),

@@ -18,6 +18,7 @@ missing and empty at construction, "no readable frame" at the end of the stream.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import Counter
@@ -130,6 +131,9 @@ class CaptureStage(Source):
         self.fps = 30.0
         self.frames_listed: int | None = None
         self._intrinsics_spec = intrinsics
+        # fx and fy of every frame a reader yields are multiplied by this (a focal length
+        # checked against the video, `pipeline.calibrate`); recorded frames keep theirs.
+        self.focal_scale = 1.0
         self._skips: Counter = Counter()
         self._notes: list[str] = []
         self._frames_read = 0
@@ -259,8 +263,12 @@ class CaptureStage(Source):
     def _reader_frames(self) -> Iterator[FrameMsg]:
         assert self.reader is not None
         for f in self.reader:
+            k = f.intrinsics
+            if self.focal_scale != 1.0:
+                k = dataclasses.replace(k, fx=k.fx * self.focal_scale,
+                                        fy=k.fy * self.focal_scale)
             yield FrameMsg(index=f.index, timestamp_s=f.timestamp_s, image=f.image,
-                           intrinsics=f.intrinsics, world_from_cam=f.world_from_cam,
+                           intrinsics=k, world_from_cam=f.world_from_cam,
                            source=f.source, source_id=int(f.extras.get("frame_id", f.index)),
                            depth_m=f.depth_m if self.load_depth else None,
                            depth_intrinsics=f.depth_intrinsics if self.load_depth else None)
