@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from eprecon.data.synthetic.layout import LayoutConfig
-from eprecon.data.synthetic.render import RenderConfig
+from eprecon.data.synthetic.render import Photometric, RenderConfig
 from eprecon.data.synthetic.scene import Scene, scene_labels_at, scene_mesh, scene_sdf
 from eprecon.data.synthetic.trajectory import TrajectoryConfig
 from eprecon.geometry.camera import Intrinsics
@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 # Seed-sequence stages (the second spawn-key entry); never renumber: it changes data.
-_STAGE_LAYOUT, _STAGE_LOOK, _STAGE_TRAJ, _STAGE_INTR, _STAGE_NOISE = range(5)
+_STAGE_LAYOUT, _STAGE_LOOK, _STAGE_TRAJ, _STAGE_INTR, _STAGE_NOISE, _STAGE_PHOTO = range(6)
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,12 @@ PRESETS: dict[str, SyntheticConfig] = {
     # What the shipped model trains on: more L-shaped rooms, fuller rooms, longer walks.
     "train": SyntheticConfig("train", frames=400, keyframes_only=True, video=False,
                              layout=LayoutConfig(l_shape_prob=0.45, objects=(8, 25))),
+    # "train" with a real camera's looks (white balance and its drift, tone curves,
+    # glossy highlights, shake, JPEG): for models that must work on real video.
+    "train_photo": SyntheticConfig("train_photo", frames=400, keyframes_only=True,
+                                   video=False,
+                                   layout=LayoutConfig(l_shape_prob=0.45, objects=(8, 25)),
+                                   render=RenderConfig(photometric=Photometric())),
 }
 
 
@@ -127,7 +133,7 @@ def build_scene_description(seed: int, scene_index: int, preset: str | Synthetic
         scene (with lights and camera look), world_from_cam (F, 4, 4) float64.
     """
     from eprecon.data.synthetic.layout import build_scene, drop_object
-    from eprecon.data.synthetic.render import draw_camera_look, random_lights
+    from eprecon.data.synthetic.render import draw_camera_look, draw_photometric, random_lights
     from eprecon.data.synthetic.trajectory import TrajectoryError, make_trajectory
 
     cfg = get_preset(preset)
@@ -141,6 +147,11 @@ def build_scene_description(seed: int, scene_index: int, preset: str | Synthetic
     look_rng = _rng(seed, scene_index, _STAGE_LOOK)
     scene = replace(scene, lights=random_lights(scene, look_rng),
                     extras={**scene.extras, **draw_camera_look(scene, look_rng, cfg.render)})
+    if cfg.render.photometric is not None:
+        # A stream of its own: the scenes of presets without these effects stay as they
+        # were.
+        photo = draw_photometric(_rng(seed, scene_index, _STAGE_PHOTO), cfg.render.photometric)
+        scene = replace(scene, extras={**scene.extras, **photo})
     # A room too cluttered to walk through loses its last-placed furniture until a
     # walkable loop exists.
     while True:
@@ -165,7 +176,7 @@ def generate_scene(out_dir: str | Path, scene_index: int, frames: int | None = N
         seed: dataset seed. preset: a name in `PRESETS` or a `SyntheticConfig`.
     """
     from eprecon.data.synthetic import writer
-    from eprecon.data.synthetic.render import Renderer, vertex_colors
+    from eprecon.data.synthetic.render import Renderer, vertex_colors, white_balance_gains
     from eprecon.data.synthetic.scene import surface_table
 
     cfg = get_preset(preset)
@@ -205,9 +216,12 @@ def generate_scene(out_dir: str | Path, scene_index: int, frames: int | None = N
             frame_ids = [int(i) for i in select_keyframes(poses)]
         else:
             frame_ids = list(range(frames))
+        gains = None
         for i in frame_ids:
+            gains = white_balance_gains(scene, cfg.render.photometric,
+                                        _rng(seed, scene_index, _STAGE_PHOTO, i), gains)
             view, exposure = renderer.render(poses[i], k, _rng(seed, scene_index, _STAGE_NOISE,
-                                                               i), exposure)
+                                                               i), exposure, gains)
             writer.write_frame(tmp, i, view.rgb, view.depth_m, view.semantic, view.instance,
                                poses[i])
             if video is not None:

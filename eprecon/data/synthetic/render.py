@@ -42,6 +42,8 @@ class RenderConfig:
         blur_sigma_px: standard deviation of the Gaussian blur of the rendered image,
             pixels.
         exposure_target: mean brightness (0..1) auto exposure aims for.
+        photometric: a real camera's and room's looks on top (`Photometric`), None: off
+            (the images as the presets without it have always been).
     """
 
     ambient: tuple[float, float] = (0.15, 0.4)
@@ -50,6 +52,44 @@ class RenderConfig:
     vignetting: tuple[float, float] = (0.1, 0.35)
     blur_sigma_px: tuple[float, float] = (0.4, 0.9)
     exposure_target: tuple[float, float] = (0.35, 0.5)
+    photometric: Photometric | None = None
+
+
+@dataclass(frozen=True)
+class Photometric:
+    """What a phone or a webcam in a real room adds to the image, randomised per scene
+    (ranges) or per frame (drifts, blur, compression), so that a model trained on the
+    generator does not learn one camera's look.
+
+    Attributes:
+        white_balance: per-scene gains of the red and blue channels (green 1), drawn from
+            1 +- this: a camera's white balance set for another light.
+        white_balance_drift: per-frame random-walk step of those gains (auto white
+            balance that hunts).
+        gamma: the display gamma's range (sRGB ~2.2; cameras' tone curves differ).
+        specular: the range of a per-scene specular strength (Blinn-Phong highlights of
+            every light on every surface, shininess `shininess`): glossy floors, tables
+            and cabinet fronts.
+        shininess: the Blinn-Phong exponent.
+        motion_blur_px: per frame, a linear blur of up to this many pixels in a random
+            direction (a hand-held camera's shake during the exposure).
+        jpeg_quality: per frame, JPEG compression at a quality drawn from this range.
+    """
+
+    white_balance: float = 0.12
+    white_balance_drift: float = 0.004
+    gamma: tuple[float, float] = (1.8, 2.6)
+    specular: tuple[float, float] = (0.0, 0.5)
+    shininess: float = 40.0
+    motion_blur_px: float = 4.0
+    jpeg_quality: tuple[int, int] = (55, 95)
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.white_balance < 1 and self.white_balance_drift >= 0
+                and 0 < self.gamma[0] <= self.gamma[1] and 0 <= self.specular[0]
+                <= self.specular[1] and self.shininess > 0 and self.motion_blur_px >= 0
+                and 1 <= self.jpeg_quality[0] <= self.jpeg_quality[1] <= 100):
+            raise ValueError(f"Photometric: a value out of range in {self}")
 
 
 @dataclass(frozen=True)
@@ -146,7 +186,8 @@ class Renderer:
         return alb * light
 
     def render(self, world_from_cam: np.ndarray, k: Intrinsics, rng: np.random.Generator,
-               exposure: float | None = None) -> tuple[Rendered, float]:
+               exposure: float | None = None, gains: np.ndarray | None = None
+               ) -> tuple[Rendered, float]:
         """Render one view.
 
         Args:
@@ -154,6 +195,7 @@ class Renderer:
             rng: draws this frame's sensor noise.
             exposure: the previous frame's exposure (auto exposure adapts smoothly);
                 None for the first frame.
+            gains: (3,) this frame's white-balance gains (`Photometric`; None: none).
         Returns:
             the `Rendered` view and this frame's exposure.
         """
@@ -191,6 +233,10 @@ class Renderer:
             shadow = (sp >= 0) & (st < 0.999)
         amb = float(self.scene.extras.get("ambient", 0.25))
         rad = self.shade(pts, nrm, surface[idx], None, lights, amb, shadow)
+        spec = float(self.scene.extras.get("specular", 0.0))
+        if spec > 0 and self.cfg.photometric is not None:
+            rad = rad + spec * self.highlights(pts, nrm, -vd, lights, shadow,
+                                               self.cfg.photometric.shininess)
         img = np.zeros((len(prim), 3))
         img[idx] = rad
         img = img.reshape(h, w, 3)
@@ -200,9 +246,11 @@ class Renderer:
         want = target / lum
         exp_now = want if exposure is None else exposure * (want / exposure) ** 0.3
         img = img * exp_now
+        if gains is not None:
+            img = img * np.asarray(gains, np.float64)[None, None]
         # Soft highlight roll-off instead of hard clipping, then display gamma.
         img = 1.0 - np.exp(-img * 1.1)
-        img = np.clip(img, 0, 1) ** (1 / 2.2)
+        img = np.clip(img, 0, 1) ** (1 / float(self.scene.extras.get("gamma", 2.2)))
         vig = float(self.scene.extras.get("vignetting", 0.2))
         r2 = ((u - k.cx) / (w / 2)) ** 2 + ((v - k.cy) / (h / 2)) ** 2
         img = img * (1.0 - vig * r2 / 2.0)[..., None]
@@ -210,10 +258,87 @@ class Renderer:
         if blur > 0:
             img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), blur)
         sigma = float(self.scene.extras.get("noise_sigma", 2.0))
-        img = img * 255.0 + rng.normal(0.0, sigma, img.shape)
-        rgb = np.clip(np.round(img), 0, 255).astype(np.uint8)
+        noise = rng.normal(0.0, sigma, img.shape)
+        photo = self.cfg.photometric
+        if photo is not None:
+            # Drawn after the noise, so that the noise is the same as without the effects.
+            img = motion_blur(img, float(rng.uniform(0.0, photo.motion_blur_px)),
+                              float(rng.uniform(0.0, np.pi)))
+        rgb = np.clip(np.round(img * 255.0 + noise), 0, 255).astype(np.uint8)
+        if photo is not None:
+            rgb = jpeg(rgb, int(rng.integers(photo.jpeg_quality[0], photo.jpeg_quality[1] + 1)))
         return Rendered(rgb, depth.reshape(h, w), semantic.reshape(h, w),
                         instance.reshape(h, w), surface.reshape(h, w)), float(exp_now)
+
+
+    def highlights(self, points: np.ndarray, normals: np.ndarray, to_eye: np.ndarray,
+                   lights: tuple[Light, ...], shadow: np.ndarray | None,
+                   shininess: float) -> np.ndarray:
+        """(N, 3) Blinn-Phong specular radiance of unit `normals` (N, 3) at `points`
+        (N, 3), seen along `to_eye` (N, 3, any length), the first light's shadowed."""
+        eye = to_eye / np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-12)
+        out = np.zeros((len(points), 3))
+        for k, lt in enumerate(lights):
+            d = np.asarray(lt.position) - points
+            r2 = (d * d).sum(1)
+            half = d / np.sqrt(r2)[:, None] + eye
+            half /= np.maximum(np.linalg.norm(half, axis=1, keepdims=True), 1e-12)
+            term = np.clip((normals * half).sum(1), 0.0, 1.0) ** shininess / (1.0 + r2)
+            if k == 0 and shadow is not None:
+                term = np.where(shadow, 0.0, term)
+            out += term[:, None] * np.asarray(lt.color)[None]
+        return out
+
+
+def motion_blur(img: np.ndarray, length_px: float, angle_rad: float) -> np.ndarray:
+    """(H, W, 3) float image blurred along a line of `length_px` at `angle_rad` (a box
+    kernel; under 1 px: unchanged)."""
+    if length_px < 1.0:
+        return img
+    size = int(np.ceil(length_px)) | 1
+    kernel = np.zeros((size, size), np.float32)
+    c = size // 2
+    for t in np.linspace(-length_px / 2, length_px / 2, 4 * size):
+        x = round(float(c + t * np.cos(angle_rad)))
+        y = round(float(c + t * np.sin(angle_rad)))
+        kernel[np.clip(y, 0, size - 1), np.clip(x, 0, size - 1)] += 1.0
+    kernel /= kernel.sum()
+    return cv2.filter2D(img.astype(np.float32), -1, kernel, borderType=cv2.BORDER_REFLECT)
+
+
+def jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB through JPEG compression at `quality` (1-100) and back."""
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+
+
+def draw_photometric(rng: np.random.Generator, photo: Photometric) -> dict:
+    """Per-scene values of `Photometric` (stored in `scene.extras`): white-balance gains
+    (red, blue), gamma, specular strength."""
+    return {
+        "white_balance": [float(rng.uniform(1 - photo.white_balance, 1 + photo.white_balance)),
+                          float(rng.uniform(1 - photo.white_balance, 1 + photo.white_balance))],
+        "gamma": float(rng.uniform(*photo.gamma)),
+        "specular": float(rng.uniform(*photo.specular)),
+    }
+
+
+def white_balance_gains(scene: Scene, photo: Photometric | None, rng: np.random.Generator,
+                        previous: np.ndarray | None) -> np.ndarray | None:
+    """(3,) this frame's white-balance gains: the scene's, drifting by a random walk from
+    the previous frame's; None without `photo`."""
+    if photo is None or "white_balance" not in scene.extras:
+        return None
+    r, b = scene.extras["white_balance"]
+    base = np.array([r, 1.0, b])
+    if previous is None:
+        return base
+    step = rng.normal(0.0, photo.white_balance_drift, 3) * np.array([1.0, 0.0, 1.0])
+    # The walk is pulled back towards the scene's gains, so that it does not wander off.
+    return previous + step + 0.05 * (base - previous)
 
 
 def draw_camera_look(scene: Scene, rng: np.random.Generator, cfg: RenderConfig) -> dict:
