@@ -61,7 +61,9 @@ def check_focal(source: str | Path, *, intrinsics: object = None, poses: str | P
                 search: FocalSearch | None = None) -> FocalCheck | None:
     """The focal check of an input (module docstring), or None where it does not apply:
     poses from structure from motion (their scale is not metric), an MCAP recording (its
-    frames carry the intrinsics they were run with), or too few posed frames.
+    frames carry the intrinsics they were run with), too few posed frames, or images
+    smaller than the sweep's grid (`mvs.size`: upsampled, they hold too little detail to
+    tell focal lengths a few per cent apart).
 
     Args:
         source, intrinsics, poses, scale: as `RunConfig` gives them.
@@ -82,6 +84,9 @@ def check_focal(source: str | Path, *, intrinsics: object = None, poses: str | P
     msgs = [m for m in Graph([capture, pose]).run(sync=True).outputs
             if m.world_from_cam is not None]
     if len(msgs) < 3:
+        return None
+    k = msgs[0].intrinsics
+    if k.width < mvs.size[1] or k.height < mvs.size[0]:
         return None
     world_from_cam = np.stack([np.asarray(m.world_from_cam, np.float64) for m in msgs])
     keys = [int(i) for i in select_keyframes(world_from_cam)]

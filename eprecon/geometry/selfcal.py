@@ -139,12 +139,13 @@ def estimate_focal_scale(images: Sequence[np.ndarray], intrinsics: Sequence,
             tried[key] = sweep_cost(g, intrinsics, poses, rs, ss, key, config)
         return tried[key]
 
-    # The given focal length first, with its coarse neighbours: where it beats both, the
-    # cost curve (smooth in the scale, with one minimum on the sequences measured) has
-    # its minimum within a coarse step, too close to matter; most inputs stop here.
+    # The given focal length first, with its coarse neighbours. The cost curve is smooth
+    # in the scale with one minimum (on the sequences measured), and a focal length 10 %
+    # off already gains > 10 % one coarse step towards the truth; where neither neighbour
+    # gains half of `min_gain`, the given one stands. Most inputs stop here.
     step = search.coarse_step
     given_cost = cost(1.0)
-    if given_cost <= cost(1.0 - step) and given_cost <= cost(1.0 + step):
+    if min(cost(1.0 - step), cost(1.0 + step)) > given_cost * (1.0 - search.min_gain / 2):
         return FocalEstimate(1.0, False, given_cost, given_cost, tuple(sorted(tried.items())),
                              tuple(rs))
     n = round(search.max_change / step)

@@ -61,3 +61,13 @@ def test_capture_scales_the_focal_length_of_every_frame(scenes):
         assert b.intrinsics.fx == pytest.approx(0.9 * a.intrinsics.fx)
         assert b.intrinsics.fy == pytest.approx(0.9 * a.intrinsics.fy)
         assert (b.intrinsics.cx, b.intrinsics.cy) == (a.intrinsics.cx, a.intrinsics.cy)
+
+
+def test_images_smaller_than_the_sweep_are_not_checked(tmp_path):
+    import dataclasses
+
+    from eprecon.data.synthetic import generate_scene, get_preset
+
+    preset = dataclasses.replace(get_preset("tiny"), width=64, height=48, video=False)
+    scene = generate_scene(tmp_path, 0, frames=12, seed=3, preset=preset)
+    assert check_focal(scene, poses=None, scale=None, mvs=MvsConfig()) is None
