@@ -32,7 +32,8 @@ def _configure_demo(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    from pipeline.run import DemoConfig, RunError, demo, metrics_line
+    from pipeline.demo import DemoConfig, demo, metrics_line
+    from pipeline.run import RunError
 
     def say(line: str) -> None:
         print(f"eprecon demo: {line}", file=sys.stderr)

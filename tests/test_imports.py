@@ -33,9 +33,6 @@ OVERSIZED_ALLOWED: dict[str, str] = {
     "eprecon/geometry/sparse_conv.py": "being split into smaller modules",
     "eprecon/data/synthetic/layout.py": "being split into smaller modules",
     "pipeline/cli.py": "every subcommand's parser and handler: being split",
-    "pipeline/run.py": "the run and the demo in one module; tests patch "
-                       "`pipeline.run.DemoConfig` and `pipeline.run.shipped_checkpoint`, "
-                       "so moving the demo out changes them too",
 }
 
 

@@ -27,10 +27,10 @@ def test_unknown_command_fails():
 
 
 def test_demo_without_weights_is_one_line(capsys, monkeypatch, tmp_path):
-    import pipeline.run
+    import pipeline.demo
 
     missing = tmp_path / "weights" / "eprecon_cpu.safetensors"
-    monkeypatch.setattr(pipeline.run, "shipped_checkpoint", lambda: missing)
+    monkeypatch.setattr(pipeline.demo, "shipped_checkpoint", lambda: missing)
     code = main(["demo", "--out", str(tmp_path / "demo")])
     assert code != 0
     err = capsys.readouterr().err

@@ -349,14 +349,14 @@ def test_demo_generates_runs_scores_and_says_where(checkpoint, tmp_path, capsys,
                                                    monkeypatch):
     import dataclasses
 
-    import pipeline.run
+    import pipeline.demo
 
     @dataclasses.dataclass(frozen=True)
-    class SmallDemo(pipeline.run.DemoConfig):  # the demo's steps on a smaller walk
+    class SmallDemo(pipeline.demo.DemoConfig):  # the demo's steps on a smaller walk
         frames: int = 24
         size: tuple[int, int] = (160, 120)
 
-    monkeypatch.setattr(pipeline.run, "DemoConfig", SmallDemo)
+    monkeypatch.setattr(pipeline.demo, "DemoConfig", SmallDemo)
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--checkpoint", str(checkpoint)]) == 0
     text = capsys.readouterr().out
@@ -378,9 +378,9 @@ def test_demo_generates_runs_scores_and_says_where(checkpoint, tmp_path, capsys,
 
 
 def test_demo_without_shipped_weights_fails_before_generating(tmp_path, capsys, monkeypatch):
-    import pipeline.run
+    import pipeline.demo
 
-    monkeypatch.setattr(pipeline.run, "shipped_checkpoint", lambda: tmp_path / "none")
+    monkeypatch.setattr(pipeline.demo, "shipped_checkpoint", lambda: tmp_path / "none")
     assert main(["demo", "--out", str(tmp_path / "demo")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not available yet" in err and "none" in err
