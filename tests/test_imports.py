@@ -32,7 +32,6 @@ OVERSIZED_ALLOWED: dict[str, str] = {
     "eprecon/fusion/scene.py": "being split into smaller modules",
     "eprecon/geometry/sparse_conv.py": "being split into smaller modules",
     "eprecon/data/synthetic/layout.py": "being split into smaller modules",
-    "pipeline/cli.py": "every subcommand's parser and handler: being split",
 }
 
 

@@ -1,0 +1,252 @@
+"""`eprecon train`: every training stage, resumable (`eprecon.train`); also run by
+`torchrun -m pipeline.cli train ...` on several processes.
+
+`eprecon.train` (torch, the model) and tqdm are imported inside the run functions:
+`eprecon --help` imports this module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from pipeline.cli.args import UserError, parse_float_list, parse_int, parse_positive_float
+
+
+def configure_train(parser: argparse.ArgumentParser) -> None:
+    # Values are parsed in `run_train`: every bad argument is one line (`pipeline.cli.args`).
+    parser.add_argument("--data", default=None,
+                        help="dataset folder with ground truth and splits.json (required)")
+    parser.add_argument("--out", default=None,
+                        help="run folder: checkpoints, logs, curves; a run there is resumed "
+                             "(required)")
+    parser.add_argument("--preset", default="cpu", help="model preset (default: cpu)")
+    parser.add_argument("--stage", default="all",
+                        help="depth_prior (stage 1), all (stage 2; default), "
+                             "semantic_cue (the semantic cue's image head alone, the rest "
+                             "of --init frozen), mono (the cue network alone, on single "
+                             "views' depth and label images; the rest of --init kept), or "
+                             "refiner (the scene refiner alone, on the scenes --init "
+                             "reconstructs; the rest of --init kept)")
+    parser.add_argument("--batch-size", default=None,
+                        help="stage mono: views per step (default: 12); stage refiner: "
+                             "voxels per step (default: 1024)")
+    parser.add_argument("--init", default=None, metavar="CKPT",
+                        help="start from these weights (stage 2: stage 1's "
+                             "final.safetensors; the depth prior is then frozen)")
+    parser.add_argument("--scenes-by", action="append", default=[], metavar="PREFIX=CKPT",
+                        help="stage refiner: training scenes whose folder name starts with "
+                             "PREFIX are reconstructed by CKPT instead of --init (e.g. an "
+                             "earlier cue network that never saw them); repeatable")
+    parser.add_argument("--fresh-refiner", action="store_true",
+                        help="stage refiner: start the refiner from its initial values "
+                             "even when --init has a trained one (needed when --init's "
+                             "refiner is an ensemble, as the shipped weights' is)")
+    parser.add_argument("--join-init-refiner", action="store_true",
+                        help="stage refiner, with --fresh-refiner: the final weights' "
+                             "refiner averages --init's (each of its members) and the one "
+                             "trained here (an ensemble)")
+    parser.add_argument("--segment-colour", default=None, metavar="P",
+                        help="stage mono: the probability that a training view's regions "
+                             "of one class each get their own random colour (default: 0)")
+    parser.add_argument("--steps", default=None, help="optimizer steps")
+    parser.add_argument("--epochs", default=None, help="epochs (with --steps: the first "
+                                                       "reached ends the run)")
+    parser.add_argument("--lr", default=None,
+                        help="peak learning rate (default: 1e-3; stages mono and refiner "
+                             "2e-3)")
+    parser.add_argument("--threads", default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--time-budget-s", default=None,
+                        help="stop cleanly with a checkpoint before this many seconds")
+    parser.add_argument("--seed", default="0", help="seed (default: 0)")
+    parser.add_argument("--warmup-steps", default="200",
+                        help="linear learning-rate warm-up (default: 200)")
+    parser.add_argument("--checkpoint-every", default="100",
+                        help="steps between periodic checkpoints (default: 100)")
+    parser.add_argument("--val-every", default="0",
+                        help="steps between validations (default 0: at each epoch's end "
+                             "and after the last step)")
+    parser.add_argument("--val-max-fragments", default=None,
+                        help="validate on at most this many fragments (default: all)")
+    parser.add_argument("--no-depth-prior", action="store_true",
+                        help="stage all: start reconstruction from every in-view coarse "
+                             "voxel instead of the depth prior's selection")
+    parser.add_argument("--val-scenes", default="2",
+                        help="stage all: reconstruct this many whole validation scenes at "
+                             "each validation and log their eval metrics (F-score, mIoU, "
+                             "AP50, PQ) to val.csv; 0: losses only (default: 2)")
+    parser.add_argument("--val-fine-thresholds", default="0",
+                        help="stage all: comma-separated fine occupancy thresholds the "
+                             "validation scenes are reconstructed at; the best F-score's "
+                             "figures and threshold are logged, and best.safetensors keeps "
+                             "that threshold (default: 0)")
+
+
+def run_train(args: argparse.Namespace) -> int:
+    if not args.data:
+        raise UserError("--data is required")
+    if not args.out:
+        raise UserError("--out is required")
+    data, out = Path(args.data), Path(args.out)
+    if not data.is_dir():
+        raise UserError(f"--data {data} is not a folder")
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} exists and is not a folder")
+    if args.stage not in ("depth_prior", "all", "semantic_cue", "mono", "refiner"):
+        raise UserError(f"--stage must be depth_prior, all, semantic_cue, mono or refiner, "
+                        f"got {args.stage!r}")
+    # A stage's own options given to another stage would be ignored without a word.
+    for flag, given, stage in (("--scenes-by", bool(args.scenes_by), "refiner"),
+                               ("--fresh-refiner", args.fresh_refiner, "refiner"),
+                               ("--join-init-refiner", args.join_init_refiner, "refiner"),
+                               ("--segment-colour", args.segment_colour is not None, "mono")):
+        if given and args.stage != stage:
+            raise UserError(f"{flag} is an option of --stage {stage}, not {args.stage}")
+    steps = None if args.steps is None else parse_int("steps", args.steps, 1)
+    epochs = None if args.epochs is None else parse_int("epochs", args.epochs, 1)
+    if steps is None and epochs is None:
+        raise UserError("give --steps or --epochs")
+    common = {
+        "data_dir": str(data), "out_dir": str(out),
+        "lr": parse_positive_float("lr", args.lr or ("2e-3" if args.stage in
+                                                      ("mono", "refiner") else "1e-3")),
+        "threads": None if args.threads is None else parse_int("threads", args.threads, 1),
+        "time_budget_s": (None if args.time_budget_s is None
+                          else parse_positive_float("time-budget-s", args.time_budget_s)),
+        "seed": parse_int("seed", args.seed, 0),
+        "warmup_steps": parse_int("warmup-steps", args.warmup_steps, 0),
+    }
+    ckpt_every = parse_int("checkpoint-every", args.checkpoint_every, 1)
+    val_every = parse_int("val-every", args.val_every, 0)
+    validation = {
+        "max_fragments": (None if args.val_max_fragments is None
+                          else parse_int("val-max-fragments", args.val_max_fragments, 1)),
+        "scenes": parse_int("val-scenes", args.val_scenes, 0),
+        "thresholds": parse_float_list("val-fine-thresholds", args.val_fine_thresholds),
+    }
+    if args.init is not None and not Path(args.init).is_file():
+        raise UserError(f"--init {args.init} is not a file")
+
+    from eprecon.data.frames import DataError
+    from eprecon.eval.evaluate import EvalInputError
+    from eprecon.model.checkpoint import CheckpointError
+    from eprecon.model.presets import PRESETS
+
+    if args.preset not in PRESETS:
+        raise UserError(f"unknown --preset {args.preset!r}; choose from {', '.join(PRESETS)}")
+    if args.stage in ("mono", "refiner"):
+        if epochs is not None or steps is None:
+            what = "single views" if args.stage == "mono" else "voxels"
+            raise UserError(f"stage {args.stage} counts --steps (batches of {what}), not "
+                            f"--epochs")
+        common.update(max_steps=steps, checkpoint_every=ckpt_every, val_every=val_every)
+        job = (_train_mono_job if args.stage == "mono" else _train_refiner_job)(args, common)
+    else:
+        common.update(epochs=epochs, max_steps=steps, checkpoint_every_steps=ckpt_every,
+                      val_every_steps=val_every)
+        job = _train_fragments_job(args, common, **validation)
+
+    def say(line: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(line, file=sys.stderr)  # above a progress bar, if one is drawn
+
+    try:
+        result = job(say)
+    except (DataError, CheckpointError, EvalInputError, ValueError) as err:
+        raise UserError(str(err)) from None
+    if result.rank != 0:
+        print(f"rank {result.rank} of {result.world_size}: step {result.step} "
+              f"({result.stopped}), weights sha256 {result.weights_sha256}")
+        return 130 if result.stopped == "signal" else 0
+    loss = result.last_losses.get("total", result.last_losses.get("loss"))
+    print(f"stage {result.stage}: step {result.step} of {result.total_steps} "
+          f"({result.stopped}; {result.steps_run} this run, {result.seconds:.0f} s"
+          + (f", last loss {loss:.4g}" if loss is not None else "") + ")")
+    print(f"checkpoint {result.checkpoint}"
+          + (f"; final weights {result.final}" if result.final else "")
+          + f"; weights sha256 {result.weights_sha256}")
+    _record_run(out)
+    return 130 if result.stopped == "signal" else 0
+
+
+def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: int | None,
+                         scenes: int, thresholds: tuple[float, ...]) -> Callable:
+    """Stages depth_prior, all and semantic_cue (`eprecon.train.fragments`)."""
+    from eprecon.train.fragments import TrainConfig, train
+
+    try:
+        config = TrainConfig(preset=args.preset, stage=args.stage, init=args.init,
+                             val_max_fragments=max_fragments,
+                             use_depth_prior=False if args.no_depth_prior else None,
+                             progress=sys.stderr.isatty(), **common)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    hook = None
+    if config.stage == "all" and scenes > 0:
+        from eprecon.train.validate import scene_metrics
+
+        hook = scene_metrics(scenes, thresholds)
+    return lambda say: train(config, hook, say)
+
+
+def _train_mono_job(args: argparse.Namespace, common: dict) -> Callable:
+    """Stage mono: the cue network on single views (`eprecon.train.mono`)."""
+    batch = parse_int("batch-size", args.batch_size or "12", 1)
+    recolour = 0.0
+    if args.segment_colour is not None:
+        try:
+            recolour = float(args.segment_colour)
+        except ValueError:
+            recolour = -1.0
+        if not 0 <= recolour <= 1:
+            raise UserError(f"--segment-colour must be a probability in [0, 1], got "
+                            f"{args.segment_colour!r}")
+    from eprecon.train.mono import MonoTrainConfig, train_mono
+
+    try:
+        config = MonoTrainConfig(init=args.init, preset=args.preset, batch_size=batch,
+                                 segment_colour=recolour, **common)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    return lambda say: train_mono(config, say)
+
+
+def _train_refiner_job(args: argparse.Namespace, common: dict) -> Callable:
+    """Stage refiner: the scene refiner on reconstructed scenes (`eprecon.train.refiner`)."""
+    if args.init is None:
+        raise UserError("stage refiner needs --init (the network whose scenes it refines)")
+    batch = parse_int("batch-size", args.batch_size or "1024", 1)
+    pairs = []
+    for item in args.scenes_by:
+        prefix, eq, path = item.partition("=")
+        if not eq or not prefix or not path:
+            raise UserError(f"--scenes-by {item!r}: expected PREFIX=CKPT")
+        pairs.append((prefix, path))
+    from eprecon.train.refiner import RefinerTrainConfig, train_refiner
+
+    try:
+        config = RefinerTrainConfig(init=args.init, scene_networks=tuple(pairs),
+                                    batch_size=batch, fresh_refiner=args.fresh_refiner,
+                                    join_init_refiner=args.join_init_refiner, **common)
+    except ValueError as err:
+        raise UserError(str(err)) from None
+    return lambda say: train_refiner(config, say)
+
+
+def _record_run(out: object) -> None:
+    """`OUT/train.rrd`: the run's CSV logs as a Rerun recording (`pipeline.record.training`).
+    The CSVs are what counts, so a recording that cannot be written is a warning, not a
+    failed run."""
+    from pipeline.record.training import write_training_recording
+
+    try:
+        path = write_training_recording(out)
+    except Exception as err:  # rerun's errors vary; the run itself has succeeded
+        print(f"eprecon train: warning: no Rerun recording of the logs ({type(err).__name__}: "
+              f"{err})", file=sys.stderr)
+        return
+    if path is not None:
+        print(f"logs as a Rerun recording: {path} (rerun {path})")
