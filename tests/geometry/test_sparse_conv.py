@@ -9,7 +9,8 @@ import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import eprecon.geometry.sparse_conv as sc
+import eprecon.geometry.sparse_conv.compute as sc_compute
+import eprecon.geometry.sparse_conv.kernel_maps as sc_maps
 from eprecon.geometry.sparse import CoordinateCache, SparseVoxelTensor
 from eprecon.geometry.sparse_conv import (
     SparseConvDown3d,
@@ -389,9 +390,9 @@ def test_gradcheck_up(kernel_size: int) -> None:
 
 def test_layers_on_same_coords_share_one_map(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
-    original = sc._build_submanifold_map
+    original = sc_maps._build_submanifold_map
     monkeypatch.setattr(
-        sc, "_build_submanifold_map", lambda *a: calls.append(a[1:]) or original(*a)
+        sc_maps, "_build_submanifold_map", lambda *a: calls.append(a[1:]) or original(*a)
     )
     torch.manual_seed(0)
     x = random_sparse((5, 5, 5), 4, 0.3, dtype=torch.float32)
@@ -536,10 +537,10 @@ def test_blocked_matmuls_match_plain(m: int, k: int, n: int, dtype: torch.dtype)
     b = torch.randn(k, n, generator=gen, dtype=F64).to(dtype)
     c = torch.randn(m, n, generator=gen, dtype=F64).to(dtype)
     tol = {"atol": 1e-10, "rtol": 1e-10} if dtype == F64 else {"atol": 0.1, "rtol": 0.02}
-    got = sc._mm(a, b)
+    got = sc_compute._mm(a, b)
     assert got.shape == (m, n) and got.dtype == (F64 if dtype == F64 else torch.float32)
     torch.testing.assert_close(got, a.double() @ b.double(), check_dtype=False, **tol)
-    got_tn = sc._mm_tn(a, c)
+    got_tn = sc_compute._mm_tn(a, c)
     assert got_tn.shape == (k, n)
     torch.testing.assert_close(got_tn, a.double().t() @ c.double(), check_dtype=False, **tol)
 
