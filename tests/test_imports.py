@@ -28,10 +28,6 @@ MAX_MODULE_LINES = 700
 # Modules allowed over `MAX_MODULE_LINES`, as glob patterns relative to the repository
 # root, each with why it is there. An entry goes once its module is under the limit.
 OVERSIZED_ALLOWED: dict[str, str] = {
-    "eprecon/model/*.py": "the network's parts (recon, panoptic, ...): being split",
-    "eprecon/fusion/scene.py": "being split into smaller modules",
-    "eprecon/geometry/sparse_conv.py": "being split into smaller modules",
-    "eprecon/data/synthetic/layout.py": "being split into smaller modules",
 }
 
 
