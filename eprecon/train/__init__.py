@@ -1,8 +1,8 @@
 """Training: fragment datasets with augmentation, one training loop for every stage
-(`eprecon.train.trainer`: resume, checkpoints, schedule, logs, curves, time budget,
-signals, data-parallel runs), and the stages: the fragment stages depth_prior / all /
-semantic_cue (`eprecon.train.fragments`), the cue network (`eprecon.train.mono`) and the
-scene refiner (`eprecon.train.refiner`).
+(`eprecon.train.trainer`: resume, checkpoints, the learning-rate schedule of
+`eprecon.train.schedule`, logs, curves, time budget, signals, data-parallel runs), and the
+stages: the fragment stages depth_prior / all / semantic_cue (`eprecon.train.fragments`),
+the cue network (`eprecon.train.mono`) and the scene refiner (`eprecon.train.refiner`).
 
     from eprecon.train import TrainConfig, train
     result = train(TrainConfig(data_dir="data/train", out_dir="runs/a", stage="depth_prior",
@@ -22,12 +22,11 @@ from eprecon.train.dataset import (
     draw_scene_transform,
 )
 from eprecon.train.fragments import TrainConfig, train, validation_losses
+from eprecon.train.schedule import LrSchedule, learning_rate
 from eprecon.train.trainer import (
-    LrSchedule,
     RunSettings,
     Stage,
     TrainResult,
-    learning_rate,
     run_training,
     weights_sha256,
 )

@@ -40,21 +40,24 @@ import dataclasses
 import json
 import logging
 import math
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn
 
+from eprecon.config import check_choices
 from eprecon.data.frames import DataError
 from eprecon.model.checkpoint import CheckpointError, load_weights
 from eprecon.model.network import EPRecon, ModelConfig
+from eprecon.model.presets import get_preset
 from eprecon.model.types import FragmentInput, LevelTargets, ReconState, SparseState
 from eprecon.train.dataset import AugmentConfig, FragmentDataset, FragmentSample
+from eprecon.train.schedule import LrSchedule, Schedule
 from eprecon.train.trainer import (
-    SCHEDULES,
-    LrSchedule,
+    Device,
     RunSettings,
     Stage,
     StageContext,
@@ -64,10 +67,11 @@ from eprecon.train.trainer import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["STAGES", "FragmentStage", "TrainConfig", "sample_to", "train",
+__all__ = ["STAGES", "FragmentStage", "StageName", "TrainConfig", "sample_to", "train",
            "validation_losses"]
 
-STAGES = ("depth_prior", "all", "semantic_cue")
+StageName = Literal["depth_prior", "all", "semantic_cue"]
+STAGES: tuple[str, ...] = typing.get_args(StageName)
 
 # (model, validation dataset, step) -> {metric name: value}; see `train`.
 ValMetricsFn = Callable[[EPRecon, FragmentDataset, int], dict[str, float]]
@@ -75,7 +79,7 @@ ValMetricsFn = Callable[[EPRecon, FragmentDataset, int], dict[str, float]]
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """One training run.
+    """One training run of a fragment stage.
 
     Attributes:
         data_dir: dataset folder (scene folders with ground truth, splits.json).
@@ -85,50 +89,74 @@ class TrainConfig:
             cue's image head alone, everything else frozen, from `init`: a head trained
             on the features of a finished network; ~1 s a step on 1 thread here,
             against ~6 s for a stage-2 step on 2).
-        init: weights to start from (stage 2: stage 1's final.safetensors); ignored when
-            resuming (the run's own checkpoint wins).
-        gt_root: ground-truth root when made with `make-gt --out` (else SCENE/gt).
-        epochs, max_steps: the run's length (at least one); with both, whichever ends
-            first. The learning-rate schedule spans that length.
-        lr: peak learning rate (AdamW); warmup_steps: linear warm-up from 0.
-        schedule: "cosine" (to `min_lr_ratio * lr`), "step" (x `step_gamma` every
-            `step_every` steps; None: thirds of the run) or "constant".
+        init: weights to start from (stage 2: stage 1's final.safetensors); None: the
+            preset's initial values. Ignored when resuming (the run's own checkpoint
+            wins).
+        gt_root: ground-truth root when made with `make-gt --out` (GT_ROOT/SCENE/ and
+            GT_ROOT/splits.json); None: the ground truth lies in each scene folder
+            (SCENE/gt/, with DATA/splits.json).
+        epochs: the run's length in epochs (passes over the train split); None: as many
+            as `max_steps` takes (`resolved`).
+        max_steps: the run's length in optimizer steps; None: those of `epochs`
+            (`resolved`). At least one of the two; with both, whichever ends first
+            (`resolved`: the steps of the shorter). The learning-rate schedule spans the
+            run.
+        lr: peak learning rate (AdamW).
+        warmup_steps: optimizer steps of linear warm-up from 0.
+        schedule: after the warm-up, "cosine" (to `min_lr_ratio * lr`), "step"
+            (x `step_gamma` every `step_every` steps) or "constant".
+        min_lr_ratio: schedule "cosine": the last step's learning rate, as a fraction of
+            `lr`.
+        step_every: schedule "step": optimizer steps between two decays; None: thirds of
+            the run (`resolved` spells it out; the other schedules do not use it).
+        step_gamma: schedule "step": the factor of each decay.
         weight_decay: AdamW's decoupled decay, for weights of 2 or more dimensions only
             (biases and norm scales are not decayed).
         grad_clip: global gradient-norm clip (<= 0: none).
         accumulation_steps: fragments per optimizer step (gradients summed, each
             fragment's loss divided by the group size).
-        threads: torch threads (None: leave torch's setting).
+        threads: torch threads; None: leave torch's setting (`resolved`: torch's count).
         seed: model initialisation, scene order and augmentation.
-        checkpoint_every_steps: periodic checkpoints (the last one is always written).
+        checkpoint_every_steps: optimizer steps between periodic checkpoints (the last
+            one is always written).
         time_budget_s: stop cleanly, with a checkpoint, before this many seconds pass.
-        val_every_steps: validate every this many steps (0: only at each epoch's end).
-        val_max_fragments: cap on validation fragments (None: the whole val split).
+        val_every_steps: validate every this many optimizer steps (0: only at each
+            epoch's end and after the last step).
+        val_max_fragments: cap on validation fragments; None: the whole val split
+            (`resolved`: its number of fragments).
         augment: training augmentation (None: none).
-        image_size: (H, W) override of the preset's.
-        use_depth_prior: override of the preset's `use_depth_prior` (None: the preset's).
-            False trains reconstruction from every in-view coarse voxel (a superset of
-            any depth prior's selection, so a prior can prune the start at inference).
-        freeze_depth_prior: stage "all" only; None = freeze when starting from `init`.
+        image_size: (H, W) pixels, override of the preset's; None: the preset's
+            (`resolved`).
+        use_depth_prior: override of the preset's `use_depth_prior`; None: the preset's
+            (`resolved`). False trains reconstruction from every in-view coarse voxel (a
+            superset of any depth prior's selection, so a prior can prune the start at
+            inference).
+        freeze_depth_prior: stage "all": keep the depth prior as it is (requires_grad
+            False, eval mode); None: freeze it when starting from `init` (`resolved`).
+            Stage "depth_prior" trains it and stage "semantic_cue" freezes it, whatever
+            this says (`resolved`: False and True when None).
         freeze_backbone: stage "all" only: freeze the image backbone too.
         find_unused_parameters: DDP option (parts of the net may see no voxels on a
             fragment of one rank; see the DDP notes in `train`).
         device: "cpu" or "cuda" (under DDP: cuda:LOCAL_RANK).
         progress: a tqdm progress bar on rank 0.
         resume: resume from out_dir/last.safetensors when it exists (False: start over).
+
+    The stage resolves the None fields that depend on the model, the data or torch
+    (`resolved`) before it trains; train_config.json records the resolved config.
     """
 
     data_dir: str
     out_dir: str
     preset: str = "cpu"
-    stage: str = "all"
+    stage: StageName = "all"
     init: str | None = None
     gt_root: str | None = None
     epochs: int | None = None
     max_steps: int | None = None
     lr: float = 1e-3
     warmup_steps: int = 200
-    schedule: str = "cosine"
+    schedule: Schedule = "cosine"
     min_lr_ratio: float = 0.01
     step_every: int | None = None
     step_gamma: float = 0.1
@@ -147,15 +175,12 @@ class TrainConfig:
     freeze_depth_prior: bool | None = None
     freeze_backbone: bool = False
     find_unused_parameters: bool = True
-    device: str = "cpu"
+    device: Device = "cpu"
     progress: bool = True
     resume: bool = True
 
     def __post_init__(self) -> None:
-        if self.stage not in STAGES:
-            raise ValueError(f"stage must be one of {STAGES}, got {self.stage!r}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        check_choices(self)
         if self.epochs is None and self.max_steps is None:
             raise ValueError("give epochs or max_steps (or both)")
         for name in ("epochs", "max_steps", "step_every", "val_max_fragments", "threads"):
@@ -186,6 +211,57 @@ class TrainConfig:
                 raise ValueError(f"image_size must be (H, W), got {self.image_size}")
             object.__setattr__(self, "image_size", size)
 
+    def model_config(self) -> ModelConfig:
+        """The network this run trains: the preset's, with `image_size` and
+        `use_depth_prior` where given (a resumed run's checkpoint must hold the same)."""
+        mcfg = get_preset(self.preset)
+        if self.image_size is not None:
+            mcfg = dataclasses.replace(mcfg, image_size=tuple(self.image_size))
+        if self.use_depth_prior is not None:
+            mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(self.use_depth_prior))
+        return mcfg
+
+    def resolved(self, model: ModelConfig, epoch_steps: Callable[[int], int],
+                 val_fragments: int | None) -> TrainConfig:
+        """This config with every None that depends on something else spelled out:
+        `image_size` and `use_depth_prior` the model's; `freeze_depth_prior` the stage's
+        rule; `max_steps` the run's length in optimizer steps (with `epochs` too, the
+        shorter of the two), `epochs` when None the epochs that length reaches into;
+        `step_every` (schedule "step") a third of that length; `threads` torch's count
+        now; `val_max_fragments` the val split's fragments. The run is the same with
+        either; a resolved config resolves to itself.
+
+        Args:
+            model: the network the run trains (`model_config()`).
+            epoch_steps: the optimizer steps of epoch e (0-based) of the train split,
+                at least 1.
+            val_fragments: the val split's fragments; None where this process does not
+                validate (or there is no val split): `val_max_fragments` stays as given.
+        Raises:
+            ValueError: an epoch without steps.
+        """
+        # Epochs until the given length (either or both) is reached.
+        epochs, steps = self.epochs, self.max_steps
+        total, e = 0, 0
+        while (epochs is None or e < epochs) and (steps is None or total < steps):
+            n = epoch_steps(e)
+            if n < 1:
+                raise ValueError(f"epoch {e} of the train split has no steps")
+            total, e = total + n, e + 1
+        length = total if steps is None else min(steps, total)
+        freeze = self.freeze_depth_prior
+        if freeze is None:
+            freeze = {"depth_prior": False, "all": self.init is not None,
+                      "semantic_cue": True}[self.stage]
+        return dataclasses.replace(
+            self, image_size=tuple(model.image_size),
+            use_depth_prior=bool(model.use_depth_prior), freeze_depth_prior=freeze,
+            epochs=e if epochs is None else epochs, max_steps=length,
+            step_every=self.lr_schedule().resolved(length).step_every,
+            threads=self.threads if self.threads is not None else torch.get_num_threads(),
+            val_max_fragments=(self.val_max_fragments if self.val_max_fragments is not None
+                               else val_fragments))
+
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
@@ -215,7 +291,7 @@ class TrainConfig:
             checkpoint_every=self.checkpoint_every_steps, val_every=self.val_every_steps,
             log_every=1, time_budget_s=self.time_budget_s, threads=self.threads,
             device=self.device, progress=self.progress, resume=self.resume,
-            data_parallel=True, config=self.to_dict())
+            data_parallel=True)
 
 
 def sample_to(sample: FragmentSample, device: torch.device) -> FragmentSample:
@@ -290,16 +366,10 @@ class FragmentStage(Stage):
 
     def __init__(self, cfg: TrainConfig, ctx: StageContext,
                  val_metrics_fn: ValMetricsFn | None) -> None:
-        from eprecon.model.presets import get_preset
-
         self.cfg, self.info, self.device = cfg, ctx.info, ctx.device
         self.val_metrics_fn = val_metrics_fn
         self.title = f"EPRecon {cfg.preset}, stage {cfg.stage}"
-        mcfg = get_preset(cfg.preset)
-        if cfg.image_size is not None:
-            mcfg = dataclasses.replace(mcfg, image_size=tuple(cfg.image_size))
-        if cfg.use_depth_prior is not None:
-            mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(cfg.use_depth_prior))
+        mcfg = cfg.model_config()
         self.model_config: ModelConfig = mcfg
         # Depth / label images only when the model has a depth / semantic cue to supervise.
         # The cue network's cues are trained in its own stage (`eprecon.train.mono`).
@@ -318,6 +388,13 @@ class FragmentStage(Stage):
             val = FragmentDataset(cfg.data_dir, "val", mcfg.image_size, None, cfg.seed,
                                   cfg.gt_root, load_depth=depth, load_labels=labels)
             self.val = val if len(val) else None
+        # Every epoch splits the same scenes across the ranks: with fewer train scenes
+        # than ranks, every epoch leaves a rank without fragments.
+        if not self._sequence(0):
+            raise DataError(cfg.data_dir, f"epoch 0 gives rank {self.info.rank} no "
+                                          f"fragments (fewer train scenes than ranks?)")
+        self.cfg = cfg = cfg.resolved(mcfg, self._steps_in,
+                                      None if self.val is None else len(self.val))
         torch.manual_seed(cfg.seed)
         self.model = self.module = EPRecon(mcfg).to(self.device)
         self.frozen = self._freeze()
@@ -378,10 +455,7 @@ class FragmentStage(Stage):
             return [part for part in (m.backbone, m.depth_prior, m.recon, m.depth_head)
                     if part is not None] + mono
         frozen: list[nn.Module] = list(mono)
-        freeze_prior = cfg.freeze_depth_prior
-        if freeze_prior is None:
-            freeze_prior = cfg.init is not None
-        if freeze_prior:
+        if cfg.freeze_depth_prior:
             frozen.append(m.depth_prior)
         if cfg.freeze_backbone:
             frozen.append(m.backbone)
@@ -402,20 +476,16 @@ class FragmentStage(Stage):
         return math.ceil(n / self.cfg.accumulation_steps)
 
     def total_steps(self) -> int:
-        cfg = self.cfg
-        if cfg.epochs is None:
-            assert cfg.max_steps is not None
-            return cfg.max_steps
-        total = 0
-        for e in range(cfg.epochs):
-            total += self._steps_in(e)
-            if cfg.max_steps is not None and total >= cfg.max_steps:
-                return cfg.max_steps
-        return total
+        assert self.cfg.max_steps is not None  # resolved
+        return self.cfg.max_steps
+
+    def run_config(self) -> dict[str, Any]:
+        return self.cfg.to_dict()
 
     # -- the data order
     def exhausted(self) -> bool:
-        return self.cfg.epochs is not None and self.epoch >= self.cfg.epochs
+        assert self.cfg.epochs is not None  # resolved
+        return self.epoch >= self.cfg.epochs
 
     def epoch_ends_next(self) -> bool:
         return self.position + self.cfg.accumulation_steps >= len(self.seq)
@@ -458,9 +528,6 @@ class FragmentStage(Stage):
         """The forward and backward of `accumulation_steps` consecutive fragments (each
         loss divided by the group size)."""
         cfg = self.cfg
-        if not self.seq:
-            raise DataError(cfg.data_dir, f"epoch {self.epoch} gives rank {self.info.rank} "
-                                          f"no fragments (fewer train scenes than ranks?)")
         group = self.seq[self.position:self.position + cfg.accumulation_steps]
         n = len(group)
         sums: dict[str, Tensor] = {}

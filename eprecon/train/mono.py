@@ -68,30 +68,42 @@ class MonoTrainConfig:
 
     Attributes:
         data_dir: dataset folder (ScanNet-layout scenes with depth / label images and a
-            `splits.json`); out_dir: checkpoints and logs (a run there is resumed).
+            `splits.json`).
+        out_dir: checkpoints and logs (a run there is resumed).
         init: the whole network to start from (its other weights are kept as they are);
-            None: the preset's initial values. Its stored config is kept, with the
-            preset's cue network added when it has none.
-        preset: where the cue network's config comes from (and the model's without init).
-        mono: the cue network's config instead of the preset's (None: the preset's, else
-            `MonoConfig()`); ignored when the init file has one.
-        max_steps: optimizer steps; batch_size: views per step.
-        lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
-            and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
+            None: the preset's network, at its initial values. Its stored config is
+            kept, with a cue network added when it has none (`mono`). Ignored when
+            resuming (the run's own checkpoint wins).
+        preset: the model without `init`; where the cue network's config comes from
+            when neither the network started from nor `mono` has one.
+        mono: the cue network's config where the network started from (`init`'s stored
+            config; without init, the preset's; resuming, the run's own checkpoint) has
+            none; None: the preset's, else `MonoConfig()` (`resolved`: the one trained).
+        max_steps: the run's length in optimizer steps.
+        batch_size: views per optimizer step.
+        lr: peak learning rate (AdamW).
+        warmup_steps: optimizer steps of linear warm-up from 0; then cosine decay.
+        min_lr_ratio: the last step's learning rate, as a fraction of `lr`.
+        weight_decay: AdamW's decoupled decay, on weights of 2 or more dimensions only.
+        grad_clip: global gradient-norm clip (<= 0: none).
         semantic_weight: weight of the class loss against the depth loss (1).
         semantic_balance: class balancing of that loss (`semantic_loss_2d`).
-        flip: random horizontal flips; jitter: brightness / contrast factors drawn in
-            1 +- jitter per view.
+        flip: random horizontal flips (probability 0.5 a view).
+        jitter: brightness / contrast factors are drawn in 1 +- jitter per view.
         segment_colour: the probability that a training view's regions of one class
             each get their own random colour (`segment_colours`), drawn anew every time
             the view is drawn. Our generator's materials carry no class information, yet
             a room keeps its materials in every view, so a network can learn a room's
             colours instead of shapes (2026-12-18: voxel mIoU 56 on its own training
             rooms, 20 on new ones); recoloured views leave it only shape and shading.
-        val_every, log_every, checkpoint_every: in steps (val_every 0: at the end only).
+        val_every: optimizer steps between validations (0: after the last step only).
+        log_every: optimizer steps a train.csv row sums up.
+        checkpoint_every: optimizer steps between periodic checkpoints.
         val_frame_stride: validate on every this-many-th frame of the val scenes.
         time_budget_s: stop cleanly, with a checkpoint, before this many seconds.
-        threads: torch threads (None: leave torch's); seed: batch order and flips.
+        threads: torch threads; None: leave torch's setting (`resolved`: torch's count).
+        seed: the initial values of what is not loaded (a new cue network), batch order
+            and augmentation.
     """
 
     data_dir: str
@@ -137,6 +149,23 @@ class MonoTrainConfig:
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
 
+    def resolved(self, start: ModelConfig) -> MonoTrainConfig:
+        """This config with every None that depends on something else spelled out:
+        `mono` the cue network trained (that of `start`, the network the run starts
+        from, when it has one; else as `mono` says), `threads` torch's count now. A
+        resolved config resolves to itself (for the same `start`).
+
+        Args:
+            start: the network the run starts from: the checkpoint resumed, else the
+                init file's stored config, else the preset's.
+        """
+        mono = start.mono or self.mono or get_preset(self.preset).mono or MonoConfig()
+        threads = self.threads if self.threads is not None else torch.get_num_threads()
+        return dataclasses.replace(self, mono=mono, threads=threads)
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
     def run_settings(self) -> RunSettings:
         """The trainer's settings of this run (warm-up and cosine decay; one process)."""
         return RunSettings(
@@ -145,7 +174,7 @@ class MonoTrainConfig:
             weight_decay=self.weight_decay, grad_clip=self.grad_clip,
             checkpoint_every=self.checkpoint_every, val_every=self.val_every,
             log_every=self.log_every, time_budget_s=self.time_budget_s,
-            threads=self.threads, config=json.loads(json.dumps(dataclasses.asdict(self))))
+            threads=self.threads)
 
 
 @dataclass(frozen=True)
@@ -319,13 +348,6 @@ def mono_losses(depth_m: Tensor, logits: Tensor | None, depth_gt: Tensor, labels
     return out
 
 
-def _model_config(cfg: MonoTrainConfig) -> ModelConfig:
-    preset = get_preset(cfg.preset)
-    base = preset if cfg.init is None else read_checkpoint(cfg.init).config
-    mono = base.mono or cfg.mono or preset.mono or MonoConfig()
-    return dataclasses.replace(base, mono=mono)
-
-
 class MonoStage(Stage):
     """Stage mono: random batches of single views, the cue network alone trained."""
 
@@ -339,10 +361,16 @@ class MonoStage(Stage):
         splits = read_splits(data_dir / "splits.json")
         train_scenes, val_scenes = splits["train"], splits["val"]
         ckpt = ctx.resume
-        mcfg = ckpt.config if ckpt is not None else _model_config(cfg)
-        if mcfg.mono is None:
-            assert ckpt is not None  # `_model_config` always adds one
-            raise CheckpointError(ckpt.path, "holds a model without a cue network")
+        if ckpt is not None:
+            start = ckpt.config
+            if start.mono is None:
+                raise CheckpointError(ckpt.path, "holds a model without a cue network")
+        else:
+            start = (get_preset(cfg.preset) if cfg.init is None
+                     else read_checkpoint(cfg.init).config)
+        self.cfg = cfg = cfg.resolved(start)
+        mcfg = dataclasses.replace(start, mono=cfg.mono)
+        assert mcfg.mono is not None
         self.model_config = mcfg
         torch.manual_seed(cfg.seed)
         model = EPRecon(mcfg)
@@ -369,6 +397,9 @@ class MonoStage(Stage):
 
     def total_steps(self) -> int:
         return self.cfg.max_steps
+
+    def run_config(self) -> dict[str, Any]:
+        return self.cfg.to_dict()
 
     def train_mode(self) -> None:
         assert self.model.mono is not None

@@ -85,14 +85,16 @@ class RefinerTrainConfig:
 
     Attributes:
         data_dir: dataset folder (ScanNet-layout scenes with ground-truth meshes and a
-            `splits.json`); out_dir: checkpoints, logs and the scene cache (resumed).
+            `splits.json`).
+        out_dir: checkpoints, logs and the scene cache (a run there is resumed).
         init: the whole network whose scenes the refiner learns from (required); its
             other weights are kept as they are.
         scene_networks: (prefix, checkpoint) pairs: a training scene whose folder name
             starts with a prefix is reconstructed by that network instead of `init` (the
             first matching pair wins); validation scenes always by `init`.
-        refiner: the refiner's sizes, a single one (members 1; None: init's own if it has
-            one, a member's of an ensemble, else the default).
+        refiner: the refiner's sizes, a single one (members 1); None: init's own if it
+            has one, a member's of an ensemble, else the default (`resolved`: the one
+            trained). Ignored when resuming (the run's own checkpoint wins).
         fresh_refiner: start the refiner from its initial values even when `init` has a
             trained one (always so when it has none). The features are normalised anew
             on the training scenes, which suits an init's refiner only when it learnt
@@ -104,17 +106,24 @@ class RefinerTrainConfig:
             (`eprecon.model.refiner.join_refiners`); needs `fresh_refiner` and an init
             with a refiner. `last.safetensors` and `best.safetensors` keep the trained
             one alone.
-        max_steps: optimizer steps; batch_size: voxels per step.
-        lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip: AdamW with linear warm-up
-            and cosine decay to `min_lr_ratio * lr`; decay on weights of 2+ dimensions.
+        max_steps: the run's length in optimizer steps.
+        batch_size: voxels per optimizer step.
+        lr: peak learning rate (AdamW).
+        warmup_steps: optimizer steps of linear warm-up from 0; then cosine decay.
+        min_lr_ratio: the last step's learning rate, as a fraction of `lr`.
+        weight_decay: AdamW's decoupled decay, on weights of 2 or more dimensions only.
+        grad_clip: global gradient-norm clip (<= 0: none).
         class_balance: class weights (frequency ** -class_balance), normalised; 0: none.
         max_voxels_per_scene: labelled voxels drawn from each training scene.
         label_radius_m: a voxel's target is the nearest ground-truth vertex's class when
             it lies within this distance, else it is ignored.
         max_frames: use at most this many frames of each scene (None: all); for tests.
-        val_every, log_every, checkpoint_every: in steps (val_every 0: at the end only).
+        val_every: optimizer steps between validations (0: after the last step only).
+        log_every: optimizer steps a train.csv row sums up.
+        checkpoint_every: optimizer steps between periodic checkpoints.
         time_budget_s: stop cleanly, with a checkpoint, before this many seconds.
-        threads: torch threads (None: leave torch's); seed: voxel draws and batches.
+        threads: torch threads; None: leave torch's setting (`resolved`: torch's count).
+        seed: a fresh refiner's initial values, voxel draws and batches.
     """
 
     data_dir: str
@@ -173,6 +182,30 @@ class RefinerTrainConfig:
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             raise ValueError(f"time_budget_s must be positive, got {self.time_budget_s}")
 
+    def resolved(self, start: ModelConfig, resumed: bool) -> RefinerTrainConfig:
+        """This config with every None that depends on something else spelled out:
+        `refiner` the refiner trained (resuming: `start`'s, the run's own; else as
+        `refiner` says, from `start`, init's stored config), `threads` torch's count
+        now. A resolved config resolves to itself (for the same arguments).
+
+        Args:
+            start: the network the run starts from: the checkpoint resumed, else init's
+                stored config.
+            resumed: `start` is the run's own checkpoint.
+        """
+        if resumed:
+            refiner = start.refiner
+            if refiner is None:
+                raise ValueError("a resumed refiner run's checkpoint holds no refiner")
+        else:
+            own = dataclasses.replace(start.refiner, members=1) if start.refiner else None
+            refiner = self.refiner or own or RefinerConfig()
+        threads = self.threads if self.threads is not None else torch.get_num_threads()
+        return dataclasses.replace(self, refiner=refiner, threads=threads)
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=str))
+
     def run_settings(self) -> RunSettings:
         """The trainer's settings of this run (warm-up and cosine decay; one process)."""
         return RunSettings(
@@ -181,8 +214,7 @@ class RefinerTrainConfig:
             weight_decay=self.weight_decay, grad_clip=self.grad_clip,
             checkpoint_every=self.checkpoint_every, val_every=self.val_every,
             log_every=self.log_every, time_budget_s=self.time_budget_s,
-            threads=self.threads,
-            config=json.loads(json.dumps(dataclasses.asdict(self), default=str)))
+            threads=self.threads)
 
 
 @dataclass(frozen=True)
@@ -331,13 +363,12 @@ class RefinerStage(Stage):
         # An ensemble init's weights load into its own shapes; its refiner is replaced
         # below.
         load_cfg = mcfg if ensemble_init else None
-        if ckpt is None:
-            own = dataclasses.replace(mcfg.refiner, members=1) if mcfg.refiner else None
-            mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner or own or RefinerConfig())
-        elif mcfg.refiner is None:
+        if ckpt is not None and mcfg.refiner is None:
             raise CheckpointError(ckpt.path, "holds a model without a scene refiner")
-        assert mcfg.refiner is not None
-        rcfg = mcfg.refiner
+        self.cfg = cfg = cfg.resolved(mcfg, resume)
+        assert cfg.refiner is not None
+        mcfg = dataclasses.replace(mcfg, refiner=cfg.refiner)
+        rcfg = cfg.refiner
         self.model_config = mcfg
         torch.manual_seed(cfg.seed)
         model = EPRecon(load_cfg or mcfg)
@@ -419,6 +450,9 @@ class RefinerStage(Stage):
 
     def total_steps(self) -> int:
         return self.cfg.max_steps
+
+    def run_config(self) -> dict[str, Any]:
+        return self.cfg.to_dict()
 
     def train_mode(self) -> None:
         self.model.eval()

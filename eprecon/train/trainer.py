@@ -17,7 +17,8 @@ Files in `settings.out_dir`:
     best.safetensors    weights and config of the best validation so far (the stage's
                         `best_score`, kept in its metadata), kept across resumes; its
                         config is the stage's `best_config` of that validation
-    config.json         the model's config; train_config.json: the stage's settings
+    config.json         the model's config; train_config.json: the stage's settings,
+                        resolved (`Stage.run_config`)
     train.csv           every `log_every` steps: step, the stage's position columns, lr,
                         grad_norm, seconds (a step's mean), then the losses (means over
                         those steps; `total` first where a stage has one)
@@ -40,6 +41,7 @@ over ranks, rank 0 alone validates and writes files; every rank returns a result
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -51,11 +53,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn
 
+from eprecon.config import check_choices
 from eprecon.model.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -75,13 +78,14 @@ from eprecon.train.ddp import (
     shutdown,
 )
 from eprecon.train.logs import CsvLog
+from eprecon.train.schedule import SCHEDULES, LrSchedule, learning_rate, warmup_cosine
 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "BEST", "CURVES_PNG", "FINAL", "LAST", "SCHEDULES", "TRAIN_CSV", "VAL_CSV", "LrSchedule",
-    "RunSettings", "Stage", "StageContext", "TrainResult", "learning_rate", "run_training",
-    "warmup_cosine", "weights_sha256",
+    "BEST", "CURVES_PNG", "FINAL", "LAST", "SCHEDULES", "TRAIN_CSV", "VAL_CSV", "Device",
+    "LrSchedule", "RunSettings", "Stage", "StageContext", "TrainResult", "learning_rate",
+    "run_training", "warmup_cosine", "weights_sha256",
 ]
 
 LAST = "last.safetensors"
@@ -91,56 +95,9 @@ BEST = "best.safetensors"
 TRAIN_CSV = "train.csv"
 VAL_CSV = "val.csv"
 CURVES_PNG = "curves.png"
-SCHEDULES = ("cosine", "step", "constant")
 
+Device = Literal["cpu", "cuda"]
 Say = Callable[[str], None]
-
-
-# ------------------------------------------------------------------------ the schedule
-
-
-@dataclass(frozen=True)
-class LrSchedule:
-    """The learning rate over a run: linear warm-up from 0 over `warmup_steps`, then
-    "cosine" (to `min_lr_ratio * lr` at the run's last step), "step" (x `step_gamma` every
-    `step_every` steps; None: thirds of the run) or "constant"."""
-
-    lr: float
-    warmup_steps: int = 0
-    kind: str = "cosine"
-    min_lr_ratio: float = 0.01
-    step_every: int | None = None
-    step_gamma: float = 0.1
-
-    def __post_init__(self) -> None:
-        if self.kind not in SCHEDULES:
-            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.kind!r}")
-
-
-def warmup_cosine(step: int, base_lr: float, warmup_steps: int, total_steps: int,
-                  min_lr_ratio: float) -> float:
-    """Linear warm-up from 0 over `warmup_steps`, then cosine decay to
-    `min_lr_ratio * base_lr` at `total_steps` (step is 0-based)."""
-    if warmup_steps and step < warmup_steps:
-        return base_lr * (step + 1) / warmup_steps
-    span = max(1, total_steps - warmup_steps)
-    progress = min(1.0, (step - warmup_steps) / span)
-    lo = min_lr_ratio
-    return base_lr * (lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * progress)))
-
-
-def learning_rate(step: int, schedule: LrSchedule, total_steps: int) -> float:
-    """The learning rate of optimizer step `step` (0-based) of a `total_steps` run."""
-    base = schedule.lr
-    if schedule.warmup_steps and step < schedule.warmup_steps:
-        return base * (step + 1) / schedule.warmup_steps
-    if schedule.kind == "constant":
-        return base
-    if schedule.kind == "step":
-        every = schedule.step_every or max(1, math.ceil(total_steps / 3))
-        return base * schedule.step_gamma ** (step // every)
-    return warmup_cosine(step, base, schedule.warmup_steps, total_steps,
-                         schedule.min_lr_ratio)
 
 
 def weights_sha256(model: nn.Module) -> str:
@@ -164,17 +121,22 @@ class RunSettings:
     Attributes:
         out_dir: checkpoints and logs; a run there is resumed (with `resume`).
         stage: the stage's name, kept in every checkpoint (a run folder holds one stage).
-        schedule: the learning rate. weight_decay: AdamW's decoupled decay, on weights of
-            2 or more dimensions only. grad_clip: global gradient-norm clip (<= 0: none).
-        checkpoint_every, val_every, log_every: in steps (see the module docstring).
+        schedule: the learning rate over the run (`resolved`: for the stage's length).
+        weight_decay: AdamW's decoupled decay, on weights of 2 or more dimensions only.
+        grad_clip: global gradient-norm clip (<= 0: none).
+        checkpoint_every: optimizer steps between periodic checkpoints (the last one is
+            always written).
+        val_every: optimizer steps between validations (0: never on a schedule; see the
+            module docstring).
+        log_every: optimizer steps a train.csv row sums up.
         time_budget_s: stop cleanly, with a checkpoint, before this many seconds pass.
-        threads: torch threads (None: leave torch's). device: "cpu" or "cuda".
+        threads: torch threads; None: leave torch's setting (`resolved`: torch's count).
+        device: "cpu" or "cuda" (under torchrun: cuda:LOCAL_RANK).
         progress: a tqdm progress bar on rank 0 (without one, `say` gets a line per log
             row).
         resume: resume from out_dir/last.safetensors when it exists (False: start over).
         data_parallel: the stage runs under torchrun (else more than one process is an
             error).
-        config: the stage's own settings as JSON (train_config.json, checkpoints).
     """
 
     out_dir: str
@@ -187,18 +149,35 @@ class RunSettings:
     log_every: int = 1
     time_budget_s: float | None = None
     threads: int | None = None
-    device: str = "cpu"
+    device: Device = "cpu"
     progress: bool = False
     resume: bool = True
     data_parallel: bool = False
-    config: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_choices(self)
+
+    def resolved(self, total_steps: int) -> RunSettings:
+        """These settings for a run of `total_steps` optimizer steps: the schedule
+        resolved for it (`LrSchedule.resolved`), `threads` torch's count now when None
+        (`run_training` resolves after applying a given count). A resolved config
+        resolves to itself."""
+        threads = self.threads if self.threads is not None else torch.get_num_threads()
+        return dataclasses.replace(self, schedule=self.schedule.resolved(total_steps),
+                                   threads=threads)
 
 
 @dataclass(frozen=True)
 class StageContext:
-    """What a stage is built with: this process's place in the run, its device, the
-    checkpoint being resumed (None: a fresh start; its weights are the stage's to load)
-    and where messages go."""
+    """What a stage is built with.
+
+    Attributes:
+        info: this process's place in the run.
+        device: the device its model goes on.
+        resume: the checkpoint being resumed (its weights are the stage's to load); None:
+            a fresh start.
+        say: where progress messages go.
+    """
 
     info: DistInfo
     device: torch.device
@@ -216,7 +195,7 @@ class Stage:
             parameters with requires_grad True and every other False.
         model_config: its config (config.json, checkpoints).
         title: the curves' title.
-        train_curves: the train.csv losses drawn (None: every one).
+        train_curves: the train.csv losses drawn (None: every one; `curve_losses`).
         val_curves: (val.csv column, label, scale) of the validation curves drawn.
     """
 
@@ -229,6 +208,18 @@ class Stage:
     def total_steps(self) -> int:
         """The run's length in optimizer steps."""
         raise NotImplementedError
+
+    def run_config(self) -> dict[str, Any]:
+        """The stage's config as it resolved it (no None left to depend on something
+        else), as JSON: train_config.json and the checkpoints' `train_config`."""
+        return {}
+
+    def curve_losses(self, losses: Sequence[str]) -> list[str]:
+        """The losses of `losses` (train.csv's, in its order) the curves draw: those in
+        `train_curves`, every one when it is None."""
+        if self.train_curves is None:
+            return list(losses)
+        return [k for k in losses if k in self.train_curves]
 
     def train_mode(self) -> None:
         """Put the model in the mode its training steps run in."""
@@ -433,8 +424,12 @@ _BOOKKEEPING = ("step", "lr", "grad_norm", "seconds")
 class _Run:
     def __init__(self, settings: RunSettings, stage: Stage, info: DistInfo,
                  ckpt: Checkpoint | None, t0: float, say: Say) -> None:
+        self.total_steps = stage.total_steps()
+        settings = settings.resolved(self.total_steps)
         self.s, self.stage, self.info, self.ckpt, self.t0, self.say = (
             settings, stage, info, ckpt, t0, say)
+        # What train_config.json and the checkpoints record: the stage's resolved config.
+        self.config = stage.run_config()
         self.out = Path(settings.out_dir)
         self.module = stage.model
         self.device = next(self.module.parameters()).device
@@ -446,7 +441,6 @@ class _Run:
              {"params": no_decay, "weight_decay": 0.0}], lr=settings.schedule.lr)
         if ckpt is not None:
             load_optimizer_state(self.opt, ckpt)
-        self.total_steps = stage.total_steps()
         self.position_keys = set(stage.log_columns())
         self.train_csv = CsvLog(self.out / TRAIN_CSV)
         self.val_csv = CsvLog(self.out / VAL_CSV)
@@ -472,7 +466,7 @@ class _Run:
             "train": {"step": step, **self.stage.checkpoint_meta(states),
                       "stage": self.s.stage, "world_size": self.info.world_size,
                       "total_steps": self.total_steps, "complete": complete},
-            "train_config": self.s.config,
+            "train_config": self.config,
             "rng": _rng_state(),
             "losses": {k: (v if math.isfinite(v) else None) for k, v in losses.items()},
             "val": self.last_val,
@@ -519,10 +513,9 @@ class _Run:
         if not self.info.is_main:
             return
         series = []
-        keys = [k for k in (self.train_csv.columns or []) if k not in _BOOKKEEPING
-                and k not in self.position_keys]
-        if self.stage.train_curves is not None:
-            keys = [k for k in keys if k in self.stage.train_curves]
+        keys = self.stage.curve_losses([k for k in (self.train_csv.columns or [])
+                                        if k not in _BOOKKEEPING
+                                        and k not in self.position_keys])
         for i, k in enumerate(keys):
             xs, ys = self.train_csv.series(k)
             if not xs:
@@ -578,7 +571,7 @@ class _Run:
             self.val_csv.load(resumed_from)
             (self.out / "config.json").write_text(stage.model_config.to_json() + "\n")
             (self.out / "train_config.json").write_text(
-                json.dumps(s.config, indent=2, sort_keys=True) + "\n")
+                json.dumps(self.config, indent=2, sort_keys=True) + "\n")
         step_times: list[float] = []
         window: list[tuple[dict[str, float], float, float]] = []
         ewma = None
@@ -637,7 +630,7 @@ class _Run:
             final = save_checkpoint(self.out / FINAL, module, config, None,
                                     {"train": {"step": step, **stage.order(),
                                                "stage": s.stage, "complete": True, **more},
-                                     "train_config": s.config, "val": self.last_val})
+                                     "train_config": self.config, "val": self.last_val})
         self._plot()
         run_steps = len(step_times)
         return TrainResult(
