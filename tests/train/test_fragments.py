@@ -50,14 +50,42 @@ def _rows(path, drop=("seconds",)):
         return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
 
 
+def _recorded(out_dir):
+    """train_config.json without its out_dir (the one field two run folders differ in)."""
+    cfg = json.loads((out_dir / "train_config.json").read_text())
+    return {k: v for k, v in cfg.items() if k != "out_dir"}
+
+
 def _same_run(a, b) -> None:
     assert b.weights_sha256 == a.weights_sha256
+    assert _recorded(b.out_dir) == _recorded(a.out_dir)
     assert _rows(b.out_dir / "train.csv") == _rows(a.out_dir / "train.csv")
     assert _rows(b.out_dir / "val.csv") == _rows(a.out_dir / "val.csv")
     ca, cb = read_checkpoint(a.out_dir / "last.safetensors"), read_checkpoint(
         b.out_dir / "last.safetensors")
     assert ca.optim_tensors.keys() == cb.optim_tensors.keys()
     assert all(torch.equal(ca.optim_tensors[k], cb.optim_tensors[k]) for k in ca.optim_tensors)
+
+
+def test_the_run_records_its_resolved_config(data, baseline):
+    from eprecon.train.dataset import FragmentDataset
+
+    out = baseline.out_dir
+    recorded = json.loads((out / "train_config.json").read_text())
+    tiny = get_preset("tiny")
+    val = len(FragmentDataset(data, "val", tiny.image_size))
+    assert val > 0
+    # Five fragments an epoch, two a step: 3 steps an epoch, so 5 steps reach into 2.
+    want = dict(TrainConfig(str(data), str(out), **RUN).to_dict(),
+                image_size=list(tiny.image_size), use_depth_prior=tiny.use_depth_prior,
+                freeze_depth_prior=False, epochs=2, max_steps=5, threads=1,
+                val_max_fragments=val)
+    assert recorded == want
+    cfg = TrainConfig.from_dict(recorded)
+    assert cfg.resolved(cfg.model_config(), lambda e: 3, val) == cfg
+    # The checkpoints keep the same.
+    for name in ("last.safetensors", "final.safetensors"):
+        assert read_checkpoint(out / name).extra["train_config"] == recorded, name
 
 
 def test_learning_rate_schedules():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 
 import cv2
 import pytest
@@ -84,6 +85,11 @@ def test_only_the_cue_network_trains_and_logs(data, init, tmp_path):
     assert best["best_score"] == pytest.approx(-min(losses.values()), rel=1e-5)
     png = cv2.imread(str(tmp_path / "curves.png"))
     assert png is not None and png.shape[2] == 3 and (png < 250).any()
+    # The run records its config resolved: the cue network it trained (given here),
+    # torch's threads (given here).
+    recorded = json.loads((tmp_path / "train_config.json").read_text())
+    assert recorded == _cfg(data, tmp_path, init).to_dict()
+    assert read_checkpoint(result.final).extra["train_config"] == recorded
 
 
 def test_a_killed_run_resumes_to_the_same_weights(data, init, tmp_path):
@@ -97,8 +103,11 @@ def test_a_killed_run_resumes_to_the_same_weights(data, init, tmp_path):
         train_mono(_cfg(data, tmp_path / "split", init, checkpoint_every=1),
                    say=kill_at_step_3)
     assert not (tmp_path / "split" / "final.safetensors").exists()
-    second = train_mono(_cfg(data, tmp_path / "split", init, checkpoint_every=1))
+    # Resumed with the cue network left to the run: its own, and so recorded.
+    second = train_mono(_cfg(data, tmp_path / "split", init, checkpoint_every=1, mono=None))
     assert second.step == 4 and second.steps_run == 2
+    recorded = json.loads((tmp_path / "split" / "train_config.json").read_text())
+    assert recorded["mono"] == json.loads(json.dumps(dataclasses.asdict(MONO)))
     a, _, _ = load_checkpoint(whole.final)
     b, _, _ = load_checkpoint(second.final)
     for k, v in a.state_dict().items():

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 
 import cv2
 import numpy as np
@@ -111,6 +112,10 @@ def test_only_the_refiner_trains_and_logs(data, init, cache, tmp_path):
     png = cv2.imread(str(tmp_path / "curves.png"))
     assert png is not None and (png < 250).any()
     assert len(list(cache.glob("*.safetensors"))) >= 2
+    # The run records its config resolved: the refiner it trained, torch's threads.
+    recorded = json.loads((tmp_path / "train_config.json").read_text())
+    assert recorded == _cfg(data, tmp_path, init).to_dict()
+    assert read_checkpoint(result.final).extra["train_config"] == recorded
 
 
 def test_a_killed_run_resumes_to_the_same_weights_without_reconstructing(
@@ -132,8 +137,12 @@ def test_a_killed_run_resumes_to_the_same_weights_without_reconstructing(
         train_refiner(_cfg(data, tmp_path / "split", init, checkpoint_every=1),
                       say=kill_at_step_3)
     assert not (tmp_path / "split" / "final.safetensors").exists()
-    second = train_refiner(_cfg(data, tmp_path / "split", init, checkpoint_every=1))
+    # Resumed with the refiner left to the run: its own, as a fresh start resolved it.
+    second = train_refiner(_cfg(data, tmp_path / "split", init, checkpoint_every=1,
+                                refiner=None))
     assert second.step == 4 and second.steps_run == 2
+    recorded = json.loads((tmp_path / "split" / "train_config.json").read_text())
+    assert recorded["refiner"] == json.loads(json.dumps(dataclasses.asdict(REFINER)))
     a, _, _ = load_checkpoint(whole.final)
     b, _, _ = load_checkpoint(second.final)
     for k, v in a.state_dict().items():

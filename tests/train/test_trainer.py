@@ -5,6 +5,7 @@ refusals."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 
@@ -111,6 +112,18 @@ def test_a_signal_stops_with_a_checkpoint_and_the_resume_is_exact(tmp_path):
     assert second.weights_sha256 == whole.weights_sha256
     assert _rows(out / "train.csv") == _rows(tmp_path / "whole" / "train.csv")
     assert _rows(out / "val.csv") == _rows(tmp_path / "whole" / "val.csv")
+
+
+def test_the_stage_s_resolved_config_is_recorded(tmp_path):
+    class Configured(ToyStage):
+        def run_config(self):
+            return {"steps": self.steps, "threads": torch.get_num_threads()}
+
+    run_training(_settings(tmp_path), lambda ctx: Configured(ctx, steps=2))
+    want = {"steps": 2, "threads": torch.get_num_threads()}
+    assert json.loads((tmp_path / "train_config.json").read_text()) == want
+    for name in ("last.safetensors", "final.safetensors"):
+        assert read_checkpoint(tmp_path / name).extra["train_config"] == want, name
 
 
 def test_the_best_validation_is_kept(tmp_path):
