@@ -23,6 +23,8 @@ TIMELINE_STEP = "step"  # training runs: the optimizer step
 WORLD = "world"
 CAMERA = "world/camera"  # Transform3D (world_from_cam) + Pinhole
 CAMERA_IMAGE = "world/camera/image"  # Image (jpeg-compressed RGB)
+# LineStrips3D: the posed camera centres so far (Rerun only: the MCAP's /tf has the poses).
+CAMERA_PATH = "world/camera_path"
 FBV = "world/fbv"  # Boxes3D: the current fragment bounding volume
 VOXELS = "world/voxels"  # Points3D per named voxel set: world/voxels/<name>
 MESH = "world/mesh"  # Mesh3D: the scene mesh so far

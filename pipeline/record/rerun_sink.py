@@ -9,8 +9,11 @@ What is logged (entity paths in `pipeline.record.paths`):
 - static: world axes (+z up) and an AnnotationContext of the ScanNet-20 classes keyed
   by NYU40 id (so `class_ids` colour voxels, boxes and points).
 - the default blueprint (`default_blueprint`), sent to the sink's own stream: it opens
-  on the labelled mesh, with the voxels, FBV and instance boxes hidden.
-- per frame: the camera (Pinhole; Transform3D once the pose is known) and its image.
+  on the labelled mesh (back faces culled) and the camera path, with the voxels, FBV
+  and instance boxes hidden.
+- per frame: the camera (Pinhole; Transform3D once the pose is known) and its image;
+  per posed frame the camera path (`CameraPath`: the camera centres so far as one line
+  strip, re-logged whole, so the latest row is the path up to the time cursor).
 - per fragment: the FBV, named voxel sets, the scene mesh, instance boxes.
 - timings: Scalars under `perf/<stage>/...` on the stage's own timeline.
 
@@ -35,21 +38,35 @@ from eprecon.geometry.volume import VoxelGrid
 from pipeline.messages import FrameMsg
 from pipeline.record import paths
 
+# The camera path: a fixed colour (black reads against the class colours and the
+# viewer's light background) and a width in UI points, so it shows at any zoom.
+CAMERA_PATH_COLOR = (0, 0, 0)
+CAMERA_PATH_RADIUS_UI = 2.0
+# Every posed frame re-logs the whole strip, so a recording stores about N^2 / 2 points
+# for a path of N: past this many the path is thinned (`CameraPath`).
+CAMERA_PATH_MAX_POINTS = 1024
+
 
 def default_blueprint() -> rrb.Blueprint:
-    """Two tabs: "scene" (the labelled mesh and the camera with its image in 3D, the
-    current image in 2D beside it) and "stage latency" (the `perf/` series).
+    """Two tabs: "scene" (the labelled mesh, the camera path and the camera with its
+    image in 3D, the current image in 2D beside it) and "stage latency" (the `perf/` series).
 
     In the 3D view the voxel sets, the FBV and the instance boxes (`paths.HIDDEN_IN_3D`)
     are hidden by an `EntityBehavior(visible=False)` override, which the viewer's eye
-    toggle undoes per entity. The frame timeline is selected (the camera lives on it,
-    the mesh is on it too) with the cursor following the latest frame. The latency plot
-    shows the stages timed per frame there; those timed per fragment are on the
-    fragment timeline.
+    toggle undoes per entity. The mesh is drawn front faces only (`Mesh` faces are
+    counter-clockwise seen from the free space the cameras saw them from): seen from
+    outside, as the viewer's automatic eye sees a room, the near walls let the camera
+    path and the insides of the far walls show through. The frame timeline is selected
+    (the camera lives on it, the mesh is on it too) with the cursor following the latest
+    frame. The latency plot shows the stages timed per frame there; those timed per
+    fragment are on the fragment timeline.
     """
-    hidden = {path: rrb.EntityBehavior(visible=False) for path in paths.HIDDEN_IN_3D}
+    overrides: dict[str, object] = {
+        path: rrb.EntityBehavior(visible=False) for path in paths.HIDDEN_IN_3D}
+    overrides[paths.MESH] = rr.Mesh3D.from_fields(
+        face_rendering=rr.components.MeshFaceRendering.Front).visualizer()
     scene = rrb.Horizontal(
-        rrb.Spatial3DView(name="scene (3D)", origin=paths.WORLD, overrides=hidden),
+        rrb.Spatial3DView(name="scene (3D)", origin=paths.WORLD, overrides=overrides),
         rrb.Spatial2DView(name="camera image", origin=paths.CAMERA),
         column_shares=[3, 1],
         name="scene",
@@ -96,6 +113,45 @@ def value_colors(values: np.ndarray) -> np.ndarray:
     return bgr[:, ::-1].copy()
 
 
+class CameraPath:
+    """The camera centres of the posed frames so far, at most `max_points` of them.
+
+    It keeps the centre of every `stride`-th posed frame (the 0th, the stride-th, ...);
+    when a new one would exceed `max_points`, every other kept centre is dropped and the
+    stride doubles, so the kept centres stay evenly spaced in frames and the strip's
+    re-logging costs at most `max_points` points a posed frame.
+    """
+
+    def __init__(self, max_points: int = CAMERA_PATH_MAX_POINTS) -> None:
+        if max_points < 2:
+            raise ValueError(f"a camera path needs at least 2 points, got {max_points}")
+        self.max_points = int(max_points)
+        self.stride = 1
+        self._posed = 0
+        self._count = 0
+        self._centers_m = np.zeros((self.max_points + 1, 3), dtype=np.float32)
+
+    def add(self, center_m: np.ndarray) -> bool:
+        """Count one posed frame with camera centre (3,) metres; True when it was kept
+        (the strip changed)."""
+        keep = self._posed % self.stride == 0
+        self._posed += 1
+        if not keep:
+            return False
+        self._centers_m[self._count] = np.asarray(center_m, dtype=np.float32).reshape(3)
+        self._count += 1
+        if self._count > self.max_points:
+            kept = self._centers_m[:self._count:2].copy()
+            self._count = len(kept)
+            self._centers_m[:self._count] = kept
+            self.stride *= 2
+        return True
+
+    def points_m(self) -> np.ndarray:
+        """(N, 3) float32 kept camera centres, world metres, oldest first (a copy)."""
+        return self._centers_m[:self._count].copy()
+
+
 class RerunSink:
     """Writes a run to an `.rrd` file through one RecordingStream (thread-safe).
 
@@ -106,16 +162,20 @@ class RerunSink:
         stream: a RecordingStream to use instead of creating one.
         image_jpeg_quality: camera images are stored JPEG-compressed at this quality;
             None stores raw RGB (exact, ~30x larger).
+        camera_path_max_points: the most camera centres the camera path keeps
+            (`CameraPath`).
     """
 
     def __init__(self, path: str | Path | None, *, recording_id: str | None = None,
                  app_id: str = paths.APP_ID, stream: rr.RecordingStream | None = None,
-                 image_jpeg_quality: int | None = 85) -> None:
+                 image_jpeg_quality: int | None = 85,
+                 camera_path_max_points: int = CAMERA_PATH_MAX_POINTS) -> None:
         if stream is None:
             stream = rr.RecordingStream(app_id, recording_id=recording_id or str(uuid.uuid4()))
         self.stream = stream
         self.path = Path(path) if path is not None else None
         self.image_jpeg_quality = image_jpeg_quality
+        self.camera_path = CameraPath(camera_path_max_points)
         self._lock = threading.Lock()
         self._closed = False
         # Wall-clock times would make every run's recording differ; timings are logged
@@ -147,7 +207,8 @@ class RerunSink:
 
     def log_frame(self, frame: FrameMsg, jpeg: bytes | None = None) -> None:
         """The camera at `frame.index`: Pinhole, its image, and its pose when known (an
-        unposed frame leaves the camera where the last pose put it).
+        unposed frame leaves the camera where the last pose put it); a posed frame also
+        extends the camera path, re-logged whole when it changed.
 
         jpeg: the image already JPEG-encoded (the recorder encodes once for both sinks);
             None: encoded here when `image_jpeg_quality` is set, else logged raw."""
@@ -170,6 +231,10 @@ class RerunSink:
                 pose = frame.world_from_cam
                 self.stream.log(paths.CAMERA, rr.Transform3D(
                     translation=pose[:3, 3], mat3x3=pose[:3, :3]))
+                if self.camera_path.add(pose[:3, 3]):
+                    self.stream.log(paths.CAMERA_PATH, rr.LineStrips3D(
+                        [self.camera_path.points_m()], colors=[CAMERA_PATH_COLOR],
+                        radii=rr.Radius.ui_points(CAMERA_PATH_RADIUS_UI)))
             self.stream.log(paths.CAMERA_IMAGE, image)
 
     # -- per fragment

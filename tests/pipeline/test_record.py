@@ -237,7 +237,8 @@ def test_rrd_is_written_and_readable(tmp_path):
     sink.close()
     sink.close()  # idempotent
     text = _rrd_summary(tmp_path / "r.rrd")
-    for entity in (paths.CAMERA, paths.CAMERA_IMAGE, paths.FBV, paths.MESH, paths.BOXES,
+    for entity in (paths.CAMERA, paths.CAMERA_IMAGE, paths.CAMERA_PATH, paths.FBV,
+                   paths.MESH, paths.BOXES,
                    paths.voxel_entity("occupancy"), paths.perf_entity("pose"),
                    paths.perf_entity("recon"), paths.summary_entity("pose")):
         assert f"/{entity} " in text, entity
@@ -299,27 +300,70 @@ def _shown_in(view: dict[str, object], entity: str) -> bool:
     return True
 
 
-def test_a_run_records_the_default_blueprint(tmp_path):
-    scene = fx.make_scannet(tmp_path, n=6)
-    recorder = Recorder.open(tmp_path / "run", mcap=False, recording_id="bp-run")
+def _record_short_run(tmp_path: Path, n: int = 6) -> Path:
+    """The .rrd of capture -> pose -> keyframes on an n-frame ScanNet fixture."""
+    scene = fx.make_scannet(tmp_path, n=n)
+    recorder = Recorder.open(tmp_path / "run", mcap=False, recording_id="short-run")
     capture = CaptureStage(scene, recorder=recorder)
     pose = make_pose_stage(capture, recorder=recorder)
     keyframes = KeyframeStage(recorder=recorder, fragment_size=3)
     Graph([capture, pose, keyframes], observer=recorder).run(sync=True)
     recorder.close()
-    rows = _blueprint_rows(tmp_path / "run" / "recording.rrd")
+    return tmp_path / "run" / "recording.rrd"
+
+
+def _entity_rows(path: Path, entity: str, component: str) -> dict[int, object]:
+    """Frame index -> the value of `component` (e.g. "LineStrips3D:strips") logged on
+    `entity` at that frame, from the .rrd's recording."""
+    import rerun as rr
+
+    out = {}
+    for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
+        if str(chunk.entity_path).lstrip("/") != entity:
+            continue
+        batch = chunk.to_record_batch()
+        if component not in batch.schema.names:
+            continue
+        frames = batch.column(paths.TIMELINE_FRAME).to_pylist()
+        for frame, value in zip(frames, batch.column(component).to_pylist()):
+            assert frame not in out, f"{entity} logged twice at frame {frame}"
+            out[frame] = value
+    return out
+
+
+def _camera_path(path: Path) -> dict[int, np.ndarray]:
+    """Frame index -> (N, 3) camera path logged at that frame (one strip each)."""
+    rows = _entity_rows(path, paths.CAMERA_PATH, "LineStrips3D:strips")
+    out = {}
+    for frame, strips in rows.items():
+        (strip,) = strips
+        out[frame] = np.asarray(strip, dtype=np.float64).reshape(-1, 3)
+    return out
+
+
+def test_a_run_records_the_default_blueprint(tmp_path):
+    import rerun as rr
+
+    rows = _blueprint_rows(_record_short_run(tmp_path))
     views = _views(rows)
     assert set(views) == {"3D", "2D", "TimeSeries"}
     scene_3d, image_2d, latency = views["3D"], views["2D"], views["TimeSeries"]
-    # The 3D view: the labelled mesh and the camera with its image shown; every voxel
-    # set, the FBV and the instance boxes logged under it but hidden.
-    for entity in (paths.MESH, paths.CAMERA, paths.CAMERA_IMAGE):
+    # The 3D view: the labelled mesh, the camera path and the camera with its image
+    # shown; every voxel set, the FBV and the instance boxes logged under it but hidden.
+    for entity in (paths.MESH, paths.CAMERA_PATH, paths.CAMERA, paths.CAMERA_IMAGE):
         assert _shown_in(scene_3d, entity), entity
     for entity in (paths.voxel_entity("tsdf_4cm"), paths.voxel_entity("depth_prior"),
                    paths.voxel_entity("panoptic"), paths.FBV, paths.BOXES):
         assert not _shown_in(scene_3d, entity), entity
     assert set(scene_3d["hidden"]) == set(paths.HIDDEN_IN_3D)
+    # The mesh's back faces are culled, so the path inside a room shows from outside.
+    mesh_prefix = f"{scene_3d['path']}/ViewContents/overrides/{paths.MESH}/visualizers/"
+    faces = [cols["Mesh3D:face_rendering"] for path, cols in rows.items()
+             if path.startswith(mesh_prefix) and "Mesh3D:face_rendering" in cols]
+    assert faces == [[[rr.components.MeshFaceRendering.Front.value]]]
     assert _shown_in(image_2d, paths.CAMERA_IMAGE) and not _shown_in(image_2d, paths.MESH)
+    # Not under the camera, whose Transform3D would carry the path along with it.
+    assert not _shown_in(image_2d, paths.CAMERA_PATH)
     assert _shown_in(latency, paths.perf_entity("pose"))
     assert not _shown_in(latency, paths.MESH)
     # Tabs: the first (active) holds the 3D and the 2D view, the second the plots.
@@ -331,6 +375,46 @@ def test_a_run_records_the_default_blueprint(tmp_path):
                                                              image_2d["path"]]
     assert second == latency["path"]
     assert rows["time_panel"]["TimePanelBlueprint:timeline"] == [[paths.TIMELINE_FRAME]]
+
+
+def test_a_short_run_records_the_camera_path_so_far(tmp_path):
+    rrd = _record_short_run(tmp_path, n=6)
+    path = _camera_path(rrd)
+    translations = _entity_rows(rrd, paths.CAMERA, "Transform3D:translation")
+    # Every frame of the fixture is posed: at frame k the path holds the camera centres of
+    # frames 0..k, where the camera's own transform put them.
+    assert sorted(path) == sorted(translations) == list(range(6))
+    for k, points in path.items():
+        expect = np.array([translations[i][0] for i in range(k + 1)])
+        np.testing.assert_allclose(points, expect, atol=1e-6)
+    assert np.ptp(path[5][:, 0]) > 0.4  # the fixture's camera slides 0.1 m a frame along x
+
+
+def test_the_camera_path_skips_unposed_frames_and_is_thinned_past_its_limit(tmp_path):
+    import rerun as rr
+
+    from pipeline.record.rerun_sink import CAMERA_PATH_COLOR, CAMERA_PATH_RADIUS_UI
+
+    sink = RerunSink(tmp_path / "p.rrd", recording_id="path", camera_path_max_points=4)
+    for i in range(15):
+        sink.log_frame(_frame(i, posed=i not in (0, 3)))
+    sink.close()
+    path = _camera_path(tmp_path / "p.rrd")
+    # Posed frames 0..3 (frames 1, 2, 4, 5) fill the path; the 4th (frame 6) halves it
+    # to posed frames 0, 2, 4 with stride 2, the 8th (frame 10) to 0, 4, 8 with stride
+    # 4; then only the 12th (frame 14) is added. Frames not kept log no path.
+    kept = {1: [1], 2: [1, 2], 4: [1, 2, 4], 5: [1, 2, 4, 5], 6: [1, 4, 6],
+            8: [1, 4, 6, 8], 10: [1, 6, 10], 14: [1, 6, 10, 14]}
+    assert sorted(path) == sorted(kept)
+    for frame, frames in kept.items():
+        np.testing.assert_allclose(path[frame][:, 0], [0.1 * i for i in frames], atol=1e-6)
+    assert sink.camera_path.stride == 4
+    colors = _entity_rows(tmp_path / "p.rrd", paths.CAMERA_PATH, "LineStrips3D:colors")
+    radii = _entity_rows(tmp_path / "p.rrd", paths.CAMERA_PATH, "LineStrips3D:radii")
+    r, g, b = CAMERA_PATH_COLOR
+    assert all(c == [(r << 24) | (g << 16) | (b << 8) | 0xFF] for c in colors.values())
+    # Negative radii are UI points (a constant width on screen), not metres.
+    assert all(v == [rr.Radius.ui_points(CAMERA_PATH_RADIUS_UI)] for v in radii.values())
 
 
 def test_a_callers_stream_gets_the_blueprint_too(tmp_path):
