@@ -31,6 +31,7 @@ drains the graph (the fragment in flight finishes) and then writes the scene so 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -47,9 +48,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
+from eprecon.data.annotations import find_label_files
 from eprecon.data.frames import DataError
+from eprecon.eval.scannet_export import write_scannet_submission
+from eprecon.fusion.scene import SceneConfig
 from eprecon.geometry.mvs import MvsConfig
+from eprecon.geometry.ply import PlyError, read_ply
+from pipeline.calibrate import check_focal
 from pipeline.graph import Graph, StageError, Timings
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 from pipeline.trace import FragmentTrace
@@ -191,8 +199,6 @@ class _RunObserver:
         self.keyframes = 0
         self.frames_bar = self.fragments_bar = None
         if progress:
-            from tqdm import tqdm
-
             self.frames_bar = tqdm(total=frames_total, desc="frames", unit="frame",
                                    position=0, leave=True)
             self.fragments_bar = tqdm(desc="fragments", unit="fragment", position=1,
@@ -256,6 +262,9 @@ def peak_rss_mb() -> float:
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
 
 
+# The readers (cv2), the model and the evaluation (scipy), the recorder (mcap, rerun) and
+# the stages are imported where they run: `eprecon info` and the CLI's error handling
+# import this module for `shipped_checkpoint` and `RunError`.
 def _check_pose_numbers(path: Path) -> None:
     """A NaN in a pose text file is corruption, not ScanNet's -inf "no pose" mark: refuse
     it (the pose readers leave such a frame unposed, silently)."""
@@ -319,8 +328,6 @@ def _prepare_out_dir(out: Path) -> Path:
 
 
 def _file_sha256(path: Path) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -363,10 +370,7 @@ def _poses_text(poses: Sequence[tuple[int, np.ndarray]]) -> str:
 def _scannet_export(staging: Path, input_path: Path, mesh: Any,
                     instances: dict[int, tuple[int, float]]) -> Path | None:
     """The benchmark files of a ScanNet-layout input (see the module docstring)."""
-    from eprecon.data.annotations import find_label_files
-    from eprecon.eval.scannet_export import write_scannet_submission
     from eprecon.eval.transfer import mesh_vertex_normals, nearest_vertex
-    from eprecon.geometry.ply import PlyError, read_ply
 
     labels_ply = find_label_files(input_path).labels_ply
     if labels_ply is None:
@@ -420,10 +424,8 @@ def run(config: RunConfig) -> RunSummary:
             `recording.partial.*`), or an input without a single fragment.
         KeyboardInterrupt: a second Ctrl-C (nothing written but the partial recording).
     """
-    import torch
 
     from eprecon.eval.evaluate import save_prediction
-    from eprecon.fusion.scene import SceneConfig
     from pipeline.record.tee import Recorder
     from pipeline.stages.capture import CaptureStage
     from pipeline.stages.fusion import FusionStage
@@ -456,8 +458,6 @@ def run(config: RunConfig) -> RunSummary:
     mvs = MvsConfig() if config.mvs and not config.sensor_depth else None
     focal = None
     if mvs is not None and config.check_focal:
-        from pipeline.calibrate import check_focal
-
         try:
             focal = check_focal(config.input, intrinsics=config.intrinsics,
                                 poses=config.poses, scale=config.scale, mvs=mvs)

@@ -3,7 +3,6 @@
 Each stage is isolated (it reads what the recording says its input was, not what the
 replay of the stage before made), so the first stage that differs is where a change
 took effect:
-
     pose         the capture topic -> the pose topic (a dataset's own poses only: a pose
                  file or SfM is not in the recording)
     keyframes    the pose topic, frame by frame -> each fragment's keyframe window
@@ -42,8 +41,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from eprecon.data.readers import z_up_from_axis
+from eprecon.fusion.mesh import scene_mesh
+from eprecon.fusion.scene import SceneConfig
+from eprecon.geometry.mvs import MvsConfig
+from eprecon.geometry.volume import VoxelGrid
+from eprecon.model.types import LevelOutput, PanopticOutput
+from pipeline.messages import DepthPriorMsg, FrameMsg, KeyframeWindowMsg, PanopticMsg, VolumeMsg
 from pipeline.replay.compare import (
     BF16_SUFFIX,
     EXACT,
@@ -65,6 +71,9 @@ from pipeline.replay.recording import (
 from pipeline.run import shipped_checkpoint
 
 
+# The model (`eprecon.inference`) and the stages (`pipeline.stages`, which pull in scipy)
+# are imported where a stage is re-run: `eprecon diff` imports `pipeline.replay` without
+# re-running any.
 def _load_net(checkpoint: Path, device: str, cue_tta: bool = True) -> Any:
     from eprecon.inference import load_model
     from eprecon.model.checkpoint import CheckpointError
@@ -77,8 +86,6 @@ def _load_net(checkpoint: Path, device: str, cue_tta: bool = True) -> Any:
 
 @contextlib.contextmanager
 def _torch_threads(n: int | None) -> Iterator[int]:
-    import torch
-
     before = torch.get_num_threads()
     if n is not None:
         torch.set_num_threads(int(n))
@@ -206,7 +213,6 @@ def replay(config: ReplayConfig) -> Report:
 
 
 def _replay_pose(r: _Replayer) -> list[RowDiff]:
-    from pipeline.messages import FrameMsg
     from pipeline.stages.pose import GivenPoseStage
 
     meta = r.rec.metadata
@@ -274,7 +280,6 @@ def keyframe_stage_for(net: Any, metadata: dict[str, dict[str, str]]) -> Any:
     FBV floor at -0.2 m when the poses are +z up, as `pipeline.run` decides from the pose
     stage's `z_up`: SfM, or given poses whose source has a known up axis), with the
     run's plane sweep (`run_config`'s `mvs`; none in recordings made before it)."""
-    from eprecon.geometry.mvs import MvsConfig
     from pipeline.stages.keyframes import KeyframeStage
 
     z_up = recorded_z_up(metadata)
@@ -295,8 +300,6 @@ def keyframe_stage_for(net: Any, metadata: dict[str, dict[str, str]]) -> Any:
 
 
 def _replay_keyframes(r: _Replayer) -> list[RowDiff]:
-    from pipeline.messages import FrameMsg
-
     if "pose" not in r.rec.stages:
         return [RowDiff("keyframes", "-", skipped=True, note="not re-run: no pose topic")]
     recorded = r.rec.stage("keyframes")
@@ -346,7 +349,6 @@ def _replay_keyframes(r: _Replayer) -> list[RowDiff]:
 
 
 def _replay_depth_prior(r: _Replayer) -> list[RowDiff]:
-    from pipeline.messages import KeyframeWindowMsg
     from pipeline.stages.model import DepthPriorStage
 
     stage = DepthPriorStage(r.net, bf16=r.bf16)
@@ -383,7 +385,6 @@ def _prior_payload(r: _Replayer, rec: Any) -> Any:
 
 
 def _replay_recon(r: _Replayer) -> list[RowDiff]:
-    from pipeline.messages import DepthPriorMsg
     from pipeline.stages.model import ReconPayload, ReconStage
 
     priors = r.rec.stage("depth_prior")
@@ -411,7 +412,6 @@ def _replay_recon(r: _Replayer) -> list[RowDiff]:
 
 
 def _replay_panoptic(r: _Replayer) -> list[RowDiff]:
-    from pipeline.messages import VolumeMsg
     from pipeline.stages.model import PanopticStage, ReconPayload
 
     priors = r.rec.stage("depth_prior")
@@ -434,8 +434,6 @@ def _replay_panoptic(r: _Replayer) -> list[RowDiff]:
 
 
 def _tensor(t: dict[str, np.ndarray], name: str) -> Any:
-    import torch
-
     if name + BF16_SUFFIX in t:
         bits = torch.from_numpy(np.ascontiguousarray(t[name + BF16_SUFFIX]))
         return bits.view(torch.bfloat16)
@@ -445,10 +443,6 @@ def _tensor(t: dict[str, np.ndarray], name: str) -> Any:
 def panoptic_payload(t: dict[str, np.ndarray], index: int) -> Any:
     """A `PanopticPayload` rebuilt from its recorded tensors (what fusion reads; the
     fine features, which fusion does not read, come back empty)."""
-    import torch
-
-    from eprecon.geometry.volume import VoxelGrid
-    from eprecon.model.types import LevelOutput, PanopticOutput
     from pipeline.stages.model import PanopticPayload
 
     grid = VoxelGrid(tuple(float(v) for v in t["fbv/origin_m"]),
@@ -471,9 +465,6 @@ def _mesh_of(mesh: Any) -> MeshData:
 
 
 def _replay_fusion(r: _Replayer) -> list[RowDiff]:
-    from eprecon.fusion.mesh import scene_mesh
-    from eprecon.fusion.scene import SceneConfig
-    from pipeline.messages import PanopticMsg
     from pipeline.stages.fusion import FusionStage
 
     panoptic = r.rec.stage("panoptic")
