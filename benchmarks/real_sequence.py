@@ -1,9 +1,13 @@
-"""A real sequence, monocular with given poses: `eprecon run` on it as a ScanNet folder and
-as a video + poses file, scored against its depth.
+"""A real sequence, monocular with given poses: `eprecon run` on it as a dataset folder
+and, where the folder has them, as a video + poses file, scored against its depth.
 
 Default input: `../shared/data/7scenes_redkitchen` (7-Scenes "redkitchen", Kinect v1, 100
 frames, +z up, floor at z = 0; its README says what is where; never part of the product).
-Per input it prints:
+`--data` may also be any sequence folder with depth images and poses (e.g.
+`../shared/data/icl_nuim_livingroom1`): without a `gt_points.npz` the reference surface
+is made the same way from its depth images (pixels 0.1-3 m, every 5th, one point per 2 cm
+cell), with the poses as the run used them (`poses.txt`, gravity-aligned where the
+source says which way is up). Per input it prints:
 
 - F-score, precision and recall at 5 cm (and Acc / Comp, cm) of the predicted mesh against
   `gt_points.npz`, the surface its depth maps saw (0.1-3 m, one point per 2 cm cell). The
@@ -25,12 +29,47 @@ import argparse
 import json
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / \
     "7scenes_redkitchen"
 FLOOR = 2  # NYU40 id
+
+
+def run_poses(run_dir: Path) -> dict[int, np.ndarray]:
+    """{frame index: (4, 4) world_from_cam} of a run's `poses.txt`."""
+    out = {}
+    for line in (run_dir / "poses.txt").read_text().splitlines():
+        values = line.split()
+        if len(values) == 17:
+            out[int(values[0])] = np.array([float(v) for v in values[1:]]).reshape(4, 4)
+    return out
+
+
+def reference_points(scene_dir: Path, poses: dict[int, np.ndarray], stride_px: int = 5,
+                     cell_m: float = 0.02) -> np.ndarray:
+    """(N, 3) float32 surface points of a sequence's depth images (0.1-3 m, every
+    `stride_px`-th pixel, one per `cell_m` cell), placed by `poses` {index: pose}."""
+    from eprecon.data.readers import open_sequence
+
+    chunks = []
+    for f in open_sequence(scene_dir, load_depth=True):
+        pose = poses.get(f.index)
+        if pose is None or f.depth_m is None:
+            continue
+        k = f.depth_intrinsics or f.intrinsics
+        d = np.asarray(f.depth_m, np.float64)[::stride_px, ::stride_px]
+        v, u = np.mgrid[0:d.shape[0], 0:d.shape[1]] * stride_px
+        ok = (d > 0.1) & (d < 3.0)
+        x = (u[ok] - k.cx) / k.fx * d[ok]
+        y = (v[ok] - k.cy) / k.fy * d[ok]
+        cam = np.stack([x, y, d[ok]], 1)
+        chunks.append(cam @ pose[:3, :3].T + pose[:3, 3])
+    pts = np.concatenate(chunks)
+    _, keep = np.unique(np.floor(pts / cell_m).astype(np.int64), axis=0, return_index=True)
+    return pts[np.sort(keep)].astype(np.float32)
 
 
 def score_mesh(mesh, gt_points: np.ndarray, frames: list, threshold_m: float = 0.05
@@ -116,27 +155,33 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.cli import main as cli
 
     data = args.data
-    scene = next(p for p in sorted(data.iterdir()) if (p / "color").is_dir())
-    gt_points = np.load(data / "gt_points.npz")["points"]
-    frames = list(open_sequence(scene, load_depth=False))
+    nested = [p for p in sorted(data.iterdir()) if (p / "color").is_dir()]
+    scene = nested[0] if nested else data
+    given = data / "gt_points.npz"
     common = ["--threads", args.threads] + (["--checkpoint", args.checkpoint]
                                             if args.checkpoint else [])
-    inputs = {
-        "folder": [str(scene)],
-        "video": [str(data / "video.mp4"), "--poses", str(data / "poses.txt"),
-                  "--intrinsics", str(data / "intrinsics.txt")],
-    }
+    inputs = {"folder": [str(scene)]}
+    if (data / "video.mp4").is_file() and (data / "poses.txt").is_file():
+        inputs["video"] = [str(data / "video.mp4"), "--poses", str(data / "poses.txt"),
+                           "--intrinsics", str(data / "intrinsics.txt")]
     rows = {}
-    for name, given in inputs.items():
+    for name, source in inputs.items():
         out = args.out / name
         t0 = time.perf_counter()
-        code = cli(["run", *given, "--out", str(out), "--no-rrd", *common])
+        code = cli(["run", *source, "--out", str(out), "--no-rrd", *common])
         if code != 0:
             raise SystemExit(f"eprecon run {name} exited {code}")
         mesh = read_ply(out / "mesh.ply")
         summary = json.loads((out / "summary.json").read_text())
+        poses = run_poses(out)
+        frames = [SimpleNamespace(intrinsics=f.intrinsics, world_from_cam=poses[f.index])
+                  for f in open_sequence(scene, load_depth=False) if f.index in poses]
+        gt_points = (np.load(given)["points"] if given.is_file()
+                     else reference_points(scene, poses))
         rows[name] = {**score_mesh(mesh, gt_points, frames),
-                      "floor_share": floor_share(mesh),
+                      # The floor at z = 0 only where the run's world has +z up.
+                      "floor_share": (floor_share(mesh) if "+z" in summary["pose"]["up_from"]
+                                      else float("nan")),
                       "keyframes_per_s": summary["keyframes_per_s"],
                       "up_from": summary["pose"]["up_from"],
                       "focal_scale": (summary.get("focal_check") or {}).get("focal_scale", 1.0),

@@ -67,3 +67,26 @@ def test_score_mesh_against_its_own_surface():
     assert row["precision"] == 1.0 and 0.1 < row["recall"] < 1.0
     shifted = mesh.replace(vertices=mesh.vertices + np.float32([0.0, 0.0, 0.2]))
     assert real.score_mesh(shifted, gt, frames)["precision"] < row["precision"]
+
+
+def test_reference_points_and_run_poses(tmp_path):
+    from tests.data import fixtures as fx
+
+    real = _script()
+    scene = fx.make_scannet(tmp_path, n=3)
+    poses = {i: fx.pose(i) for i in range(3)}
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "poses.txt").write_text(
+        "".join(f"{i} " + " ".join(repr(float(v)) for v in m.reshape(16)) + "\n"
+                for i, m in poses.items()))
+    read = real.run_poses(tmp_path / "run")
+    assert sorted(read) == [0, 1, 2]
+    np.testing.assert_array_equal(read[1], poses[1])
+    pts = real.reference_points(scene, read, stride_px=1, cell_m=0.02)
+    assert pts.ndim == 2 and pts.shape[1] == 3 and len(pts) > 0
+    # Every point is where some frame's depth put it: in front of that camera.
+    cams = np.stack([p[:3, 3] for p in poses.values()])
+    assert np.min(np.linalg.norm(pts[:, None] - cams[None], axis=2), axis=1).max() < 3.0
+    # One point per 2 cm cell.
+    cells = np.floor(pts / 0.02).astype(np.int64)
+    assert len(np.unique(cells, axis=0)) == len(pts)
