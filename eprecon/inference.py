@@ -22,23 +22,27 @@ Nothing here drops voxels: the training-time caps of `ReconConfig` are off in ev
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
 import torch
 
 from eprecon.config import check_choices
+from eprecon.data.frames import on_colour_grid
 from eprecon.data.keyframes import make_fragments, select_keyframes
 from eprecon.fusion.mesh import extract_scene_mesh
 from eprecon.fusion.regroup import finished_scene
 from eprecon.fusion.scene import FragmentResult, SceneConfig, SceneState, empty_scene, fuse
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.mesh import Mesh
-from eprecon.geometry.mvs import MvsConfig
+from eprecon.geometry.mvs import MvsConfig, view_depth
 from eprecon.geometry.volume import VoxelGrid, fragment_volume
+from eprecon.model.checkpoint import load_checkpoint
 from eprecon.model.network import EPRecon, NetworkOutput
 from eprecon.model.types import FragmentInput, ReconState
 
@@ -165,9 +169,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu",
     Raises:
         CheckpointError: a missing file or one that is not ours.
     """
-    import dataclasses
 
-    from eprecon.model.checkpoint import load_checkpoint
 
     net, _, _ = load_checkpoint(path, map_location=device)
     if not cue_tta and net.mono is not None:
@@ -181,7 +183,6 @@ def load_model(path: str | Path, device: str | torch.device = "cpu",
 def resize_view(image: np.ndarray, k: Intrinsics, size: tuple[int, int]
                 ) -> tuple[np.ndarray, Intrinsics]:
     """(H, W, 3) uint8 image and its intrinsics resized to `size` = (h, w)."""
-    import cv2
 
     h, w = size
     if (image.shape[0], image.shape[1]) == (h, w):
@@ -214,8 +215,6 @@ def fragment_input(views: Sequence[View], fbv: VoxelGrid, image_size: tuple[int,
                                        for v in views])).float()
     depth = None
     if sensor_depth:
-        from eprecon.data.frames import on_colour_grid
-
         size = (image_size[0] // 4, image_size[1] // 4)
         maps = [on_colour_grid(np.asarray(v.depth_m, np.float32), v.intrinsics,
                                v.depth_intrinsics or v.intrinsics, size)
@@ -275,9 +274,7 @@ def with_plane_sweep_depth(views: Sequence[View], windows: Sequence[Sequence[Vie
     in `views` (the whole posed sequence, in order; `eprecon.geometry.mvs.view_depth`);
     a keyframe without a usable neighbour gets no depth (None). Any depth the views held
     is replaced."""
-    import dataclasses
 
-    from eprecon.geometry.mvs import view_depth
 
     position = {id(v): i for i, v in enumerate(views)}
     poses = np.stack([np.asarray(v.world_from_cam, np.float64) for v in views])

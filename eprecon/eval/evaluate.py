@@ -63,6 +63,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -74,6 +76,7 @@ import numpy as np
 from eprecon.data.annotations import MeshLabelFiles, find_label_files, read_labelled_mesh
 from eprecon.data.frames import DataError
 from eprecon.data.labels import THING_IDS
+from eprecon.data.readers import open_sequence
 from eprecon.eval.depth import DEPTH_KEYS, DepthAccumulator
 from eprecon.eval.geometry import sample_surface, surface_metrics, visible_points
 from eprecon.eval.instance import (
@@ -87,6 +90,7 @@ from eprecon.eval.raycast import MeshRaycaster
 from eprecon.eval.semantic import confusion_matrix, semantic_metrics
 from eprecon.eval.transfer import mesh_vertex_normals, nearest_vertex
 from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.ply import PlyError, read_ply, write_ply
 
 METRICS_VERSION = 2
 Protocol = Literal["benchmark", "seen"]
@@ -179,9 +183,7 @@ def save_prediction(pred_dir: str | Path, mesh: Mesh,
         instances: {id: (NYU40 class, score)}; None derives one entry per instance id in
             the mesh, with its majority vertex label and score 1.
     """
-    import json as _json
 
-    from eprecon.geometry.ply import write_ply
 
     folder = Path(pred_dir)
     folder.mkdir(parents=True, exist_ok=True)
@@ -197,7 +199,7 @@ def save_prediction(pred_dir: str | Path, mesh: Mesh,
     entries = [{"id": int(i), "label": int(c), "score": float(sc)}
                for i, (c, sc) in sorted(instances.items())]
     tmp = folder / "instances.json.tmp"
-    tmp.write_text(_json.dumps(entries, indent=1))
+    tmp.write_text(json.dumps(entries, indent=1))
     tmp.replace(folder / "instances.json")
     return folder
 
@@ -208,7 +210,6 @@ def load_prediction(pred_dir: str | Path) -> Prediction:
     Raises:
         EvalInputError: a missing or malformed file (the message names it).
     """
-    from eprecon.geometry.ply import PlyError, read_ply
 
     folder = Path(pred_dir)
     if not folder.is_dir():
@@ -296,9 +297,6 @@ def read_gt_mesh(files: MeshLabelFiles) -> Mesh:
 
 
 def _open_frames(scene_dir: Path, config: EvalConfig):
-    from eprecon.data.frames import DataError
-    from eprecon.data.readers import open_sequence
-
     try:
         reader = open_sequence(scene_dir, format="scannet", stride=config.frame_stride,
                                load_depth=True, load_labels=False)
@@ -648,8 +646,6 @@ def metrics_document(evaluations: Sequence[SceneEvaluation], summary: dict,
 def write_metrics(path: str | Path, evaluations: Sequence[SceneEvaluation], summary: dict,
                   config: EvalConfig) -> Path:
     """Write `metrics_document` to `path` (atomically; its folder must exist)."""
-    import os
-    import tempfile
 
     path = Path(path)
     text = json.dumps(metrics_document(evaluations, summary, config), indent=1,

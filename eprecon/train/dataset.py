@@ -37,14 +37,20 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
-from eprecon.data.frames import DataError
+from eprecon.data.frames import DataError, on_colour_grid
 from eprecon.data.groundtruth import FragmentGT, SceneGT, fragment_targets, load_scene_gt
+from eprecon.data.labels import SCANNET20_IDS
+from eprecon.data.readers import open_sequence
+from eprecon.data.readers.common import decode_image, read_depth, read_rgb
+from eprecon.data.readers.scannet import find_role_files, read_scannet_pose
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.volume import VoxelGrid
+from eprecon.inference import resize_view
 from eprecon.model.types import FragmentInput, LevelTargets
 
 log = logging.getLogger(__name__)
@@ -280,8 +286,6 @@ class _SceneFrames:
 
     def __init__(self, scene_dir: Path, load_depth: bool = False,
                  load_labels: bool = False) -> None:
-        from eprecon.data.readers import open_sequence
-
         self.scene_dir = scene_dir
         # The reader with labels on maps label images to NYU40 ids (ScanNet's table).
         self.reader = open_sequence(scene_dir, load_depth=load_depth or load_labels,
@@ -291,8 +295,6 @@ class _SceneFrames:
         self.depth: dict[int, Path] | None = None
         self.semantic: dict[int, Path] | None = None
         if self.reader.format_name == "scannet":
-            from eprecon.data.readers.scannet import find_role_files
-
             self.color, _ = find_role_files(scene_dir, "color")
             self.pose, _ = find_role_files(scene_dir, "pose")
             self.depth, _ = find_role_files(scene_dir, "depth")
@@ -301,7 +303,6 @@ class _SceneFrames:
 
     def _on_colour_grid(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """A depth-camera image on the colour camera's grid (`on_colour_grid`)."""
-        from eprecon.data.frames import on_colour_grid
 
         return on_colour_grid(image, self.reader.intrinsics, self.reader.depth_intrinsics,
                               size)
@@ -314,7 +315,6 @@ class _SceneFrames:
         Raises:
             DataError: a depth image that is listed but unreadable.
         """
-        from eprecon.data.readers.common import read_depth
 
         files = self.depth  # set for ScanNet layouts only
         if not files or any(int(i) not in files for i in frame_ids):
@@ -337,10 +337,7 @@ class _SceneFrames:
         Raises:
             DataError: a label image that is listed but unreadable.
         """
-        import cv2
 
-        from eprecon.data.labels import SCANNET20_IDS
-        from eprecon.data.readers.common import decode_image
 
         files = self.semantic
         if not files or any(int(i) not in files for i in frame_ids):
@@ -365,9 +362,6 @@ class _SceneFrames:
         """
         ids = [int(i) for i in frame_ids]
         if self.color is not None and self.pose is not None:
-            from eprecon.data.readers.common import read_rgb
-            from eprecon.data.readers.scannet import read_scannet_pose
-
             out = []
             k = self.reader.intrinsics
             assert k is not None
@@ -402,8 +396,6 @@ class _SceneFrames:
 def _resize(rgb: np.ndarray, k: Intrinsics, size: tuple[int, int]
             ) -> tuple[np.ndarray, Intrinsics]:
     # The same resize as inference, so the network sees training and test images alike.
-    from eprecon.inference import resize_view
-
     return resize_view(rgb, k, size)
 
 

@@ -50,6 +50,11 @@ from torch import Tensor, nn
 
 from eprecon.data.frames import DataError
 from eprecon.data.labels import NUM_CLASSES
+from eprecon.data.readers import open_sequence
+from eprecon.eval.evaluate import find_gt_files, read_gt_mesh
+from eprecon.fusion.regroup import floor_height
+from eprecon.fusion.scene import SceneConfig
+from eprecon.inference import InferenceConfig, load_model, reconstruct_sequence, views_of_reader
 from eprecon.model.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -261,12 +266,6 @@ def voxel_targets(coords: Tensor, voxel_size_m: float, vertices: np.ndarray,
 
 def _reconstruct(net: EPRecon, scene_dir: Path, radius_m: float, max_frames: int | None
                  ) -> CachedScene | None:
-    from eprecon.data.readers import open_sequence
-    from eprecon.eval.evaluate import find_gt_files, read_gt_mesh
-    from eprecon.fusion.regroup import floor_height
-    from eprecon.fusion.scene import SceneConfig
-    from eprecon.inference import InferenceConfig, reconstruct_sequence, views_of_reader
-
     reader = open_sequence(scene_dir, load_depth=False, load_labels=False)
     if reader.up_axis != "+z":
         log.warning("%s: up axis unknown; skipped (the refiner needs +z up)", scene_dir)
@@ -393,8 +392,6 @@ class RefinerStage(Stage):
             for prefix, path in cfg.scene_networks if training else ():
                 if name.startswith(prefix):
                     if path not in others:
-                        from eprecon.inference import load_model
-
                         others[path] = load_model(path)
                     return others[path]
             return model

@@ -28,6 +28,19 @@ from typing import Any
 
 import numpy as np
 
+from eprecon.data.readers import open_sequence
+from eprecon.eval.evaluate import (
+    EvalConfig,
+    evaluate_prediction,
+    load_ground_truth,
+    load_prediction,
+    save_prediction,
+    summarize,
+)
+from eprecon.fusion.scene import SceneConfig
+from eprecon.geometry.mvs import MvsConfig
+from eprecon.inference import InferenceConfig, reconstruct_sequence, views_of_reader
+from eprecon.model.network import EPRecon
 from eprecon.train.dataset import FragmentDataset
 
 # The figures logged per validation, from `SceneEvaluation.row` / `summarize`.
@@ -42,11 +55,6 @@ def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
     with `sensor_depth`, from its depth images too (`InferenceConfig.sensor_depth`);
     without `mvs`, without the keyframes' plane-sweep depth (`InferenceConfig.mvs`);
     `scene_overrides`: `SceneConfig` fields changed from the defaults for the poses."""
-    from eprecon.data.readers import open_sequence
-    from eprecon.eval.evaluate import save_prediction
-    from eprecon.fusion.scene import SceneConfig
-    from eprecon.geometry.mvs import MvsConfig
-    from eprecon.inference import InferenceConfig, reconstruct_sequence, views_of_reader
 
     reader = open_sequence(scene_dir, load_depth=sensor_depth, load_labels=False)
     views = views_of_reader(reader)
@@ -65,7 +73,6 @@ def predict_scene_dir(model: Any, scene_dir: Path, out_dir: Path,
 def with_fine_threshold(model: Any, threshold: float) -> Any:
     """`model` itself if its fine threshold is `threshold`, else an eval-mode copy (same
     weights, shared by value) whose config has `fine_occ_threshold = threshold`."""
-    from eprecon.model.network import EPRecon
 
     cfg = model.config
     if cfg.recon.fine_occ_threshold == threshold:
@@ -87,13 +94,6 @@ def scene_metrics(max_scenes: int = 2, fine_thresholds: Sequence[float] = (0.0,)
         raise ValueError(f"max_scenes must be >= 1, got {max_scenes}")
     if not thresholds or not all(math.isfinite(t) for t in thresholds):
         raise ValueError(f"fine_thresholds must be finite numbers, got {fine_thresholds}")
-    from eprecon.eval.evaluate import (
-        EvalConfig,
-        evaluate_prediction,
-        load_ground_truth,
-        load_prediction,
-        summarize,
-    )
 
     config = EvalConfig()
     cache: dict[str, Any] = {}

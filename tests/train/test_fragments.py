@@ -322,7 +322,6 @@ def test_validation_over_fine_thresholds_reports_the_best(data, tmp_path):
 
 
 def test_validation_sweep_picks_the_threshold_with_the_best_fscore(data, monkeypatch):
-    import eprecon.eval.evaluate as evaluate
     import eprecon.train.validate as validate
     from eprecon.train.dataset import FragmentDataset
 
@@ -330,10 +329,10 @@ def test_validation_sweep_picks_the_threshold_with_the_best_fscore(data, monkeyp
     fscore = {0.0: 0.1, -2.0: 0.4, -4.0: 0.3}
     monkeypatch.setattr(validate, "predict_scene_dir",
                         lambda model, scene_dir, out: model.config.recon.fine_occ_threshold)
-    monkeypatch.setattr(evaluate, "load_ground_truth", lambda scene_dir, config: None)
-    monkeypatch.setattr(evaluate, "load_prediction", lambda t: t)
-    monkeypatch.setattr(evaluate, "evaluate_prediction", lambda t, gt, config: t)
-    monkeypatch.setattr(evaluate, "summarize",
+    monkeypatch.setattr(validate, "load_ground_truth", lambda scene_dir, config: None)
+    monkeypatch.setattr(validate, "load_prediction", lambda t: t)
+    monkeypatch.setattr(validate, "evaluate_prediction", lambda t, gt, config: t)
+    monkeypatch.setattr(validate, "summarize",
                         lambda evals: {"fscore": fscore[evals[0]], "miou": -evals[0]})
     net = EPRecon(get_preset("tiny")).eval()
     ds = FragmentDataset(data, split="val", image_size=get_preset("tiny").image_size)

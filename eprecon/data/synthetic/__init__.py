@@ -17,16 +17,39 @@ identical bit for bit whatever the number of workers.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
-from eprecon.data.synthetic.layout import LayoutConfig
-from eprecon.data.synthetic.render import Photometric, RenderConfig
-from eprecon.data.synthetic.scene import Scene, scene_labels_at, scene_mesh, scene_sdf
-from eprecon.data.synthetic.trajectory import TrajectoryConfig
+from eprecon.data.keyframes import select_keyframes
+from eprecon.data.synthetic import writer
+from eprecon.data.synthetic.layout import LayoutConfig, build_scene, drop_object
+from eprecon.data.synthetic.render import (
+    Photometric,
+    RenderConfig,
+    Renderer,
+    draw_camera_look,
+    draw_photometric,
+    random_lights,
+    vertex_colors,
+    white_balance_gains,
+)
+from eprecon.data.synthetic.scene import (
+    Scene,
+    scene_labels_at,
+    scene_mesh,
+    scene_sdf,
+    surface_table,
+)
+from eprecon.data.synthetic.trajectory import TrajectoryConfig, TrajectoryError, make_trajectory
+from eprecon.data.synthetic.writer import load_scene as _load
+from eprecon.data.synthetic.writer import scene_name
 from eprecon.geometry.camera import Intrinsics
 
 __all__ = [
@@ -94,10 +117,12 @@ PRESETS: dict[str, SyntheticConfig] = {
     "train": SyntheticConfig("train", frames=400, keyframes_only=True, video=False,
                              layout=LayoutConfig(l_shape_prob=0.45, objects=(8, 25))),
     # "train" with a real camera's looks (white balance and its drift, tone curves,
-    # glossy highlights, shake, JPEG): for models that must work on real video.
+    # glossy highlights, shake, JPEG) and upper cabinets over kitchen counters: for
+    # models that must work on real video.
     "train_photo": SyntheticConfig("train_photo", frames=400, keyframes_only=True,
                                    video=False,
-                                   layout=LayoutConfig(l_shape_prob=0.45, objects=(8, 25)),
+                                   layout=LayoutConfig(l_shape_prob=0.45, objects=(8, 25),
+                                                       wall_cabinet_prob=0.7),
                                    render=RenderConfig(photometric=Photometric())),
 }
 
@@ -132,9 +157,6 @@ def build_scene_description(seed: int, scene_index: int, preset: str | Synthetic
     Returns:
         scene (with lights and camera look), world_from_cam (F, 4, 4) float64.
     """
-    from eprecon.data.synthetic.layout import build_scene, drop_object
-    from eprecon.data.synthetic.render import draw_camera_look, draw_photometric, random_lights
-    from eprecon.data.synthetic.trajectory import TrajectoryError, make_trajectory
 
     cfg = get_preset(preset)
     frames = cfg.frames if frames is None else int(frames)
@@ -175,9 +197,6 @@ def generate_scene(out_dir: str | Path, scene_index: int, frames: int | None = N
         out_dir: dataset folder. scene_index: NNNN. frames: None = the preset's count.
         seed: dataset seed. preset: a name in `PRESETS` or a `SyntheticConfig`.
     """
-    from eprecon.data.synthetic import writer
-    from eprecon.data.synthetic.render import Renderer, vertex_colors, white_balance_gains
-    from eprecon.data.synthetic.scene import surface_table
 
     cfg = get_preset(preset)
     frames = cfg.frames if frames is None else int(frames)
@@ -204,15 +223,11 @@ def generate_scene(out_dir: str | Path, scene_index: int, frames: int | None = N
     writer.write_matrix(tmp / "intrinsic" / "extrinsic_depth.txt", np.eye(4))
     video = None
     if cfg.video:
-        import cv2
-
         video = cv2.VideoWriter(str(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"),
                                 30.0, (k.width, k.height))
     try:
         exposure = None
         if cfg.keyframes_only:
-            from eprecon.data.keyframes import select_keyframes
-
             frame_ids = [int(i) for i in select_keyframes(poses)]
         else:
             frame_ids = list(range(frames))
@@ -250,12 +265,10 @@ def generate_dataset(out: str | Path, scenes: int, frames: int | None = None, se
     Scenes already complete in `out` are kept (a killed run resumes); half-written
     `*.tmp` folders are redone. `workers` > 1 uses processes; output is identical.
     """
-    from tqdm import tqdm
 
     cfg = get_preset(preset)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    from eprecon.data.synthetic.writer import scene_name
 
     todo = [i for i in range(scenes)
             if not (skip_existing and (out / scene_name(i) / "scene.json").exists())]
@@ -267,9 +280,6 @@ def generate_dataset(out: str | Path, scenes: int, frames: int | None = None, se
                 _generate_one(job)
                 bar.update(1)
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
                 futures = [pool.submit(_generate_one, job) for job in jobs]
                 for fut in as_completed(futures):
@@ -282,7 +292,6 @@ def generate_dataset(out: str | Path, scenes: int, frames: int | None = None, se
 
 def load_scene(path: str | Path) -> Scene:
     """The exact `Scene` of a generated folder (or its scene.json)."""
-    from eprecon.data.synthetic.writer import load_scene as _load
 
     path = Path(path)
     return _load(path / "scene.json" if path.is_dir() else path)
