@@ -80,3 +80,34 @@ def test_photometric_ranges_are_checked():
         Photometric(jpeg_quality=(0, 90))
     assert PRESETS["train"].render.photometric is None
     assert PRESETS["train_photo"].render.photometric == Photometric()
+
+
+def test_kitchen_counters_get_upper_cabinets():
+    from eprecon.data.synthetic.layout import LayoutConfig, build_scene
+    from eprecon.data.synthetic.objects import CABINET, COUNTER
+
+    cfg = LayoutConfig(objects=(8, 25), wall_cabinet_prob=1.0)
+    found = 0
+    for s in range(60):
+        rng = np.random.default_rng(np.random.SeedSequence(s, spawn_key=(s,)))
+        scene = build_scene(rng, cfg)
+        tops = {}
+        for p in scene.parts:
+            if p.label == COUNTER:
+                z = p.z_range[1]
+                if p.instance not in tops or z > tops[p.instance].z_range[1]:
+                    tops[p.instance] = p
+        uppers = [p for p in scene.parts if p.label == CABINET and p.z_range[0] > 1.2]
+        for top in tops.values():
+            for up in uppers:
+                gap = up.z_range[0] - top.z_range[1]
+                # Over the counter: 45-60 cm above its top, as wide, the same heading.
+                if (0.44 <= gap <= 0.61 and abs(up.size[0] - top.size[0]) < 1e-6
+                        and abs(np.cos(up.yaw - top.yaw) - 1) < 1e-6):
+                    found += 1
+        if found >= 2:
+            break
+    assert found >= 2
+    # The presets without it draw nothing for it.
+    assert PRESETS["train"].layout.wall_cabinet_prob == 0.0
+    assert PRESETS["train_photo"].layout.wall_cabinet_prob > 0

@@ -46,6 +46,7 @@ from eprecon.data.synthetic.objects import (
     build_picture,
     build_sink,
     build_table,
+    build_wall_cabinet,
     build_window,
 )
 from eprecon.data.synthetic.placement import (
@@ -79,6 +80,10 @@ class LayoutConfig:
         objects: range (low, high) of the number of thing objects (doors and windows
             included).
         max_attempts: placement tries per object before giving up on it.
+        wall_cabinet_prob: the probability that a counter against a wall gets upper
+            cabinets over it along its whole width, 45-60 cm above its top, as kitchens
+            have (0: never; then no random number is drawn for it, so the rooms of
+            configs without it stay as they were).
     """
 
     side_m: tuple[float, float] = (3.0, 8.0)
@@ -86,6 +91,7 @@ class LayoutConfig:
     l_shape_prob: float = 0.35
     objects: tuple[int, int] = (5, 25)
     max_attempts: int = 30
+    wall_cabinet_prob: float = 0.0
 
 
 # Room archetypes: (weight, side range, class weights). Mixed rooms draw from everything.
@@ -286,6 +292,9 @@ def random_layout(rng: U, cfg: LayoutConfig, object_budget: int | None = None
         counts[cls] = counts.get(cls, 0) + 1
         if cls == BATHTUB and rng.random() < 0.5 and len(pl.objects) < budget:
             _shower_curtain(pl, parts, rng, height)
+        if (cls == COUNTER and cfg.wall_cabinet_prob > 0 and len(pl.objects) < budget
+                and rng.random() < cfg.wall_cabinet_prob):
+            _wall_cabinets(pl, parts, rng, height)
 
     for _ in range(n_pictures * 3):
         if len(pl.objects) >= budget or n_pictures <= 0:
@@ -313,6 +322,26 @@ def _desk_chair(pl: _Placer, desk_parts: list[Part], rng: U) -> None:
         if pl.fits(parts, False):
             pl.commit(chair, parts)
             return
+
+
+def _wall_cabinets(pl: _Placer, counter_parts: list[Part], rng: U, height: float) -> None:
+    """Upper cabinets over a counter placed against a wall: as wide as its top, their
+    backs on the wall the counter's back is on."""
+    top = counter_parts[2]
+    bottom = top.z_range[1] + float(rng.uniform(0.45, 0.6))
+    tall = min(float(rng.uniform(0.6, 0.8)), height - bottom - 0.05)
+    if tall < 0.35:
+        return
+    t = build_wall_cabinet(rng, top.size[0], tall)
+    lo, _ = t.bounds()
+    c, s = math.cos(top.yaw), math.sin(top.yaw)
+    back = -top.size[1] / 2 - lo[1]  # the cabinet's back on the counter top's back
+    x = top.center[0] - s * back
+    y = top.center[1] + c * back
+    parts = place_template(t, x, y, bottom, top.yaw, len(pl.objects) + 1,
+                           pl.new_materials(t.n_materials))
+    if pl.fits(parts, False):
+        pl.commit(t, parts)
 
 
 def _shower_curtain(pl: _Placer, tub_parts: list[Part], rng: U, height: float) -> None:

@@ -247,6 +247,22 @@ def build_counter(rng: U) -> Template:
     return t
 
 
+def build_wall_cabinet(rng: U, width: float, height: float) -> Template:
+    """An upper kitchen cabinet `width` wide and `height` tall (metres), 30-36 cm deep,
+    hung by its back; the local origin at the middle of its bottom, +y its front."""
+    t = Template("cabinet", CABINET, n_materials=2)
+    d = rng.uniform(0.30, 0.36)
+    t.box_z(0, 0, 0, width, d, height, 0)
+    n = max(1, int(width / rng.uniform(0.4, 0.6)))
+    dw = width / n
+    for k in range(n):
+        x = -width / 2 + (k + 0.5) * dw
+        t.box_z(x, d / 2 + 0.006, 0.005, dw - 0.01, 0.012, height - 0.01, 0)
+        hx = x + (dw / 2 - 0.05) * (1 if k % 2 else -1)
+        t.box_z(hx, d / 2 + 0.02, 0.06, 0.02, 0.02, 0.12, 1)
+    return t
+
+
 def build_sink(rng: U, on_counter: bool) -> Template:
     t = Template("sink", SINK, n_materials=2)
     w, d = rng.uniform(0.4, 0.7), rng.uniform(0.35, 0.48)
