@@ -15,7 +15,9 @@ The versions:
    absence means) and may hold fields removed since (`_V1_REMOVED`: they load only
    with the value the code now always computes with; another value describes a
    network this code cannot run).
-2. Every field of every part present, as `ModelConfig.to_json` writes it.
+2. Every field of every part present, as `ModelConfig.to_json` writes it, before the
+   cue network could take another encoder (`MonoConfig.encoder`: MnasNet then).
+3. As 2, with `MonoConfig.encoder`.
 
 The weights' keys have not changed between versions, so no step touches them.
 Fitting the weights of one configuration to another (a model without the depth cue
@@ -36,7 +38,7 @@ from typing import Any
 
 __all__ = ["CONFIG_VERSION", "migrate"]
 
-CONFIG_VERSION = 2
+CONFIG_VERSION = 3
 
 # Fields added while version 1 was current, with the value their absence means.
 # Nested parts: ("mono", "depth") applies only where the file has a mono part.
@@ -110,8 +112,16 @@ def _v1_to_v2(config: dict[str, Any]) -> dict[str, Any]:
     return config
 
 
+def _v2_to_v3(config: dict[str, Any]) -> dict[str, Any]:
+    # The cue network's encoder became a choice; every earlier one was MnasNet.
+    mono = config.get("mono")
+    if isinstance(mono, dict):
+        mono.setdefault("encoder", "mnasnet")
+    return config
+
+
 # Step from version v to v + 1, by v.
-_STEPS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _v1_to_v2}
+_STEPS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _v1_to_v2, 2: _v2_to_v3}
 
 
 def migrate(config: dict[str, Any], version: int) -> dict[str, Any]:

@@ -19,11 +19,13 @@ a 3D step's cost, and swapped in without touching the rest.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from eprecon.model.backbone import BackboneConfig, MnasNetFPN
+from eprecon.config import check_choices
+from eprecon.model.backbone import BackboneConfig, build_backbone
 from eprecon.model.depth_cue import DepthHead
 from eprecon.model.semantic_cue import SemanticHead2D
 
@@ -39,7 +41,10 @@ class MonoConfig:
             and 163 ms at 240 x 320.
         width_mult, repeats: its MnasNet FPN (`BackboneConfig`: channel multiplier > 0,
             blocks per stage >= 1); smaller than the main backbone (it runs on every view
-            of every fragment, inside the latency budget).
+            of every fragment, inside the latency budget). Not used by the Lite0 encoder.
+        encoder: "mnasnet" (trained from scratch, batch norm) or "efficientnet_lite0"
+            (ImageNet-pretrained blocks under the same FPN, frozen batch-norm statistics;
+            `eprecon.model.backbone.EfficientLiteFPN`).
         hidden: channels of its heads' hidden layers.
         depth: a per-pixel depth head (`DepthHead`): the depth cue then comes from it.
         semantic: a per-pixel class head (`SemanticHead2D`, with stride-16 context): the
@@ -56,6 +61,7 @@ class MonoConfig:
     image_size: tuple[int, int] = (180, 240)
     width_mult: float = 0.5
     repeats: tuple[int, int, int] = (2, 2, 2)
+    encoder: Literal["mnasnet", "efficientnet_lite0"] = "mnasnet"
     hidden: int = 32
     depth: bool = True
     semantic: bool = True
@@ -64,6 +70,7 @@ class MonoConfig:
     test_flip: bool = False
 
     def __post_init__(self) -> None:
+        check_choices(self)
         if not self.width_mult > 0 or any(r < 1 for r in self.repeats) or self.hidden < 1:
             raise ValueError(f"MonoConfig needs width_mult > 0, repeats >= 1 and hidden >= 1, "
                              f"got {self.width_mult}, {self.repeats}, {self.hidden}")
@@ -102,8 +109,9 @@ class MonoNet(nn.Module):
         self.config = config
         # Batch norm: eval-time cost is a scale and shift (group norm measured 20% of the
         # net's time), and the 2D training batches are large enough for its statistics.
-        bb = BackboneConfig(width_mult=config.width_mult, repeats=config.repeats, norm="batch")
-        self.backbone = MnasNetFPN(bb)
+        bb = BackboneConfig(width_mult=config.width_mult, repeats=config.repeats, norm="batch",
+                            encoder=config.encoder)
+        self.backbone = build_backbone(bb)
         c4, _, c16 = bb.channels
         self.depth = DepthHead(c4, config.hidden) if config.depth else None
         self.semantic = (SemanticHead2D(c4, config.num_classes, config.hidden,

@@ -42,8 +42,11 @@ import torch
 from torch import Tensor
 
 from eprecon.data.frames import DataError
+from eprecon.inference import resize_view
+from eprecon.model.backbone import load_pretrained_encoder
 from eprecon.model.checkpoint import CheckpointError, load_weights, read_checkpoint
 from eprecon.model.depth_cue import MIN_DEPTH_M, depth_loss
+from eprecon.model.efficientnet import WeightsUnavailable
 from eprecon.model.mono import MonoConfig
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
@@ -79,6 +82,10 @@ class MonoTrainConfig:
         mono: the cue network's config where the network started from (`init`'s stored
             config; without init, the preset's; resuming, the run's own checkpoint) has
             none; None: the preset's, else `MonoConfig()` (`resolved`: the one trained).
+        fresh_mono: replace the cue network of the network started from by `mono` (which
+            must be given), at its initial values: ImageNet weights for an
+            EfficientNet-Lite0 encoder, the seed's for the rest; every other weight of
+            `init` is kept. Ignored when resuming.
         max_steps: the run's length in optimizer steps.
         batch_size: views per optimizer step.
         lr: peak learning rate (AdamW).
@@ -111,6 +118,7 @@ class MonoTrainConfig:
     init: str | None = None
     preset: str = "cpu"
     mono: MonoConfig | None = None
+    fresh_mono: bool = False
     max_steps: int = 4000
     batch_size: int = 12
     lr: float = 2e-3
@@ -132,6 +140,9 @@ class MonoTrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if self.fresh_mono and self.mono is None:
+            raise ValueError("MonoTrainConfig.fresh_mono needs the new cue network's config "
+                             "(mono)")
         for name in ("max_steps", "batch_size", "log_every", "checkpoint_every",
                      "val_frame_stride"):
             v = getattr(self, name)
@@ -159,7 +170,10 @@ class MonoTrainConfig:
             start: the network the run starts from: the checkpoint resumed, else the
                 init file's stored config, else the preset's.
         """
-        mono = start.mono or self.mono or get_preset(self.preset).mono or MonoConfig()
+        if self.fresh_mono and self.mono is not None:
+            mono = self.mono
+        else:
+            mono = start.mono or self.mono or get_preset(self.preset).mono or MonoConfig()
         threads = self.threads if self.threads is not None else torch.get_num_threads()
         return dataclasses.replace(self, mono=mono, threads=threads)
 
@@ -208,7 +222,6 @@ def load_views(data_dir: Path, scenes: list[str], image_size: tuple[int, int],
         DataError: a scene that is not a ScanNet layout with colour and pose files, or an
             unreadable image.
     """
-    from eprecon.inference import resize_view
 
     images, depths, labels, segs = [], [], [], []
     for name in scenes:
@@ -348,6 +361,27 @@ def mono_losses(depth_m: Tensor, logits: Tensor | None, depth_gt: Tensor, labels
     return out
 
 
+def _load_all_but_mono(model: EPRecon, path: str) -> None:
+    """`path`'s weights into `model` except its cue network's (`mono.*`, which stays as
+    initialised); every other weight must fit.
+
+    Raises:
+        CheckpointError: the file lacks one of the model's other weights or holds
+            weights the model does not have (besides its cue network's).
+    """
+    ckpt = read_checkpoint(path)
+    # Fitted to this model's parts first, as `load_weights(allow_missing=True)` does (a
+    # cue network's class head replaces the main backbone's, for instance).
+    weights = model.widen_weights(ckpt.weights, ckpt.config)
+    weights = {k: v for k, v in weights.items() if not k.startswith("mono.")}
+    result = model.load_state_dict(weights, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith("mono.")]
+    if missing or result.unexpected_keys:
+        raise CheckpointError(ckpt.path, f"its weights do not fit the model: missing "
+                                         f"{missing[:3]}, unexpected "
+                                         f"{list(result.unexpected_keys)[:3]}")
+
+
 class MonoStage(Stage):
     """Stage mono: random batches of single views, the cue network alone trained."""
 
@@ -374,8 +408,16 @@ class MonoStage(Stage):
         self.model_config = mcfg
         torch.manual_seed(cfg.seed)
         model = EPRecon(mcfg)
+        if ckpt is None and model.mono is not None:
+            # A Lite0 encoder starts from ImageNet (a resumed run has its own weights).
+            try:
+                load_pretrained_encoder(model.mono.backbone)
+            except WeightsUnavailable as err:
+                raise DataError(data_dir, str(err)) from None
         if ckpt is not None:
             load_weights(model, ckpt.path)
+        elif cfg.init is not None and cfg.fresh_mono:
+            _load_all_but_mono(model, cfg.init)
         elif cfg.init is not None:
             load_weights(model, cfg.init, allow_missing=True)
         assert model.mono is not None

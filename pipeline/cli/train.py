@@ -48,6 +48,10 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
                         help="stage refiner, with --fresh-refiner: the final weights' "
                              "refiner averages --init's (each of its members) and the one "
                              "trained here (an ensemble)")
+    parser.add_argument("--mono-encoder", default=None, metavar="E",
+                        help="stage mono: a new cue network with this encoder (mnasnet or "
+                             "efficientnet_lite0, ImageNet-pretrained) replaces --init's, "
+                             "whose other weights are kept")
     parser.add_argument("--segment-colour", default=None, metavar="P",
                         help="stage mono: the probability that a training view's regions "
                              "of one class each get their own random colour (default: 0)")
@@ -101,7 +105,8 @@ def run_train(args: argparse.Namespace) -> int:
     for flag, given, stage in (("--scenes-by", bool(args.scenes_by), "refiner"),
                                ("--fresh-refiner", args.fresh_refiner, "refiner"),
                                ("--join-init-refiner", args.join_init_refiner, "refiner"),
-                               ("--segment-colour", args.segment_colour is not None, "mono")):
+                               ("--segment-colour", args.segment_colour is not None, "mono"),
+                               ("--mono-encoder", args.mono_encoder is not None, "mono")):
         if given and args.stage != stage:
             raise UserError(f"{flag} is an option of --stage {stage}, not {args.stage}")
     steps = None if args.steps is None else parse_int("steps", args.steps, 1)
@@ -204,13 +209,17 @@ def _train_mono_job(args: argparse.Namespace, common: dict) -> Callable:
         if not 0 <= recolour <= 1:
             raise UserError(f"--segment-colour must be a probability in [0, 1], got "
                             f"{args.segment_colour!r}")
+    from eprecon.model.mono import MonoConfig
     from eprecon.train.mono import MonoTrainConfig, train_mono
 
     try:
+        mono = None if args.mono_encoder is None else MonoConfig(encoder=args.mono_encoder)
         config = MonoTrainConfig(init=args.init, preset=args.preset, batch_size=batch,
-                                 segment_colour=recolour, **common)
+                                 segment_colour=recolour, mono=mono,
+                                 fresh_mono=mono is not None, **common)
     except ValueError as err:
-        raise UserError(str(err)) from None
+        raise UserError(f"--mono-encoder: {err}" if "encoder" in str(err) else str(err)
+                        ) from None
     return lambda say: train_mono(config, say)
 
 

@@ -242,3 +242,37 @@ def test_cli_segment_colour_bad_values_are_one_line_errors(data, init, tmp_path,
         err = capsys.readouterr().err.strip()
         assert code == 2 and "is an option of --stage" in err and "\n" not in err, err
     assert not (tmp_path / "y").exists()
+
+
+def test_a_fresh_lite0_cue_network_starts_from_imagenet(data, init, tmp_path, capsys):
+    from eprecon.model.efficientnet import imagenet_name, imagenet_state_dict
+    from pipeline.cli import main
+
+    # Classes only, as the shipped file's cue network (the depth cue stays the main
+    # network's, whose weights init has).
+    lite = dataclasses.replace(MONO, encoder="efficientnet_lite0", depth=False)
+    result = train_mono(_cfg(data, tmp_path, init, mono=lite, fresh_mono=True, max_steps=2,
+                             val_every=0))
+    start, _, _ = load_checkpoint(init)
+    trained, cfg, _ = load_checkpoint(result.final)
+    assert cfg.mono.encoder == "efficientnet_lite0"
+    # Everything but the cue network is init's, bit for bit.
+    for k, v in trained.state_dict().items():
+        if not k.startswith("mono."):
+            assert torch.equal(v, start.state_dict()[k]), k
+    # The encoder started from ImageNet: its frozen batch-norm statistics (buffers,
+    # never trained) are ImageNet's.
+    ref = imagenet_state_dict()
+    enc = trained.mono.backbone.encoder.state_dict()
+    stats = [k for k in enc if k.endswith("running_var")]
+    assert len(stats) == 24 and all(torch.equal(enc[k], ref[imagenet_name(k)]) for k in stats)
+    with pytest.raises(ValueError, match="fresh_mono"):
+        MonoTrainConfig("d", "o", fresh_mono=True)
+    # The CLI: only stage mono takes --mono-encoder; a bad encoder is one line.
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "x"), "--stage", "all",
+                 "--mono-encoder", "efficientnet_lite0"]) == 2
+    assert "--mono-encoder is an option of --stage mono" in capsys.readouterr().err
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "y"), "--stage", "mono",
+                 "--init", str(init), "--steps", "1", "--mono-encoder", "resnet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--mono-encoder" in err and "resnet" in err
