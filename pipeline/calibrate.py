@@ -21,6 +21,7 @@ import numpy as np
 from eprecon.data.keyframes import select_keyframes
 from eprecon.geometry.mvs import MvsConfig
 from eprecon.geometry.selfcal import FocalEstimate, FocalSearch, estimate_focal_scale
+from pipeline.graph import Graph
 
 # Frames read for the estimate: at 30 fps three seconds of video, enough for its first
 # keyframes and their sources.
@@ -70,7 +71,6 @@ def check_focal(source: str | Path, *, intrinsics: object = None, poses: str | P
         mvs: the run's plane-sweep settings.
         frames: the first frames read.
     """
-    from pipeline.graph import Graph
     from pipeline.stages.capture import CaptureStage
     from pipeline.stages.pose import GivenPoseStage, make_pose_stage
 

@@ -38,7 +38,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+import rerun.chunk as rrc
 
 from eprecon.data.groundtruth.store import atomic_write_bytes
 from pipeline.record import paths
@@ -208,7 +210,6 @@ def read_rrd_timings(rrd: Path) -> tuple[dict[str, dict[str, _Series]], dict[int
     Raises:
         ReplayError: the file cannot be read as a Rerun recording.
     """
-    import rerun.chunk as rrc
 
     try:
         chunks = rrc.RrdReader(str(rrd)).stream().filter(
@@ -408,7 +409,6 @@ def plot_stacked(path: str | Path, result: ProfileResult, size: tuple[int, int] 
                  ) -> Path:
     """`profile.png`: per fragment, the stages' times stacked in dataflow order (bottom
     first), with a legend; drawn with OpenCV (as the training curves are)."""
-    import cv2
 
     w, h = size
     img = np.full((h, w, 3), 255, np.uint8)

@@ -7,6 +7,8 @@ none); `nyu40_to_train` / `train_to_nyu40` convert between the two.
 
 from __future__ import annotations
 
+import colorsys
+
 import numpy as np
 
 # (NYU40 id, name) of the ScanNet-20 benchmark classes, in benchmark order.
@@ -74,7 +76,5 @@ def class_colors() -> dict[int, tuple[int, int, int]]:
 
 
 def _hls_to_rgb(h: float, light: float, s: float) -> tuple[int, int, int]:
-    import colorsys
-
     r, g, b = colorsys.hls_to_rgb(h, light, s)
     return (round(r * 255), round(g * 255), round(b * 255))

@@ -14,8 +14,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
 
+from eprecon.geometry.camera import project_points
 from eprecon.geometry.mesh import Mesh
 
 
@@ -155,9 +157,7 @@ def visible_points(
     Returns:
         (N,) bool.
     """
-    import torch
 
-    from eprecon.geometry.camera import project_points
 
     pts = torch.as_tensor(np.asarray(points_world, dtype=np.float64))
     depth = torch.as_tensor(np.asarray(depths_m, dtype=np.float32))

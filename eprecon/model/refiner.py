@@ -28,6 +28,7 @@ Counting is done with a 3D summed-area table over the scene's bounding box of ce
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -265,7 +266,6 @@ def join_refiners(refiners: list[SceneRefiner]) -> SceneRefiner:
     Raises:
         ValueError: no refiner, or refiners of different shapes.
     """
-    import dataclasses
 
     if not refiners:
         raise ValueError("join_refiners needs at least one refiner")

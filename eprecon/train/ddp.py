@@ -2,7 +2,6 @@
 
 A run started by torchrun trains data-parallel by itself (the process group is read from
 WORLD_SIZE, RANK, LOCAL_RANK, MASTER_ADDR and MASTER_PORT in the environment):
-
     torchrun --nproc_per_node 2 -m pipeline.cli train --data DATA --out OUT ...
 
 trains the fragment stages with DistributedDataParallel: gloo on CPU, nccl on CUDA; scenes
@@ -13,6 +12,7 @@ averaged gradients, BatchNorm buffers broadcast from rank 0).
 
 from __future__ import annotations
 
+import datetime
 import os
 from dataclasses import dataclass
 
@@ -52,7 +52,6 @@ def init_distributed(device: str = "cpu", timeout_s: float = 1800.0) -> DistInfo
     Returns:
         A one-process `DistInfo` when WORLD_SIZE is unset or 1.
     """
-    import datetime
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:

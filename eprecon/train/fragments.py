@@ -47,6 +47,7 @@ from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
 
 from eprecon.config import check_choices
 from eprecon.data.frames import DataError
@@ -415,8 +416,6 @@ class FragmentStage(Stage):
                             "training with preset %s", cfg.init, stored.name, cfg.preset)
         self.net: nn.Module = self.module
         if self.info.distributed:
-            from torch.nn.parallel import DistributedDataParallel
-
             self.net = DistributedDataParallel(
                 self.module, device_ids=[self.device.index] if self.device.type == "cuda"
                 else None, find_unused_parameters=cfg.find_unused_parameters)

@@ -5,7 +5,6 @@ A stage (`eprecon.train.fragments` for depth_prior / all / semantic_cue,
 `eprecon.train.mono`, `eprecon.train.refiner`) is a `Stage`: its model with the trained
 parameters' `requires_grad` set, the forward and backward of one optimizer step, its
 validation and the state of its data order. `run_training` does the rest:
-
     result = run_training(settings, lambda ctx: MyStage(config, ctx))
 
 Files in `settings.out_dir`:
@@ -57,6 +56,7 @@ from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn
+from tqdm import tqdm
 
 from eprecon.config import check_choices
 from eprecon.model.checkpoint import (
@@ -577,7 +577,6 @@ class _Run:
         ewma = None
         stopped = "done"
         path: Path | None = None
-        from tqdm import tqdm
 
         bar = tqdm(total=self.total_steps, initial=min(step, self.total_steps),
                    desc=f"train {s.stage}", unit="step", dynamic_ncols=True,

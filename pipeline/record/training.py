@@ -14,6 +14,8 @@ import os
 import uuid
 from pathlib import Path
 
+import rerun as rr
+
 from eprecon.train.logs import read_series
 from pipeline.record import paths
 
@@ -29,7 +31,6 @@ def write_training_recording(run_dir: str | Path, path: str | Path | None = None
     The file is written next to its final name and then moved there, so an interrupted
     write leaves the previous recording as it was.
     """
-    import rerun as rr
 
     run_dir = Path(run_dir)
     series = {log: read_series(run_dir / name) for log, name in LOGS}

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 BF16_SUFFIX = ".bf16"  # as pipeline.stages.model stores bfloat16 tensors
 
@@ -246,8 +247,6 @@ def _write_atomic(path: Path, text: str) -> None:
 def _as_compared(name: str, a: np.ndarray) -> np.ndarray:
     """A bfloat16 tensor (int16 bits under `name.bf16`) as float32, else as is."""
     if name.endswith(BF16_SUFFIX) and a.dtype == np.int16:
-        import torch
-
         return torch.from_numpy(np.ascontiguousarray(a)).view(torch.bfloat16).float().numpy()
     return a
 

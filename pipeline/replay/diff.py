@@ -21,6 +21,8 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import rerun.chunk as rrc
+
 from pipeline.record import paths
 from pipeline.replay.compare import (
     EXACT,
@@ -134,8 +136,6 @@ class RrdDiff:
 
 
 def _rrd_without_perf(src: Path, dst: Path) -> None:
-    import rerun.chunk as rrc
-
     store = rrc.RrdReader(str(src)).stream().drop(content=f"/{paths.PERF}/**").collect(
         optimize=rrc.OptimizationProfile.LIVE)
     # One recording id for both copies: every run has its own, and the copies must

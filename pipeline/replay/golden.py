@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from pipeline.replay.recording import ReplayError, content_digest
 from pipeline.run import RunConfig, RunError, repo_root, run
 
@@ -30,7 +32,6 @@ def golden_network(seed: int = GOLDEN_NET_SEED) -> Any:
     pushed to produce output everywhere (every voxel occupied, TSDFs of both signs so
     there is a surface, every query a chair so there are instances), as the tests'
     `tiny_network`."""
-    import torch
 
     from eprecon.model.network import EPRecon
     from eprecon.model.presets import get_preset

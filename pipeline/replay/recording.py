@@ -11,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from mcap.reader import make_reader
 
 from eprecon.data.frames import DataError
 from pipeline.record import mcap_sink, paths
@@ -89,7 +91,6 @@ class Recording:
     def meshes(self) -> list[MeshData]:
         """The scene meshes on `/scene/mesh`, in order (one per fragment, then the final
         one at end of stream)."""
-        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
         out = []
         for data in self.raw_messages(paths.TOPIC_MESH):
@@ -110,7 +111,6 @@ class Recording:
 def _topics(path: Path) -> dict[str, str]:
     """topic -> schema name of the channels with messages: from the summary of a complete
     file (no message is read), else by scanning (`recorded_topics`)."""
-    from mcap.reader import make_reader
 
     with open(path, "rb") as f:
         try:

@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import multiprocessing as mp
 import re
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import torch
+from tqdm import tqdm
 
 from eprecon.data.frames import DataError
 from eprecon.data.groundtruth.build import build_scene_gt
 from eprecon.data.groundtruth.config import GroundTruthConfig
 from eprecon.data.groundtruth.store import atomic_write_json, gt_is_complete, write_scene_gt
+from eprecon.data.readers import detect_format
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +36,6 @@ def find_scenes(data_dir: str | Path, exclude: Path | None = None) -> list[Path]
     half-written generator output (`*.tmp`), `gt` folders and `exclude` (an output root
     inside the data folder) are not.
     """
-    from eprecon.data.readers import detect_format
 
     data_dir = Path(data_dir)
     out = []
@@ -146,8 +151,6 @@ def _one(job: tuple) -> tuple:
     fields (DataError cannot cross a process boundary: its __init__ takes 3 arguments)."""
     scene, gt_dir, cfg, threads = job
     if threads is not None:
-        import torch
-
         torch.set_num_threads(threads)
     try:
         path, made = make_scene_gt(scene, gt_dir, cfg)
@@ -169,7 +172,6 @@ def make_ground_truth(data_dir: str | Path, out: str | Path | None = None, worke
         DataError: `data_dir` is not a folder or holds no scene folder; or a bad scene
             (the first one met; scenes finished before are kept).
     """
-    from tqdm import tqdm
 
     cfg = config or GroundTruthConfig()
     data_dir = Path(data_dir)
@@ -201,9 +203,6 @@ def make_ground_truth(data_dir: str | Path, out: str | Path | None = None, worke
                 record(_one(job))
                 bar.update(1)
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
                 futures = [pool.submit(_one, job) for job in jobs]
                 try:
