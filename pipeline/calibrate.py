@@ -71,6 +71,8 @@ def check_focal(source: str | Path, *, intrinsics: object = None, poses: str | P
         mvs: the run's plane-sweep settings.
         frames: the first frames read.
     """
+    # The stages (mcap, rerun, cv2, scipy) are imported where a calibration runs:
+    # `pipeline.run` imports this module at its top.
     from pipeline.stages.capture import CaptureStage
     from pipeline.stages.pose import GivenPoseStage, make_pose_stage
 

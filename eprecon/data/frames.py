@@ -89,6 +89,8 @@ def on_colour_grid(image: np.ndarray, colour: Intrinsics | None, depth: Intrinsi
     Returns:
         (h, w) array of `image`'s dtype.
     """
+    # cv2 is imported where an image is resampled: `pipeline.run` imports this module at
+    # its top.
     import cv2
 
     h, w = size

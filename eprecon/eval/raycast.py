@@ -81,6 +81,8 @@ class MeshRaycaster:
             return
         if backend in ("auto", "embree"):
             try:
+                # The ray backends are optional (embreex has x86_64 wheels only, trimesh
+                # with rtree is the fallback): each is imported when it is chosen.
                 from embreex import rtcore_scene
                 from embreex.mesh_construction import TriangleMesh
             except ImportError as err:

@@ -277,6 +277,8 @@ def plane_sweep_depth(ref: Tensor, sources: Tensor, k_ref: Tensor, k_sources: Te
 
 def grey(image: np.ndarray, size: tuple[int, int]) -> Tensor:
     """(H, W, 3) uint8 RGB -> (h, w) float32 grey in [0, 1] at `size` = (h, w)."""
+    # cv2 is imported where images are resized: `pipeline.run` imports this module at its
+    # top.
     import cv2
 
     if image.ndim != 3 or image.shape[2] != 3:

@@ -33,8 +33,9 @@ def plot_curves(path: str | Path, series: Sequence[Series], title: str = "",
     Returns:
         The path written (an empty chart when no line has a point).
     """
-    # The object API on the Agg canvas: no pyplot, so no global backend is chosen or
-    # changed for the process that trains.
+    # matplotlib is imported where a chart is drawn: the trainer imports this module
+    # at its top for `ema`. The object API on the Agg canvas: no pyplot, so no global
+    # backend is chosen or changed for the process that trains.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator

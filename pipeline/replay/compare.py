@@ -364,6 +364,8 @@ def chamfer_m(a: MeshData, b: MeshData) -> float:
         return 0.0 if len(va) == len(vb) else math.inf
     if va.shape == vb.shape and np.array_equal(va, vb):
         return 0.0
+    # scipy only for the Chamfer distance of two meshes that differ: `eprecon diff` imports
+    # this module without it.
     from scipy.spatial import cKDTree
 
     dab = cKDTree(vb).query(va)[0]

@@ -33,6 +33,8 @@ def golden_network(seed: int = GOLDEN_NET_SEED) -> Any:
     there is a surface, every query a chair so there are instances), as the tests'
     `tiny_network`."""
 
+    # The model and the scene generator (scipy) are imported where a golden is built:
+    # `eprecon diff` imports `pipeline.replay` without either.
     from eprecon.model.network import EPRecon
     from eprecon.model.presets import get_preset
 

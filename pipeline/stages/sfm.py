@@ -140,6 +140,7 @@ class _Features:
 @contextlib.contextmanager
 def _quiet_colmap() -> Iterator[None]:
     """Silence pycolmap's INFO logging (hundreds of lines per mapping) for a while."""
+    # pycolmap is slow to import and only SfM needs it.
     import pycolmap
 
     before = pycolmap.logging.minloglevel

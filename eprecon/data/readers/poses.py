@@ -184,6 +184,7 @@ def load_poses(path: str | Path, frame_count: int | None = None, *,
 
 
 def _colmap_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    # pycolmap is slow to import and only COLMAP pose files need it.
     import pycolmap
 
     model = find_colmap_model(path)

@@ -134,6 +134,7 @@ class Renderer:
 
     def __init__(self, scene: Scene, mesh: Mesh, table: SurfaceTable, cfg: RenderConfig
                  ) -> None:
+        # embreex has x86_64 wheels only: imported where a renderer is built.
         from embreex import rtcore_scene as rtcs
         from embreex.mesh_construction import TriangleMesh
 
