@@ -95,6 +95,9 @@ BEST = "best.safetensors"
 TRAIN_CSV = "train.csv"
 VAL_CSV = "val.csv"
 CURVES_PNG = "curves.png"
+# The most often the curves are redrawn during a run, seconds (they are drawn at its end
+# whatever the time).
+PLOT_EVERY_S = 60.0
 
 Device = Literal["cpu", "cuda"]
 Say = Callable[[str], None]
@@ -448,6 +451,7 @@ class _Run:
         self.last_val: dict[str, float] | None = None
         self.ckpt_seconds = 0.25  # until one is measured
         self.val_seconds = 0.0
+        self._last_plot = time.monotonic()
         self.elapsed_before = 0.0
 
     # -- checkpoints
@@ -509,9 +513,15 @@ class _Run:
                                          "stage": self.s.stage, "complete": False},
                                "val": self.last_val, "best_score": score})
 
-    def _plot(self) -> None:
+    def _plot(self, force: bool = False) -> None:
+        # Drawing the curves takes ~0.5 s with matplotlib: during a run at most once every
+        # `PLOT_EVERY_S`, and always when it stops.
         if not self.info.is_main:
             return
+        now = time.monotonic()
+        if not force and now - self._last_plot < PLOT_EVERY_S:
+            return
+        self._last_plot = now
         series = []
         keys = self.stage.curve_losses([k for k in (self.train_csv.columns or [])
                                         if k not in _BOOKKEEPING
@@ -630,7 +640,7 @@ class _Run:
                                     {"train": {"step": step, **stage.order(),
                                                "stage": s.stage, "complete": True, **more},
                                      "train_config": self.config, "val": self.last_val})
-        self._plot()
+        self._plot(force=True)
         run_steps = len(step_times)
         return TrainResult(
             out_dir=self.out, stage=s.stage, stopped="done" if done else stopped, step=step,
