@@ -53,12 +53,12 @@ from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
 from eprecon.train.dataset import _SceneFrames, read_splits
 from eprecon.train.trainer import (
-    LrSchedule,
     RunSettings,
     Stage,
     StageContext,
     TrainResult,
     run_training,
+    single_process_settings,
 )
 
 log = logging.getLogger(__name__)
@@ -182,13 +182,7 @@ class MonoTrainConfig:
 
     def run_settings(self) -> RunSettings:
         """The trainer's settings of this run (warm-up and cosine decay; one process)."""
-        return RunSettings(
-            out_dir=self.out_dir, stage="mono",
-            schedule=LrSchedule(self.lr, self.warmup_steps, "cosine", self.min_lr_ratio),
-            weight_decay=self.weight_decay, grad_clip=self.grad_clip,
-            checkpoint_every=self.checkpoint_every, val_every=self.val_every,
-            log_every=self.log_every, time_budget_s=self.time_budget_s,
-            threads=self.threads)
+        return single_process_settings(self, "mono")
 
 
 @dataclass(frozen=True)

@@ -71,12 +71,12 @@ from eprecon.model.refiner import (
 )
 from eprecon.train.dataset import read_splits
 from eprecon.train.trainer import (
-    LrSchedule,
     RunSettings,
     Stage,
     StageContext,
     TrainResult,
     run_training,
+    single_process_settings,
 )
 
 log = logging.getLogger(__name__)
@@ -213,13 +213,7 @@ class RefinerTrainConfig:
 
     def run_settings(self) -> RunSettings:
         """The trainer's settings of this run (warm-up and cosine decay; one process)."""
-        return RunSettings(
-            out_dir=self.out_dir, stage="refiner",
-            schedule=LrSchedule(self.lr, self.warmup_steps, "cosine", self.min_lr_ratio),
-            weight_decay=self.weight_decay, grad_clip=self.grad_clip,
-            checkpoint_every=self.checkpoint_every, val_every=self.val_every,
-            log_every=self.log_every, time_budget_s=self.time_budget_s,
-            threads=self.threads)
+        return single_process_settings(self, "refiner")
 
 
 @dataclass(frozen=True)

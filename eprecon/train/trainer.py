@@ -385,6 +385,18 @@ def _device(name: str, info: DistInfo) -> torch.device:
     return torch.device(name)
 
 
+def single_process_settings(cfg: Any, stage: str) -> RunSettings:
+    """The trainer's settings of a one-process stage whose config has the common fields
+    (out_dir, lr, warmup_steps, min_lr_ratio, weight_decay, grad_clip, checkpoint_every,
+    val_every, log_every, time_budget_s, threads): warm-up, then cosine decay."""
+    return RunSettings(
+        out_dir=cfg.out_dir, stage=stage,
+        schedule=LrSchedule(cfg.lr, cfg.warmup_steps, "cosine", cfg.min_lr_ratio),
+        weight_decay=cfg.weight_decay, grad_clip=cfg.grad_clip,
+        checkpoint_every=cfg.checkpoint_every, val_every=cfg.val_every,
+        log_every=cfg.log_every, time_budget_s=cfg.time_budget_s, threads=cfg.threads)
+
+
 def run_training(settings: RunSettings, build: Callable[[StageContext], Stage],
                  say: Say | None = None) -> TrainResult:
     """Build the stage and run (or resume) it as `settings` say; see the module docstring.
