@@ -67,9 +67,18 @@ def init_distributed(device: str = "cpu", timeout_s: float = 1800.0) -> DistInfo
     return DistInfo(dist.get_rank(), dist.get_world_size(), local, True)
 
 
-def shutdown(info: DistInfo) -> None:
-    """End the process group if `init_distributed` started it."""
+def shutdown(info: DistInfo, clean: bool = True) -> None:
+    """End the process group if `init_distributed` started it.
+
+    Args:
+        clean: every rank got here normally. The ranks then meet at a barrier first:
+            a gloo rank that tears its sockets down while a peer still drains the last
+            collective can make that peer abort (SIGABRT). After an error the barrier
+            is skipped, since a failed peer would never arrive.
+    """
     if info.initialized_here and dist.is_initialized():
+        if clean:
+            dist.barrier()
         dist.destroy_process_group()
 
 

@@ -415,6 +415,7 @@ def run_training(settings: RunSettings, build: Callable[[StageContext], Stage],
     if settings.threads is not None:
         torch.set_num_threads(settings.threads)
     info = init_distributed(settings.device)
+    clean = False
     try:
         if info.distributed and not settings.data_parallel:
             raise ValueError(f"stage {settings.stage} runs in one process, not "
@@ -427,9 +428,14 @@ def run_training(settings: RunSettings, build: Callable[[StageContext], Stage],
             _check_resumable(ckpt, settings.stage, info)
         tell = say or (lambda msg: log.info("%s", msg))
         stage = build(StageContext(info, _device(settings.device, info), ckpt, tell))
-        return _Run(settings, stage, info, ckpt, t0, tell).run()
+        result = _Run(settings, stage, info, ckpt, t0, tell).run()
+        # The DDP wrapper holds the process group's pending work; it goes before the
+        # group does.
+        del stage
+        clean = True
+        return result
     finally:
-        shutdown(info)
+        shutdown(info, clean)
 
 
 # Columns of train.csv that are not losses.

@@ -55,6 +55,7 @@ for _ in range(2):
     opt.step()
     opt.zero_grad()
 broadcast_buffers(net, info)
+del ddp
 mixed = {"hash": weights_sha256(net), "grad_none": unused, "prior_voxels": prior_voxels}
 with open(os.path.join(out, f"mixed{info.rank}.json"), "w") as f:
     json.dump(mixed, f)
