@@ -4,7 +4,8 @@
 # there), then runs a subcommand. Re-runs skip the install while pyproject.toml and this
 # script are unchanged.
 #   ./dev.sh demo [ARGS]   runs `eprecon demo` on the embedded default scene
-#   ./dev.sh test [ARGS]   lint + the test suite (ARGS go to pytest)
+#   ./dev.sh test [ARGS]   lint + the test suite (ARGS go to pytest), one worker process
+#                          per core (pytest-xdist; EPRECON_TEST_WORKERS=0 runs it in one)
 #   ./dev.sh ARGS          any `eprecon` subcommand
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
@@ -34,7 +35,9 @@ cmd=${1:-help}
 case "$cmd" in
   test)
     "$venv/bin/ruff" check .
-    exec "$venv/bin/python" -m pytest -q "$@"
+    # Tests use one torch thread each (tests/conftest.py), so one worker per core; a
+    # module's tests stay in one worker, where its fixtures are built once.
+    exec "$venv/bin/python" -m pytest -q -n "${EPRECON_TEST_WORKERS:-auto}" --dist loadfile "$@"
     ;;
   help|-h|--help) exec "$venv/bin/eprecon" --help ;;
   *) exec "$venv/bin/eprecon" "$cmd" "$@" ;;

@@ -69,11 +69,19 @@ def data(tmp_path_factory):
 
 
 def _torchrun(args: list[str], tmp_path: Path) -> subprocess.CompletedProcess:
-    """Two CPU processes under torchrun, one torch thread each."""
+    """Two CPU processes under torchrun, one torch thread each. Each rank's stdout also
+    goes to its own file under tmp_path/logs (`_rank_stdout`): the two interleave on the
+    shared stdout."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     return subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
-         "2", *args], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=180)
+         "2", "--log-dir", str(tmp_path / "logs"), "--tee", "1", *args],
+        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=180)
+
+
+def _rank_stdout(tmp_path: Path, rank: int) -> str:
+    (path,) = (tmp_path / "logs").glob(f"*/attempt_0/{rank}/stdout.log")
+    return path.read_text()
 
 
 def test_parameters_unused_on_one_rank_get_the_averaged_gradient(tmp_path):
@@ -95,13 +103,13 @@ def test_torchrun_trains_with_the_cli_on_two_processes(data, tmp_path):
                       "--val-scenes", "0"], tmp_path)
     assert proc.returncode == 0, (proc.stdout[-3000:], proc.stderr[-3000:])
     # Both ranks finished the run, with the same weights.
+    out0, out1 = _rank_stdout(tmp_path, 0), _rank_stdout(tmp_path, 1)
     main = re.search(r"stage all: step 2 of 2 \(done;.*\n.*weights sha256 ([0-9a-f]{64})",
-                     proc.stdout)
-    other = re.search(r"rank 1 of 2: step 2 \(done\), weights sha256 ([0-9a-f]{64})",
-                      proc.stdout)
-    assert main and other, proc.stdout[-3000:]
+                     out0)
+    other = re.search(r"rank 1 of 2: step 2 \(done\), weights sha256 ([0-9a-f]{64})", out1)
+    assert main and other, (out0[-3000:], out1[-3000:])
     assert main.group(1) == other.group(1)
-    assert proc.stdout.count("weights sha256") == 2
+    assert out0.count("weights sha256") == 1 and out1.count("weights sha256") == 1
     # Rank 0 alone wrote the run folder: one checkpoint of both ranks' state, one log.
     ckpt = read_checkpoint(run / "last.safetensors")
     meta = ckpt.extra["train"]
