@@ -41,7 +41,12 @@ class MvsConfig:
 
     Attributes:
         size: (h, w) pixels the depth map is computed at (the images are resized to
-            it), each >= 8.
+            it), each >= 8. Measured 2026-12-23 (keyframes of two photometric generated
+            rooms and ICL-NUIM living room 1; 2 threads, AMD EPYC): at 90 x 120 with
+            `aggregate_radius` 3 against 60 x 80 with 2, abs rel 0.072 / 0.112 / 0.078 ->
+            0.047 / 0.071 / 0.059 and delta < 1.25 0.938 / 0.878 / 0.920 -> 0.961 / 0.928 /
+            0.940, at 45 against 20 ms a keyframe; 120 x 160 gains another point of
+            delta at 80 ms.
         min_depth_m, max_depth_m: the swept depth range; planes are uniform in inverse
             depth (equal steps in disparity).
         num_planes: depth hypotheses (a plane step is ~7 % of depth at 2 m with 48
@@ -60,12 +65,12 @@ class MvsConfig:
             the sequence, not keyframes).
     """
 
-    size: tuple[int, int] = (60, 80)
+    size: tuple[int, int] = (90, 120)
     min_depth_m: float = 0.3
     max_depth_m: float = 8.0
     num_planes: int = 48
     ncc_radius: int = 2
-    aggregate_radius: int = 2
+    aggregate_radius: int = 3
     max_cost: float = 0.5
     min_baseline_m: float = 0.04
     max_baseline_m: float = 0.4

@@ -23,7 +23,7 @@ def configure_make_data(parser: argparse.ArgumentParser) -> None:
                         help="frames per scene (default: the preset's)")
     parser.add_argument("--seed", default="0", help="dataset seed (default: 0)")
     parser.add_argument("--preset", default="default",
-                        help="tiny, default or train (default: default)")
+                        help="tiny, default, train or train_photo (default: default)")
     parser.add_argument("--workers", default="1", help="parallel processes (default: 1)")
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from eprecon.data.readers import open_sequence
+from eprecon.geometry.mvs import MvsConfig
 from eprecon.geometry.ply import read_ply
 from pipeline.cli import main
 from pipeline.record import paths, read_tensors, recording_is_complete
@@ -420,7 +421,7 @@ def test_monocular_runs_sweep_the_keyframes_depth_unless_no_mvs(
     assert windows
     for w in windows:
         depth = w.tensors["depth_m"]
-        assert depth.ndim == 3 and depth.shape[1:] == (60, 80)
+        assert depth.ndim == 3 and depth.shape[1:] == MvsConfig().size
         known = depth[depth > 0]
         # The test room's surfaces lie 0.3-8 m away; most pixels get a depth.
         assert known.size > 0.5 * depth.size and known.min() >= 0.3 - 1e-3
