@@ -30,6 +30,7 @@ drains the graph (the fragment in flight finishes) and then writes the scene so 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -60,6 +61,7 @@ from eprecon.geometry.ply import PlyError, read_ply
 from pipeline.calibrate import check_focal
 from pipeline.graph import Graph, StageError, Timings
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
+from pipeline.outlock import FolderBusy, OutputLock
 from pipeline.trace import FragmentTrace
 
 log = logging.getLogger(__name__)
@@ -418,12 +420,40 @@ def _move_into_place(staging: Path, out: Path, names: Sequence[str]) -> dict[str
 def run(config: RunConfig) -> RunSummary:
     """Run the pipeline on one input and write its outputs (see the module docstring).
 
+    One run at a time per output folder (`pipeline.outlock`): a second is refused while
+    the first runs; a lock left by a run that was killed is taken over with a warning.
+
     Raises:
-        RunError: bad input, weights or output folder (nothing written), a stage that
-            raised (the outputs are left as they were; the partial recording is kept as
-            `recording.partial.*`), or an input without a single fragment.
+        RunError: bad input, weights or output folder (nothing written), another run
+            writing to the folder, a stage that raised (the outputs are left as they
+            were; the partial recording is kept as `recording.partial.*`), or an input
+            without a single fragment.
         KeyboardInterrupt: a second Ctrl-C (nothing written but the partial recording).
     """
+    out = Path(config.out_dir)
+    check_out_dir(out)
+    created = not out.exists()
+    lock = OutputLock(out)
+    try:
+        lock.acquire()
+    except FolderBusy as err:
+        raise RunError(f"--out {err}") from None
+    except OSError as err:
+        raise RunError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+    try:
+        result = _run(config)
+        if lock.stale:
+            result.warnings.insert(0, lock.stale)
+        return result
+    finally:
+        lock.release()
+        if created:
+            # A run that wrote nothing leaves no folder behind (bad input).
+            with contextlib.suppress(OSError):
+                out.rmdir()
+
+
+def _run(config: RunConfig) -> RunSummary:
 
     from eprecon.eval.evaluate import save_prediction
     from pipeline.record.tee import Recorder
