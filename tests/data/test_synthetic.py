@@ -242,6 +242,11 @@ def test_cli_make_data(tmp_path, capsys):
         assert main(["make-data", "--out", str(out), *bad]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and "error" in err
+    # --help names every preset there is.
+    with pytest.raises(SystemExit):
+        main(["make-data", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert all(name in text for name in PRESETS), text
 
 
 def test_keyframes_only_writes_the_keyframes_under_their_ids(tmp_path):
