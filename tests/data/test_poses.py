@@ -52,6 +52,32 @@ def test_redwood_log(tmp_path):
     np.testing.assert_allclose(track.pose_for(3, 0.0), fx.pose(3), atol=1e-9)
 
 
+@pytest.mark.parametrize("header", [
+    " ".join(f"r{i}{j}" for i in range(4) for j in range(4)),
+    ",".join(f"m{k}" for k in range(16)),
+])
+def test_a_header_line_and_inline_comments_are_skipped(tmp_path, header):
+    poses = _poses()
+    rows = [_row(m) + ("  # keyframe" if i % 2 else "") for i, m in enumerate(poses)]
+    p = _write(tmp_path, ["# exported by a tool", header, *rows])
+    track = load_poses(p, N)
+    assert track.format == "matrix-lines" and len(track) == N
+    np.testing.assert_allclose(track.pose_for(3, 0.0), poses[3], atol=1e-9)
+    # Only a first line may be names: the same line further down is an error on its line.
+    p = _write(tmp_path, [_row(poses[0]), header, *[_row(m) for m in poses[1:]]])
+    with pytest.raises(DataError, match=r"poses.txt:2: expected numbers"):
+        load_poses(p, N)
+
+
+def test_tum_trajectory_with_a_csv_header(tmp_path):
+    root = fx.make_tum(tmp_path, n=10)
+    gt = root / "groundtruth.txt"
+    gt.write_text("timestamp,tx,ty,tz,qx,qy,qz,qw\n" + gt.read_text())
+    stamps = np.loadtxt(root / "rgb.txt", usecols=0, comments="#")
+    pose = load_poses(gt).pose_for(-1, float(stamps[3]))
+    np.testing.assert_allclose(pose, fx.tum_matrix(float(stamps[3])), atol=1e-6)
+
+
 def test_tum_trajectory_by_time(tmp_path):
     root = fx.make_tum(tmp_path, n=10)
     track = load_poses(root / "groundtruth.txt")

@@ -462,6 +462,10 @@ def validated_pose(matrix: np.ndarray, path: object, line: int | None) -> np.nda
 def read_numbers(path: Path, comment: str = "#") -> list[tuple[int, list[float]]]:
     """Non-empty, non-comment lines of a whitespace/comma separated text file of numbers.
 
+    Text after `comment` on a line is a comment too, and a first line of names alone
+    (a header such as `timestamp,tx,ty,tz,qx,qy,qz,qw`: no field a number) is skipped,
+    as spreadsheets and other tools write them.
+
     Returns:
         (line number (1-based), values) per line.
     Raises:
@@ -474,16 +478,29 @@ def read_numbers(path: Path, comment: str = "#") -> list[tuple[int, list[float]]
         raise DataError(path, "file is missing") from err
     except (OSError, UnicodeDecodeError) as err:
         raise DataError(path, f"cannot read: {err}") from err
-    rows = []
+    rows: list[tuple[int, list[float]]] = []
+    header_seen = False
     for n, raw in enumerate(text.splitlines(), start=1):
-        stripped = raw.strip()
-        if not stripped or stripped.startswith(comment):
+        stripped = raw.split(comment, 1)[0].strip()
+        if not stripped:
             continue
+        fields = stripped.replace(",", " ").split()
         try:
-            rows.append((n, [float(v) for v in stripped.replace(",", " ").split()]))
+            rows.append((n, [float(v) for v in fields]))
         except ValueError:
+            if not rows and not header_seen and not any(_is_number(v) for v in fields):
+                header_seen = True
+                continue
             raise DataError(path, f"expected numbers, got {stripped[:60]!r}", line=n) from None
     return rows
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def read_matrix(path: Path, rows: int = 4, cols: int = 4) -> tuple[np.ndarray, int]:
