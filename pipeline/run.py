@@ -59,6 +59,7 @@ from eprecon.fusion.scene import SceneConfig
 from eprecon.geometry.mvs import MvsConfig
 from eprecon.geometry.ply import PlyError, read_ply
 from pipeline.calibrate import check_focal
+from pipeline.diskspace import DiskSpaceError, check_free_space
 from pipeline.graph import Graph, StageError, Timings
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 from pipeline.outlock import FolderBusy, OutputLock
@@ -505,6 +506,13 @@ def _run(config: RunConfig) -> RunSummary:
                               mvs=mvs, sweep_gate=gate)
     fusion = FusionStage(SceneConfig.for_poses(mc.voxel_size_m, z_up), refiner=net.refiner)
 
+    frames = capture.frames_listed
+    if frames is not None and config.max_frames is not None:
+        frames = min(frames, config.max_frames)
+    try:
+        check_free_space(out, frames, config.rrd, config.mcap)
+    except DiskSpaceError as err:
+        raise RunError(str(err)) from None
     staging = _prepare_out_dir(out)
     try:
         recorder = (Recorder.open(out, rrd=config.rrd, mcap=config.mcap, name=_PARTIAL)

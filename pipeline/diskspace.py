@@ -1,0 +1,58 @@
+"""Will the recording fit? An estimate of a run's recording size from its frame count,
+checked against the free space of the output folder's disk before anything is written.
+
+The recording grows with the walk: every frame's image and pose, and each keyframe's
+depth, voxels and mesh go to the MCAP. Measured 2026-12-23 on 640 x 480 input (a real
+kitchen, 100 frames, 48 keyframes: 218 MB of MCAP; a generated walk, 150 frames, 75
+keyframes: 315 MB of MCAP, 22 MB of .rrd): about 2.2 MB of MCAP and 0.15 MB of .rrd a
+frame. The mesh, summary and other outputs are small beside it.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+MCAP_BYTES_PER_FRAME = 2.2e6
+RRD_BYTES_PER_FRAME = 0.15e6
+# Room left beside the estimate: outputs, the partial-recording copy, other writers.
+MARGIN = 1.25
+
+
+class DiskSpaceError(RuntimeError):
+    """The output folder's disk cannot hold what the run would write."""
+
+
+def recording_estimate_bytes(frames: int, rrd: bool, mcap: bool) -> float:
+    """The recording's expected size for `frames` input frames (see the module docstring)."""
+    return frames * ((MCAP_BYTES_PER_FRAME if mcap else 0.0)
+                     + (RRD_BYTES_PER_FRAME if rrd else 0.0))
+
+
+def _existing(path: Path) -> Path:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def check_free_space(out: str | Path, frames: int | None, rrd: bool, mcap: bool) -> float:
+    """Raise unless the disk of `out` has room for the recording of `frames` frames.
+
+    Args:
+        out: the output folder (it need not exist yet: its nearest existing parent's disk).
+        frames: frames the input lists; None (a source that does not say) checks nothing.
+    Returns:
+        The estimate, bytes (0 when nothing is checked).
+    Raises:
+        DiskSpaceError: one line with the estimate, the free space and what writes less.
+    """
+    if not frames or not (rrd or mcap):
+        return 0.0
+    need = recording_estimate_bytes(frames, rrd, mcap)
+    free = shutil.disk_usage(_existing(Path(out))).free
+    if need * MARGIN > free:
+        less = " or ".join(flag for flag, on in (("--no-mcap", mcap), ("--no-rrd", rrd)) if on)
+        raise DiskSpaceError(f"{out}: the recording of {frames} frames needs about "
+                             f"{need / 1e9:.1f} GB and the disk has {free / 1e9:.1f} GB free "
+                             f"(free some space, or run with {less})")
+    return need
