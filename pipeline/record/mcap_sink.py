@@ -216,6 +216,29 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
     return jpeg.tobytes()
 
 
+# The layout of our recordings (topics, tensor messages, metadata records). A reader
+# refuses a recording of a later format, which it cannot know how to read; a recording
+# without the record predates it and is format 1.
+RECORDING_FORMAT = 1
+FORMAT_RECORD = "eprecon_recording"
+
+
+def recording_format(metadata: dict[str, dict[str, str]]) -> int:
+    """The format of a recording from its metadata (`read_metadata`); 1 without one.
+
+    Raises:
+        ValueError: a format that is not a positive integer.
+    """
+    raw = metadata.get(FORMAT_RECORD, {}).get("format", "1")
+    try:
+        value = int(raw)
+    except ValueError:
+        raise ValueError(f"recording format {raw!r} is not a number") from None
+    if value < 1:
+        raise ValueError(f"recording format {value} is not a positive number")
+    return value
+
+
 class McapSink:
     """Writes a run to an MCAP file (thread-safe).
 
@@ -237,6 +260,7 @@ class McapSink:
         self._writer = Writer(self._file, chunk_size=int(chunk_size),
                               compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="eprecon")
+        self._writer.add_metadata(FORMAT_RECORD, {"format": str(RECORDING_FORMAT)})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._sequence: dict[str, int] = {}

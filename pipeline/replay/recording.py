@@ -34,8 +34,8 @@ class Recording:
     """One of our MCAP recordings, read lazily, topic by topic.
 
     Raises (on open):
-        ReplayError: missing, not an MCAP file, unreadable, or without any eprecon
-            tensor topic (not ours).
+        ReplayError: missing, not an MCAP file, unreadable, of a later recording format
+            than this code reads, or without any eprecon tensor topic (not ours).
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -53,6 +53,14 @@ class Recording:
         except Exception as err:  # any decoding failure of a damaged file
             raise ReplayError(f"{self.path}: corrupt recording ({type(err).__name__}: "
                               f"{first_line(err)})") from None
+        try:
+            self.format = mcap_sink.recording_format(self.metadata)
+        except ValueError as err:
+            raise ReplayError(f"{self.path}: {err}") from None
+        if self.format > mcap_sink.RECORDING_FORMAT:
+            raise ReplayError(f"{self.path}: recording format {self.format} is newer than "
+                              f"this eprecon reads (up to {mcap_sink.RECORDING_FORMAT}): use "
+                              f"the eprecon version that made it")
         prefix = paths.TOPIC_TENSORS + "/"
         self.stages = [t[len(prefix):-len("/out")] for t, schema in self.topics.items()
                        if t.startswith(prefix) and t.endswith("/out")

@@ -36,7 +36,13 @@ from eprecon.geometry.camera import Intrinsics
 from pipeline.graph import Source
 from pipeline.messages import FrameMsg
 from pipeline.record import paths
-from pipeline.record.mcap_sink import iter_tensors, read_metadata, recording_is_complete
+from pipeline.record.mcap_sink import (
+    RECORDING_FORMAT,
+    iter_tensors,
+    read_metadata,
+    recording_format,
+    recording_is_complete,
+)
 from pipeline.record.tee import Recorder
 
 log = logging.getLogger(__name__)
@@ -190,13 +196,22 @@ class CaptureStage(Source):
     def _open_recording(self, path: Path) -> None:
         if not path.is_file():
             raise DataError(path, "recording is missing")
+        metadata = read_metadata(path)
+        try:
+            fmt = recording_format(metadata)
+        except ValueError as err:
+            raise DataError(path, str(err)) from None
+        if fmt > RECORDING_FORMAT:
+            raise DataError(path, f"recording format {fmt} is newer than this eprecon reads "
+                                  f"(up to {RECORDING_FORMAT}): use the eprecon version that "
+                                  f"made it")
         self._topic = paths.tensor_topic(self.name)
         first = next((r for r in iter_tensors(path, self._topic) if r.kind == "frame"), None)
         if first is None:
             raise DataError(path, f"no frames recorded on {self._topic} (not an eprecon "
                                   f"recording, or one made without MCAP tensors)")
         self._path = path
-        meta = read_metadata(path).get(_CAPTURE_METADATA, {})
+        meta = metadata.get(_CAPTURE_METADATA, {})
         self.up_axis = meta.get("up_axis", "unknown")
         self.metric_scale = meta.get("metric_scale", "True") == "True"
         self.intrinsics_guessed = meta.get("intrinsics_guessed", "False") == "True"

@@ -136,7 +136,8 @@ def test_mcap_opens_with_mcap_reader_and_foxglove_schemas(tmp_path):
     assert [f.name for f in cloud.fields][:3] == ["x", "y", "z"]
     tri = by_topic[paths.TOPIC_MESH][0].entities[0].triangles[0]
     assert len(tri.points) == 9 and list(tri.indices) == list(range(9))
-    assert read_metadata(tmp_path / "r.mcap") == {"pose": {"scale": "1.0"}}
+    assert read_metadata(tmp_path / "r.mcap") == {"pose": {"scale": "1.0"},
+                                                   "eprecon_recording": {"format": "1"}}
 
 
 def test_quaternion_of_rotation():
