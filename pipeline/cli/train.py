@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -209,11 +210,22 @@ def _train_mono_job(args: argparse.Namespace, common: dict) -> Callable:
         if not 0 <= recolour <= 1:
             raise UserError(f"--segment-colour must be a probability in [0, 1], got "
                             f"{args.segment_colour!r}")
+    from eprecon.model.checkpoint import CheckpointError, read_checkpoint
     from eprecon.model.mono import MonoConfig
+    from eprecon.model.presets import get_preset
     from eprecon.train.mono import MonoTrainConfig, train_mono
 
     try:
-        mono = None if args.mono_encoder is None else MonoConfig(encoder=args.mono_encoder)
+        mono = None
+        if args.mono_encoder is not None:
+            # The new cue network keeps what the network it joins expects of its cue
+            # network (heads, image size); only the encoder changes.
+            try:
+                start = (read_checkpoint(args.init).config if args.init is not None
+                         else get_preset(args.preset))
+            except CheckpointError as err:
+                raise UserError(str(err)) from None
+            mono = dataclasses.replace(start.mono or MonoConfig(), encoder=args.mono_encoder)
         config = MonoTrainConfig(init=args.init, preset=args.preset, batch_size=batch,
                                  segment_colour=recolour, mono=mono,
                                  fresh_mono=mono is not None, **common)

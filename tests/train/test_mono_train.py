@@ -276,3 +276,20 @@ def test_a_fresh_lite0_cue_network_starts_from_imagenet(data, init, tmp_path, ca
                  "--init", str(init), "--steps", "1", "--mono-encoder", "resnet"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--mono-encoder" in err and "resnet" in err
+
+
+def test_mono_encoder_keeps_the_cue_network_the_init_expects(data, tmp_path, capsys):
+    from pipeline.cli import main
+
+    # A network whose cue network gives classes only (the depth cue is the main
+    # network's), as the shipped file's: a new encoder must not add a depth head.
+    classes_only = dataclasses.replace(MONO, depth=False)
+    cfg = dataclasses.replace(get_preset("tiny"), mono=classes_only)
+    torch.manual_seed(0)
+    init = save_checkpoint(tmp_path / "init.safetensors", EPRecon(cfg).eval(), cfg)
+    out = tmp_path / "run"
+    assert main(["train", "--data", str(data), "--out", str(out), "--stage", "mono",
+                 "--init", str(init), "--steps", "1", "--batch-size", "2",
+                 "--mono-encoder", "efficientnet_lite0"]) == 0, capsys.readouterr().err
+    _, trained, _ = load_checkpoint(out / "final.safetensors")
+    assert trained.mono == dataclasses.replace(classes_only, encoder="efficientnet_lite0")
