@@ -134,6 +134,25 @@ def test_parse_intrinsics_accepts_strings_matrices_and_open3d_json(tmp_path):
         parse_intrinsics("five hundred", W, H)
 
 
+def test_intrinsics_of_another_image_size_are_scaled_or_refused(tmp_path, caplog):
+    # A 640 x 480 calibration (principal point at its centre) for 320 x 240 images.
+    fx.write_matrix(tmp_path / "big.txt", fx.k4(520.0, 522.0, 319.5, 239.5)[:3, :3])
+    with caplog.at_level("WARNING"):
+        k = parse_intrinsics(tmp_path / "big.txt", 320, 240)
+    assert "640x480" in caplog.text and "big.txt" in caplog.text
+    assert k == Intrinsics(520.0, 522.0, 319.5, 239.5, 640, 480).resized(320, 240)
+    assert (k.fx, k.cx) == pytest.approx((260.0, 159.5))
+    # A 1280 x 720 one for 1920 x 1080 images: scaled up.
+    k = parse_intrinsics("1000,1000,639.5,359.5", 1920, 1080)
+    assert (k.width, k.fx, k.cx) == (1920, pytest.approx(1500.0), pytest.approx(959.5))
+    # An off-centre principal point inside the image is kept as given.
+    assert parse_intrinsics("500,500,400,240", 640, 480).cx == 400
+    # Outside the image, and no scale explains it: one line.
+    with pytest.raises(DataError, match=r"principal point \(900, 100\) is outside the "
+                                        r"640x480 images"):
+        parse_intrinsics("500,500,900,100", 640, 480)
+
+
 # =========================================================================== ScanNet
 
 

@@ -583,17 +583,43 @@ def parse_intrinsics(spec: Intrinsics | str | Path | Sequence[float], width: int
         values = [v for _, row in read_numbers(source) for v in row]
     else:
         values = [float(v) for v in spec]
+    if len(values) not in (4, 9, 16):
+        raise DataError(source, f"intrinsics need 4 numbers (fx fy cx cy) or a 3x3/4x4 "
+                                f"matrix, got {len(values)} numbers")
     try:
         if len(values) == 4:
-            return Intrinsics(values[0], values[1], values[2], values[3], width, height)
-        if len(values) in (9, 16):
+            k = Intrinsics(values[0], values[1], values[2], values[3], width, height)
+        else:
             n = 3 if len(values) == 9 else 4
-            k = torch.tensor(values, dtype=torch.float64).reshape(n, n)
-            return Intrinsics.from_matrix(k, width, height)
+            k = Intrinsics.from_matrix(torch.tensor(values, dtype=torch.float64).reshape(n, n),
+                                       width, height)
     except ValueError as err:
         raise DataError(source, f"bad intrinsics: {err}") from err
-    raise DataError(source, f"intrinsics need 4 numbers (fx fy cx cy) or a 3x3/4x4 matrix, "
-                            f"got {len(values)} numbers")
+    return _fitted_to_size(k, source)
+
+
+def _fitted_to_size(k: Intrinsics, source: object) -> Intrinsics:
+    """Intrinsics given as numbers, checked against the images they are for.
+
+    A principal point is within a few percent of the image centre on real cameras. One
+    that sits at the centre of an image s times as large in both axes (s outside 0.85-1.18)
+    says the numbers were made for that size (a 1920 x 1080 calibration for a 1280 x 720
+    video): they are scaled to the images, with a warning. A principal point outside the
+    image that no such scale explains is an error."""
+    w, h = k.width, k.height
+    sx, sy = (k.cx + 0.5) / (w / 2), (k.cy + 0.5) / (h / 2)
+    scale = (sx + sy) / 2
+    if abs(sx - sy) <= 0.05 * max(sx, sy) and not 0.85 <= scale <= 1.18 and scale > 0:
+        size = (round(w * scale), round(h * scale))
+        log.warning("%s: the principal point (%.1f, %.1f) is the centre of a %dx%d image; "
+                    "scaling the intrinsics to the %dx%d images", source, k.cx, k.cy,
+                    size[0], size[1], w, h)
+        made = Intrinsics(k.fx, k.fy, k.cx, k.cy, *size)
+        return made.resized(w, h)
+    if not (0 <= k.cx <= w and 0 <= k.cy <= h):
+        raise DataError(source, f"the principal point ({k.cx:g}, {k.cy:g}) is outside the "
+                                f"{w}x{h} images: intrinsics of another image size?")
+    return k
 
 
 # --------------------------------------------------------------------------- gravity
