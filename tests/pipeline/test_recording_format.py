@@ -14,6 +14,7 @@ from pipeline.record.mcap_sink import (
     read_metadata,
     recording_format,
 )
+from tests.pipeline.mcap_edit import rewrite_recording
 
 REPO = Path(__file__).resolve().parents[2]
 GOLDEN = REPO / "recordings" / "golden"
@@ -21,29 +22,12 @@ GOLDEN = REPO / "recordings" / "golden"
 
 def with_format(src: Path, dst: Path, fmt: str | None) -> Path:
     """A copy of a recording whose format record says `fmt` (None: no record)."""
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
 
-    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
-        reader = make_reader(f_in)
-        summary = reader.get_summary()
-        writer = Writer(f_out, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="eprecon-test")
-        schemas = {sid: writer.register_schema(s.name, s.encoding, s.data)
-                   for sid, s in summary.schemas.items()}
-        channels = {cid: writer.register_channel(c.topic, c.message_encoding,
-                                                 schemas[c.schema_id], c.metadata)
-                    for cid, c in summary.channels.items()}
-        for _, channel, message in reader.iter_messages(log_time_order=False):
-            writer.add_message(channels[channel.id], message.log_time, message.data,
-                               message.publish_time, message.sequence)
-        for meta in reader.iter_metadata():
-            if meta.name != FORMAT_RECORD:
-                writer.add_metadata(meta.name, dict(meta.metadata))
-        if fmt is not None:
-            writer.add_metadata(FORMAT_RECORD, {"format": fmt})
-        writer.finish()
-    return dst
+    def metadata(records: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
+        out = {k: v for k, v in records.items() if k != FORMAT_RECORD}
+        return out if fmt is None else {**out, FORMAT_RECORD: {"format": fmt}}
+
+    return rewrite_recording(src, dst, metadata=metadata)
 
 
 def test_recordings_say_their_format():

@@ -31,6 +31,7 @@ from pipeline.replay import (
     replay,
     set_iou,
 )
+from tests.pipeline.mcap_edit import rewrite_recording
 
 GOLDEN = golden_dir()
 REC = GOLDEN / GOLDEN_RECORDING
@@ -72,40 +73,25 @@ def copy_recording(src: Path, dst: Path, topic: str, index: int, tensor: str,
     `edit(array)`, re-encoded with a valid checksum (so only the values are wrong)."""
     import hashlib
 
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType, Writer
-
     _, tensor_set = build_tensor_messages()
-    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
-        reader = make_reader(f_in)
-        summary = reader.get_summary()
-        writer = Writer(f_out, compression=CompressionType.ZSTD)
-        writer.start(profile="", library="eprecon-test")
-        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
-                      for sid, s in summary.schemas.items()}
-        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
-                                                    schema_ids[c.schema_id], c.metadata)
-                       for cid, c in summary.channels.items()}
-        changed = False
-        for _, channel, message in reader.iter_messages(log_time_order=False):
-            data = message.data
-            if channel.topic == topic:
-                msg = tensor_set()
-                msg.ParseFromString(data)
-                if msg.index == index:
-                    for t in msg.tensors:
-                        if t.name == tensor:
-                            a = np.frombuffer(t.data, dtype=np.dtype(t.dtype)).reshape(
-                                tuple(t.shape))
-                            t.data = np.ascontiguousarray(edit(a.copy())).tobytes()
-                            t.sha256 = hashlib.sha256(t.data).hexdigest()
-                            changed = True
-                    data = msg.SerializeToString()
-            writer.add_message(channel_ids[channel.id], message.log_time, data,
-                               message.publish_time, message.sequence)
-        for meta in reader.iter_metadata():
-            writer.add_metadata(meta.name, dict(meta.metadata))
-        writer.finish()
+    changed = []
+
+    def message(msg_topic: str, data: bytes) -> bytes:
+        if msg_topic != topic:
+            return data
+        msg = tensor_set()
+        msg.ParseFromString(data)
+        if msg.index != index:
+            return data
+        for t in msg.tensors:
+            if t.name == tensor:
+                a = np.frombuffer(t.data, dtype=np.dtype(t.dtype)).reshape(tuple(t.shape))
+                t.data = np.ascontiguousarray(edit(a.copy())).tobytes()
+                t.sha256 = hashlib.sha256(t.data).hexdigest()
+                changed.append(t.name)
+        return msg.SerializeToString()
+
+    rewrite_recording(src, dst, message=message)
     assert changed, (topic, index, tensor)
     return dst
 
