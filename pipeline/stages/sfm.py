@@ -233,7 +233,8 @@ class IncrementalSfm:
         # keypoint.
         opts.sift.first_octave = -1 if upsample else 0
         opts.sift.max_num_orientations = 1
-        return pc.FeatureExtractor.create(opts, device=pc.Device.cpu)
+        with _quiet_colmap():  # "Creating SIFT CPU feature extractor" on the terminal
+            return pc.FeatureExtractor.create(opts, device=pc.Device.cpu)
 
     def _set_camera(self, k: Intrinsics) -> None:
         # COLMAP's pixel origin is the image corner, eprecon's the first pixel's centre.

@@ -105,13 +105,15 @@ def generated_video(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_sfm_on_a_generated_video(generated_video, tmp_path):
+def test_sfm_on_a_generated_video(generated_video, tmp_path, capfd):
     video, truth, k = generated_video
     cap = CaptureStage(video, intrinsics=k)
     height = float(np.median(truth[:, 2, 3]))  # the generator's floor is z = 0
     stage = SfmPoseStage(IncrementalSfm(camera_height_m=height, work_dir=tmp_path / "sfm"),
                          source=str(video))
     frames = Graph([cap, stage]).run(sync=True).outputs
+    # pycolmap's own INFO lines (glog, straight to the terminal) stay quiet.
+    assert ".cc:" not in capfd.readouterr().err
     assert [f.index for f in frames] == list(range(len(truth)))
     posed = [f for f in frames if f.world_from_cam is not None]
     assert len(posed) >= 0.8 * len(truth)
