@@ -60,6 +60,18 @@ class MvsConfig:
         min_baseline_m, max_baseline_m, max_rotation_deg: which neighbouring frames may
             serve as sources (`pick_sources`): camera centres between these many metres
             from the keyframe's, turned by at most this many degrees from it.
+        target_baseline_m: sources at least this far from the keyframe are preferred;
+            shorter ones (down to `min_baseline_m`) fill in where the walk gives too
+            few. Real poses carry errors, and a pose error costs depth in proportion to
+            1 / baseline: the shared real kitchen's KinectFusion poses leave a median
+            epipolar error of 1.5 px on matched corners, against 0.3 px on generated
+            walks. Measured 2026-12-23 (3 generated rooms of the `train` preset, seed 4,
+            2 photometric ones and ICL-NUIM, with 0.1 deg / 3 mm of pose noise per frame,
+            which gives the kitchen's epipolar error): preferring 8 cm, up to 0.6 m and
+            35 deg, against the nearest frames of 4-40 cm and 25 deg, delta < 1.25 0.887
+            -> 0.897 and 0.891 -> 0.912 with the noise, 0.949 and 0.943 -> 0.942 without,
+            at the same cost and coverage; requiring 8 cm (no fallback) lost 2 points of
+            coverage where the camera pans more than it moves.
         sources_per_side: up to this many source frames before and after the keyframe.
         max_frame_gap: neighbours are searched this many frames away at most (frames of
             the sequence, not keyframes).
@@ -73,8 +85,9 @@ class MvsConfig:
     aggregate_radius: int = 3
     max_cost: float = 0.5
     min_baseline_m: float = 0.04
-    max_baseline_m: float = 0.4
-    max_rotation_deg: float = 25.0
+    target_baseline_m: float = 0.08
+    max_baseline_m: float = 0.6
+    max_rotation_deg: float = 35.0
     sources_per_side: int = 2
     max_frame_gap: int = 30
 
@@ -86,9 +99,11 @@ class MvsConfig:
                              f"{self.max_depth_m}")
         if self.num_planes < 2 or self.ncc_radius < 1 or self.aggregate_radius < 0:
             raise ValueError("need num_planes >= 2, ncc_radius >= 1, aggregate_radius >= 0")
-        if not 0 <= self.min_baseline_m < self.max_baseline_m:
-            raise ValueError(f"need 0 <= min_baseline_m < max_baseline_m, got "
-                             f"{self.min_baseline_m}, {self.max_baseline_m}")
+        if not 0 <= self.min_baseline_m <= self.target_baseline_m <= self.max_baseline_m \
+                or self.min_baseline_m == self.max_baseline_m:
+            raise ValueError(f"need 0 <= min_baseline_m <= target_baseline_m <= "
+                             f"max_baseline_m and min < max, got {self.min_baseline_m}, "
+                             f"{self.target_baseline_m}, {self.max_baseline_m}")
         if self.sources_per_side < 1 or self.max_frame_gap < 1 or not self.max_cost > 0:
             raise ValueError("need sources_per_side >= 1, max_frame_gap >= 1, max_cost > 0")
 
@@ -110,32 +125,40 @@ def _check_poses(world_from_cam: np.ndarray, ref: int) -> np.ndarray:
 def _side(poses: np.ndarray, ref: int, step: int, config: MvsConfig) -> tuple[list[int], bool]:
     """The sources on one side of `ref` (step -1: before, +1: after), and whether more
     frames on that side could still change them (False: decided)."""
-    side: list[int] = []
+    far: list[int] = []  # baseline >= target_baseline_m, nearest first
+    near: list[int] = []  # min_baseline_m <= baseline < target_baseline_m
     j = ref + step
-    while len(side) < config.sources_per_side:
+    pending = False
+    while len(far) < config.sources_per_side:
         if abs(j - ref) > config.max_frame_gap:
-            return side, False
+            break
         if not 0 <= j < len(poses):
-            return side, True
+            pending = True
+            break
         base = float(np.linalg.norm(poses[j, :3, 3] - poses[ref, :3, 3]))
         if base > config.max_baseline_m or \
                 _rotation_deg(poses[ref], poses[j]) > config.max_rotation_deg:
-            return side, False
-        if base >= config.min_baseline_m:
-            side.append(j)
+            break
+        if base >= config.target_baseline_m:
+            far.append(j)
+        elif base >= config.min_baseline_m:
+            near.append(j)
         j += step
-    return side, False
+    # Short baselines only where the long ones run out, the longest of them first.
+    near.sort(key=lambda i: -float(np.linalg.norm(poses[i, :3, 3] - poses[ref, :3, 3])))
+    return (far + near)[:config.sources_per_side], pending
 
 
 def pick_sources(world_from_cam: np.ndarray, ref: int, config: MvsConfig = MvsConfig()
                  ) -> list[int]:
     """Indices of the frames that serve as the plane sweep's sources for frame `ref`.
 
-    On each side of `ref`, the nearest frames (at most `max_frame_gap` away) whose
-    baseline to `ref` is within [min_baseline_m, max_baseline_m] and whose rotation is
-    within `max_rotation_deg`, up to `sources_per_side` of them; the search on a side
-    stops at the first frame beyond the baseline or rotation limit. Too short a baseline
-    gives no depth resolution, too long a one (or too much rotation) little overlap.
+    On each side of `ref`, the frames (at most `max_frame_gap` away, the search stopping
+    at the first frame beyond `max_baseline_m` or `max_rotation_deg`) whose baseline to
+    `ref` is at least `target_baseline_m`, nearest first, up to `sources_per_side`; where
+    there are fewer, the longest of those between `min_baseline_m` and the target fill
+    in. Too short a baseline gives little depth resolution and turns small pose errors
+    into large depth errors, too long a one (or too much rotation) little overlap.
 
     Args:
         world_from_cam: (N, 4, 4) float poses of the sequence's frames, in order, metres.

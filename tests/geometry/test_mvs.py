@@ -120,7 +120,8 @@ def test_bad_input():
 
 def test_pick_sources_by_baseline():
     poses = np.stack([_pose(0.03 * i) for i in range(20)])
-    cfg = MvsConfig(min_baseline_m=0.05, max_baseline_m=0.2, sources_per_side=2)
+    cfg = MvsConfig(min_baseline_m=0.05, target_baseline_m=0.05, max_baseline_m=0.2,
+                    sources_per_side=2)
     # Frames 2 apart (0.06 m) and 3 apart qualify; 1 apart (0.03 m) is too short.
     assert pick_sources(poses, 10, cfg) == [7, 8, 12, 13]
     # At the start of the sequence only the later side exists.
@@ -135,7 +136,7 @@ def test_pick_sources_by_baseline():
 
 def test_pick_sources_stops_at_large_rotation():
     poses = np.stack([_pose(0.06 * i, yaw_deg=0.0 if i < 3 else 40.0) for i in range(6)])
-    assert pick_sources(poses, 1, MvsConfig(max_rotation_deg=25.0)) == [0, 2]
+    assert pick_sources(poses, 1, MvsConfig(min_baseline_m=0.04, max_rotation_deg=25.0)) == [0, 2]
 
 
 def test_view_depth_of_a_sequence():
@@ -155,9 +156,27 @@ def test_view_depth_of_a_sequence():
     assert view_depth(images[:1], ks[:1], poses[:1], 0, CFG) is None
 
 
+def test_pick_sources_prefers_the_target_baseline():
+    poses = np.stack([_pose(0.03 * i) for i in range(20)])
+    cfg = MvsConfig(min_baseline_m=0.05, target_baseline_m=0.1, max_baseline_m=0.3,
+                    sources_per_side=2)
+    # 6 and 9 cm are usable, 12 and 15 cm are preferred.
+    assert pick_sources(poses, 10, cfg) == [5, 6, 14, 15]
+    # A stream waits for the preferred ones while the sequence may still bring them.
+    assert sources_pending(poses[:15], 10, cfg)
+    assert not sources_pending(poses[:16], 10, cfg)
+    # Where the long baselines run out (the camera turns away after frame 4), the
+    # short ones stand in, the longest first.
+    turned = np.stack([_pose(0.03 * i, yaw_deg=0.0 if i < 5 else 40.0) for i in range(8)])
+    assert pick_sources(turned, 2, cfg) == [0, 4]
+    with pytest.raises(ValueError, match="target_baseline_m"):
+        MvsConfig(min_baseline_m=0.05, target_baseline_m=0.02)
+
+
 def test_sources_pending_until_the_later_side_is_decided():
     poses = np.stack([_pose(0.03 * i) for i in range(20)])
-    cfg = MvsConfig(min_baseline_m=0.05, max_baseline_m=0.2, sources_per_side=2)
+    cfg = MvsConfig(min_baseline_m=0.05, target_baseline_m=0.05, max_baseline_m=0.2,
+                    sources_per_side=2)
     # Sources of 10 are 7, 8, 12, 13: with frames up to 12 only, 13 may still come.
     assert sources_pending(poses[:13], 10, cfg)
     assert not sources_pending(poses[:14], 10, cfg)
