@@ -36,7 +36,7 @@ from eprecon.config import check_choices
 from eprecon.data.frames import on_colour_grid
 from eprecon.data.keyframes import make_fragments, select_keyframes
 from eprecon.fusion.mesh import extract_scene_mesh
-from eprecon.fusion.regroup import finished_scene
+from eprecon.fusion.online import empty_published, publish
 from eprecon.fusion.scene import FragmentResult, SceneConfig, SceneState, empty_scene, fuse
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.mesh import Mesh
@@ -332,10 +332,14 @@ def reconstruct_sequence(net: EPRecon, views: Sequence[View],
     if config.mvs is not None and not config.sensor_depth:
         windows = with_plane_sweep_depth(views, windows, config.mvs)
     scene = empty_scene(config.scene)
+    published = empty_published(config.scene)
     n = 0
-    for _, fused in iter_fragments(net, windows, config, device):
+    for pred, fused in iter_fragments(net, windows, config, device):
         scene, n = fused, n + 1
-    scene = finished_scene(scene, net.refiner)
+        # As the runtime does: published after every fragment, so that the instance ids
+        # are the ones a viewer saw.
+        published = publish(published, scene, pred.index)
+    scene = publish(published, scene, n - 1, net.refiner).scene
     mesh = extract_scene_mesh(scene)
     keyframes = [v.index for w in windows for v in w]
     return SceneOutput(mesh, instance_list(scene), scene, keyframes, n)

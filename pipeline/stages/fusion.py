@@ -3,10 +3,13 @@
     FusionStage(scene_config, recorder=None)     PanopticMsg -> SceneUpdateMsg
 
 Each fragment is fused into the scene the stage holds (`eprecon.fusion.fuse`: sparse
-TSDF with class and instance per voxel, instances merged on voxel IoU > 0.05), then only
-the mesh blocks the fuse reports dirty are re-extracted (`update_mesh` on a `MeshCache`),
-and the scene mesh (coloured by class) and the instance boxes (labelled with their ids,
-coloured by class) go to the recorder. At end of stream `finish()` extracts the final
+TSDF with class and instance per voxel, instances merged on voxel IoU > 0.05) and
+published (`eprecon.fusion.online.publish`: classes voted, the floor rule, islands and
+instances from components, with ids that persist from fragment to fragment); then only
+the mesh blocks whose voxels or published labels changed are re-extracted
+(`update_mesh` on a `MeshCache`), and the scene mesh (coloured by class) and the
+instance boxes (labelled with their ids, coloured by class) go to the recorder. At end
+of stream `finish()` publishes once more with the scene refiner, extracts the final
 mesh of the whole scene in one marching-cubes run (`extract_scene_mesh`, as
 `eprecon.inference.reconstruct_sequence` does) and logs it; `result()` is what the run
 writes. After a Ctrl-C drain `finish()` runs too, so the result is the scene so far.
@@ -26,9 +29,17 @@ from eprecon.fusion.mesh import (
     scene_mesh,
     update_mesh,
 )
-from eprecon.fusion.regroup import finished_scene
-from eprecon.fusion.scene import SceneConfig, SceneDelta, SceneState, empty_scene, fuse
+from eprecon.fusion.online import PublishedScene, empty_published, publish
+from eprecon.fusion.scene import (
+    SceneConfig,
+    SceneDelta,
+    SceneState,
+    block_of_keys,
+    empty_scene,
+    fuse,
+)
 from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.sparse import find_keys
 from eprecon.inference import instance_list
 from eprecon.model.refiner import SceneRefiner
 from pipeline.graph import Stage
@@ -83,19 +94,23 @@ class ScenePayload:
     """What fusing one fragment did (the payload of `SceneUpdateMsg`).
 
     Attributes:
-        scene: the scene after the fragment (immutable).
+        scene: the fused scene after the fragment (immutable).
         delta: what changed (voxel keys, dirty mesh blocks, instance merges).
         mesh_faces: faces of the incremental scene mesh after the fragment.
+        published: the scene as published after it (classes and instances a user sees).
     """
 
     scene: SceneState
     delta: SceneDelta
     mesh_faces: int
+    published: PublishedScene
 
     def tensors(self) -> dict[str, np.ndarray]:
         """delta/{changed_keys, removed_keys, dirty_blocks, removed_instances} int64,
         merges/{local_ids, global_ids, merged, iou}, instances/{ids, labels, scores,
-        voxels} (the table after the fragment), scene_voxels and mesh_faces (1,) int64."""
+        voxels} (the table after the fragment), scene_voxels and mesh_faces (1,) int64,
+        published/{ids, labels, voxels, first_fragment} (the published instances) and
+        id_changes/{merged_from, merged_into, split_from, split_into, new_ids}."""
         d, t = self.delta, self.scene.instances
         out = {f"delta/{n}": getattr(d, n).numpy() for n in
                ("changed_keys", "removed_keys", "dirty_blocks", "removed_instances")}
@@ -103,6 +118,12 @@ class ScenePayload:
             out[f"merges/{n}"] = getattr(d.merges, n).numpy()
         for n in ("ids", "labels", "scores", "voxels"):
             out[f"instances/{n}"] = getattr(t, n).numpy()
+        pt = self.published.scene.instances
+        for n in ("ids", "labels", "voxels", "first_fragment"):
+            out[f"published/{n}"] = getattr(pt, n).numpy()
+        ch = self.published.changes
+        for n in ("merged_from", "merged_into", "split_from", "split_into", "new_ids"):
+            out[f"id_changes/{n}"] = getattr(ch, n).numpy()
         out["scene_voxels"] = np.array([self.scene.num_voxels], dtype=np.int64)
         out["mesh_faces"] = np.array([self.mesh_faces], dtype=np.int64)
         return out
@@ -137,7 +158,9 @@ class FusionStage(Stage):
         refiner: the model's scene refiner (`EPRecon.refiner`), run on the finished
             scene (`finished_scene`), or None.
 
-    Public state: `scene` (the `SceneState` so far), `mesh_cache`, `fragments`.
+    Public state: `scene` (the fused `SceneState` so far), `published` (the
+    `PublishedScene` after the last fragment), `mesh_cache` (of the published scene),
+    `fragments`.
     """
 
     name = "fusion"
@@ -151,6 +174,7 @@ class FusionStage(Stage):
         self.log_mesh_every = int(log_mesh_every)
         self.refiner = refiner
         self.scene: SceneState = empty_scene(self.config)
+        self.published: PublishedScene = empty_published(self.config)
         self.mesh_cache: MeshCache = empty_mesh_cache(self.config)
         self.fragments = 0
         self._final: SceneResult | None = None
@@ -160,7 +184,11 @@ class FusionStage(Stage):
         if not isinstance(msg, PanopticMsg):
             raise TypeError(f"the fusion stage takes PanopticMsg, got {type(msg).__name__}")
         self.scene, delta = fuse(self.scene, msg.payload.result())
-        self.mesh_cache = update_mesh(self.mesh_cache, self.scene, delta.dirty_blocks)
+        prev = self.published
+        self.published = publish(prev, self.scene, msg.fragment)
+        dirty = torch.unique(torch.cat([delta.dirty_blocks, _relabelled_blocks(
+            prev.scene, self.published.scene, self.config.block_voxels)]), dim=0)
+        self.mesh_cache = update_mesh(self.mesh_cache, self.published.scene, dirty)
         self.fragments += 1
         self._final = None
         frame = int(msg.window.frames[-1].index) if msg.window is not None else msg.fragment
@@ -169,14 +197,15 @@ class FusionStage(Stage):
                 self.fragments % self.log_mesh_every == 0:
             self._log(scene_mesh(self.mesh_cache))
         return [SceneUpdateMsg(msg.fragment, msg.timestamp_s,
-                               ScenePayload(self.scene, delta, self.mesh_cache.num_faces),
+                               ScenePayload(self.scene, delta, self.mesh_cache.num_faces,
+                                            self.published),
                                msg.window)]
 
     def _log(self, mesh: Mesh, scene: SceneState | None = None) -> None:
         assert self.recorder is not None
         fragment, frame, ts = self._last
         self.recorder.log_mesh(mesh, fragment, frame=frame, timestamp_s=ts)
-        boxes = instance_boxes(self.scene if scene is None else scene)
+        boxes = instance_boxes(self.published.scene if scene is None else scene)
         self.recorder.log_boxes(fragment, boxes.centers_m, boxes.half_sizes_m, boxes.labels,
                                 boxes.ids, frame=frame, timestamp_s=ts)
 
@@ -188,11 +217,24 @@ class FusionStage(Stage):
         return []
 
     def result(self) -> SceneResult:
-        """The scene so far as the sequence's end gives it (`finished_scene`: classes
-        voted and refined, floor fixed, instances regrouped), its mesh (one marching-cubes run,
-        cached until the next fragment) and instance list."""
+        """The scene so far as the sequence's end gives it (published with the refiner:
+        classes voted and refined, floor fixed, instances regrouped, the published ids
+        kept), its mesh (one marching-cubes run, cached until the next fragment) and
+        instance list."""
         if self._final is None:
-            scene = finished_scene(self.scene, self.refiner)
+            scene = publish(self.published, self.scene, self._last[0], self.refiner).scene
             self._final = SceneResult(scene, extract_scene_mesh(scene), instance_list(scene),
                                       self.fragments)
         return self._final
+
+
+def _relabelled_blocks(before: SceneState, after: SceneState, block_voxels: int) -> torch.Tensor:
+    """(K, 3) int64 mesh blocks that read a voxel of `after` whose published class or
+    instance differs from `before`'s (the mesh's vertex labels come from them)."""
+    if before.keys.numel() == 0:
+        return block_of_keys(after.keys, block_voxels)
+    rows = find_keys(before.keys, after.keys)
+    r = rows.clamp(min=0)
+    changed = (rows < 0) | (before.semantic[r] != after.semantic) | \
+        (before.instance[r] != after.instance)
+    return block_of_keys(after.keys[changed], block_voxels)
