@@ -131,13 +131,15 @@ class InferenceConfig:
 
 @dataclass
 class FragmentPrediction:
-    """One fragment through the network and into the scene."""
+    """One fragment through the network and into the scene (`touched_keys`: (T,) int64
+    the scene voxels its fuse set or removed)."""
 
     index: int
     fbv: VoxelGrid
     frame_indices: list[int]
     output: NetworkOutput
     result: FragmentResult
+    touched_keys: torch.Tensor
 
 
 @dataclass
@@ -320,8 +322,9 @@ def iter_fragments(net: EPRecon, windows: Iterable[Sequence[View]],
                              config.measured_depth)
         out, state = predict_fragment(net, inp, state, config.bf16)
         result = fragment_result(out, fbv, index)
-        scene, _ = fuse(scene, result)
-        yield FragmentPrediction(index, fbv, [v.index for v in window], out, result), scene
+        scene, delta = fuse(scene, result)
+        yield FragmentPrediction(index, fbv, [v.index for v in window], out, result,
+                                 delta.changed_keys), scene
 
 
 def reconstruct_sequence(net: EPRecon, views: Sequence[View],
@@ -338,8 +341,8 @@ def reconstruct_sequence(net: EPRecon, views: Sequence[View],
         scene, n = fused, n + 1
         # As the runtime does: published after every fragment, so that the instance ids
         # are the ones a viewer saw.
-        published = publish(published, scene, pred.index)
-    scene = publish(published, scene, n - 1, net.refiner).scene
+        published = publish(published, scene, pred.index, pred.touched_keys, net.refiner)
+    scene = publish(published, scene, n - 1, None, net.refiner, finish=True).scene
     mesh = extract_scene_mesh(scene)
     keyframes = [v.index for w in windows for v in w]
     return SceneOutput(mesh, instance_list(scene), scene, keyframes, n)

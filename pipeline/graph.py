@@ -142,12 +142,14 @@ class StageTimings:
             input message, excluding time blocked on a full downstream queue.
         wait_ms: time blocked waiting for that input (0 in sync mode and for a source).
         put_wait_ms: time blocked on a full downstream queue per output (back-pressure).
+        finish_ms: time in `finish` at end of stream (the end-of-input work).
     """
 
     name: str
     process_ms: list[float] = field(default_factory=list)
     wait_ms: list[float] = field(default_factory=list)
     put_wait_ms: list[float] = field(default_factory=list)
+    finish_ms: float = 0.0
 
     @property
     def calls(self) -> int:
@@ -579,7 +581,10 @@ class Graph:
             msg, waited = self._get(state, i)
             if isinstance(msg, EndOfStream):
                 position[0] = None
-                self._drive(state, i, stage.finish(), send)
+                t0 = time.perf_counter()
+                result = stage.finish()
+                spent = time.perf_counter() - t0 + self._drive(state, i, result, send)
+                state.timings[stage.name].finish_ms = 1000.0 * spent
                 if not last:
                     self._put(state, i, msg)
                 return
@@ -621,9 +626,11 @@ class Graph:
                         raise _Failure(source.name, position, exc) from exc
                 for i, stage in enumerate(self.stages):
                     try:
+                        t0 = time.perf_counter()
                         result = stage.finish()
-                        self._drive(state, i, result,
-                                    lambda m, i=i: self._deliver(state, i + 1, m))
+                        spent = time.perf_counter() - t0 + self._drive(
+                            state, i, result, lambda m, i=i: self._deliver(state, i + 1, m))
+                        state.timings[stage.name].finish_ms = 1000.0 * spent
                     except _Failure:
                         raise
                     except BaseException as exc:

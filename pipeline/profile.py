@@ -117,6 +117,7 @@ class ProfileResult:
             of the stage times).
         peak_rss_mb: the run's peak memory (summary.json), or this process's (replay).
         wall_s: the run's wall time (None for a replay).
+        end_of_input_s: the stages' end-of-stream work in the run (summary.json), or None.
         files: "profile.json", "profile.png" -> where written.
         notes: what else is worth knowing.
     """
@@ -129,6 +130,7 @@ class ProfileResult:
     keyframes_per_s: float | None
     peak_rss_mb: float | None
     wall_s: float | None
+    end_of_input_s: float | None = None
     files: dict[str, Path] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -146,6 +148,7 @@ class ProfileResult:
                 "keyframes": self.keyframes,
                 "keyframes_per_s": _round(self.keyframes_per_s),
                 "peak_rss_mb": _round(self.peak_rss_mb), "wall_s": _round(self.wall_s),
+                "end_of_input_s": _round(self.end_of_input_s),
                 "fragment_total_ms": [_round(v) for v in self.fragment_total_ms],
                 "stages": {s.name: s.as_dict() for s in self.stages}, "notes": self.notes}
 
@@ -164,6 +167,9 @@ class ProfileResult:
         mem = "-" if self.peak_rss_mb is None else f"{self.peak_rss_mb:.0f} MB"
         lines.append(f"{self.fragments} fragments, {self.keyframes or 0} keyframes, {kfs} "
                      f"keyframes/s, peak memory {mem} (timings from {self.source})")
+        if self.end_of_input_s is not None and self.wall_s:
+            lines.append(f"end of input: {self.end_of_input_s:.2f} s, "
+                         f"{100 * self.end_of_input_s / self.wall_s:.1f} % of the run")
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -308,7 +314,7 @@ def profile_rrd(rrd: Path, summary: dict[str, Any]) -> ProfileResult:
         notes.append("no summary.json beside the recording: no keyframes/s or peak memory")
     return ProfileResult(str(rrd), str(rrd), stages, fragments, summary.get("keyframes"),
                          summary.get("keyframes_per_s"), summary.get("peak_rss_mb"),
-                         summary.get("wall_s"), notes=notes)
+                         summary.get("wall_s"), summary.get("end_of_input_s"), notes=notes)
 
 
 def profile_replay(recording: Path, checkpoint: str | Path | None = None,

@@ -242,8 +242,9 @@ class _RunObserver:
 
 
 def stage_percentiles(timings: Timings) -> dict[str, dict[str, float]]:
-    """Per stage: calls, p50 / p95 / max / mean of the per-message process ms, total s
-    and mean input wait ms (from the per-call lists `Timings` keeps)."""
+    """Per stage: calls, p50 / p95 / max / mean of the per-message process ms, total s,
+    mean input wait ms (from the per-call lists `Timings` keeps) and its end-of-stream
+    `finish` s."""
     out: dict[str, dict[str, float]] = {}
     for t in timings:
         ms = np.asarray(t.process_ms, dtype=np.float64)
@@ -254,7 +255,8 @@ def stage_percentiles(timings: Timings) -> dict[str, dict[str, float]]:
         out[t.name] = {"calls": t.calls, "p50_ms": round(p50, 3), "p95_ms": round(p95, 3),
                        "max_ms": round(t.max_ms, 3), "mean_ms": round(t.mean_ms, 3),
                        "total_s": round(t.total_ms / 1000.0, 3),
-                       "mean_wait_ms": round(t.mean_wait_ms, 3)}
+                       "mean_wait_ms": round(t.mean_wait_ms, 3),
+                       "finish_s": round(t.finish_ms / 1000.0, 3)}
     return out
 
 
@@ -626,6 +628,9 @@ def _run(config: RunConfig) -> RunSummary:
             "keyframes_per_s": round(kf / wall_s, 3) if wall_s > 0 else 0.0,
             "peak_rss_mb": round(peak_rss_mb(), 1),
             "stages": stage_percentiles(result.timings),
+            # The stages' end-of-stream work (the fusion stage's last refinement and the
+            # final mesh): what the end of the input adds to the run.
+            "end_of_input_s": round(sum(t.finish_ms for t in result.timings) / 1000.0, 3),
             "queue_high_water": result.queue_high_water,
             "mesh": {"vertices": scene.mesh.num_vertices, "faces": scene.mesh.num_faces},
             "instances": len(scene.instances),

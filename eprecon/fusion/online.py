@@ -3,12 +3,21 @@
 A fused scene (`eprecon.fusion.scene.fuse`) holds each voxel's newest fragment's class
 and the fragments' query instances. The output adds the end passes of `finished_scene`:
 classes voted over fragments, the scene refiner, the floor rule, class islands and
-instances from connected components. `publish` runs the passes after every fragment
-but the refiner, whose cost grows with what it re-reads (on 2 threads, 2026-12-23: 3.1 s
-once for a room of 136k voxels; after every fragment 15 s, and still 5x with only the
-voxels near a class change re-refined, because each fragment's votes change classes
-across its whole volume), so it runs once, when the input ends (`publish(...,
-refiner=...)`).
+instances from connected components. `publish` runs them after every fragment.
+
+The refiner reads a voxel's neighbourhood (`RefinerConfig.context_voxels`), and while
+the camera looks at a region each fragment's votes change classes across it: refined
+after every fragment, the box around the voxels a fragment touched cost 15 s over a
+room against 3.1 s for one pass at the end (2026-12-23, 136k voxels, 2 threads). So a
+voxel is refined once it has *settled*: it lies outside the box around the voxels the
+newest fragment touched (widened by the refiner's reach) and its voted class is not the
+one it was last refined from. The region the camera is on shows voted classes until it
+leaves. A voxel refined early read the context of its time (its neighbours' votes, the
+floor height and the scene's extent move as the scene grows): kept to the end, those
+classes cost the 5 test rooms 0.4 points of mIoU and, under the benchmark protocol,
+AP50 0.299 -> 0.227 and PQ 24.0 -> 20.6 (2026-12-23). So the end of the input refines
+every voxel once more (`finish=True`), and the output is the one refinement of the
+finished scene gives, with the ids the walk gave its instances.
 
 Instance ids persist: each component takes the id of the previously published instance
 it overlaps most (by voxels, largest overlaps first, one id per component); a component
@@ -26,10 +35,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from eprecon.fusion.regroup import finished_scene
+from eprecon.fusion.regroup import (
+    classes_to_instances,
+    finished_scene,
+    floor_height,
+    vote_classes,
+)
 from eprecon.fusion.scene import InstanceTable, SceneConfig, SceneState, empty_scene
-from eprecon.geometry.sparse import find_keys
-from eprecon.model.refiner import SceneRefiner
+from eprecon.geometry.sparse import decode_keys, find_keys
+from eprecon.model.refiner import SceneRefiner, refiner_features
 
 __all__ = ["IdChanges", "PublishedScene", "empty_published", "publish"]
 
@@ -64,17 +78,59 @@ class PublishedScene:
     Attributes:
         scene: the fused scene's voxels and TSDF with the published classes, instances
             and instance table.
+        refined_keys: (R,) int64 keys of the voxels refined so far, increasing;
+            refined: (R,) int64 their refined class; refined_from: (R,) int64 the voted
+            class it was refined from (NYU40).
         next_id: the next new instance id.
         changes: what the last `publish` did to the ids.
     """
 
     scene: SceneState
+    refined_keys: Tensor
+    refined: Tensor
+    refined_from: Tensor
     next_id: int
     changes: IdChanges
 
 
 def empty_published(config: SceneConfig | None = None) -> PublishedScene:
-    return PublishedScene(empty_scene(config), 1, IdChanges.empty())
+    z = torch.zeros(0, dtype=torch.int64)
+    return PublishedScene(empty_scene(config), z, z, z, 1, IdChanges.empty())
+
+
+def _in_box(coords: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
+    return ((coords >= lo) & (coords <= hi)).all(1)
+
+
+def _refine_settled(prev: PublishedScene, voted: SceneState, touched_keys: Tensor,
+                    refiner: SceneRefiner) -> tuple[Tensor, Tensor]:
+    """(V,) int64 published class of every voxel of `voted` and (V,) bool whether it is
+    refined (module doc)."""
+    sem = voted.semantic
+    rows = find_keys(prev.refined_keys, voted.keys)
+    r = rows.clamp(min=0)
+    valid = (rows >= 0) & (prev.refined_from[r] == sem) if prev.refined_keys.numel() \
+        else torch.zeros_like(sem, dtype=torch.bool)
+    out = torch.where(valid, prev.refined[r], sem) if prev.refined_keys.numel() else sem.clone()
+    todo = ~valid
+    coords = voted.coords()
+    reach_xy, reach_z = refiner.config.context_voxels
+    reach = torch.tensor([reach_xy, reach_xy, reach_z], dtype=torch.int64)
+    if touched_keys.numel():
+        touched = decode_keys(touched_keys)
+        todo &= ~_in_box(coords, touched.min(0).values - reach, touched.max(0).values + reach)
+    if bool(todo.any()):
+        c = coords[todo]
+        ctx = torch.nonzero(_in_box(coords, c.min(0).values - reach,
+                                    c.max(0).values + reach)).squeeze(1)
+        xy = coords[:, :2]
+        feats = refiner_features(coords[ctx], voted.tsdf[ctx], sem[ctx],
+                                 voted.config.voxel_size_m, floor_height(voted),
+                                 refiner.config, xy_bounds=(xy.min(0).values, xy.max(0).values))
+        keep = todo[ctx]
+        refiner.eval()
+        out[ctx[keep]] = refiner.classes(feats[keep]).to(out.dtype)
+    return out, valid | todo
 
 
 def _stable_ids(prev: SceneState, new: SceneState, next_id: int
@@ -136,22 +192,47 @@ def _stable_ids(prev: SceneState, new: SceneState, next_id: int
 
 
 def publish(prev: PublishedScene, scene: SceneState, fragment: int,
-            refiner: SceneRefiner | None = None) -> PublishedScene:
-    """The published scene after a fragment (module doc): `finished_scene(scene,
-    refiner)` with `prev`'s instance ids kept.
+            touched_keys: Tensor | None = None, refiner: SceneRefiner | None = None,
+            finish: bool = False) -> PublishedScene:
+    """The published scene after a fragment (module doc): the passes of `finished_scene`,
+    the refiner on the settled voxels (all of them with `finish`), `prev`'s instance ids
+    kept.
 
     Args:
         prev: the published scene before it (`empty_published` at the start).
         scene: the fused scene after it (not changed).
         fragment: the fragment's index (the instances' `first_fragment` /
             `last_fragment`).
-        refiner: the scene refiner, at the end of the input; None after a fragment.
+        touched_keys: (T,) int64 keys the fragment set or removed
+            (`SceneDelta.changed_keys`): the region not yet settled; None: none.
+        refiner: the model's scene refiner, or None.
+        finish: the input has ended: every voxel is refined again (module doc).
     """
-    state = finished_scene(scene, refiner)
-    t = state.instances
-    if len(t):
-        state = dataclasses.replace(state, instances=dataclasses.replace(
-            t, last_fragment=torch.full_like(t.last_fragment, int(fragment)),
-            first_fragment=torch.full_like(t.first_fragment, int(fragment))))
-    state, next_id, changes = _stable_ids(prev.scene, state, prev.next_id)
-    return PublishedScene(state, next_id, changes)
+    cfg = scene.config
+    if scene.num_voxels == 0:
+        return dataclasses.replace(prev, scene=scene, changes=IdChanges.empty())
+    refining = refiner is not None and cfg.refine_classes
+    refined_keys = refined = refined_from = torch.zeros(0, dtype=torch.int64)
+    if finish:
+        # The one refinement of the finished scene (module doc).
+        state = finished_scene(scene, refiner)
+    elif refining:
+        assert refiner is not None
+        voted = vote_classes(scene) if cfg.vote_classes else scene
+        touched = touched_keys if touched_keys is not None \
+            else torch.zeros(0, dtype=torch.int64)
+        sem, done = _refine_settled(prev, voted, touched, refiner)
+        refined_keys, refined, refined_from = voted.keys[done], sem[done], voted.semantic[done]
+        state = classes_to_instances(dataclasses.replace(voted, semantic=sem), True)
+    else:
+        state = finished_scene(scene, None)
+    if cfg.resolved(refining).regroup_min_voxels:
+        t = state.instances
+        if len(t):
+            state = dataclasses.replace(state, instances=dataclasses.replace(
+                t, last_fragment=torch.full_like(t.last_fragment, int(fragment)),
+                first_fragment=torch.full_like(t.first_fragment, int(fragment))))
+        state, next_id, changes = _stable_ids(prev.scene, state, prev.next_id)
+    else:
+        next_id, changes = prev.next_id, IdChanges.empty()
+    return PublishedScene(state, refined_keys, refined, refined_from, next_id, changes)

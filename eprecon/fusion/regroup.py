@@ -352,6 +352,14 @@ def finished_scene(state: SceneState, refiner: SceneRefiner | None = None) -> Sc
     refined = refiner is not None and cfg.refine_classes
     if refined:
         state = refine_classes(state, refiner)
+    return classes_to_instances(state, refined)
+
+
+def classes_to_instances(state: SceneState, refined: bool) -> SceneState:
+    """The passes of `finished_scene` after the classes: the floor rule, islands and
+    instances regrouped, each as the scene's config says (`refined`: whether the classes
+    were refined, which picks the `regroup_*` settings)."""
+    cfg = state.config
     if cfg.floor_band_voxels:
         state = floor_by_height(state, cfg.floor_band_voxels)
     if cfg.island_max_voxels:

@@ -87,6 +87,14 @@ class RefinerConfig:
                              f"{self.hidden}, {self.dropout}")
 
     @property
+    def context_voxels(self) -> tuple[int, int]:
+        """(horizontal, vertical) reach of a voxel's features, fine voxels: voxels
+        farther than this along x / y or along z do not change them."""
+        r = max(max(self.box_cells) // 2, self.column_cells // 2)
+        cv = self.cell_voxels
+        return (r + 1) * cv, (max(self.column_height_cells, r) + 1) * cv
+
+    @property
     def num_features(self) -> int:
         groups = len(self.box_cells) + 2  # boxes, column above, column below
         return (self.num_classes + 1) * (1 + groups) + groups + 8
@@ -118,7 +126,8 @@ def _box_sums(table: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
 
 
 def refiner_features(coords: Tensor, tsdf: Tensor, semantic: Tensor, voxel_size_m: float,
-                     floor_z: int | None, config: RefinerConfig = RefinerConfig()) -> Tensor:
+                     floor_z: int | None, config: RefinerConfig = RefinerConfig(),
+                     xy_bounds: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """Context features of a fused scene's voxels (see the module docstring).
 
     Args:
@@ -127,6 +136,9 @@ def refiner_features(coords: Tensor, tsdf: Tensor, semantic: Tensor, voxel_size_
         voxel_size_m: the voxels' size, metres.
         floor_z: the floor's z voxel index, or None (the lowest voxel is used).
         config: the feature sizes.
+        xy_bounds: (2,) int64 minimum and maximum x, y voxel index of the whole scene,
+            when `coords` are a part of it (the distance-to-edge feature is the scene's);
+            None: those of `coords`.
     Returns:
         (V, config.num_features) float32.
     """
@@ -177,7 +189,11 @@ def refiner_features(coords: Tensor, tsdf: Tensor, semantic: Tensor, voxel_size_
     height = (z - base) * voxel_size_m
     normal = tsdf_normals(coords, tsdf.float(), coords)
     xy = coords[:, :2].float() * voxel_size_m
-    edge = torch.minimum(xy - xy.min(0).values, xy.max(0).values - xy).min(1).values
+    if xy_bounds is None:
+        lo_xy, hi_xy = xy.min(0).values, xy.max(0).values
+    else:
+        lo_xy, hi_xy = (b.float() * voxel_size_m for b in xy_bounds)
+    edge = torch.minimum(xy - lo_xy, hi_xy - xy).min(1).values
     feats.append(torch.stack([
         height, height.clamp(0, 3) ** 2 / 3, normal[:, 0].abs(), normal[:, 1].abs(),
         normal[:, 2], edge.clamp(max=config.edge_clip_m), (edge < 0.3).float(),

@@ -4,12 +4,13 @@
 
 Each fragment is fused into the scene the stage holds (`eprecon.fusion.fuse`: sparse
 TSDF with class and instance per voxel, instances merged on voxel IoU > 0.05) and
-published (`eprecon.fusion.online.publish`: classes voted, the floor rule, islands and
-instances from components, with ids that persist from fragment to fragment); then only
+published (`eprecon.fusion.online.publish`: classes voted, refined where the camera has
+left, the floor rule, islands and instances from components, with ids that persist from
+fragment to fragment); then only
 the mesh blocks whose voxels or published labels changed are re-extracted
 (`update_mesh` on a `MeshCache`), and the scene mesh (coloured by class) and the
 instance boxes (labelled with their ids, coloured by class) go to the recorder. At end
-of stream `finish()` publishes once more with the scene refiner, extracts the final
+of stream `finish()` publishes once more, refining every voxel again, extracts the final
 mesh of the whole scene in one marching-cubes run (`extract_scene_mesh`, as
 `eprecon.inference.reconstruct_sequence` does) and logs it; `result()` is what the run
 writes. After a Ctrl-C drain `finish()` runs too, so the result is the scene so far.
@@ -185,7 +186,8 @@ class FusionStage(Stage):
             raise TypeError(f"the fusion stage takes PanopticMsg, got {type(msg).__name__}")
         self.scene, delta = fuse(self.scene, msg.payload.result())
         prev = self.published
-        self.published = publish(prev, self.scene, msg.fragment)
+        self.published = publish(prev, self.scene, msg.fragment, delta.changed_keys,
+                                 self.refiner)
         dirty = torch.unique(torch.cat([delta.dirty_blocks, _relabelled_blocks(
             prev.scene, self.published.scene, self.config.block_voxels)]), dim=0)
         self.mesh_cache = update_mesh(self.mesh_cache, self.published.scene, dirty)
@@ -217,12 +219,13 @@ class FusionStage(Stage):
         return []
 
     def result(self) -> SceneResult:
-        """The scene so far as the sequence's end gives it (published with the refiner:
-        classes voted and refined, floor fixed, instances regrouped, the published ids
-        kept), its mesh (one marching-cubes run, cached until the next fragment) and
+        """The scene so far as the sequence's end gives it (published with every voxel
+        settled: classes voted and refined, floor fixed, instances regrouped, the
+        published ids kept), its mesh (one marching-cubes run, cached until the next fragment) and
         instance list."""
         if self._final is None:
-            scene = publish(self.published, self.scene, self._last[0], self.refiner).scene
+            scene = publish(self.published, self.scene, self._last[0], None, self.refiner,
+                            finish=True).scene
             self._final = SceneResult(scene, extract_scene_mesh(scene), instance_list(scene),
                                       self.fragments)
         return self._final

@@ -9,7 +9,7 @@ import torch
 from eprecon.fusion.online import empty_published, publish
 from eprecon.fusion.regroup import finished_scene
 from eprecon.fusion.scene import SceneConfig
-from tests.fusion.test_regroup import CHAIR, TABLE, box, floor_slab, scene_of
+from tests.fusion.test_regroup import CHAIR, SOFA, TABLE, box, floor_slab, scene_of
 
 # Components of 10 voxels or more become instances; no votes, refiner or floor rule, so
 # that the scenes below are read as given.
@@ -87,3 +87,36 @@ def test_an_empty_scene_and_a_scene_without_things():
                             semantic=st.semantic[:0], instance=st.instance[:0],
                             class_votes=None)
     assert publish(p, z, 2).scene.num_voxels == 0
+
+
+def test_the_refiner_runs_where_the_camera_has_left_and_at_the_end_on_the_rest():
+    from eprecon.geometry.sparse import encode_coords
+    from tests.fusion.test_regroup import _chair_refiner
+
+    cfg = dataclasses.replace(CFG, refine_classes=True)
+    near, far = box((0, 0, 0), (4, 4, 4)), box((60, 60, 0), (64, 64, 4))
+    scene = scene_of([(near, TABLE, None), (far, TABLE, None)], cfg)
+    refiner = _chair_refiner()
+    reach_xy, reach_z = refiner.config.context_voxels
+    assert (reach_xy, reach_z) == (8, 18)
+    # The fragment touched the near box: the far one has settled and is refined.
+    p0 = publish(empty_published(cfg), scene, 0, encode_coords(near), refiner)
+    cls = dict(zip(p0.scene.keys.tolist(), p0.scene.semantic.tolist()))
+    assert {cls[int(k)] for k in encode_coords(far)} == {CHAIR}
+    assert {cls[int(k)] for k in encode_coords(near)} == {TABLE}
+    assert p0.refined_keys.tolist() == sorted(encode_coords(far).tolist())
+    assert set(p0.refined_from.tolist()) == {TABLE}
+    # The end: every voxel is refined, as one pass over the finished scene does.
+    p1 = publish(p0, scene, 1, None, refiner, finish=True)
+    assert set(p1.scene.semantic.tolist()) == {CHAIR}
+    assert torch.equal(p1.scene.semantic, finished_scene(scene, refiner).semantic)
+    # A voxel whose voted class changed since it was refined is refined again once it
+    # has settled (the far box), and shows its voted class until then (the near one).
+    moved = dataclasses.replace(scene, semantic=torch.full_like(scene.semantic, SOFA))
+    p2 = publish(p0, moved, 1, encode_coords(near), refiner)
+    far_rows = torch.isin(p2.refined_keys, encode_coords(far))
+    assert int(far_rows.sum()) == len(far) and set(p2.refined_from[far_rows].tolist()) == {SOFA}
+    assert not bool(torch.isin(p2.refined_keys, encode_coords(near)).any())
+    cls = dict(zip(p2.scene.keys.tolist(), p2.scene.semantic.tolist()))
+    assert {cls[int(k)] for k in encode_coords(near)} == {SOFA}
+    assert {cls[int(k)] for k in encode_coords(far)} == {CHAIR}

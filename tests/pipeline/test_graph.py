@@ -289,6 +289,23 @@ def test_failure_in_the_source_and_at_end_of_stream():
             Graph([Counter(3), BadFinish(), Collect()]).run(sync=sync)
 
 
+def test_a_stages_finish_is_timed():
+    class SlowFinish(Stage):
+        name = "slow"
+
+        def process(self, msg):
+            return [msg]
+
+        def finish(self):
+            time.sleep(0.05)
+            return [Msg(99)]
+
+    for sync in (False, True):
+        result = Graph([Counter(3), SlowFinish(), Collect()]).run(sync=sync)
+        assert result.timings["slow"].finish_ms >= 45
+        assert result.timings["slow"].calls == 3  # the finish is not a process call
+
+
 def test_a_stuck_stage_does_not_hang_the_run():
     stuck = Stuck()
     t0 = time.monotonic()

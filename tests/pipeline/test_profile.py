@@ -71,6 +71,12 @@ def test_profile_of_a_run_reads_its_recorded_timings(run_dir, tmp_path, capsys):
     assert lines[0].split()[:3] == ["stage", "timeline", "calls"]
     assert [line.split()[0] for line in lines[1:8]] == [*FRAME_STAGES, *FRAGMENT_STAGES]
     assert "keyframes/s" in lines[8] and "peak memory" in lines[8]
+    # The end-of-input work: the stages' finish, the fusion stage's above all.
+    assert s["end_of_input_s"] == pytest.approx(sum(v["finish_s"] for v in s["stages"].values()),
+                                                abs=0.01)
+    assert s["stages"]["fusion"]["finish_s"] > 0 and p["end_of_input_s"] == s["end_of_input_s"]
+    share = 100 * s["end_of_input_s"] / s["wall_s"]
+    assert lines[9] == f"end of input: {s['end_of_input_s']:.2f} s, {share:.1f} % of the run"
     import cv2
 
     img = cv2.imread(str(tmp_path / "profile.png"))
