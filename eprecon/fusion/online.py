@@ -45,7 +45,7 @@ from eprecon.fusion.scene import InstanceTable, SceneConfig, SceneState, empty_s
 from eprecon.geometry.sparse import decode_keys, find_keys
 from eprecon.model.refiner import SceneRefiner, refiner_features
 
-__all__ = ["IdChanges", "PublishedScene", "empty_published", "publish"]
+__all__ = ["IdChanges", "PublishedScene", "empty_published", "publish", "relabelled_keys"]
 
 @dataclass(frozen=True, eq=False)
 class IdChanges:
@@ -145,31 +145,32 @@ def _stable_ids(prev: SceneState, new: SceneState, next_id: int
     pairs = np.stack([inst[both].numpy(), old[both].numpy()], 1)
     mapping: dict[int, int] = {}
     taken: set[int] = set()
+    overlap: dict[tuple[int, int], int] = {}  # (component, previous id) -> shared voxels
     if len(pairs):
         uniq, counts = np.unique(pairs, axis=0, return_counts=True)
-        for (c, o), _ in sorted(zip(uniq.tolist(), counts.tolist()), key=lambda t: -t[1]):
-            if c not in mapping and o not in taken:
-                mapping[c], taken = o, taken | {o}
-        overlap_new = {int(o): set(uniq[uniq[:, 1] == o, 0].tolist())
-                       for o in np.unique(uniq[:, 1])}
-    else:
-        overlap_new = {}
+        overlap = {(c, o): n for (c, o), n in zip(uniq.tolist(), counts.tolist())}
+    for (c, o), _ in sorted(overlap.items(), key=lambda t: -t[1]):
+        if c not in mapping and o not in taken:
+            mapping[c] = o
+            taken.add(o)
     new_ids: list[int] = []
     for c in comp_ids.tolist():
         if c not in mapping:
             mapping[c] = next_id
             new_ids.append(next_id)
             next_id += 1
+    by_old: dict[int, list[int]] = {}
+    for c, o in sorted(overlap):
+        by_old.setdefault(o, []).append(c)
     merged_from, merged_into, split_from, split_into = [], [], [], []
-    for o, comps in overlap_new.items():
+    for o, comps in by_old.items():
         if o not in taken:  # every component it overlaps kept another id: merged
-            best = max(comps, key=lambda c: int(((inst == c) & (old == o)).sum()))
             merged_from.append(o)
-            merged_into.append(mapping[int(best)])
-        for c in sorted(comps):
-            if mapping[int(c)] != o and mapping[int(c)] in new_ids:
+            merged_into.append(mapping[max(comps, key=lambda c: overlap[(c, o)])])
+        for c in comps:
+            if mapping[c] != o and mapping[c] in new_ids:
                 split_from.append(o)
-                split_into.append(mapping[int(c)])
+                split_into.append(mapping[c])
     lut = torch.zeros(int(comp_ids.max()) + 1 if comp_ids.size else 1, dtype=torch.int64)
     for c, g in mapping.items():
         lut[c] = g
@@ -236,3 +237,15 @@ def publish(prev: PublishedScene, scene: SceneState, fragment: int,
     else:
         next_id, changes = prev.next_id, IdChanges.empty()
     return PublishedScene(state, refined_keys, refined, refined_from, next_id, changes)
+
+
+def relabelled_keys(before: SceneState, after: SceneState) -> Tensor:
+    """(C,) int64 keys of the voxels of `after` that are new or whose published class or
+    instance differs from `before`'s (a mesh's vertex labels come from them)."""
+    if before.keys.numel() == 0:
+        return after.keys
+    rows = find_keys(before.keys, after.keys)
+    r = rows.clamp(min=0)
+    changed = (rows < 0) | (before.semantic[r] != after.semantic) | \
+        (before.instance[r] != after.instance)
+    return after.keys[changed]

@@ -6,14 +6,14 @@ Each fragment is fused into the scene the stage holds (`eprecon.fusion.fuse`: sp
 TSDF with class and instance per voxel, instances merged on voxel IoU > 0.05) and
 published (`eprecon.fusion.online.publish`: classes voted, refined where the camera has
 left, the floor rule, islands and instances from components, with ids that persist from
-fragment to fragment); then only
-the mesh blocks whose voxels or published labels changed are re-extracted
-(`update_mesh` on a `MeshCache`), and the scene mesh (coloured by class) and the
-instance boxes (labelled with their ids, coloured by class) go to the recorder. At end
-of stream `finish()` publishes once more, refining every voxel again, extracts the final
-mesh of the whole scene in one marching-cubes run (`extract_scene_mesh`, as
-`eprecon.inference.reconstruct_sequence` does) and logs it; `result()` is what the run
-writes. After a Ctrl-C drain `finish()` runs too, so the result is the scene so far.
+fragment to fragment); then only the mesh blocks whose voxels or published labels
+changed are re-extracted (`update_mesh` on a `MeshCache`), and the scene mesh
+(coloured by class) and the instance boxes (labelled with their ids, coloured by class)
+go to the recorder. At end of stream `finish()` publishes once more, refining every
+voxel again, extracts the final mesh of the whole scene in one marching-cubes run
+(`extract_scene_mesh`, as `eprecon.inference.reconstruct_sequence` does) and logs it;
+`result()` is what the run writes. After a Ctrl-C drain `finish()` runs too, so the
+result is the scene so far.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from eprecon.fusion.mesh import (
     scene_mesh,
     update_mesh,
 )
-from eprecon.fusion.online import PublishedScene, empty_published, publish
+from eprecon.fusion.online import PublishedScene, empty_published, publish, relabelled_keys
 from eprecon.fusion.scene import (
     SceneConfig,
     SceneDelta,
@@ -40,7 +40,6 @@ from eprecon.fusion.scene import (
     fuse,
 )
 from eprecon.geometry.mesh import Mesh
-from eprecon.geometry.sparse import find_keys
 from eprecon.inference import instance_list
 from eprecon.model.refiner import SceneRefiner
 from pipeline.graph import Stage
@@ -156,8 +155,8 @@ class FusionStage(Stage):
             final mesh at end of stream.
         log_mesh_every: log the incremental mesh every n-th fragment (the final mesh is
             always logged); meshing itself is incremental either way.
-        refiner: the model's scene refiner (`EPRecon.refiner`), run on the finished
-            scene (`finished_scene`), or None.
+        refiner: the model's scene refiner (`EPRecon.refiner`), run on the voxels the
+            camera has left and on the whole scene at the end (`publish`), or None.
 
     Public state: `scene` (the fused `SceneState` so far), `published` (the
     `PublishedScene` after the last fragment), `mesh_cache` (of the published scene),
@@ -188,8 +187,9 @@ class FusionStage(Stage):
         prev = self.published
         self.published = publish(prev, self.scene, msg.fragment, delta.changed_keys,
                                  self.refiner)
-        dirty = torch.unique(torch.cat([delta.dirty_blocks, _relabelled_blocks(
-            prev.scene, self.published.scene, self.config.block_voxels)]), dim=0)
+        relabelled = block_of_keys(relabelled_keys(prev.scene, self.published.scene),
+                                   self.config.block_voxels)
+        dirty = torch.unique(torch.cat([delta.dirty_blocks, relabelled]), dim=0)
         self.mesh_cache = update_mesh(self.mesh_cache, self.published.scene, dirty)
         self.fragments += 1
         self._final = None
@@ -220,9 +220,9 @@ class FusionStage(Stage):
 
     def result(self) -> SceneResult:
         """The scene so far as the sequence's end gives it (published with every voxel
-        settled: classes voted and refined, floor fixed, instances regrouped, the
-        published ids kept), its mesh (one marching-cubes run, cached until the next fragment) and
-        instance list."""
+        refined again: classes voted and refined, floor fixed, instances regrouped, the
+        published ids kept), its mesh (one marching-cubes run, cached until the next
+        fragment) and instance list."""
         if self._final is None:
             scene = publish(self.published, self.scene, self._last[0], None, self.refiner,
                             finish=True).scene
@@ -230,14 +230,3 @@ class FusionStage(Stage):
                                       self.fragments)
         return self._final
 
-
-def _relabelled_blocks(before: SceneState, after: SceneState, block_voxels: int) -> torch.Tensor:
-    """(K, 3) int64 mesh blocks that read a voxel of `after` whose published class or
-    instance differs from `before`'s (the mesh's vertex labels come from them)."""
-    if before.keys.numel() == 0:
-        return block_of_keys(after.keys, block_voxels)
-    rows = find_keys(before.keys, after.keys)
-    r = rows.clamp(min=0)
-    changed = (rows < 0) | (before.semantic[r] != after.semantic) | \
-        (before.instance[r] != after.instance)
-    return block_of_keys(after.keys[changed], block_voxels)

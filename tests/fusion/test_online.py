@@ -6,7 +6,7 @@ import dataclasses
 
 import torch
 
-from eprecon.fusion.online import empty_published, publish
+from eprecon.fusion.online import empty_published, publish, relabelled_keys
 from eprecon.fusion.regroup import finished_scene
 from eprecon.fusion.scene import SceneConfig
 from tests.fusion.test_regroup import CHAIR, SOFA, TABLE, box, floor_slab, scene_of
@@ -120,3 +120,18 @@ def test_the_refiner_runs_where_the_camera_has_left_and_at_the_end_on_the_rest()
     cls = dict(zip(p2.scene.keys.tolist(), p2.scene.semantic.tolist()))
     assert {cls[int(k)] for k in encode_coords(near)} == {SOFA}
     assert {cls[int(k)] for k in encode_coords(far)} == {CHAIR}
+
+
+def test_relabelled_keys_are_the_new_voxels_and_those_whose_labels_changed():
+    chair, table = box((2, 2, 2), (5, 5, 4)), box((10, 10, 2), (15, 15, 5))
+    before = scene_of([floor_slab(), (chair, CHAIR, None)], CFG)
+    after = scene_of([floor_slab(), (chair, TABLE, None), (table, TABLE, None)], CFG)
+    from eprecon.geometry.sparse import encode_coords
+
+    want = torch.sort(encode_coords(torch.cat([chair, table]))).values
+    assert torch.equal(relabelled_keys(before, after), want)
+    assert relabelled_keys(before, before).numel() == 0
+    empty = dataclasses.replace(before, keys=before.keys[:0], tsdf=before.tsdf[:0],
+                                weight=before.weight[:0], semantic=before.semantic[:0],
+                                instance=before.instance[:0], class_votes=None)
+    assert torch.equal(relabelled_keys(empty, after), after.keys)

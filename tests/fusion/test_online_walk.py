@@ -13,20 +13,16 @@ import torch
 from eprecon.data.readers import open_sequence
 from eprecon.eval.evaluate import find_gt_files, read_gt_mesh
 from eprecon.fusion.online import empty_published, publish
-from eprecon.fusion.scene import SceneConfig, empty_scene, fuse
+from eprecon.fusion.scene import SceneConfig
 from eprecon.geometry.sparse import encode_coords, find_keys
 from eprecon.inference import (
     InferenceConfig,
-    fragment_input,
-    fragment_result,
+    iter_fragments,
     keyframe_windows,
     load_model,
-    predict_fragment,
     views_of_reader,
-    window_fbv,
     with_plane_sweep_depth,
 )
-from eprecon.model.types import ReconState
 from pipeline.demo import DEMO_FRAMES, DEMO_SEED, DEMO_SIZE, demo_scene
 from pipeline.run import shipped_checkpoint
 
@@ -60,16 +56,10 @@ def test_objects_keep_their_id_over_the_walk(tmp_path):
     views = views_of_reader(open_sequence(scene_dir, load_depth=False))
     config = InferenceConfig(scene=SceneConfig.for_poses(net.config.voxel_size_m, True))
     windows = with_plane_sweep_depth(views, keyframe_windows(views, config), config.mvs)
-    scene, published, state = empty_scene(config.scene), empty_published(config.scene), \
-        ReconState()
+    published = empty_published(config.scene)
     history: dict[int, list[int]] = {}
-    for i, window in enumerate(windows):
-        fbv = window_fbv(window, net, config)
-        inp = fragment_input(window, fbv, net.config.image_size, i, "cpu",
-                             config.measured_depth)
-        out, state = predict_fragment(net, inp, state, False)
-        scene, delta = fuse(scene, fragment_result(out, fbv, i))
-        published = publish(published, scene, i, delta.changed_keys, net.refiner)
+    for pred, scene in iter_fragments(net, windows, config):
+        published = publish(published, scene, pred.index, pred.touched_keys, net.refiner)
         for obj, gid in _object_ids(gt, voxel_keys, published).items():
             history.setdefault(obj, []).append(gid)
     final = publish(published, scene, len(windows) - 1, None, net.refiner, finish=True)
