@@ -342,7 +342,7 @@ def reconstruct_sequence(net: EPRecon, views: Sequence[View],
         # As the runtime does: published after every fragment, so that the instance ids
         # are the ones a viewer saw.
         published = publish(published, scene, pred.index, pred.touched_keys, net.refiner)
-    scene = publish(published, scene, n - 1, None, net.refiner, finish=True).scene
+    scene = published.scene
     mesh = extract_scene_mesh(scene)
     keyframes = [v.index for w in windows for v in w]
     return SceneOutput(mesh, instance_list(scene), scene, keyframes, n)

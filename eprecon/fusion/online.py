@@ -1,23 +1,21 @@
 """The published scene: what a user sees after each fragment, with instance ids that last.
 
 A fused scene (`eprecon.fusion.scene.fuse`) holds each voxel's newest fragment's class
-and the fragments' query instances. The output adds the end passes of `finished_scene`:
-classes voted over fragments, the scene refiner, the floor rule, class islands and
-instances from connected components. `publish` runs them after every fragment.
+and the fragments' query instances. `publish` runs the passes of `finished_scene` after
+every fragment: classes voted over fragments, the scene refiner, the floor rule, class
+islands and instances from connected components. The scene after the last fragment is
+the output: the end of the input adds nothing to it.
 
-The refiner reads a voxel's neighbourhood (`RefinerConfig.context_voxels`), and while
-the camera looks at a region each fragment's votes change classes across it: refined
-after every fragment, the box around the voxels a fragment touched cost 15 s over a
-room against 3.1 s for one pass at the end (2026-12-23, 136k voxels, 2 threads). So a
-voxel is refined once it has *settled*: it lies outside the box around the voxels the
-newest fragment touched (widened by the refiner's reach) and its voted class is not the
-one it was last refined from. The region the camera is on shows voted classes until it
-leaves. A voxel refined early read the context of its time (its neighbours' votes, the
-floor height and the scene's extent move as the scene grows): kept to the end, those
-classes cost the 5 test rooms 0.4 points of mIoU and, under the benchmark protocol,
-AP50 0.299 -> 0.227 and PQ 24.0 -> 20.6 (2026-12-23). So the end of the input refines
-every voxel once more (`finish=True`), and the output is the one refinement of the
-finished scene gives, with the ids the walk gave its instances.
+The refiner predicts a voxel's class from its context (`refiner_features`: class counts
+in boxes and columns around it, within `RefinerConfig.context_voxels`, its TSDF normal,
+its height above the floor and its distance to the scene's x, y extent). A fragment
+changes the classes and TSDF of the voxels it touched only, so a voxel's features can
+have changed only when it is new, lies within that reach of the box around the touched
+voxels, the floor's height moved (every voxel), or the scene's extent moved its
+distance-to-edge feature. `publish` refines exactly those voxels and keeps every other
+voxel's class from the previous scene: each published scene carries the classes one
+refinement of the whole scene gives it, at a fraction of the cost (the features are
+computed over the changed voxels' box and its reach, the MLP on the changed voxels).
 
 Instance ids persist: each component takes the id of the previously published instance
 it overlaps most (by voxels, largest overlaps first, one id per component); a component
@@ -43,7 +41,7 @@ from eprecon.fusion.regroup import (
 )
 from eprecon.fusion.scene import InstanceTable, SceneConfig, SceneState, empty_scene
 from eprecon.geometry.sparse import decode_keys, find_keys
-from eprecon.model.refiner import SceneRefiner, refiner_features
+from eprecon.model.refiner import SceneRefiner, edge_features, refiner_features
 
 __all__ = ["IdChanges", "PublishedScene", "empty_published", "publish", "relabelled_keys"]
 
@@ -78,9 +76,11 @@ class PublishedScene:
     Attributes:
         scene: the fused scene's voxels and TSDF with the published classes, instances
             and instance table.
-        refined_keys: (R,) int64 keys of the voxels refined so far, increasing;
-            refined: (R,) int64 their refined class; refined_from: (R,) int64 the voted
-            class it was refined from (NYU40).
+        refined_keys: (R,) int64 keys of the voxels the refiner labelled, increasing (all of
+            the scene's when it ran); refined: (R,) int64 their refined class (NYU40).
+        floor_base: the z voxel index the refined heights were measured from (the
+            floor's, else the scene's lowest voxel); xy_bounds: (2, 2) int64 the scene's
+            minimum and maximum x, y voxel index then.
         next_id: the next new instance id.
         changes: what the last `publish` did to the ids.
     """
@@ -88,49 +88,64 @@ class PublishedScene:
     scene: SceneState
     refined_keys: Tensor
     refined: Tensor
-    refined_from: Tensor
+    floor_base: int | None
+    xy_bounds: Tensor
     next_id: int
     changes: IdChanges
 
 
 def empty_published(config: SceneConfig | None = None) -> PublishedScene:
     z = torch.zeros(0, dtype=torch.int64)
-    return PublishedScene(empty_scene(config), z, z, z, 1, IdChanges.empty())
+    return PublishedScene(empty_scene(config), z, z, None, torch.zeros(2, 2, dtype=torch.int64),
+                          1, IdChanges.empty())
 
 
 def _in_box(coords: Tensor, lo: Tensor, hi: Tensor) -> Tensor:
     return ((coords >= lo) & (coords <= hi)).all(1)
 
 
-def _refine_settled(prev: PublishedScene, voted: SceneState, touched_keys: Tensor,
-                    refiner: SceneRefiner) -> tuple[Tensor, Tensor]:
-    """(V,) int64 published class of every voxel of `voted` and (V,) bool whether it is
-    refined (module doc)."""
+def _refine_changed(prev: PublishedScene, voted: SceneState, touched_keys: Tensor,
+                    refiner: SceneRefiner) -> tuple[Tensor, int, Tensor]:
+    """The refined class of every voxel of `voted`, (V,) int64: `prev`'s where the
+    voxel's features cannot have changed since (module doc), the refiner's elsewhere;
+    with the floor base and the (2, 2) x, y bounds they were computed with."""
     sem = voted.semantic
-    rows = find_keys(prev.refined_keys, voted.keys)
-    r = rows.clamp(min=0)
-    valid = (rows >= 0) & (prev.refined_from[r] == sem) if prev.refined_keys.numel() \
-        else torch.zeros_like(sem, dtype=torch.bool)
-    out = torch.where(valid, prev.refined[r], sem) if prev.refined_keys.numel() else sem.clone()
-    todo = ~valid
     coords = voted.coords()
+    size = voted.config.voxel_size_m
+    fz = floor_height(voted)
+    base = fz if fz is not None else int(coords[:, 2].min())
+    xy = coords[:, :2]
+    bounds = torch.stack([xy.min(0).values, xy.max(0).values])
+    if prev.refined_keys.numel():
+        rows = find_keys(prev.refined_keys, voted.keys)
+        out = torch.where(rows >= 0, prev.refined[rows.clamp(min=0)], sem)
+        todo = rows < 0
+    else:
+        out, todo = sem.clone(), torch.ones_like(sem, dtype=torch.bool)
     reach_xy, reach_z = refiner.config.context_voxels
     reach = torch.tensor([reach_xy, reach_xy, reach_z], dtype=torch.int64)
-    if touched_keys.numel():
-        touched = decode_keys(touched_keys)
-        todo &= ~_in_box(coords, touched.min(0).values - reach, touched.max(0).values + reach)
+    if prev.floor_base != base:
+        todo[:] = True
+    else:
+        if touched_keys.numel():
+            touched = decode_keys(touched_keys)
+            todo |= _in_box(coords, touched.min(0).values - reach,
+                            touched.max(0).values + reach)
+        if not torch.equal(prev.xy_bounds, bounds):
+            old = edge_features(coords, (prev.xy_bounds[0], prev.xy_bounds[1]), size,
+                                refiner.config)
+            new = edge_features(coords, (bounds[0], bounds[1]), size, refiner.config)
+            todo |= (old != new).any(1)
     if bool(todo.any()):
         c = coords[todo]
         ctx = torch.nonzero(_in_box(coords, c.min(0).values - reach,
                                     c.max(0).values + reach)).squeeze(1)
-        xy = coords[:, :2]
-        feats = refiner_features(coords[ctx], voted.tsdf[ctx], sem[ctx],
-                                 voted.config.voxel_size_m, floor_height(voted),
-                                 refiner.config, xy_bounds=(xy.min(0).values, xy.max(0).values))
+        feats = refiner_features(coords[ctx], voted.tsdf[ctx], sem[ctx], size, base,
+                                 refiner.config, xy_bounds=(bounds[0], bounds[1]))
         keep = todo[ctx]
         refiner.eval()
         out[ctx[keep]] = refiner.classes(feats[keep]).to(out.dtype)
-    return out, valid | todo
+    return out, base, bounds
 
 
 def _stable_ids(prev: SceneState, new: SceneState, next_id: int
@@ -193,10 +208,10 @@ def _stable_ids(prev: SceneState, new: SceneState, next_id: int
 
 
 def publish(prev: PublishedScene, scene: SceneState, fragment: int,
-            touched_keys: Tensor | None = None, refiner: SceneRefiner | None = None,
-            finish: bool = False) -> PublishedScene:
+            touched_keys: Tensor | None = None, refiner: SceneRefiner | None = None
+            ) -> PublishedScene:
     """The published scene after a fragment (module doc): the passes of `finished_scene`,
-    the refiner on the settled voxels (all of them with `finish`), `prev`'s instance ids
+    the refiner on the voxels whose features the fragment changed, `prev`'s instance ids
     kept.
 
     Args:
@@ -205,25 +220,23 @@ def publish(prev: PublishedScene, scene: SceneState, fragment: int,
         fragment: the fragment's index (the instances' `first_fragment` /
             `last_fragment`).
         touched_keys: (T,) int64 keys the fragment set or removed
-            (`SceneDelta.changed_keys`): the region not yet settled; None: none.
+            (`SceneDelta.changed_keys`); None: none (a scene published again unchanged,
+            or `prev` is empty).
         refiner: the model's scene refiner, or None.
-        finish: the input has ended: every voxel is refined again (module doc).
     """
     cfg = scene.config
     if scene.num_voxels == 0:
         return dataclasses.replace(prev, scene=scene, changes=IdChanges.empty())
     refining = refiner is not None and cfg.refine_classes
-    refined_keys = refined = refined_from = torch.zeros(0, dtype=torch.int64)
-    if finish:
-        # The one refinement of the finished scene (module doc).
-        state = finished_scene(scene, refiner)
-    elif refining:
+    refined_keys = refined = torch.zeros(0, dtype=torch.int64)
+    base, bounds = None, torch.zeros(2, 2, dtype=torch.int64)
+    if refining:
         assert refiner is not None
         voted = vote_classes(scene) if cfg.vote_classes else scene
         touched = touched_keys if touched_keys is not None \
             else torch.zeros(0, dtype=torch.int64)
-        sem, done = _refine_settled(prev, voted, touched, refiner)
-        refined_keys, refined, refined_from = voted.keys[done], sem[done], voted.semantic[done]
+        sem, base, bounds = _refine_changed(prev, voted, touched, refiner)
+        refined_keys, refined = voted.keys, sem
         state = classes_to_instances(dataclasses.replace(voted, semantic=sem), True)
     else:
         state = finished_scene(scene, None)
@@ -236,7 +249,7 @@ def publish(prev: PublishedScene, scene: SceneState, fragment: int,
         state, next_id, changes = _stable_ids(prev.scene, state, prev.next_id)
     else:
         next_id, changes = prev.next_id, IdChanges.empty()
-    return PublishedScene(state, refined_keys, refined, refined_from, next_id, changes)
+    return PublishedScene(state, refined_keys, refined, base, bounds, next_id, changes)
 
 
 def relabelled_keys(before: SceneState, after: SceneState) -> Tensor:

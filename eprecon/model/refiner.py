@@ -38,7 +38,8 @@ from torch import Tensor, nn
 from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
 from eprecon.geometry.normals import tsdf_normals
 
-__all__ = ["RefinerConfig", "SceneRefiner", "class_index", "join_refiners", "refiner_features"]
+__all__ = ["RefinerConfig", "SceneRefiner", "class_index", "edge_features", "join_refiners",
+           "refiner_features"]
 
 
 @dataclass(frozen=True)
@@ -168,37 +169,55 @@ def refiner_features(coords: Tensor, tsdf: Tensor, semantic: Tensor, voxel_size_
 
     cell_vox = config.cell_voxels ** 3
     feats = [nn.functional.one_hot(cls, nc).float()]
+    # The context counts depend on a voxel's cell only: computed once per occupied cell
+    # (a surface fills 2-4 of a cell's 8 voxels).
+    cell_flat = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    cell_ids, of_voxel = torch.unique(cell_flat, return_inverse=True)
+    ucells = torch.stack([cell_ids // (dims[1] * dims[2]), (cell_ids // dims[2]) % dims[1],
+                          cell_ids % dims[2]], 1)
 
     def counted(lo: Tensor, hi: Tensor, volume_cells: int) -> None:
         b = _box_sums(table, lo, hi)
         n = b.sum(1, keepdim=True)
-        feats.append(b / n.clamp(min=1))
-        feats.append(torch.log1p(n) / math.log1p(volume_cells * cell_vox))
+        feats.append((b / n.clamp(min=1))[of_voxel])
+        feats.append((torch.log1p(n) / math.log1p(volume_cells * cell_vox))[of_voxel])
 
     for w in config.box_cells:
         r = w // 2
-        counted(cells - r, cells + r + 1, w ** 3)
+        counted(ucells - r, ucells + r + 1, w ** 3)
     r, h = config.column_cells // 2, config.column_height_cells
-    counted(cells + torch.tensor([-r, -r, 1]), cells + torch.tensor([r + 1, r + 1, h + 1]),
+    counted(ucells + torch.tensor([-r, -r, 1]), ucells + torch.tensor([r + 1, r + 1, h + 1]),
             config.column_cells ** 2 * h)
-    counted(cells + torch.tensor([-r, -r, -h]), cells + torch.tensor([r + 1, r + 1, 0]),
+    counted(ucells + torch.tensor([-r, -r, -h]), ucells + torch.tensor([r + 1, r + 1, 0]),
             config.column_cells ** 2 * h)
 
     z = coords[:, 2].float()
     base = float(floor_z) if floor_z is not None else float(z.min())
     height = (z - base) * voxel_size_m
     normal = tsdf_normals(coords, tsdf.float(), coords)
-    xy = coords[:, :2].float() * voxel_size_m
     if xy_bounds is None:
-        lo_xy, hi_xy = xy.min(0).values, xy.max(0).values
-    else:
-        lo_xy, hi_xy = (b.float() * voxel_size_m for b in xy_bounds)
-    edge = torch.minimum(xy - lo_xy, hi_xy - xy).min(1).values
+        xy_bounds = (coords[:, :2].min(0).values, coords[:, :2].max(0).values)
+    edge = edge_features(coords, xy_bounds, voxel_size_m, config)
     feats.append(torch.stack([
         height, height.clamp(0, 3) ** 2 / 3, normal[:, 0].abs(), normal[:, 1].abs(),
-        normal[:, 2], edge.clamp(max=config.edge_clip_m), (edge < 0.3).float(),
-        tsdf.float()], 1))
+        normal[:, 2], edge[:, 0], edge[:, 1], tsdf.float()], 1))
     return torch.cat(feats, 1)
+
+
+def edge_features(coords: Tensor, xy_bounds: tuple[Tensor, Tensor], voxel_size_m: float,
+                  config: RefinerConfig = RefinerConfig()) -> Tensor:
+    """The distance-to-edge features of `refiner_features`: (V, 2) float32, the distance
+    in metres from each voxel to the nearest side of the scene's x, y extent, clipped at
+    `config.edge_clip_m`, and whether it is under 0.3 m.
+
+    Args:
+        coords: (V, 3) int64 global voxel indices.
+        xy_bounds: (2,) int64 minimum and maximum x, y voxel index of the scene.
+    """
+    xy = coords[:, :2].float() * voxel_size_m
+    lo_xy, hi_xy = (b.float() * voxel_size_m for b in xy_bounds)
+    edge = torch.minimum(xy - lo_xy, hi_xy - xy).min(1).values
+    return torch.stack([edge.clamp(max=config.edge_clip_m), (edge < 0.3).float()], 1)
 
 
 def _mlp(config: RefinerConfig) -> nn.Sequential:

@@ -23,6 +23,11 @@ scenes (by folder-name prefix), e.g. an earlier cue network that never saw those
 so that the refiner also learns from classes that err as they will on new rooms (a data
 folder may link one room in twice, under two names, for both).
 
+With `distill` the refiner learns another refiner instead of the ground truth: `init`'s
+(the teacher, e.g. the shipped five-member ensemble), its class distribution on every voxel
+of the scenes, so that a single small MLP gives the ensemble's classes at a fraction of its
+cost; validation then also reports the teacher's mIoU and how often the two agree.
+
 Validation reports the voxel mIoU and accuracy of the refined classes on the validation
 scenes' labelled voxels, beside those of the classes the scene had before (`miou_before`),
 in `val.csv`; `train.csv` logs the loss; best.safetensors keeps the weights of the best
@@ -111,6 +116,14 @@ class RefinerTrainConfig:
             (`eprecon.model.refiner.join_refiners`); needs `fresh_refiner` and an init
             with a refiner. `last.safetensors` and `best.safetensors` keep the trained
             one alone.
+        distill: the refiner learns `init`'s refiner (the teacher, an ensemble as the
+            shipped one) rather than the ground truth: its class distribution
+            (KL divergence to the softmax of the teacher's output) on every voxel of the
+            scenes, labelled or not. Why: a refiner with the ensemble's answers at a
+            fraction of its cost can run after every fragment. Implies a fresh refiner;
+            not with `join_init_refiner`.
+        refiner_hidden: the hidden width of the refiner trained (None: as `refiner`, or
+            init's); its other sizes stay init's, whose features it reads.
         max_steps: the run's length in optimizer steps.
         batch_size: voxels per optimizer step.
         lr: peak learning rate (AdamW).
@@ -138,6 +151,8 @@ class RefinerTrainConfig:
     refiner: RefinerConfig | None = None
     fresh_refiner: bool = False
     join_init_refiner: bool = False
+    distill: bool = False
+    refiner_hidden: int | None = None
     max_steps: int = 3000
     batch_size: int = 1024
     lr: float = 2e-3
@@ -180,6 +195,16 @@ class RefinerTrainConfig:
         if self.join_init_refiner and not self.fresh_refiner:
             raise ValueError("join_init_refiner needs fresh_refiner (a refiner of its own "
                              "to join to init's)")
+        if not isinstance(self.distill, bool):
+            raise ValueError(f"distill must be a bool, got {self.distill!r}")
+        if self.distill and self.join_init_refiner:
+            raise ValueError("distill trains a refiner to replace init's, not to join it "
+                             "(join_init_refiner)")
+        if self.refiner_hidden is not None and (isinstance(self.refiner_hidden, bool) or
+                                                not isinstance(self.refiner_hidden, int) or
+                                                self.refiner_hidden < 1):
+            raise ValueError(f"refiner_hidden must be a positive integer or None, got "
+                             f"{self.refiner_hidden!r}")
         if self.class_balance < 0 or not self.label_radius_m > 0:
             raise ValueError("class_balance must be >= 0 and label_radius_m > 0")
         if self.max_frames is not None and self.max_frames < 1:
@@ -205,6 +230,8 @@ class RefinerTrainConfig:
         else:
             own = dataclasses.replace(start.refiner, members=1) if start.refiner else None
             refiner = self.refiner or own or RefinerConfig()
+            if self.refiner_hidden is not None:
+                refiner = dataclasses.replace(refiner, hidden=self.refiner_hidden)
         threads = self.threads if self.threads is not None else torch.get_num_threads()
         return dataclasses.replace(self, refiner=refiner, threads=threads)
 
@@ -338,14 +365,15 @@ class RefinerStage(Stage):
         ckpt = ctx.resume
         resume = ckpt is not None
         mcfg = ckpt.config if ckpt is not None else read_checkpoint(cfg.init).config
-        fresh = not resume and (cfg.fresh_refiner or mcfg.refiner is None)
+        fresh = not resume and (cfg.fresh_refiner or cfg.distill or mcfg.refiner is None)
         self.init_refiner = None
-        if cfg.join_init_refiner:
+        if cfg.join_init_refiner or cfg.distill:
             init_net, _, _ = load_checkpoint(cfg.init)
             if init_net.refiner is None:
-                raise CheckpointError(cfg.init, "has no scene refiner to join "
-                                                "(join_init_refiner)")
-            self.init_refiner = init_net.refiner
+                raise CheckpointError(cfg.init, "has no scene refiner to "
+                                      + ("learn from (distill)" if cfg.distill
+                                         else "join (join_init_refiner)"))
+            self.init_refiner = init_net.refiner.eval()
         ensemble_init = not resume and mcfg.refiner is not None and mcfg.refiner.members != 1
         if ensemble_init and not fresh:
             raise CheckpointError(cfg.init, "its refiner is an ensemble "
@@ -414,13 +442,16 @@ class RefinerStage(Stage):
         xs, ys = [], []
         for _, sc in train_scenes:
             f = sc.features(rcfg)
-            keep = torch.nonzero(sc.target >= 0).squeeze(1)
+            keep = torch.nonzero(sc.target >= 0 if not cfg.distill else
+                                 torch.ones_like(sc.target, dtype=torch.bool)).squeeze(1)
             if keep.numel() > cfg.max_voxels_per_scene:
                 keep = keep[torch.randperm(keep.numel(),
                                            generator=self.gen)[:cfg.max_voxels_per_scene]]
             xs.append(f[keep])
             ys.append(sc.target[keep])
         self.x_train, self.y_train = torch.cat(xs), torch.cat(ys)
+        # Distilling: the teacher's class distribution on every training voxel, once.
+        self.p_train = self._teacher_probs(self.x_train) if cfg.distill else None
         self.val_sets = []
         for _, sc in val_scenes:
             keep = sc.target >= 0
@@ -429,15 +460,22 @@ class RefinerStage(Stage):
         say(f"{len(self.y_train)} training voxels of {len(train_scenes)} scenes, "
             f"{sum(len(v[1]) for v in self.val_sets)} validation voxels of "
             f"{len(self.val_sets)} ({time.perf_counter() - t0:.0f} s)")
-        if len(self.y_train) == 0:
+        if len(self.y_train) == 0 or not bool((self.y_train >= 0).any()):
             raise DataError(data_dir, "no training voxel lies near the ground-truth mesh")
-        freq = torch.bincount(self.y_train, minlength=rcfg.num_classes).double() + 1.0
+        freq = torch.bincount(self.y_train[self.y_train >= 0],
+                              minlength=rcfg.num_classes).double() + 1.0
         prior = freq / freq.sum()
         weight = prior ** -cfg.class_balance
         self.weight = (weight / (weight * prior).sum()).float()
         self.refiner.requires_grad_(True)
         if ckpt is None:
             self.refiner.set_normalisation(self.x_train)
+
+    @torch.no_grad()
+    def _teacher_probs(self, features: Tensor, batch: int = 65536) -> Tensor:
+        assert self.init_refiner is not None
+        return torch.cat([self.init_refiner(features[i:i + batch]).softmax(1)
+                          for i in range(0, len(features), batch)])
 
     def total_steps(self) -> int:
         return self.cfg.max_steps
@@ -463,8 +501,13 @@ class RefinerStage(Stage):
     def step(self, step: int) -> tuple[dict[str, Tensor], bool]:
         """A batch of `batch_size` random labelled training voxels."""
         idx = torch.randint(0, len(self.y_train), (self.cfg.batch_size,), generator=self.gen)
-        loss = torch.nn.functional.cross_entropy(self.refiner(self.x_train[idx]),
-                                                 self.y_train[idx], weight=self.weight)
+        logits = self.refiner(self.x_train[idx])
+        if self.p_train is not None:
+            loss = torch.nn.functional.kl_div(logits.log_softmax(1), self.p_train[idx],
+                                              reduction="batchmean")
+        else:
+            loss = torch.nn.functional.cross_entropy(logits, self.y_train[idx],
+                                                     weight=self.weight)
         loss.backward()
         return {"loss": loss.detach()}, False
 
@@ -484,9 +527,16 @@ class RefinerStage(Stage):
              "miou_before": voxel_miou(before, target),
              "accuracy_before": float((before == target).float().mean())
              if len(target) else 0.0}
+        if self.cfg.distill:
+            teacher = torch.cat([self._teacher_probs(f).argmax(1) if len(f) else
+                                 torch.zeros(0, dtype=torch.int64) for f, _, _ in self.val_sets])
+            m["agreement"] = float((pred == teacher).float().mean()) if len(pred) else 0.0
+            m["miou_teacher"] = voxel_miou(teacher, target)
         self.say(f"step {step}: val voxel mIoU {m['miou']:.1f} (before "
                  f"{m['miou_before']:.1f}), accuracy {m['accuracy']:.3f} "
-                 f"({m['accuracy_before']:.3f})")
+                 f"({m['accuracy_before']:.3f})"
+                 + (f", teacher's mIoU {m['miou_teacher']:.1f}, agreement "
+                    f"{m['agreement']:.3f}" if self.cfg.distill else ""))
         return m
 
     def best_score(self, row: dict[str, float]) -> float | None:
@@ -497,8 +547,9 @@ class RefinerStage(Stage):
         """With `join_init_refiner`: the network with init's refiner and the trained one
         joined (`join_refiners`; the stage's model becomes that network: the trainer asks
         once, after the last checkpoint); else the trained network."""
-        if self.init_refiner is None:
-            return self.model, self.model_config, {}
+        if self.init_refiner is None or self.cfg.distill:
+            return self.model, self.model_config, \
+                {"distilled_from_init_refiner": True} if self.cfg.distill else {}
         joined = join_refiners([self.init_refiner, self.refiner])
         self.model.refiner = joined
         self.model_config = dataclasses.replace(self.model_config, refiner=joined.config)

@@ -49,6 +49,13 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
                         help="stage refiner, with --fresh-refiner: the final weights' "
                              "refiner averages --init's (each of its members) and the one "
                              "trained here (an ensemble)")
+    parser.add_argument("--distill", action="store_true",
+                        help="stage refiner: the refiner learns --init's refiner's class "
+                             "distribution on every voxel (not the ground truth), to replace "
+                             "it at a fraction of its cost")
+    parser.add_argument("--refiner-hidden", default=None, metavar="H",
+                        help="stage refiner: hidden width of the refiner trained (default: "
+                             "--init's)")
     parser.add_argument("--mono-encoder", default=None, metavar="E",
                         help="stage mono: a new cue network with this encoder (mnasnet or "
                              "efficientnet_lite0, ImageNet-pretrained) replaces --init's, "
@@ -106,6 +113,9 @@ def run_train(args: argparse.Namespace) -> int:
     for flag, given, stage in (("--scenes-by", bool(args.scenes_by), "refiner"),
                                ("--fresh-refiner", args.fresh_refiner, "refiner"),
                                ("--join-init-refiner", args.join_init_refiner, "refiner"),
+                               ("--distill", args.distill, "refiner"),
+                               ("--refiner-hidden", args.refiner_hidden is not None,
+                                "refiner"),
                                ("--segment-colour", args.segment_colour is not None, "mono"),
                                ("--mono-encoder", args.mono_encoder is not None, "mono")):
         if given and args.stage != stage:
@@ -251,7 +261,11 @@ def _train_refiner_job(args: argparse.Namespace, common: dict) -> Callable:
     try:
         config = RefinerTrainConfig(init=args.init, scene_networks=tuple(pairs),
                                     batch_size=batch, fresh_refiner=args.fresh_refiner,
-                                    join_init_refiner=args.join_init_refiner, **common)
+                                    join_init_refiner=args.join_init_refiner,
+                                    distill=args.distill,
+                                    refiner_hidden=None if args.refiner_hidden is None else
+                                    parse_int("refiner-hidden", args.refiner_hidden, 1),
+                                    **common)
     except ValueError as err:
         raise UserError(str(err)) from None
     return lambda say: train_refiner(config, say)

@@ -9,8 +9,8 @@ left, the floor rule, islands and instances from components, with ids that persi
 fragment to fragment); then only the mesh blocks whose voxels or published labels
 changed are re-extracted (`update_mesh` on a `MeshCache`), and the scene mesh
 (coloured by class) and the instance boxes (labelled with their ids, coloured by class)
-go to the recorder. At end of stream `finish()` publishes once more, refining every
-voxel again, extracts the final mesh of the whole scene in one marching-cubes run
+go to the recorder. The scene published after the last fragment is the result: at end of
+stream `finish()` only extracts its mesh in one marching-cubes run over the whole scene
 (`extract_scene_mesh`, as `eprecon.inference.reconstruct_sequence` does) and logs it;
 `result()` is what the run writes. After a Ctrl-C drain `finish()` runs too, so the
 result is the scene so far.
@@ -155,8 +155,8 @@ class FusionStage(Stage):
             final mesh at end of stream.
         log_mesh_every: log the incremental mesh every n-th fragment (the final mesh is
             always logged); meshing itself is incremental either way.
-        refiner: the model's scene refiner (`EPRecon.refiner`), run on the voxels the
-            camera has left and on the whole scene at the end (`publish`), or None.
+        refiner: the model's scene refiner (`EPRecon.refiner`), run after every fragment
+            on the voxels whose context it changed (`publish`), or None.
 
     Public state: `scene` (the fused `SceneState` so far), `published` (the
     `PublishedScene` after the last fragment), `mesh_cache` (of the published scene),
@@ -219,14 +219,12 @@ class FusionStage(Stage):
         return []
 
     def result(self) -> SceneResult:
-        """The scene so far as the sequence's end gives it (published with every voxel
-        refined again: classes voted and refined, floor fixed, instances regrouped, the
-        published ids kept), its mesh (one marching-cubes run, cached until the next
-        fragment) and instance list."""
+        """The scene so far: the last published scene (classes voted and refined, floor
+        fixed, instances regrouped with the ids the walk gave them), its mesh (one
+        marching-cubes run over the whole scene, cached until the next fragment) and
+        instance list."""
         if self._final is None:
-            scene = publish(self.published, self.scene, self._last[0], None, self.refiner,
-                            finish=True).scene
+            scene = self.published.scene
             self._final = SceneResult(scene, extract_scene_mesh(scene), instance_list(scene),
                                       self.fragments)
         return self._final
-

@@ -89,37 +89,68 @@ def test_an_empty_scene_and_a_scene_without_things():
     assert publish(p, z, 2).scene.num_voxels == 0
 
 
-def test_the_refiner_runs_where_the_camera_has_left_and_at_the_end_on_the_rest():
+class _Counting:
+    """A scene refiner that records how many voxels it was asked to classify."""
+
+    def __init__(self, refiner) -> None:
+        self.inner, self.config, self.calls = refiner, refiner.config, []
+
+    def eval(self):
+        self.inner.eval()
+        return self
+
+    def classes(self, features):
+        self.calls.append(len(features))
+        return self.inner.classes(features)
+
+
+def _random_refiner():
+    # Random weights: its classes depend on every feature, so that a voxel refined from
+    # stale features would show.
+    from eprecon.model.refiner import RefinerConfig, SceneRefiner
+
+    torch.manual_seed(0)
+    net = SceneRefiner(RefinerConfig(hidden=16)).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.mul_(4.0)
+    return net
+
+
+def test_each_published_scene_has_the_classes_one_refinement_of_the_whole_scene_gives():
     from eprecon.geometry.sparse import encode_coords
-    from tests.fusion.test_regroup import _chair_refiner
 
     cfg = dataclasses.replace(CFG, refine_classes=True)
-    near, far = box((0, 0, 0), (4, 4, 4)), box((60, 60, 0), (64, 64, 4))
-    scene = scene_of([(near, TABLE, None), (far, TABLE, None)], cfg)
-    refiner = _chair_refiner()
+    near, far = box((0, 0, 4), (6, 6, 10)), box((60, 60, 4), (66, 66, 10))
+    floor = floor_slab(70)
+    refiner = _Counting(_random_refiner())
+    scene0 = scene_of([floor, (near, TABLE, None), (far, TABLE, None)], cfg)
+    p0 = publish(empty_published(cfg), scene0, 0, scene0.keys, refiner)
+    assert torch.equal(p0.scene.semantic, finished_scene(scene0, refiner.inner).semantic)
+    assert len(set(p0.scene.semantic.tolist())) > 2  # the refiner's classes do vary
+    assert refiner.calls == [scene0.num_voxels]
+    # A fragment relabels the near box: the voxels within the features' reach of it are
+    # refined again, the far box keeps its classes, and the scene is what one refinement
+    # of the whole of it gives.
+    scene1 = scene_of([floor, (near, SOFA, None), (far, TABLE, None)], cfg)
+    p1 = publish(p0, scene1, 1, encode_coords(near), refiner)
+    assert torch.equal(p1.scene.semantic, finished_scene(scene1, refiner.inner).semantic)
     reach_xy, reach_z = refiner.config.context_voxels
-    assert (reach_xy, reach_z) == (8, 18)
-    # The fragment touched the near box: the far one has settled and is refined.
-    p0 = publish(empty_published(cfg), scene, 0, encode_coords(near), refiner)
-    cls = dict(zip(p0.scene.keys.tolist(), p0.scene.semantic.tolist()))
-    assert {cls[int(k)] for k in encode_coords(far)} == {CHAIR}
-    assert {cls[int(k)] for k in encode_coords(near)} == {TABLE}
-    assert p0.refined_keys.tolist() == sorted(encode_coords(far).tolist())
-    assert set(p0.refined_from.tolist()) == {TABLE}
-    # The end: every voxel is refined, as one pass over the finished scene does.
-    p1 = publish(p0, scene, 1, None, refiner, finish=True)
-    assert set(p1.scene.semantic.tolist()) == {CHAIR}
-    assert torch.equal(p1.scene.semantic, finished_scene(scene, refiner).semantic)
-    # A voxel whose voted class changed since it was refined is refined again once it
-    # has settled (the far box), and shows its voted class until then (the near one).
-    moved = dataclasses.replace(scene, semantic=torch.full_like(scene.semantic, SOFA))
-    p2 = publish(p0, moved, 1, encode_coords(near), refiner)
-    far_rows = torch.isin(p2.refined_keys, encode_coords(far))
-    assert int(far_rows.sum()) == len(far) and set(p2.refined_from[far_rows].tolist()) == {SOFA}
-    assert not bool(torch.isin(p2.refined_keys, encode_coords(near)).any())
-    cls = dict(zip(p2.scene.keys.tolist(), p2.scene.semantic.tolist()))
-    assert {cls[int(k)] for k in encode_coords(near)} == {SOFA}
-    assert {cls[int(k)] for k in encode_coords(far)} == {CHAIR}
+    c = scene1.coords()
+    within = ((c >= torch.tensor([-reach_xy, -reach_xy, 4 - reach_z])) &
+              (c <= torch.tensor([5 + reach_xy, 5 + reach_xy, 9 + reach_z]))).all(1)
+    assert refiner.calls[1] == int(within.sum()) < scene1.num_voxels
+    # Published again unchanged: nothing to refine.
+    p2 = publish(p1, scene1, 2, None, refiner)
+    assert len(refiner.calls) == 2 and torch.equal(p2.scene.semantic, p1.scene.semantic)
+    # The scene grows along x: the distance-to-edge feature moves for the voxels near the
+    # old and new edges, which are refined again; still equal to one whole refinement.
+    wall = box((90, 0, 0), (91, 10, 20))
+    scene3 = scene_of([floor, (near, SOFA, None), (far, TABLE, None), (wall, TABLE, None)],
+                      cfg)
+    p3 = publish(p2, scene3, 3, encode_coords(wall), refiner)
+    assert torch.equal(p3.scene.semantic, finished_scene(scene3, refiner.inner).semantic)
+    assert int(p3.xy_bounds[1, 0]) == 90
 
 
 def test_relabelled_keys_are_the_new_voxels_and_those_whose_labels_changed():

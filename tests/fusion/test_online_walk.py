@@ -62,9 +62,6 @@ def test_objects_keep_their_id_over_the_walk(tmp_path):
         published = publish(published, scene, pred.index, pred.touched_keys, net.refiner)
         for obj, gid in _object_ids(gt, voxel_keys, published).items():
             history.setdefault(obj, []).append(gid)
-    final = publish(published, scene, len(windows) - 1, None, net.refiner, finish=True)
-    for obj, gid in _object_ids(gt, voxel_keys, final).items():
-        history.setdefault(obj, []).append(gid)
     changes = [sum(a != b for a, b in pairwise(h)) for h in history.values() if len(h) >= 2]
     # The demo room: 4 fragments, 7 objects seen in two or more of them, no id change
     # (2026-12-23); over the 5 test rooms 0.21 changes per object.

@@ -302,3 +302,37 @@ def test_join_init_refiner_ships_the_mean_of_init_and_the_new_refiner(
         _cfg(data, tmp_path, init, refiner=dataclasses.replace(REFINER, members=2))
     with pytest.raises(ValueError, match="join_init_refiner needs fresh_refiner"):
         _cfg(data, tmp_path, init, join_init_refiner=True)
+
+
+def test_distill_learns_the_init_refiners_classes_in_a_smaller_refiner(
+        data, init, cache, tmp_path):
+    from eprecon.model.checkpoint import CheckpointError
+
+    for name in ("first", "joined", "student", "none"):
+        _with_cache(tmp_path / name, cache)
+    trained = train_refiner(_cfg(data, tmp_path / "first", init, val_every=0, seed=3)).final
+    teacher_run = train_refiner(_cfg(data, tmp_path / "joined", trained, val_every=0,
+                                     seed=4, fresh_refiner=True, join_init_refiner=True))
+    run = train_refiner(_cfg(data, tmp_path / "student", teacher_run.final, distill=True,
+                             refiner_hidden=8, max_steps=60, lr=1e-2, val_every=60,
+                             log_every=10))
+    student = load_checkpoint(run.final)[0]
+    teacher = load_checkpoint(teacher_run.final)[0]
+    assert student.refiner.config.members == 1 and student.refiner.config.hidden == 8
+    assert teacher.refiner.config.members == 2
+    with open(tmp_path / "student" / "train.csv") as f:
+        losses = [float(r["loss"]) for r in csv.DictReader(f)]
+    assert losses[-1] < 0.7 * losses[0]  # the KL divergence to the teacher falls
+    with open(tmp_path / "student" / "val.csv") as f:
+        row = list(csv.DictReader(f))[-1]
+    assert 0.0 <= float(row["agreement"]) <= 1.0 and "miou_teacher" in row
+    # The rest of the network is the teacher's.
+    sa, sb = student.state_dict(), teacher.state_dict()
+    rest = [k for k in sa if not k.startswith("refiner.")]
+    assert rest and all(torch.equal(sa[k], sb[k]) for k in rest)
+    with pytest.raises(CheckpointError, match="distill"):
+        train_refiner(_cfg(data, tmp_path / "none", init, distill=True))
+    with pytest.raises(ValueError, match="not to join"):
+        _cfg(data, tmp_path, init, distill=True, fresh_refiner=True, join_init_refiner=True)
+    with pytest.raises(ValueError, match="refiner_hidden"):
+        _cfg(data, tmp_path, init, refiner_hidden=0)
