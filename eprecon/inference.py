@@ -131,15 +131,13 @@ class InferenceConfig:
 
 @dataclass
 class FragmentPrediction:
-    """One fragment through the network and into the scene (`touched_keys`: (T,) int64
-    the scene voxels its fuse set or removed)."""
+    """One fragment through the network and into the scene."""
 
     index: int
     fbv: VoxelGrid
     frame_indices: list[int]
     output: NetworkOutput
     result: FragmentResult
-    touched_keys: torch.Tensor
 
 
 @dataclass
@@ -323,8 +321,7 @@ def iter_fragments(net: EPRecon, windows: Iterable[Sequence[View]],
         out, state = predict_fragment(net, inp, state, config.bf16)
         result = fragment_result(out, fbv, index)
         scene, delta = fuse(scene, result)
-        yield FragmentPrediction(index, fbv, [v.index for v in window], out, result,
-                                 delta.changed_keys), scene
+        yield FragmentPrediction(index, fbv, [v.index for v in window], out, result), scene
 
 
 def reconstruct_sequence(net: EPRecon, views: Sequence[View],
@@ -341,7 +338,7 @@ def reconstruct_sequence(net: EPRecon, views: Sequence[View],
         scene, n = fused, n + 1
         # As the runtime does: published after every fragment, so that the instance ids
         # are the ones a viewer saw.
-        published = publish(published, scene, pred.index, pred.touched_keys, net.refiner)
+        published = publish(published, scene, pred.index, net.refiner)
     scene = published.scene
     mesh = extract_scene_mesh(scene)
     keyframes = [v.index for w in windows for v in w]

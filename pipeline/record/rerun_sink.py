@@ -32,7 +32,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from eprecon.data.labels import CEILING_ID, SCANNET20, class_colors
+from eprecon.data.labels import CEILING_ID, SCANNET20, class_colors, nyu40_name
 from eprecon.geometry.mesh import Mesh
 from eprecon.geometry.volume import VoxelGrid
 from pipeline.messages import FrameMsg
@@ -99,6 +99,18 @@ def label_colors(labels: np.ndarray) -> np.ndarray:
     for i, c in class_colors().items():
         lut[i] = c
     return lut[np.asarray(labels, dtype=np.int64).clip(0, 65535)]
+
+
+def instance_colors(ids: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 colours of (N,) instance ids: each id its own, the same in every
+    fragment (hues spaced by the golden ratio, so that consecutive ids differ)."""
+    i = np.asarray(ids, dtype=np.int64).reshape(-1)
+    if i.size == 0:
+        return np.zeros((0, 3), dtype=np.uint8)
+    hue = (i * 0.618033988749895) % 1.0
+    hsv = np.stack([hue * 180.0, np.full_like(hue, 200.0), np.full_like(hue, 230.0)], 1)
+    rgb = cv2.cvtColor(hsv.astype(np.uint8).reshape(-1, 1, 3), cv2.COLOR_HSV2RGB)
+    return rgb.reshape(-1, 3)
 
 
 def value_colors(values: np.ndarray) -> np.ndarray:
@@ -292,18 +304,36 @@ class RerunSink:
                   class_ids: np.ndarray | None = None, instance_ids: np.ndarray | None = None,
                   frame: int | None = None) -> None:
         """Instance boxes: (N, 3) centres and half sizes, world metres; optional (N,)
-        NYU40 class ids and instance ids (used as labels)."""
+        NYU40 class ids and instance ids. With ids, each box is labelled "#id class" and
+        coloured by its id (`instance_colors`: one colour for the instance's whole life),
+        else by its class."""
         c = np.asarray(centers, dtype=np.float32).reshape(-1, 3)
         h = np.asarray(half_sizes, dtype=np.float32).reshape(-1, 3)
-        labels = None
+        labels = colors = None
+        cls = None if class_ids is None else np.asarray(class_ids, dtype=np.int64).reshape(-1)
         if instance_ids is not None:
-            labels = [f"#{int(i)}" for i in np.asarray(instance_ids).reshape(-1)]
+            ids = np.asarray(instance_ids, dtype=np.int64).reshape(-1)
+            names = [nyu40_name(int(k)) for k in cls] if cls is not None else [""] * len(ids)
+            labels = [f"#{int(i)} {n}".rstrip() for i, n in zip(ids, names)]
+            colors = instance_colors(ids)
         with self._lock:
             self._set_time(frame=frame, fragment=fragment)
             self.stream.log(paths.BOXES, rr.Boxes3D(
-                centers=c, half_sizes=h, labels=labels,
-                class_ids=None if class_ids is None
-                else np.asarray(class_ids, dtype=np.uint16).reshape(-1)))
+                centers=c, half_sizes=h, labels=labels, colors=colors,
+                class_ids=None if cls is None else cls.astype(np.uint16)))
+
+    def log_id_changes(self, fragment: int, merged: list[tuple[int, int]],
+                       split: list[tuple[int, int]], frame: int | None = None) -> None:
+        """One text line of the instance ids a fragment merged ((from, into) pairs) and
+        split ((from, new id) pairs); nothing when it did neither."""
+        if not merged and not split:
+            return
+        parts = [f"#{a} merged into #{b}" for a, b in merged] + \
+            [f"#{b} split from #{a}" for a, b in split]
+        with self._lock:
+            self._set_time(frame=frame, fragment=fragment)
+            self.stream.log(paths.ID_CHANGES, rr.TextLog(
+                f"fragment {fragment}: " + "; ".join(parts), level="INFO"))
 
     # -- timings and summaries
 

@@ -110,6 +110,13 @@ class Recorder:
             self.mcap.log_boxes(fragment, centers, half_sizes, class_ids,
                                 timestamp_s=timestamp_s)
 
+    def log_id_changes(self, fragment: int, merged: list[tuple[int, int]],
+                       split: list[tuple[int, int]], *, frame: int | None = None) -> None:
+        # Rerun only: the MCAP has them as exact tensors (the fusion stage's
+        # `id_changes/*`).
+        if self.rerun is not None:
+            self.rerun.log_id_changes(fragment, merged, split, frame=frame)
+
     def log_latency(self, stage: str, ms: float, *, frame: int | None = None,
                     fragment: int | None = None, what: str = "process_ms") -> None:
         # Timings go to Rerun only: the MCAP holds what is needed to re-run, and wall

@@ -185,8 +185,7 @@ class FusionStage(Stage):
             raise TypeError(f"the fusion stage takes PanopticMsg, got {type(msg).__name__}")
         self.scene, delta = fuse(self.scene, msg.payload.result())
         prev = self.published
-        self.published = publish(prev, self.scene, msg.fragment, delta.changed_keys,
-                                 self.refiner)
+        self.published = publish(prev, self.scene, msg.fragment, self.refiner)
         relabelled = block_of_keys(relabelled_keys(prev.scene, self.published.scene),
                                    self.config.block_voxels)
         dirty = torch.unique(torch.cat([delta.dirty_blocks, relabelled]), dim=0)
@@ -195,9 +194,13 @@ class FusionStage(Stage):
         self._final = None
         frame = int(msg.window.frames[-1].index) if msg.window is not None else msg.fragment
         self._last = (msg.fragment, frame, msg.timestamp_s)
-        if self.recorder is not None and self.recorder.enabled and \
-                self.fragments % self.log_mesh_every == 0:
-            self._log(scene_mesh(self.mesh_cache))
+        if self.recorder is not None and self.recorder.enabled:
+            ch = self.published.changes
+            self.recorder.log_id_changes(
+                msg.fragment, list(zip(ch.merged_from.tolist(), ch.merged_into.tolist())),
+                list(zip(ch.split_from.tolist(), ch.split_into.tolist())), frame=frame)
+            if self.fragments % self.log_mesh_every == 0:
+                self._log(scene_mesh(self.mesh_cache))
         return [SceneUpdateMsg(msg.fragment, msg.timestamp_s,
                                ScenePayload(self.scene, delta, self.mesh_cache.num_faces,
                                             self.published),

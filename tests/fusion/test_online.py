@@ -125,30 +125,41 @@ def test_each_published_scene_has_the_classes_one_refinement_of_the_whole_scene_
     floor = floor_slab(70)
     refiner = _Counting(_random_refiner())
     scene0 = scene_of([floor, (near, TABLE, None), (far, TABLE, None)], cfg)
-    p0 = publish(empty_published(cfg), scene0, 0, scene0.keys, refiner)
+    p0 = publish(empty_published(cfg), scene0, 0, refiner)
     assert torch.equal(p0.scene.semantic, finished_scene(scene0, refiner.inner).semantic)
     assert len(set(p0.scene.semantic.tolist())) > 2  # the refiner's classes do vary
     assert refiner.calls == [scene0.num_voxels]
-    # A fragment relabels the near box: the voxels within the features' reach of it are
-    # refined again, the far box keeps its classes, and the scene is what one refinement
-    # of the whole of it gives.
+    # A fragment relabels the near box: the voxels whose cell lies within the class
+    # counts' reach of its cells are refined again, the far box keeps its classes, and
+    # the scene is what one refinement of the whole of it gives.
     scene1 = scene_of([floor, (near, SOFA, None), (far, TABLE, None)], cfg)
-    p1 = publish(p0, scene1, 1, encode_coords(near), refiner)
+    p1 = publish(p0, scene1, 1, refiner)
     assert torch.equal(p1.scene.semantic, finished_scene(scene1, refiner.inner).semantic)
-    reach_xy, reach_z = refiner.config.context_voxels
-    c = scene1.coords()
-    within = ((c >= torch.tensor([-reach_xy, -reach_xy, 4 - reach_z])) &
-              (c <= torch.tensor([5 + reach_xy, 5 + reach_xy, 9 + reach_z]))).all(1)
+    rxy, rz = refiner.config.context_cells
+    reach = torch.tensor([rxy, rxy, rz])
+    cv = refiner.config.cell_voxels
+    cells, near_cells = scene1.coords() // cv, near // cv
+    within = ((cells >= near_cells.min(0).values - reach) &
+              (cells <= near_cells.max(0).values + reach)).all(1)
     assert refiner.calls[1] == int(within.sum()) < scene1.num_voxels
+    # A TSDF change refines the voxel and its six neighbours (the normal) only.
+    tsdf = scene1.tsdf.clone()
+    k = int(torch.nonzero(torch.isin(scene1.keys, encode_coords(far))).squeeze(1)[13])
+    tsdf[k] += 0.25
+    moved = dataclasses.replace(scene1, tsdf=tsdf)
+    pm = publish(p1, moved, 2, refiner)
+    assert torch.equal(pm.scene.semantic, finished_scene(moved, refiner.inner).semantic)
+    assert 1 < refiner.calls[2] <= 7
+    refiner.calls.pop()
     # Published again unchanged: nothing to refine.
-    p2 = publish(p1, scene1, 2, None, refiner)
+    p2 = publish(p1, scene1, 2, refiner)
     assert len(refiner.calls) == 2 and torch.equal(p2.scene.semantic, p1.scene.semantic)
     # The scene grows along x: the distance-to-edge feature moves for the voxels near the
     # old and new edges, which are refined again; still equal to one whole refinement.
     wall = box((90, 0, 0), (91, 10, 20))
     scene3 = scene_of([floor, (near, SOFA, None), (far, TABLE, None), (wall, TABLE, None)],
                       cfg)
-    p3 = publish(p2, scene3, 3, encode_coords(wall), refiner)
+    p3 = publish(p2, scene3, 3, refiner)
     assert torch.equal(p3.scene.semantic, finished_scene(scene3, refiner.inner).semantic)
     assert int(p3.xy_bounds[1, 0]) == 90
 

@@ -59,7 +59,7 @@ def test_objects_keep_their_id_over_the_walk(tmp_path):
     published = empty_published(config.scene)
     history: dict[int, list[int]] = {}
     for pred, scene in iter_fragments(net, windows, config):
-        published = publish(published, scene, pred.index, pred.touched_keys, net.refiner)
+        published = publish(published, scene, pred.index, net.refiner)
         for obj, gid in _object_ids(gt, voxel_keys, published).items():
             history.setdefault(obj, []).append(gid)
     changes = [sum(a != b for a, b in pairwise(h)) for h in history.values() if len(h) >= 2]

@@ -196,3 +196,26 @@ def test_join_refiners_bad_input():
     with pytest.raises(ValueError, match="single refiner"):
         SceneRefiner(RefinerConfig(hidden=8, members=2)).set_normalisation(
             torch.randn(4, RefinerConfig().num_features))
+
+
+def test_classes_equal_the_forward_pass_for_a_single_refiner_and_an_ensemble():
+    from eprecon.model.refiner import join_refiners
+
+    torch.manual_seed(1)
+    cfg = RefinerConfig(hidden=12)
+    nets = [SceneRefiner(cfg) for _ in range(3)]
+    for n in nets:
+        with torch.no_grad():
+            n.feature_mean.normal_()
+            n.feature_std.uniform_(0.5, 2.0)
+    ensemble = join_refiners(nets)
+    x = torch.randn(9000, cfg.num_features) * 3  # more than one batch of 4096
+    ids = torch.tensor(SCANNET20_IDS)
+    for r in (nets[0].eval(), ensemble.eval()):
+        want = ids[r(x).argmax(1)]
+        assert torch.equal(r.classes(x), want)
+        assert r.classes(x[:0]).shape == (0,)
+    with pytest.raises(ValueError, match="features must be"):
+        ensemble.classes(x[:, :5])
+    # Dropout plays no part, whatever the mode.
+    assert torch.equal(ensemble.train().classes(x), ensemble.eval().classes(x))

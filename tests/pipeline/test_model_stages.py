@@ -225,6 +225,7 @@ class _Log:
         self.voxels: dict[str, list] = {}
         self.meshes: list = []
         self.boxes: list = []
+        self.id_changes: list = []
 
     def log_voxels(self, fragment, name, coords_world, values=None, class_ids=None, **kw):
         self.voxels.setdefault(name, []).append((fragment, coords_world, values, class_ids))
@@ -235,6 +236,9 @@ class _Log:
     def log_boxes(self, fragment, centers, half_sizes, class_ids=None, instance_ids=None,
                   **kw):
         self.boxes.append((fragment, centers, half_sizes, class_ids, instance_ids))
+
+    def log_id_changes(self, fragment, merged, split, **kw):
+        self.id_changes.append((fragment, merged, split))
 
     def flush(self) -> None:
         pass
@@ -249,6 +253,9 @@ def test_voxels_mesh_and_boxes_are_logged_in_world_coordinates(net, windows):
         for s in stages:
             msgs = [o for m in msgs for o in s.process(m)]
     stages[-1].finish()
+    # Every fragment's instance id changes go to the recorder (merged / split pairs).
+    assert [e[0] for e in log.id_changes] == [0, 1]
+    assert all(isinstance(e[1], list) and isinstance(e[2], list) for e in log.id_changes)
     assert set(log.voxels) == {"depth_prior", "tsdf_16cm", "tsdf_8cm", "tsdf_4cm", "panoptic",
                                "panoptic_instance", "depth_cue", "semantic_cue"}
     # The semantic cue's points: the depth cue's, with a benchmark class each.

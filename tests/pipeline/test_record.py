@@ -233,13 +233,15 @@ def test_rrd_is_written_and_readable(tmp_path):
     sink.log_mesh(mesh, 0, frame=2)
     sink.log_mesh(Mesh.empty(), 1)
     sink.log_boxes(0, np.zeros((2, 3)), np.ones((2, 3)), class_ids=[5, 7], instance_ids=[1, 2])
+    sink.log_id_changes(0, [], [])  # nothing changed: nothing logged
+    sink.log_id_changes(1, [(3, 1)], [(1, 4)])
     sink.log_latency("recon", 250.0, fragment=0)
     sink.log_summary("pose", {"scale_from": "camera height"})
     sink.close()
     sink.close()  # idempotent
     text = _rrd_summary(tmp_path / "r.rrd")
     for entity in (paths.CAMERA, paths.CAMERA_IMAGE, paths.CAMERA_PATH, paths.FBV,
-                   paths.MESH, paths.BOXES,
+                   paths.MESH, paths.BOXES, paths.ID_CHANGES,
                    paths.voxel_entity("occupancy"), paths.perf_entity("pose"),
                    paths.perf_entity("recon"), paths.summary_entity("pose")):
         assert f"/{entity} " in text, entity
@@ -558,3 +560,13 @@ def test_a_damaged_chunk_is_a_corrupt_recording_not_a_short_one(tmp_path, damage
     bad.write_bytes(bytes(data))
     with pytest.raises(DataError, match="corrupt recording"):
         read_tensors(bad)
+
+
+def test_instance_colours_are_one_per_id_and_the_same_every_time():
+    from pipeline.record.rerun_sink import instance_colors
+
+    a = instance_colors(np.array([1, 2, 3, 7]))
+    assert a.shape == (4, 3) and a.dtype == np.uint8
+    assert len({tuple(c) for c in a.tolist()}) == 4  # consecutive ids differ
+    assert np.array_equal(instance_colors(np.array([7, 1])), a[[3, 0]])
+    assert instance_colors(np.zeros(0, np.int64)).shape == (0, 3)
