@@ -320,7 +320,7 @@ def iter_fragments(net: EPRecon, windows: Iterable[Sequence[View]],
                              config.measured_depth)
         out, state = predict_fragment(net, inp, state, config.bf16)
         result = fragment_result(out, fbv, index)
-        scene, delta = fuse(scene, result)
+        scene, _ = fuse(scene, result)
         yield FragmentPrediction(index, fbv, [v.index for v in window], out, result), scene
 
 
