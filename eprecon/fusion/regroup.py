@@ -1,12 +1,13 @@
-"""The scene's instances regrouped at the end of a sequence: connected components of its
-thing voxels (beyond the paper).
+"""The scene's instances regrouped from the fused scene: connected components of its
+thing voxels (beyond the paper; run whenever the scene is published,
+`eprecon.fusion.online`).
 
 The paper builds instances fragment by fragment: each fragment's mask queries give
 fragment-local instances, merged into the scene's by same-class voxel IoU
 (`eprecon.fusion.scene`). With the shipped network that yields no usable object (measured
 on 6 validation rooms: AP50 0.00; the queries were trained on the early, poor geometry,
 and a fragment sees only part of an object). The fused scene, though, holds every object
-whole. So when the sequence ends, the scene's thing voxels (a class that is
+whole. So the published scene's thing voxels (a class that is
 not wall or floor) are split into connected components (6-connected by default),
 whatever their classes; each component of at least `min_voxels` voxels becomes one
 instance and takes the most common class of its voxels. The voxels keep their own

@@ -4,7 +4,7 @@
 
 A TSDF grows from inside a surface (negative) to the free space in front of it
 (positive), so its gradient is the surface's outward normal: +z on a floor seen from
-above. Used by the end-of-sequence floor rule (`eprecon.fusion.regroup`).
+above. Used by the published scene's floor rule (`eprecon.fusion.regroup`).
 """
 
 from __future__ import annotations

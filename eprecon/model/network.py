@@ -98,8 +98,8 @@ class ModelConfig:
             stage on 2D targets (`eprecon train --stage mono`) and is frozen in the
             others.
         refiner: the scene refiner (`eprecon.model.refiner`, beyond the paper), or None:
-            the fused scene's voxel classes predicted again from their context when a
-            sequence ends (`eprecon.fusion.regroup.finished_scene`). Trained last, on the
+            the fused scene's voxel classes predicted again from their context whenever
+            the scene is published (`eprecon.fusion.online.publish`). Trained last, on the
             scenes this network reconstructs (`eprecon train --stage refiner`); no other
             stage trains it.
 

@@ -1,5 +1,5 @@
-"""The scene's voxel classes refined from their context when a sequence ends (beyond the
-paper).
+"""The scene's voxel classes refined from their context in the fused scene (beyond the
+paper; run whenever the scene is published, `eprecon.fusion.online`).
 
 Each fragment labels its voxels from what its 9 views saw (the semantic cue); nothing
 there knows that a wall runs up from the floor, that a bed's top is 0.5 m high with

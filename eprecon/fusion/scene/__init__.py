@@ -21,8 +21,8 @@ history); voxels it predicts occupied but leaves unlabelled get class 0 and inst
 Beside them the scene sums, per voxel, the class probabilities (softmax of the voxel
 semantic head, `PanopticOutput.semantic_logits`) of every fragment that predicted it
 occupied and labelled it (`SceneState.class_votes`; beyond the paper): each fragment sees
-a voxel from other views, and at the end of a sequence the summed evidence gives its
-class (`SceneConfig.vote_classes`, `eprecon.fusion.regroup.vote_classes`).
+a voxel from other views, and the published scene takes its class from the summed
+evidence (`SceneConfig.vote_classes`, `eprecon.fusion.regroup.vote_classes`).
 
 Instances (the paper's rule: same class and voxel IoU > 0.05). For each fragment-local thing
 instance A, the scene's instances it overlaps are found by looking A's voxel keys up in the

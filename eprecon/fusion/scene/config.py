@@ -54,7 +54,7 @@ class SceneConfig:
             (0: probability 0.5).
         block_voxels: edge of the mesh blocks, voxels, >= 4 (see `eprecon.fusion.mesh`).
         stuff_ids: NYU40 ids that never become instances (wall, floor).
-        regroup_min_voxels: at the end of a sequence the instances are rebuilt from the
+        regroup_min_voxels: when the scene is published, the instances are rebuilt from the
             connected components of the scene's thing voxels of at least this many
             voxels (`eprecon.fusion.regroup`; beyond the paper); 0: the fragment-wise
             instances stay (the paper). None (default; `resolved`):
@@ -83,29 +83,29 @@ class SceneConfig:
             14.0 -> 7.8 (noisy classes break objects into pieces); with refined classes
             AP50 0.151 -> 0.297 and PQ 15.5 -> 14.6 (touching objects of different
             classes no longer join).
-        floor_band_voxels: at the end of a sequence voxels within this many voxels of
+        floor_band_voxels: when the scene is published, voxels within this many voxels of
             the floor's height whose surface faces up become floor, and floor labels well
             above it are replaced (`eprecon.fusion.regroup.floor_by_height`); 0: off.
             Needs +z up: callers set 0 when the poses' up axis is unknown.
-        refine_classes: at the end of a sequence, before the floor rule, the voxels'
+        refine_classes: when the scene is published, before the floor rule, the voxels'
             classes are predicted again from their context by the model's scene refiner
             when it has one (`eprecon.fusion.regroup.refine_classes`; beyond the paper).
             Needs +z up (heights above the floor): callers set False when the poses' up
             axis is unknown.
-        vote_classes: at the end of a sequence, first of all, each voxel takes the class
+        vote_classes: when the scene is published, first of all, each voxel takes the class
             of its summed class probabilities (`SceneState.class_votes`) instead of the
             newest fragment's (`eprecon.fusion.regroup.vote_classes`; voxels no fragment
             gave probabilities keep theirs). Measured on 6 validation rooms (2026-12-18):
             voxel mIoU of the cue network's classes 20.1 (newest fragment) -> 21.5; with
             the shipped refiner after them, benchmark mIoU 25.8 -> 26.7, AP50 0.297 ->
             0.294, PQ 16.3 -> 16.0.
-        island_max_voxels: at the end of a sequence, after the floor rule, 6-connected
+        island_max_voxels: when the scene is published, after the floor rule, 6-connected
             islands of one class smaller than this (voxels) take the class of the voxels
             around them (`eprecon.fusion.regroup.absorb_islands`); 0: off.
 
     The three `regroup_*` fields may be None for "depends": on each other and on
-    whether the scene's classes were refined, which only a sequence's end knows;
-    `resolved(refined)` spells them out, and the end of a sequence reads that.
+    whether the scene's classes were refined, which only publishing knows;
+    `resolved(refined)` spells them out, and publishing reads that.
     """
 
     voxel_size_m: float = 0.04
