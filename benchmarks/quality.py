@@ -19,8 +19,13 @@ label protocol of `eprecon eval` (`--protocols`, default `seen` and `benchmark`)
   logits zeroed, so each voxel's classes are the views' (the cue's) alone. With
   `no_semantic_cue` it splits the classes into what the voxel features and what the
   images give, at inference, with the same weights (Table V retrains instead);
-- `no_component_instances`: for a model that groups unclaimed thing voxels into
-  instances, the query instances only (the paper's);
+- `query_instances`: the paper's instances: each fragment's mask-transformer query
+  instances, fused across fragments by the paper's rule (same class, voxel IoU > 0.05),
+  instead of the published scene's connected components (`SceneConfig.regroup_min_voxels`
+  0);
+- `query_and_fragment_components`: as `query_instances`, with each fragment's thing
+  voxels that no query claims grouped into instances by connected components of one
+  class (`PanopticConfig.component_min_voxels` 1000) before the fusion;
 - `no_refiner`: for a model with a scene refiner, the scene's classes as the fragments
   gave them (and, as `SceneConfig.regroup_by_class` then says, instances from thing
   voxels of any class);
@@ -92,7 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     # The class votes sum the voxel head's probabilities whatever a fragment's classes
     # came from, so the queries' classes reach the scene only without them.
     scene_overrides = {"newest_classes": {"vote_classes": False},
-                       "classes_from_queries": {"vote_classes": False}}
+                       "classes_from_queries": {"vote_classes": False},
+                       "query_instances": {"regroup_min_voxels": 0},
+                       "query_and_fragment_components": {"regroup_min_voxels": 0}}
     if args.ablations:
         variants.update(ablation_variants(net))
     if args.only:
@@ -174,9 +181,11 @@ def ablation_variants(net):
     if net.config.refiner is not None:
         variants["no_refiner"] = variant(dataclasses.replace(net.config, refiner=None))
     variants["newest_classes"] = net
-    if pan.component_min_voxels > 0 and pan.semantic_from == "voxels":
-        variants["no_component_instances"] = variant(dataclasses.replace(
-            net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))
+    variants["query_instances"] = variant(dataclasses.replace(
+        net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))
+    if pan.semantic_from == "voxels":
+        variants["query_and_fragment_components"] = variant(dataclasses.replace(
+            net.config, panoptic=dataclasses.replace(pan, component_min_voxels=1000)))
     return variants
 
 

@@ -18,6 +18,8 @@ The versions:
 2. Every field of every part present, as `ModelConfig.to_json` writes it, before the
    cue network could take another encoder (`MonoConfig.encoder`: MnasNet then).
 3. As 2, with `MonoConfig.encoder`.
+4. As 3, with `PanopticConfig.run_queries` (a head could skip its queries; every
+   earlier one ran them).
 
 The weights' keys have not changed between versions, so no step touches them.
 Fitting the weights of one configuration to another (a model without the depth cue
@@ -38,7 +40,7 @@ from typing import Any
 
 __all__ = ["CONFIG_VERSION", "migrate"]
 
-CONFIG_VERSION = 3
+CONFIG_VERSION = 4
 
 # Fields added while version 1 was current, with the value their absence means.
 # Nested parts: ("mono", "depth") applies only where the file has a mono part.
@@ -120,8 +122,17 @@ def _v2_to_v3(config: dict[str, Any]) -> dict[str, Any]:
     return config
 
 
+def _v3_to_v4(config: dict[str, Any]) -> dict[str, Any]:
+    # The head's queries became optional at inference; every earlier head ran them.
+    panoptic = config.get("panoptic")
+    if isinstance(panoptic, dict):
+        panoptic.setdefault("run_queries", True)
+    return config
+
+
 # Step from version v to v + 1, by v.
-_STEPS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {1: _v1_to_v2, 2: _v2_to_v3}
+_STEPS: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] = {
+    1: _v1_to_v2, 2: _v2_to_v3, 3: _v3_to_v4}
 
 
 def migrate(config: dict[str, Any], version: int) -> dict[str, Any]:

@@ -360,11 +360,20 @@ class EPRecon(nn.Module):
         """One fragment. `stage="depth_prior"` runs the backbone, the depth prior and the
         cues' image heads only (the paper's first training stage, plus the per-view depth
         and classes); "semantic_cue" runs the backbone without autograd and the semantic
-        cue's image head (training that head alone on a trained network); "all" runs
-        everything."""
-        if stage not in ("all", "depth_prior", "semantic_cue"):
-            raise ValueError(f"stage must be 'all', 'depth_prior' or 'semantic_cue', got "
-                             f"{stage!r}")
+        cue's image head (training that head alone on a trained network); "queries" runs
+        everything but the panoptic head without autograd (training its mask-transformer
+        queries alone, `PanopticHead.query_parameters`); "all" runs everything."""
+        if stage not in ("all", "depth_prior", "semantic_cue", "queries"):
+            raise ValueError(f"stage must be 'all', 'depth_prior', 'semantic_cue' or "
+                             f"'queries', got {stage!r}")
+        if stage == "queries":
+            with torch.no_grad():
+                features = self.encode(inp.images)
+                prior = self.prior(inp, features)
+                depth_m, view_sem = self.view_cues(inp.images, features)
+                recon, state = self.reconstruct(inp, features, prior, state, targets, depth_m)
+            panoptic = self.segment(inp, features, recon, view_sem)
+            return NetworkOutput(prior, recon, panoptic, depth_m, view_sem), state
         if stage == "semantic_cue":
             if self.panoptic.view_head is None:
                 raise ValueError("stage 'semantic_cue' needs a model with the semantic cue")

@@ -1,5 +1,6 @@
-"""The fragment stages (EPRecon sec. IV): "depth_prior", "all" and "semantic_cue", run by
-the shared training loop (`eprecon.train.trainer`), resumable, optionally data-parallel.
+"""The fragment stages (EPRecon sec. IV): "depth_prior", "all", "semantic_cue" and
+"queries", run by the shared training loop (`eprecon.train.trainer`), resumable,
+optionally data-parallel.
 
     result = train(TrainConfig(data_dir="data/train", out_dir="runs/prior",
                                stage="depth_prior", max_steps=2000))
@@ -51,7 +52,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from eprecon.config import check_choices
 from eprecon.data.frames import DataError
-from eprecon.model.checkpoint import CheckpointError, load_weights
+from eprecon.model.checkpoint import CheckpointError, load_weights, read_checkpoint
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.types import FragmentInput, LevelTargets, ReconState, SparseState
@@ -71,7 +72,7 @@ log = logging.getLogger(__name__)
 __all__ = ["STAGES", "FragmentStage", "StageName", "TrainConfig", "sample_to", "train",
            "validation_losses"]
 
-StageName = Literal["depth_prior", "all", "semantic_cue"]
+StageName = Literal["depth_prior", "all", "semantic_cue", "queries"]
 STAGES: tuple[str, ...] = typing.get_args(StageName)
 
 # (model, validation dataset, step) -> {metric name: value}; see `train`.
@@ -89,7 +90,9 @@ class TrainConfig:
         stage: "depth_prior" (stage 1), "all" (stage 2), or "semantic_cue" (the semantic
             cue's image head alone, everything else frozen, from `init`: a head trained
             on the features of a finished network; ~1 s a step on 1 thread here,
-            against ~6 s for a stage-2 step on 2).
+            against ~6 s for a stage-2 step on 2), or "queries" (the panoptic head's
+            mask-transformer queries alone, `PanopticHead.query_parameters`, on the voxels
+            and features of a finished network, everything else frozen, from `init`).
         init: weights to start from (stage 2: stage 1's final.safetensors); None: the
             preset's initial values. Ignored when resuming (the run's own checkpoint
             wins).
@@ -213,9 +216,14 @@ class TrainConfig:
             object.__setattr__(self, "image_size", size)
 
     def model_config(self) -> ModelConfig:
-        """The network this run trains: the preset's, with `image_size` and
-        `use_depth_prior` where given (a resumed run's checkpoint must hold the same)."""
-        mcfg = get_preset(self.preset)
+        """The network this run trains: the preset's (stages "semantic_cue" and "queries"
+        with `init`: init's own, the finished network whose one part they train), with
+        `image_size` and `use_depth_prior` where given (a resumed run's checkpoint must
+        hold the same)."""
+        if self.stage in ("semantic_cue", "queries") and self.init is not None:
+            mcfg = read_checkpoint(self.init).config
+        else:
+            mcfg = get_preset(self.preset)
         if self.image_size is not None:
             mcfg = dataclasses.replace(mcfg, image_size=tuple(self.image_size))
         if self.use_depth_prior is not None:
@@ -253,7 +261,7 @@ class TrainConfig:
         freeze = self.freeze_depth_prior
         if freeze is None:
             freeze = {"depth_prior": False, "all": self.init is not None,
-                      "semantic_cue": True}[self.stage]
+                      "semantic_cue": True, "queries": True}[self.stage]
         return dataclasses.replace(
             self, image_size=tuple(model.image_size),
             use_depth_prior=bool(model.use_depth_prior), freeze_depth_prior=freeze,
@@ -374,7 +382,8 @@ class FragmentStage(Stage):
         self.model_config: ModelConfig = mcfg
         # Depth / label images only when the model has a depth / semantic cue to supervise.
         # The cue network's cues are trained in its own stage (`eprecon.train.mono`).
-        depth = mcfg.recon.depth_cue and cfg.stage != "semantic_cue" and not mcfg.mono_depth
+        depth = mcfg.recon.depth_cue and cfg.stage not in ("semantic_cue", "queries") \
+            and not mcfg.mono_depth
         labels = mcfg.panoptic.semantic_cue and not mcfg.mono_semantics
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
                                     cfg.seed, cfg.gt_root, load_depth=depth,
@@ -451,6 +460,12 @@ class FragmentStage(Stage):
                 raise ValueError(f"stage semantic_cue needs a model with the semantic cue; "
                                  f"preset {cfg.preset} has none")
             m.panoptic.view_head.requires_grad_(True)
+            return [part for part in (m.backbone, m.depth_prior, m.recon, m.depth_head)
+                    if part is not None] + mono
+        if cfg.stage == "queries":
+            m.requires_grad_(False)
+            for p in m.panoptic.query_parameters():
+                p.requires_grad_(True)
             return [part for part in (m.backbone, m.depth_prior, m.recon, m.depth_head)
                     if part is not None] + mono
         frozen: list[nn.Module] = list(mono)
@@ -536,7 +551,8 @@ class FragmentStage(Stage):
                 self.state = ReconState()
             sample = sample_to(self.data.load(scene, index, self.epoch), self.device)
             if (sample.view_depth_m is None and self.module.depth_head is not None
-                    and cfg.stage != "semantic_cue" and scene not in self.no_depth_scenes):
+                    and cfg.stage not in ("semantic_cue", "queries")
+                    and scene not in self.no_depth_scenes):
                 self.no_depth_scenes.add(scene)
                 log.warning("%s has no depth images: the depth cue's head gets no loss on "
                             "its fragments", scene)

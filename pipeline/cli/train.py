@@ -27,7 +27,9 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", default="all",
                         help="depth_prior (stage 1), all (stage 2; default), "
                              "semantic_cue (the semantic cue's image head alone, the rest "
-                             "of --init frozen), mono (the cue network alone, on single "
+                             "of --init frozen), queries (the panoptic head's mask-"
+                             "transformer queries alone, the rest of --init frozen), mono "
+                             "(the cue network alone, on single "
                              "views' depth and label images; the rest of --init kept), or "
                              "refiner (the scene refiner alone, on the scenes --init "
                              "reconstructs; the rest of --init kept)")
@@ -106,9 +108,9 @@ def run_train(args: argparse.Namespace) -> int:
         raise UserError(f"--data {data} is not a folder")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
-    if args.stage not in ("depth_prior", "all", "semantic_cue", "mono", "refiner"):
-        raise UserError(f"--stage must be depth_prior, all, semantic_cue, mono or refiner, "
-                        f"got {args.stage!r}")
+    if args.stage not in ("depth_prior", "all", "semantic_cue", "queries", "mono", "refiner"):
+        raise UserError(f"--stage must be depth_prior, all, semantic_cue, queries, mono or "
+                        f"refiner, got {args.stage!r}")
     # A stage's own options given to another stage would be ignored without a word.
     for flag, given, stage in (("--scenes-by", bool(args.scenes_by), "refiner"),
                                ("--fresh-refiner", args.fresh_refiner, "refiner"),
@@ -190,7 +192,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: int | None,
                          scenes: int, thresholds: tuple[float, ...]) -> Callable:
-    """Stages depth_prior, all and semantic_cue (`eprecon.train.fragments`)."""
+    """Stages depth_prior, all, semantic_cue and queries (`eprecon.train.fragments`)."""
     from eprecon.train.fragments import TrainConfig, train
 
     try:

@@ -75,3 +75,16 @@ def test_cue_classes_only_zeroes_the_voxel_head_and_nothing_else():
         EPRecon(dataclasses.replace(net.config, panoptic=dataclasses.replace(
             net.config.panoptic, semantic_cue=False))).eval())
     assert "cue_classes_only" not in plain and "no_semantic_cue" not in plain
+
+
+def test_the_query_instance_variants_change_only_the_component_setting():
+    net = _net(component_min_voxels=0)
+    variants = _quality().ablation_variants(net)
+    q, both = variants["query_instances"], variants["query_and_fragment_components"]
+    assert q.config.panoptic.component_min_voxels == 0
+    assert both.config.panoptic.component_min_voxels == 1000
+    for v in (q, both):
+        assert dataclasses.replace(v.config.panoptic, component_min_voxels=0) == \
+            net.config.panoptic
+        sd = v.state_dict()
+        assert all(torch.equal(sd[k], t) for k, t in net.state_dict().items())

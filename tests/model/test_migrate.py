@@ -42,7 +42,14 @@ def _rewrite(src: Path, dst: Path, metadata: dict[str, str]) -> Path:
     return dst
 
 
-@pytest.mark.parametrize("path", [SHIPPED, GOLDEN], ids=["shipped", "golden"])
+def test_the_shipped_file_is_of_the_current_version_and_skips_the_queries():
+    meta = _metadata(SHIPPED)
+    assert meta[CONFIG_VERSION_KEY] == str(CONFIG_VERSION)
+    config = read_checkpoint(SHIPPED).config
+    assert config.panoptic.run_queries is False and config.panoptic.semantic_from == "voxels"
+
+
+@pytest.mark.parametrize("path", [GOLDEN], ids=["golden"])
 def test_files_of_version_1_load_as_they_did(path):
     meta = _metadata(path)
     assert CONFIG_VERSION_KEY not in meta  # version 1
@@ -118,6 +125,10 @@ def test_version_1_fields_added_later_mean_their_defaults():
     # A current config passes through unchanged.
     now = json.loads(get_preset("cpu").to_json())
     assert migrate(now, CONFIG_VERSION) == now
+    # Version 3 heads ran their queries.
+    v3 = json.loads(json.dumps(now))
+    del v3["panoptic"]["run_queries"]
+    assert ModelConfig.from_dict(migrate(v3, 3), complete=True).panoptic.run_queries is True
 
 
 def test_version_1_fields_removed_later_load_only_with_what_the_code_computes():

@@ -520,3 +520,30 @@ def test_component_instances_known_answer():
     assert inst.numel() == 0 and labels.numel() == 0
     with pytest.raises(ValueError, match="component_min_voxels"):
         PanopticConfig(component_min_voxels=-1)
+
+
+def test_a_head_without_its_queries_gives_the_semantic_heads_classes_and_no_instances():
+    coords, _, _ = scene()
+    cfg = dataclasses.replace(SMALL, semantic_weight=1.0, semantic_from="voxels")
+    with_q = head(cfg).eval()
+    without = head(dataclasses.replace(cfg, run_queries=False)).eval()
+    assert with_q.state_dict().keys() == without.state_dict().keys()
+    without.load_state_dict(with_q.state_dict())
+    with torch.no_grad():
+        a = with_q(fragment_input(), image_features(), recon_output(coords))
+        b = without(fragment_input(), image_features(), recon_output(coords))
+    assert torch.equal(a.semantic_logits, b.semantic_logits)
+    assert torch.equal(b.semantic, _nyu(b.semantic_logits.argmax(1)))
+    assert int(b.instance.abs().sum()) == 0 and b.instance_labels.numel() == 0
+    assert b.class_logits == [] and b.mask_logits == []
+    # Training runs the queries whatever the setting (their loss needs them).
+    out = without.train()(fragment_input(), image_features(), recon_output(coords))
+    assert len(out.class_logits) == cfg.num_blocks + 1
+    with pytest.raises(ValueError, match="run_queries=False needs semantic_from"):
+        dataclasses.replace(SMALL, run_queries=False)
+
+
+def _nyu(train_ids: torch.Tensor) -> torch.Tensor:
+    from eprecon.data.labels import SCANNET20_IDS
+
+    return torch.tensor(SCANNET20_IDS)[train_ids]

@@ -166,6 +166,19 @@ def test_two_stages_freeze_the_depth_prior(data, tmp_path):
     assert all(torch.equal(sd3[k], sd2[k]) for k in sd2 if not k.startswith(view_head))
     assert not all(torch.equal(sd3[k], sd2[k]) for k in sd2 if k.startswith(view_head))
     assert not all(torch.equal(sd2[k], sd1[k]) for k in sd1 if k.startswith("recon."))
+    # The panoptic head's queries alone: nothing else moves, the semantic head included.
+    s4 = train(TrainConfig(str(data), str(tmp_path / "s4"), preset="tiny", stage="queries",
+                           init=str(s2.final), max_steps=2, warmup_steps=1, threads=1,
+                           progress=False))
+    assert "pan_mask" in s4.last_losses and "pan_cls" in s4.last_losses
+    net4 = load_checkpoint(s4.final)[0]
+    sd4 = net4.state_dict()
+    names = {id(p): n for n, p in net4.named_parameters()}
+    query = {names[id(p)] for p in net4.panoptic.query_parameters()}
+    assert query and all(k.startswith("panoptic.") for k in query)
+    assert not any(k.startswith(("panoptic.semantic_head", view_head)) for k in query)
+    assert all(torch.equal(sd4[k], sd2[k]) for k in sd2 if k not in query)
+    assert not all(torch.equal(sd4[k], sd2[k]) for k in query)
     # A stage-1 run folder cannot be resumed as stage 2.
     with pytest.raises(CheckpointError, match="stage"):
         train(TrainConfig(str(data), str(tmp_path / "s1"), preset="tiny", stage="all",

@@ -84,6 +84,11 @@ class PanopticConfig:
             paper: instances from queries only).
         component_by_class: those components are of one class (True), or of all thing
             classes together, each taking its most common class (`component_instances`).
+        run_queries: in eval mode, run the mask-transformer queries (the paper's
+            instances); False: skip them, the voxels' classes from the semantic head alone
+            and no fragment instances (needs semantic_from "voxels"), for a model whose
+            scene takes its instances from connected components
+            (`eprecon.fusion.regroup`). Training always runs them.
     """
 
     num_queries: int = 80
@@ -115,9 +120,13 @@ class PanopticConfig:
     component_min_voxels: int = 0
     semantic_balance: float = 0.0
     component_by_class: bool = True
+    run_queries: bool = True
 
     def __post_init__(self) -> None:
         check_choices(self)
+        if not self.run_queries and self.semantic_from != "voxels":
+            raise ValueError("run_queries=False needs semantic_from='voxels' (the "
+                             "classes must come from somewhere)")
         if not 0.0 <= self.semantic_balance <= 1.0:
             raise ValueError(f"semantic_balance must be in [0, 1], got "
                              f"{self.semantic_balance}")

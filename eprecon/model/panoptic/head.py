@@ -168,12 +168,22 @@ class PanopticHead(nn.Module):
             # that a head trained on images alone (stage 1) labels voxels by itself.
             self.cue_gain = nn.Parameter(torch.ones(()))
         self.decoder_norm = nn.LayerNorm(d)
+        # (the query decoder's parts: `query_parameters`)
         self.class_head = nn.Linear(d, cfg.num_classes + 1)
         self.mask_embed = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True),
                                         nn.Linear(d, d), nn.ReLU(inplace=True),
                                         nn.Linear(d, d))
 
     # -- features -----------------------------------------------------------------------
+    def query_parameters(self) -> list[nn.Parameter]:
+        """The parameters only the mask-transformer queries use (their embeddings, the
+        level embeddings, the decoder blocks, the mask features and the class and mask
+        heads); the per-voxel semantic head and the shared voxel / image feature layers
+        are not among them."""
+        parts = (self.query_feat, self.query_pos, self.blocks, self.mask_features,
+                 self.decoder_norm, self.class_head, self.mask_embed)
+        return [self.level_embed] + [p for part in parts for p in part.parameters()]
+
     def positional_encoding(self, coords: Tensor, grid: VoxelGrid, fbv: VoxelGrid) -> Tensor:
         """(N, D) encoding of (N, 3) voxel indices of `grid` (a level over `fbv`)."""
         origin = torch.tensor(grid.origin_m, dtype=torch.float64, device=coords.device)
@@ -223,8 +233,11 @@ class PanopticHead(nn.Module):
         fine = recon.fine
         occ = torch.nonzero(fine.occupied).squeeze(1)
         coords_f = fine.coords[occ]
+        # Without the queries (eval mode, `run_queries` off) only the fine scale feeds
+        # the semantic head.
+        queries = self.training or cfg.run_queries
         scales: dict[int, _Scale] = {}
-        for s in self.scales:
+        for s in (self.scales if queries else (2,)):
             level = recon.levels[s]
             if s == 2:
                 coords, parent, feats = coords_f, None, fine.feats[occ]
@@ -236,23 +249,28 @@ class PanopticHead(nn.Module):
                 coords, parent = unique_coords(parent_coords(coords_f, factor))
                 feats = gather_level_features(level, coords)
             scales[s] = self._scale(s, coords, parent, feats, level, inp, features)
-        mask_feats = self.mask_features(scales[2].feats)
-
-        x = self.query_feat.weight
-        query_pos = self.query_pos.weight
         class_logits, mask_logits = [], []
-        cls, masks = self._predict(x, mask_feats)
-        class_logits.append(cls)
-        mask_logits.append(masks)
-        for b, block in enumerate(self.blocks):
-            sc = scales[b % 3]
-            allowed = pooled_attention_mask(masks, sc.parent, sc.coords.shape[0],
-                                            cfg.mask_threshold)
-            x = block(x, query_pos, sc.feats + self.level_embed[b % 3], sc.pos, allowed)
+        if queries:
+            mask_feats = self.mask_features(scales[2].feats)
+            x = self.query_feat.weight
+            query_pos = self.query_pos.weight
             cls, masks = self._predict(x, mask_feats)
             class_logits.append(cls)
             mask_logits.append(masks)
-        semantic, instance, labels, scores = panoptic_inference(cls, masks, cfg)
+            for b, block in enumerate(self.blocks):
+                sc = scales[b % 3]
+                allowed = pooled_attention_mask(masks, sc.parent, sc.coords.shape[0],
+                                                cfg.mask_threshold)
+                x = block(x, query_pos, sc.feats + self.level_embed[b % 3], sc.pos, allowed)
+                cls, masks = self._predict(x, mask_feats)
+                class_logits.append(cls)
+                mask_logits.append(masks)
+            semantic, instance, labels, scores = panoptic_inference(cls, masks, cfg)
+        else:
+            n = coords_f.shape[0]
+            semantic = instance = torch.zeros(n, dtype=torch.int64, device=coords_f.device)
+            labels = torch.zeros(0, dtype=torch.int64, device=coords_f.device)
+            scores = torch.zeros(0, device=coords_f.device)
         sem_logits = (self.semantic_head(scales[2].feats) if self.semantic_head is not None
                       else None)
         if sem_logits is not None and self.uses_semantic_cue:
