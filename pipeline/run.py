@@ -628,8 +628,8 @@ def _run(config: RunConfig) -> RunSummary:
             "keyframes_per_s": round(kf / wall_s, 3) if wall_s > 0 else 0.0,
             "peak_rss_mb": round(peak_rss_mb(), 1),
             "stages": stage_percentiles(result.timings),
-            # The stages' end-of-stream work (the last keyframes' plane sweeps and the
-            # final mesh): what the end of the input adds to the run.
+            # The stages' end-of-stream work (the last step of the last keyframes' plane
+            # sweeps, and the final mesh): what the end of the input adds to the run.
             "end_of_input_s": round(sum(t.finish_ms for t in result.timings) / 1000.0, 3),
             "queue_high_water": result.queue_high_water,
             "mesh": {"vertices": scene.mesh.num_vertices, "faces": scene.mesh.num_faces},

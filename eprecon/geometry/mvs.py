@@ -122,9 +122,12 @@ def _check_poses(world_from_cam: np.ndarray, ref: int) -> np.ndarray:
     return poses
 
 
-def _side(poses: np.ndarray, ref: int, step: int, config: MvsConfig) -> tuple[list[int], bool]:
-    """The sources on one side of `ref` (step -1: before, +1: after), and whether more
-    frames on that side could still change them (False: decided)."""
+def _side(poses: np.ndarray, ref: int, step: int, config: MvsConfig
+          ) -> tuple[list[int], list[int], bool]:
+    """The source candidates on one side of `ref` (step -1: before, +1: after): those at
+    least `target_baseline_m` away (nearest first, at most `sources_per_side`), the
+    shorter ones (longest first), and whether more frames on that side could still
+    change them (False: decided)."""
     far: list[int] = []  # baseline >= target_baseline_m, nearest first
     near: list[int] = []  # min_baseline_m <= baseline < target_baseline_m
     j = ref + step
@@ -146,7 +149,11 @@ def _side(poses: np.ndarray, ref: int, step: int, config: MvsConfig) -> tuple[li
         j += step
     # Short baselines only where the long ones run out, the longest of them first.
     near.sort(key=lambda i: -float(np.linalg.norm(poses[i, :3, 3] - poses[ref, :3, 3])))
-    return (far + near)[:config.sources_per_side], pending
+    return far, near, pending
+
+
+def _chosen(far: list[int], near: list[int], config: MvsConfig) -> list[int]:
+    return (far + near)[:config.sources_per_side]
 
 
 def pick_sources(world_from_cam: np.ndarray, ref: int, config: MvsConfig = MvsConfig()
@@ -167,17 +174,33 @@ def pick_sources(world_from_cam: np.ndarray, ref: int, config: MvsConfig = MvsCo
         source indices, those before `ref` first (possibly empty).
     """
     poses = _check_poses(world_from_cam, ref)
-    before, _ = _side(poses, ref, -1, config)
-    after, _ = _side(poses, ref, 1, config)
+    before = _chosen(*_side(poses, ref, -1, config)[:2], config)
+    after = _chosen(*_side(poses, ref, 1, config)[:2], config)
     return sorted(before) + after
 
 
-def sources_pending(world_from_cam: np.ndarray, ref: int, config: MvsConfig = MvsConfig()
-                    ) -> bool:
-    """Whether frames after the last of `world_from_cam` could still add a source for
-    `ref` (`pick_sources`): a stream waits for them before it sweeps `ref`."""
+def decided_sources(world_from_cam: np.ndarray, ref: int, config: MvsConfig = MvsConfig()
+                    ) -> tuple[list[int], bool]:
+    """The sources of `ref` that frames after the last of `world_from_cam` can no longer
+    change, and whether such frames could still add to them.
+
+    The list is a prefix of what `pick_sources` gives on any longer stream (all of it
+    when nothing is pending): a stream sweeps `ref` against each of these as it
+    arrives (`PlaneSweep.add`, in this order) and finishes the sweep once nothing is
+    pending, or at the end of the stream with `pick_sources` of what it has.
+
+    Args:
+        world_from_cam: (N, 4, 4) float poses of the frames so far, in order, metres.
+        ref: index of the reference frame in it.
+    Returns:
+        (source indices in `pick_sources`' order, pending).
+    """
     poses = _check_poses(world_from_cam, ref)
-    return _side(poses, ref, 1, config)[1]
+    before = sorted(_chosen(*_side(poses, ref, -1, config)[:2], config))
+    far, near, pending = _side(poses, ref, 1, config)
+    # While pending, a later frame may still be a long baseline and displace the short
+    # ones; the long ones found so far stay, first.
+    return before + (far if pending else _chosen(far, near, config)), pending
 
 
 def _window_sum(x: Tensor, r: int) -> Tensor:
@@ -201,15 +224,135 @@ def _box(x: Tensor, r: int) -> Tensor:
     return _window_sum(x, r) / count
 
 
+class PlaneSweep:
+    """A fronto-parallel plane sweep of one reference view, its sources added one at a
+    time (`add`), so that a stream sweeps a keyframe against each neighbour as that
+    neighbour arrives and only the last step (`result`) waits for the last source.
+
+    Each plane's depth warps a source onto the reference; the cost is 1 - ZNCC over a
+    (2r+1)^2 window, averaged over the sources that see the pixel, box-filtered, and the
+    best plane wins (refined to sub-plane precision by a parabola through its
+    neighbours' costs). Sources added in the same order give bit-identical results
+    whether added at once or over time.
+
+    Args:
+        ref: (h, w) float grey image in [0, 1] at `config.size`.
+        k_ref: (3, 3) float intrinsics of the reference at that size, pixels.
+        world_from_ref: (4, 4) float pose, metres, OpenCV camera axes.
+    """
+
+    def __init__(self, ref: Tensor, k_ref: Tensor, world_from_ref: Tensor,
+                 config: MvsConfig = MvsConfig()) -> None:
+        if ref.dim() != 2:
+            raise ValueError(f"ref must be (h, w), got {tuple(ref.shape)}")
+        if tuple(k_ref.shape) != (3, 3):
+            raise ValueError(f"k_ref must be (3, 3), got {tuple(k_ref.shape)}")
+        if tuple(world_from_ref.shape) != (4, 4):
+            raise ValueError(f"world_from_ref must be (4, 4), got {tuple(world_from_ref.shape)}")
+        dt = torch.float32
+        self.config = config
+        self.sources = 0
+        h, w = ref.shape
+        self._a = ref.to(dt)[None, None]
+        v, u = torch.meshgrid(torch.arange(h, dtype=dt), torch.arange(w, dtype=dt),
+                              indexing="ij")
+        pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)  # (P, 3)
+        self._rays = pix @ torch.linalg.inv(k_ref.to(dt)).T  # (P, 3), z = 1
+        self._world_from_ref = world_from_ref.to(torch.float64)
+        r = config.ncc_radius
+        self._mu_a = _box(self._a, r)
+        self._sd_a = (_box(self._a * self._a, r) - self._mu_a * self._mu_a
+                      ).clamp_min(1e-6).sqrt()
+        n = config.num_planes
+        self._inv_lo, self._inv_hi = 1.0 / config.max_depth_m, 1.0 / config.min_depth_m
+        self._planes = torch.linspace(self._inv_hi, self._inv_lo, n, dtype=dt)  # inverse depths
+        self._depth = (1.0 / self._planes)[:, None]  # (D, 1): every pixel's hypotheses
+        self._cost_sum = torch.zeros((n, h, w), dtype=dt)
+        self._seen = torch.zeros((n, h, w), dtype=dt)
+
+    def add(self, source: Tensor, k_source: Tensor, world_from_source: Tensor) -> None:
+        """Add one source view's matching cost.
+
+        Args:
+            source: (h, w) float grey image, the reference's size.
+            k_source: (3, 3) float intrinsics at that size, pixels.
+            world_from_source: (4, 4) float pose, metres.
+        """
+        h, w = self._a.shape[-2:]
+        if tuple(source.shape) != (h, w):
+            raise ValueError(f"a source must be ({h}, {w}), got {tuple(source.shape)}")
+        if tuple(k_source.shape) != (3, 3) or tuple(world_from_source.shape) != (4, 4):
+            raise ValueError(f"a source's intrinsics and pose must be (3, 3) and (4, 4), got "
+                             f"{tuple(k_source.shape)} and {tuple(world_from_source.shape)}")
+        dt = torch.float32
+        a = self._a
+        # Source-from-reference: a point x_ref = d * ray maps to R x_ref + t in the
+        # source camera, and projects to pixel (q0 / q2, q1 / q2) with
+        # q = d * (K_s R ray) + K_s t: two products per plane, no matrix product.
+        src_from_ref = torch.linalg.inv(world_from_source.to(torch.float64)[None])[0] @ \
+            self._world_from_ref
+        rot, trans = src_from_ref[:3, :3].to(dt), src_from_ref[:3, 3].to(dt)
+        k_s = k_source.to(dt)
+        a_i, b_i = self._rays @ rot.T @ k_s.T, k_s @ trans
+        sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
+        n, depth = self.config.num_planes, self._depth
+        z = depth * a_i[:, 2] + b_i[2]  # (D, P)
+        zc = z.clamp_min(1e-6)
+        gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
+        gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
+        grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
+        ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
+        b = F.grid_sample(source.to(dt)[None, None].expand(n, 1, h, w), grid,
+                          mode="bilinear", padding_mode="border", align_corners=True)
+        # One box filter over the three window sums ZNCC needs.
+        mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1),
+                                  self.config.ncc_radius).unbind(1)
+        mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
+        sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
+        ncc = (mu_ab - self._mu_a * mu_b) / (self._sd_a * sd_b)
+        c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
+        self._cost_sum += torch.where(ok, c, torch.zeros_like(c))
+        self._seen += ok.to(dt)
+        self.sources += 1
+
+    def result(self) -> tuple[Tensor, Tensor]:
+        """The depth from the sources added so far (at least one).
+
+        Returns:
+            depth_m: (h, w) float32 z-depth, metres; 0 where unknown (no source sees the
+            pixel, or its best cost is above `config.max_cost`).
+            cost: (h, w) float32 best cost (2 where no source sees the pixel).
+        """
+        if self.sources < 1:
+            raise ValueError("the plane sweep needs at least one source view")
+        config, seen, planes = self.config, self._seen, self._planes
+        n = config.num_planes
+        cost = torch.where(seen > 0, self._cost_sum / seen.clamp_min(1.0),
+                           torch.full_like(self._cost_sum, 2.0))
+        if config.aggregate_radius > 0:
+            cost = _box(cost[:, None], config.aggregate_radius)[:, 0]
+        # The best plane, moved to the vertex of the parabola through it and its two
+        # neighbours (planes are equally spaced in inverse depth).
+        best_cost, best = cost.min(0)
+        lo, hi = (best - 1).clamp_min(0), (best + 1).clamp_max(n - 1)
+        c0 = cost.gather(0, lo[None])[0]
+        c2 = cost.gather(0, hi[None])[0]
+        denom = c0 - 2 * best_cost + c2
+        inner = (best > 0) & (best < n - 1) & (denom > 1e-6)
+        shift = torch.where(inner, 0.5 * (c0 - c2) / denom.clamp_min(1e-6),
+                            torch.zeros_like(denom)).clamp(-0.5, 0.5)
+        inv_best = planes[best] + shift * float(planes[1] - planes[0])
+        out = 1.0 / inv_best.clamp(self._inv_lo * 0.5, self._inv_hi * 2.0)
+        known = (seen.amax(0) > 0) & (best_cost <= config.max_cost)
+        out = torch.where(known, out, torch.zeros_like(out))
+        return out.float(), best_cost.float()
+
+
 def plane_sweep_depth(ref: Tensor, sources: Tensor, k_ref: Tensor, k_sources: Tensor,
                       world_from_ref: Tensor, world_from_sources: Tensor,
                       config: MvsConfig = MvsConfig()) -> tuple[Tensor, Tensor]:
-    """Depth of the reference view by a fronto-parallel plane sweep.
-
-    Each plane's depth warps every source onto the reference; the cost is 1 - ZNCC over a
-    (2r+1)^2 window, averaged over the sources that see the pixel, box-filtered, and the
-    best plane wins (refined to sub-plane precision by a parabola through its
-    neighbours' costs).
+    """Depth of the reference view by a fronto-parallel plane sweep over all its sources
+    at once (`PlaneSweep`, which this wraps).
 
     Args:
         ref: (h, w) float grey image in [0, 1] at `config.size`.
@@ -237,70 +380,10 @@ def plane_sweep_depth(ref: Tensor, sources: Tensor, k_ref: Tensor, k_sources: Te
     if tuple(world_from_ref.shape) != (4, 4) or tuple(world_from_sources.shape) != (s, 4, 4):
         raise ValueError(f"poses must be (4, 4) and ({s}, 4, 4), got "
                          f"{tuple(world_from_ref.shape)} and {tuple(world_from_sources.shape)}")
-    dt = torch.float32
-    ref, sources = ref.to(dt), sources.to(dt)
-    v, u = torch.meshgrid(torch.arange(h, dtype=dt), torch.arange(w, dtype=dt), indexing="ij")
-    pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)  # (P, 3)
-    rays = pix @ torch.linalg.inv(k_ref.to(dt)).T  # (P, 3), z = 1
-    # Source-from-reference transforms: a point x_ref = d * ray maps to R x_ref + t in
-    # the source camera.
-    src_from_ref = torch.linalg.inv(world_from_sources.to(torch.float64)) @ \
-        world_from_ref.to(torch.float64)
-    rot = src_from_ref[:, :3, :3].to(dt)
-    trans = src_from_ref[:, :3, 3].to(dt)
-    r = config.ncc_radius
-    a = ref[None, None]
-    mu_a = _box(a, r)
-    sd_a = (_box(a * a, r) - mu_a * mu_a).clamp_min(1e-6).sqrt()
-    # Per source, a plane point d * ray projects to pixel (q0 / q2, q1 / q2) with
-    # q = d * (K_s R ray) + K_s t: two products per plane, no matrix product.
-    k_s = k_sources.to(dt)
-    proj = [(rays @ rot[i].T @ k_s[i].T, k_s[i] @ trans[i]) for i in range(s)]
-    sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
-
-    n = config.num_planes
-    inv_lo, inv_hi = 1.0 / config.max_depth_m, 1.0 / config.min_depth_m
-    planes = torch.linspace(inv_hi, inv_lo, n, dtype=dt)  # (D,) inverse depths
-    depth = (1.0 / planes)[:, None]  # (D, 1): every pixel's hypotheses
-    cost_sum = torch.zeros((n, h, w), dtype=dt)
-    seen = torch.zeros((n, h, w), dtype=dt)
+    sweep = PlaneSweep(ref, k_ref, world_from_ref, config)
     for i in range(s):
-        a_i, b_i = proj[i]
-        z = depth * a_i[:, 2] + b_i[2]  # (D, P)
-        zc = z.clamp_min(1e-6)
-        gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
-        gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
-        grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
-        ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
-        b = F.grid_sample(sources[i][None, None].expand(n, 1, h, w), grid,
-                          mode="bilinear", padding_mode="border", align_corners=True)
-        # One box filter over the three window sums ZNCC needs.
-        mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1), r).unbind(1)
-        mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
-        sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
-        ncc = (mu_ab - mu_a * mu_b) / (sd_a * sd_b)
-        c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
-        cost_sum += torch.where(ok, c, torch.zeros_like(c))
-        seen += ok.to(dt)
-    cost = torch.where(seen > 0, cost_sum / seen.clamp_min(1.0),
-                       torch.full_like(cost_sum, 2.0))
-    if config.aggregate_radius > 0:
-        cost = _box(cost[:, None], config.aggregate_radius)[:, 0]
-    # The best plane, moved to the vertex of the parabola through it and its two
-    # neighbours (planes are equally spaced in inverse depth).
-    best_cost, best = cost.min(0)
-    lo, hi = (best - 1).clamp_min(0), (best + 1).clamp_max(n - 1)
-    c0 = cost.gather(0, lo[None])[0]
-    c2 = cost.gather(0, hi[None])[0]
-    denom = c0 - 2 * best_cost + c2
-    inner = (best > 0) & (best < n - 1) & (denom > 1e-6)
-    shift = torch.where(inner, 0.5 * (c0 - c2) / denom.clamp_min(1e-6),
-                        torch.zeros_like(denom)).clamp(-0.5, 0.5)
-    inv_best = planes[best] + shift * float(planes[1] - planes[0])
-    out = 1.0 / inv_best.clamp(inv_lo * 0.5, inv_hi * 2.0)
-    known = (seen.amax(0) > 0) & (best_cost <= config.max_cost)
-    out = torch.where(known, out, torch.zeros_like(out))
-    return out.float(), best_cost.float()
+        sweep.add(sources[i], k_sources[i], world_from_sources[i])
+    return sweep.result()
 
 
 def grey(image: np.ndarray, size: tuple[int, int]) -> Tensor:

@@ -15,10 +15,13 @@ keeps it.
 
 With `mvs` (monocular input), each keyframe gets its depth (`FrameMsg.depth_m`) from a
 plane sweep over its neighbouring frames (`eprecon.geometry.mvs`), the frames before it
-and after it: a keyframe waits for the later frames its sources may be among
-(`sources_pending`), a few frames at most, and the stage keeps the last
-2 * `max_frame_gap` + 1 posed frames as small grey images. Its sources are those
-`pick_sources` picks on the whole stream, so the depth is the one
+and after it: a keyframe waits for the later frames its sources may be among, a few
+frames at most, and the stage keeps the last 2 * `max_frame_gap` + 1 posed frames as
+small grey images. Its sweep takes each source as soon as that source is decided
+(`decided_sources`: the earlier ones when the keyframe arrives, each later one as it
+arrives), so that what is left when the keyframe's sources are all in, or when the
+stream ends, is the last step of the sweep. Its sources are those `pick_sources` picks on
+the whole stream, added in the same order, so the depth is bit for bit the one
 `eprecon.inference.with_plane_sweep_depth` computes offline.
 """
 
@@ -33,11 +36,24 @@ import numpy as np
 import torch
 
 from eprecon.data.keyframes import KEYFRAME_RULES, select_keyframes
-from eprecon.geometry.mvs import MvsConfig, grey, sources_pending, view_depth
+from eprecon.geometry.camera import Intrinsics
+from eprecon.geometry.mvs import MvsConfig, PlaneSweep, decided_sources, grey, pick_sources
 from eprecon.geometry.volume import VoxelGrid, fragment_volume
 from pipeline.graph import Stage
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 from pipeline.record.tee import Recorder
+
+
+@dataclasses.dataclass
+class _Waiting:
+    """A keyframe waiting for its later sources: its stream position, its sweep so far
+    (None before its first source) and how many of its sources that sweep has."""
+
+    position: int
+    msg: FrameMsg
+    sweep: PlaneSweep | None = None
+    added: int = 0
+    k_ref: Intrinsics | None = None
 
 
 class KeyframeStage(Stage):
@@ -88,11 +104,11 @@ class KeyframeStage(Stage):
         self.sweep_gate = sweep_gate
         # State of the stream: the last keyframe's pose, the window being filled, and for
         # the plane sweep the recent posed frames (stream position, grey image, intrinsics,
-        # pose) and the keyframes waiting for later frames (with their stream position).
+        # pose) and the keyframes waiting for later frames (`_Waiting`).
         self._last_pose: np.ndarray | None = None
         self._pending: list[FrameMsg] = []
         self._recent: deque = deque(maxlen=2 * mvs.max_frame_gap + 1 if mvs else 1)
-        self._waiting: list[tuple[int, FrameMsg]] = []
+        self._waiting: list[_Waiting] = []
         self._posed = 0
         self._fragment = 0
         self.keyframe_indices: list[int] = []
@@ -128,18 +144,44 @@ class KeyframeStage(Stage):
                                   timestamp_s=msg.timestamp_s)
         return msg
 
-    def _with_depth(self, position: int, msg: FrameMsg) -> FrameMsg:
-        """The keyframe at stream `position` with its plane-sweep depth (None without a
-        source), from the recent frames."""
+    def _sweep(self, wait: _Waiting, final: bool) -> bool:
+        """Add the keyframe's newly decided sources to its sweep (at the end of the
+        stream: all it has); whether more may come."""
         assert self.mvs is not None
         first = self._recent[0][0]
-        gate = self.sweep_gate
-        with gate if gate is not None else contextlib.nullcontext():
-            got = view_depth([r[1] for r in self._recent], [r[2] for r in self._recent],
-                             np.stack([r[3] for r in self._recent]), position - first,
-                             self.mvs)
-        depth, k = got if got is not None else (None, None)
-        return dataclasses.replace(msg, depth_m=depth, depth_intrinsics=k)
+        poses = np.stack([r[3] for r in self._recent])
+        if final:
+            sources, pending = pick_sources(poses, wait.position - first, self.mvs), False
+        else:
+            sources, pending = decided_sources(poses, wait.position - first, self.mvs)
+        new = sources[wait.added:]
+        if new:
+            h, w = self.mvs.size
+            # At the end of the stream what is left is a source or two of the last
+            # keyframes (~20 ms each): waiting for the model stages' gate there would
+            # add up to a fragment's time to the end of the input for nothing.
+            gate = None if final else self.sweep_gate
+            with gate if gate is not None else contextlib.nullcontext():
+                if wait.sweep is None:
+                    ref = self._recent[wait.position - first]
+                    wait.k_ref = ref[2].resized(w, h)
+                    wait.sweep = PlaneSweep(ref[1], wait.k_ref.matrix(torch.float32),
+                                            torch.from_numpy(ref[3]), self.mvs)
+                for j in new:
+                    src = self._recent[j]
+                    wait.sweep.add(src[1], src[2].resized(w, h).matrix(torch.float32),
+                                   torch.from_numpy(src[3]))
+            wait.added = len(sources)
+        return pending
+
+    def _with_depth(self, wait: _Waiting) -> FrameMsg:
+        """The keyframe with its plane-sweep depth (None without a source)."""
+        if wait.sweep is None:
+            return dataclasses.replace(wait.msg, depth_m=None, depth_intrinsics=None)
+        # The last step (the cost's box filter and the best plane) is a few ms: it does
+        # not wait for the model stages' gate.
+        depth, _ = wait.sweep.result()
+        return dataclasses.replace(wait.msg, depth_m=depth.numpy(), depth_intrinsics=wait.k_ref)
 
     def _add(self, msg: FrameMsg) -> list[KeyframeWindowMsg]:
         self._pending.append(msg)
@@ -148,16 +190,13 @@ class KeyframeStage(Stage):
         return []
 
     def _release(self, final: bool) -> list[KeyframeWindowMsg]:
-        """Sweep the waiting keyframes whose sources are all in (all of them at the end)."""
+        """Sweep every waiting keyframe against its newly decided sources, and emit, in
+        order, those whose sources are all in (all of them at the end)."""
+        pending = [self._sweep(w, final) for w in self._waiting]
         out: list[KeyframeWindowMsg] = []
-        while self._waiting:
-            position, msg = self._waiting[0]
-            first = self._recent[0][0]
-            if not final and sources_pending(np.stack([r[3] for r in self._recent]),
-                                             position - first, self.mvs):
-                break
-            self._waiting.pop(0)
-            out += self._add(self._with_depth(position, msg))
+        while self._waiting and not pending[0]:
+            pending.pop(0)
+            out += self._add(self._with_depth(self._waiting.pop(0)))
         return out
 
     def process(self, msg: FrameMsg) -> list[KeyframeWindowMsg]:
@@ -177,7 +216,7 @@ class KeyframeStage(Stage):
         self._recent.append((self._posed, grey(msg.image, size), msg.intrinsics,
                              np.asarray(msg.world_from_cam, np.float64)))
         if key:
-            self._waiting.append((self._posed, msg))
+            self._waiting.append(_Waiting(self._posed, msg))
         self._posed += 1
         return self._release(final=False)
 

@@ -11,10 +11,11 @@ import torch
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.mvs import (
     MvsConfig,
+    PlaneSweep,
+    decided_sources,
     grey,
     pick_sources,
     plane_sweep_depth,
-    sources_pending,
     view_depth,
 )
 
@@ -162,9 +163,11 @@ def test_pick_sources_prefers_the_target_baseline():
                     sources_per_side=2)
     # 6 and 9 cm are usable, 12 and 15 cm are preferred.
     assert pick_sources(poses, 10, cfg) == [5, 6, 14, 15]
-    # A stream waits for the preferred ones while the sequence may still bring them.
-    assert sources_pending(poses[:15], 10, cfg)
-    assert not sources_pending(poses[:16], 10, cfg)
+    # A stream waits for the preferred ones while the sequence may still bring them:
+    # until then the short ones are not decided (a 12 cm frame may displace them).
+    assert decided_sources(poses[:15], 10, cfg) == ([5, 6, 14], True)
+    assert decided_sources(poses[:13], 10, cfg) == ([5, 6], True)
+    assert decided_sources(poses[:16], 10, cfg) == ([5, 6, 14, 15], False)
     # Where the long baselines run out (the camera turns away after frame 4), the
     # short ones stand in, the longest first.
     turned = np.stack([_pose(0.03 * i, yaw_deg=0.0 if i < 5 else 40.0) for i in range(8)])
@@ -173,15 +176,48 @@ def test_pick_sources_prefers_the_target_baseline():
         MvsConfig(min_baseline_m=0.05, target_baseline_m=0.02)
 
 
+def test_decided_sources_are_a_prefix_of_the_final_sources():
+    rng = np.random.default_rng(3)
+    steps = rng.uniform(0.0, 0.06, 40).cumsum()
+    poses = np.stack([_pose(float(x), yaw_deg=float(2 * i % 50)) for i, x in enumerate(steps)])
+    cfg = MvsConfig()
+    for ref in range(0, 40, 3):
+        final = pick_sources(poses, ref, cfg)
+        for end in range(ref + 1, 41):
+            got, pending = decided_sources(poses[:end], ref, cfg)
+            assert got == final[:len(got)], (ref, end)
+            if not pending:
+                assert got == final, (ref, end)
+                break
+
+
 def test_sources_pending_until_the_later_side_is_decided():
     poses = np.stack([_pose(0.03 * i) for i in range(20)])
     cfg = MvsConfig(min_baseline_m=0.05, target_baseline_m=0.05, max_baseline_m=0.2,
                     sources_per_side=2)
     # Sources of 10 are 7, 8, 12, 13: with frames up to 12 only, 13 may still come.
-    assert sources_pending(poses[:13], 10, cfg)
-    assert not sources_pending(poses[:14], 10, cfg)
+    assert decided_sources(poses[:13], 10, cfg) == ([7, 8, 12], True)
+    assert decided_sources(poses[:14], 10, cfg) == ([7, 8, 12, 13], False)
     assert pick_sources(poses[:14], 10, cfg) == pick_sources(poses, 10, cfg)
     # A frame beyond the baseline limit decides the side too.
     far = np.concatenate([poses[:12], [_pose(5.0)]])
-    assert not sources_pending(far, 10, cfg)
+    assert decided_sources(far, 10, cfg) == ([7, 8], False)
     assert pick_sources(far, 10, cfg) == [7, 8]
+
+
+def test_plane_sweep_added_over_time_equals_one_call():
+    torch.manual_seed(0)
+    ref, src = torch.rand(60, 80), torch.rand(3, 60, 80)
+    k = K.matrix(torch.float32)
+    poses = torch.from_numpy(np.stack([_pose(0.05 * i, yaw_deg=i) for i in range(-1, 3)]))
+    want = plane_sweep_depth(ref, src, k, k.expand(3, 3, 3), poses[1], poses[[0, 2, 3]], CFG)
+    sweep = PlaneSweep(ref, k, poses[1], CFG)
+    with pytest.raises(ValueError, match="at least one source"):
+        sweep.result()
+    for i, j in enumerate([0, 2, 3]):
+        sweep.add(src[i], k, poses[j])
+    got = sweep.result()
+    assert sweep.sources == 3
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    with pytest.raises(ValueError, match="a source must be"):
+        sweep.add(torch.rand(60, 70), k, poses[0])

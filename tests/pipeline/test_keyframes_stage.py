@@ -9,6 +9,7 @@ import torch
 from eprecon.data.keyframes import make_fragments, select_keyframes
 from eprecon.data.synthetic import build_scene_description
 from eprecon.geometry.camera import Intrinsics
+from eprecon.geometry.mvs import MvsConfig, view_depth
 from eprecon.geometry.volume import fragment_volume
 from pipeline.graph import Graph, Source
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
@@ -106,3 +107,41 @@ def test_window_tensors_round_trip(walk):
     assert np.array_equal(back.world_from_cam, w.world_from_cam)
     assert np.array_equal(back.images, w.images)
     assert [f.intrinsics for f in back.frames] == [f.intrinsics for f in w.frames]
+
+
+def _plane_image(world_from_cam: np.ndarray, k: Intrinsics) -> np.ndarray:
+    """(H, W, 3) uint8 view of a textured wall at world z = 2 m, for a camera looking
+    down +z."""
+    v, u = np.mgrid[0:k.height, 0:k.width].astype(np.float64)
+    rays = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u)], -1)
+    d = rays @ world_from_cam[:3, :3].T
+    pts = world_from_cam[:3, 3] + d * ((2.0 - world_from_cam[2, 3]) / d[..., 2])[..., None]
+    x, y = pts[..., 0], pts[..., 1]
+    g = 0.5 + 0.2 * np.sin(23 * x + 3 * np.sin(11 * y)) + 0.2 * np.cos(17 * y + 5 * x * x)
+    return np.repeat((g * 255).round().astype(np.uint8)[..., None], 3, -1)
+
+
+def test_streamed_sweep_depth_is_the_offline_depth():
+    # A camera sliding sideways 3 cm a frame in front of a textured wall (a frame 6 cm
+    # away is a short baseline that a 9 cm one displaces once it arrives), pausing for
+    # 15 frames, with a frame that has no pose, and the last keyframe ending the stream
+    # short of sources: each keyframe's streamed depth equals, bit for bit, the sweep
+    # over `pick_sources` of the whole posed sequence.
+    k = Intrinsics(72.0, 72.0, 39.5, 29.5, 80, 60)
+    cfg = MvsConfig(size=(30, 40), num_planes=16)
+    steps = np.r_[np.zeros(1), np.full(25, 0.03), np.full(15, 0.001), np.full(18, 0.03)]
+    poses = np.repeat(np.eye(4)[None], len(steps), 0)
+    poses[:, 0, 3] = np.cumsum(steps)
+    frames = [FrameMsg(i, i / 30.0, _plane_image(p, k), k, None if i == 50 else p, "test", i)
+              for i, p in enumerate(poses)]
+    windows, stage = _run(frames, mvs=cfg, fragment_size=4, min_fragment_size=1)
+    posed = [f for f in frames if f.world_from_cam is not None]
+    position = {f.index: n for n, f in enumerate(posed)}
+    all_poses = np.stack([f.world_from_cam for f in posed])
+    got = [f for w in windows for f in w.frames]
+    assert [f.index for f in got] == stage.keyframe_indices
+    for f in got:
+        want = view_depth([p.image for p in posed], [p.intrinsics for p in posed], all_poses,
+                          position[f.index], cfg)
+        assert want is not None and (want[0] > 0).mean() > 0.5
+        assert np.array_equal(f.depth_m, want[0]) and f.depth_intrinsics == want[1]
