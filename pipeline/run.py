@@ -134,6 +134,8 @@ class RunConfig:
         queue_size: capacity of the queues between stages.
         progress: progress bars on stderr; None: when stderr is a terminal.
         max_frames: read at most this many frames.
+        max_image_side_px: larger frames are resized to this longer side as read
+            (`CaptureStage`); None: frames as read.
         handle_sigint: Ctrl-C drains the graph (main thread only).
         torch_profile: also write `trace.json`, a Chrome trace (torch.profiler) of one
             fragment (the second, else the only one) through the model stages, re-run
@@ -161,6 +163,7 @@ class RunConfig:
     queue_size: int = 4
     progress: bool | None = None
     max_frames: int | None = None
+    max_image_side_px: int | None = 1280
     handle_sigint: bool = True
     torch_profile: bool = False
 
@@ -476,7 +479,8 @@ def _run(config: RunConfig) -> RunSummary:
             _check_pose_numbers(Path(config.poses))
         capture = CaptureStage(config.input, intrinsics=config.intrinsics,
                                max_frames=config.max_frames,
-                               load_depth=config.sensor_depth)
+                               load_depth=config.sensor_depth,
+                               max_image_side_px=config.max_image_side_px)
         pose = make_pose_stage(capture, poses=config.poses, scale=config.scale,
                                camera_height_m=config.camera_height_m)
         if config.sensor_depth and isinstance(pose, SfmPoseStage):

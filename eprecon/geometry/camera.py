@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 # Poses that drift this far from a rotation are rejected rather than silently used:
@@ -73,6 +74,24 @@ class Intrinsics:
             int(width), int(height),
         )
 
+    def rotated(self, cw_deg: int) -> Intrinsics:
+        """Intrinsics of the same camera after turning its image `cw_deg` (0, 90, 180 or
+        270) degrees clockwise, as a phone video's rotation flag does (`cv2.rotate`).
+
+        Pixel (u, v) of a W x H image goes to (H - 1 - v, u) at 90 degrees, to
+        (W - 1 - u, H - 1 - v) at 180 and to (v, W - 1 - u) at 270; the camera's axes
+        turn with it (`image_rotation`).
+        """
+        w, h = self.width, self.height
+        turns = _quarter_turns(cw_deg)
+        if turns == 0:
+            return self
+        if turns == 1:
+            return Intrinsics(self.fy, self.fx, h - 1 - self.cy, self.cx, h, w)
+        if turns == 2:
+            return Intrinsics(self.fx, self.fy, w - 1 - self.cx, h - 1 - self.cy, w, h)
+        return Intrinsics(self.fy, self.fx, self.cy, w - 1 - self.cx, h, w)
+
     def at_stride(self, stride: int) -> Intrinsics:
         """Intrinsics of a feature map at `stride` (e.g. 4, 8, 16) of this image.
 
@@ -90,6 +109,21 @@ class Intrinsics:
     @property
     def hfov_deg(self) -> float:
         return math.degrees(2.0 * math.atan(self.width / (2.0 * self.fx)))
+
+
+def _quarter_turns(cw_deg: int) -> int:
+    if int(cw_deg) % 90 != 0:
+        raise ValueError(f"an image turns by a multiple of 90 degrees, got {cw_deg}")
+    return (int(cw_deg) // 90) % 4
+
+
+def image_rotation(cw_deg: int) -> np.ndarray:
+    """(3, 3) float64 rotation `turned_from_cam`: a camera's axes (OpenCV: x right, y down,
+    z forward) to those of its image turned `cw_deg` degrees clockwise (x, y, z) ->
+    (-y, x, z) at 90, (-x, -y, z) at 180, (y, -x, z) at 270. A pose of the unturned
+    camera becomes `world_from_cam @ R.T` as a (4, 4) with R in its top-left."""
+    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][_quarter_turns(cw_deg)]
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def stack_intrinsics(intrinsics: list[Intrinsics], dtype: torch.dtype = torch.float32

@@ -99,6 +99,9 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
                              "once (default: one at a time, each with every torch thread)")
+    parser.add_argument("--max-image-side", default="1280", metavar="PX",
+                        help="frames with a longer side above PX pixels (a 4K video) are "
+                             "resized to it as read (default: 1280; 0: frames as read)")
     parser.add_argument("--torch-profile", action="store_true",
                         help="also write DIR/trace.json, a Chrome trace (torch.profiler) of "
                              "one fragment through the model stages")
@@ -112,6 +115,9 @@ def run_run(args: argparse.Namespace) -> int:
     camera_height = parse_positive_float("camera-height", args.camera_height)
     scale = None if args.scale is None else parse_positive_float("scale", args.scale)
     threads = None if args.threads is None else parse_int("threads", args.threads, 1)
+    max_side = parse_int("max-image-side", args.max_image_side, 0)
+    if 0 < max_side < 16:
+        raise UserError("--max-image-side must be 0 (off) or at least 16 pixels")
 
     from pipeline.run import RunConfig, RunError, run
 
@@ -125,7 +131,8 @@ def run_run(args: argparse.Namespace) -> int:
                        bf16=args.bf16, torch_profile=args.torch_profile,
                        overlap_model=args.overlap_model, sensor_depth=args.sensor_depth,
                        mvs=not args.no_mvs, cue_tta=not args.no_cue_tta,
-                       check_focal=not args.keep_intrinsics)
+                       check_focal=not args.keep_intrinsics,
+                       max_image_side_px=max_side or None)
     try:
         result = run(config)
     except RunError as err:

@@ -102,6 +102,11 @@ class CaptureStage(Source):
         recorder: the run's recorder; the source description and the final summary are
             written to it as summaries "capture" and "capture_end".
         camera_max_failures: a camera that fails this many reads in a row has stopped.
+        max_image_side_px: frames whose longer side is above this many pixels (a 4K
+            video) are resized to it as they are read (area filter, intrinsics with
+            them; the summary says so): the shipped network takes 320 x 240 and the
+            plane sweep 120 x 90, so larger frames only cost decoding, queue memory and
+            recording size. None: frames as read. Recorded frames replay as recorded.
         load_depth: RGB-D runs: read a dataset's depth images too and pass them on
             (`FrameMsg.depth_m`); a camera, a video or a dataset without depth images is
             then a DataError. A recording passes on whatever depth it holds either way.
@@ -119,13 +124,16 @@ class CaptureStage(Source):
                  max_frames: int | None = None, intrinsics: object = None,
                  format: str | None = None, reader_options: dict | None = None,
                  recorder: Recorder | None = None, camera_max_failures: int = 30,
-                 load_depth: bool = False) -> None:
+                 load_depth: bool = False, max_image_side_px: int | None = 1280) -> None:
         if not isinstance(stride, int) or stride < 1:
             raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
         if max_frames is not None and (not isinstance(max_frames, int) or max_frames < 0):
             raise ValueError(f"max_frames must be None or an integer >= 0, got {max_frames!r}")
+        if max_image_side_px is not None and int(max_image_side_px) < 16:
+            raise ValueError(f"max_image_side_px must be None or >= 16, got {max_image_side_px}")
         self.stride = stride
         self.max_frames = max_frames
+        self.max_image_side_px = None if max_image_side_px is None else int(max_image_side_px)
         self.load_depth = bool(load_depth)
         self.recorder = recorder
         self.reader: SequenceReader | None = None
@@ -142,6 +150,7 @@ class CaptureStage(Source):
         self.focal_scale = 1.0
         self._skips: Counter = Counter()
         self._notes: list[str] = []
+        self._resize_notes: list[str] = []
         self._frames_read = 0
         self._camera: cv2.VideoCapture | None = None
         self._camera_max_failures = int(camera_max_failures)
@@ -245,9 +254,9 @@ class CaptureStage(Source):
         if self.reader is not None:
             s = self.reader.summary()
             return CaptureSummary(self.kind, self.source, s.frames_read, dict(s.skipped),
-                                  s.notes)
+                                  tuple(s.notes) + tuple(self._resize_notes))
         return CaptureSummary(self.kind, self.source, self._frames_read, dict(self._skips),
-                              tuple(self._notes))
+                              tuple(self._notes) + tuple(self._resize_notes))
 
     # -- the stream
 
@@ -275,6 +284,21 @@ class CaptureStage(Source):
         if completed and summary.frames_read == 0:
             raise DataError(self.source, f"no readable frame ({summary})")
 
+    def _fitted(self, image: np.ndarray, k: Intrinsics) -> tuple[np.ndarray, Intrinsics]:
+        """The frame and its intrinsics within `max_image_side_px` (noted once)."""
+        h, w = image.shape[:2]
+        limit = self.max_image_side_px
+        if limit is None or max(w, h) <= limit:
+            return image, k
+        s = limit / max(w, h)
+        size = (max(1, round(w * s)), max(1, round(h * s)))
+        note = (f"frames of {w}x{h} resized to {size[0]}x{size[1]} as read (longer side at "
+                f"most {limit} px)")
+        if note not in self._resize_notes:
+            self._resize_notes.append(note)
+            log.info("%s: %s", self.source, note)
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA), k.resized(*size)
+
     def _reader_frames(self) -> Iterator[FrameMsg]:
         assert self.reader is not None
         for f in self.reader:
@@ -282,7 +306,8 @@ class CaptureStage(Source):
             if self.focal_scale != 1.0:
                 k = dataclasses.replace(k, fx=k.fx * self.focal_scale,
                                         fy=k.fy * self.focal_scale)
-            yield FrameMsg(index=f.index, timestamp_s=f.timestamp_s, image=f.image,
+            image, k = self._fitted(f.image, k)
+            yield FrameMsg(index=f.index, timestamp_s=f.timestamp_s, image=image,
                            intrinsics=k, world_from_cam=f.world_from_cam,
                            source=f.source, source_id=int(f.extras.get("frame_id", f.index)),
                            depth_m=f.depth_m if self.load_depth else None,
@@ -334,9 +359,9 @@ class CaptureStage(Source):
                                                self.intrinsics.height) != (w, h):
                     self.intrinsics = (default_intrinsics(w, h) if self._intrinsics_spec is None
                                        else parse_intrinsics(self._intrinsics_spec, w, h))
-                yield FrameMsg(index=kept, timestamp_s=time.monotonic() - t0,
-                               image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
-                               intrinsics=self.intrinsics, source=f"{self.source} frame {n - 1}",
+                image, k = self._fitted(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.intrinsics)
+                yield FrameMsg(index=kept, timestamp_s=time.monotonic() - t0, image=image,
+                               intrinsics=k, source=f"{self.source} frame {n - 1}",
                                source_id=n - 1)
                 kept += 1
         finally:

@@ -8,6 +8,7 @@ from eprecon.geometry.camera import (
     backproject_depth,
     check_rigid,
     frustum_corners,
+    image_rotation,
     invert_rigid,
     look_at,
     pixel_grid,
@@ -196,3 +197,31 @@ def test_look_at_rejects_degenerate():
         look_at([0, 0, 0], [0, 0, 0])
     with pytest.raises(ValueError):
         look_at([0, 0, 0], [0, 0, 1])
+
+
+@pytest.mark.parametrize("cw_deg", [0, 90, 180, 270])
+def test_a_turned_image_sees_a_point_where_the_turned_camera_projects_it(cw_deg):
+    import cv2
+    import numpy as np
+
+    k = Intrinsics(500.0, 480.0, 300.0, 250.0, 640, 480)
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, 3] = (0.2, -0.1, 0.3)
+    point = np.array([0.5, 0.4, 2.5])  # world, in front of the camera
+    cam = np.linalg.inv(world_from_cam) @ np.r_[point, 1.0]
+    u, v = k.fx * cam[0] / cam[2] + k.cx, k.fy * cam[1] / cam[2] + k.cy
+    image = np.zeros((k.height, k.width), np.uint8)
+    image[round(v), round(u)] = 255
+    codes = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+    turned = cv2.rotate(image, codes[cw_deg]) if cw_deg else image
+    kt = k.rotated(cw_deg)
+    assert (kt.width, kt.height) == (turned.shape[1], turned.shape[0])
+    r = np.eye(4)
+    r[:3, :3] = image_rotation(cw_deg)
+    camt = np.linalg.inv(world_from_cam @ r.T) @ np.r_[point, 1.0]
+    ut, vt = kt.fx * camt[0] / camt[2] + kt.cx, kt.fy * camt[1] / camt[2] + kt.cy
+    vv, uu = np.argwhere(turned == 255)[0]
+    assert (round(ut), round(vt)) == (uu, vv)
+    assert np.allclose(image_rotation(cw_deg) @ image_rotation(-cw_deg), np.eye(3))
+    with pytest.raises(ValueError, match="multiple of 90"):
+        k.rotated(45)

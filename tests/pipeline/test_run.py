@@ -491,3 +491,50 @@ def test_sensor_depth_needs_depth_images_and_metric_poses(scene, checkpoint, tmp
                         checkpoint, "--sensor-depth")
     _assert_one_line_error(code, err, "video.mp4")
     assert "depth" in err and not (tmp_path / "v").exists()
+
+
+def test_a_phone_video_turned_by_its_rotation_flag_runs_upright(scene, checkpoint, tmp_path,
+                                                                capsys):
+    # The scene's video with a 90 deg rotation flag, its poses and its (sensor) intrinsics
+    # as given: the run turns the frames, the intrinsics and the cameras together, so the
+    # keyframes are those of the unturned input, and the summary says what it did.
+    ffmpeg = pytest.importorskip("imageio_ffmpeg").get_ffmpeg_exe()
+    import subprocess
+
+    turned = tmp_path / "phone.mp4"
+    subprocess.run([ffmpeg, "-hide_banner", "-loglevel", "error", "-display_rotation", "90",
+                    "-i", str(scene / "video.mp4"), "-c", "copy", str(turned)], check=True)
+    reader = open_sequence(scene, load_depth=False, load_labels=False)
+    poses = tmp_path / "poses.txt"
+    poses.write_text("".join(" ".join(repr(float(v)) for v in p.reshape(16)) + "\n"
+                             for p in reader.poses))
+    common = ["--poses", poses, "--intrinsics", scene / "intrinsic" / "intrinsic_color.txt",
+              "--checkpoint", checkpoint, "--no-mcap", "--no-rrd", "--threads", "1"]
+    code, _, err = _run(capsys, turned, "--out", tmp_path / "turned", *common)
+    assert code == 0, err
+    code, _, err = _run(capsys, scene / "video.mp4", "--out", tmp_path / "plain", *common)
+    assert code == 0, err
+    s, plain = _summary(tmp_path / "turned"), _summary(tmp_path / "plain")
+    notes = " ".join(s["notes"])
+    assert "turned 270 deg clockwise by its rotation flag" in notes
+    assert "turned with the frames" in notes
+    assert s["keyframes"] == plain["keyframes"] and s["fragments"] == plain["fragments"]
+
+
+def test_a_read_only_input_folder_is_read_and_left_as_it_was(scene, checkpoint, tmp_path,
+                                                             capsys):
+    source = tmp_path / "scene"
+    shutil.copytree(scene, source)
+    before = {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in source.rglob("*")}
+    modes = {p: p.stat().st_mode for p in [source, *source.rglob("*")]}
+    for p in modes:
+        p.chmod(modes[p] & ~0o222)
+    try:
+        code, _, err = _run(capsys, source, "--out", tmp_path / "out", "--checkpoint",
+                            checkpoint, "--no-rrd", "--threads", "1")
+    finally:
+        for p, mode in modes.items():
+            p.chmod(mode)
+    assert code == 0, err
+    assert {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in source.rglob("*")} == before
+    assert _summary(tmp_path / "out")["fragments"] == 2

@@ -598,6 +598,37 @@ def parse_intrinsics(spec: Intrinsics | str | Path | Sequence[float], width: int
     return _fitted_to_size(k, source)
 
 
+def intrinsics_for_turned_images(spec: Intrinsics | str | Path | Sequence[float], width: int,
+                                 height: int, cw_deg: int) -> tuple[Intrinsics, bool]:
+    """User-given intrinsics for `width` x `height` images that are a camera's turned
+    `cw_deg` degrees clockwise (a video's rotation flag), and whether they were made for
+    the unturned image and turned here (`Intrinsics.rotated`).
+
+    Made for the unturned image: an `Intrinsics` or Open3D json of the unturned size (at
+    90 / 270 degrees), or numbers whose principal point is nearer the unturned image's
+    centre than the turned one's (at 180 degrees nothing tells them apart: taken as
+    given for the turned images).
+    """
+    if cw_deg % 360 not in (90, 270):
+        return parse_intrinsics(spec, width, height), False
+    sized = spec if isinstance(spec, Intrinsics) else (
+        read_open3d_intrinsics(Path(spec)) if isinstance(spec, (str, Path))
+        and Path(spec).suffix.lower() == ".json" and Path(spec).is_file() else None)
+    if sized is not None:
+        if (sized.width, sized.height) == (height, width) != (width, height):
+            return sized.rotated(cw_deg), True
+        return parse_intrinsics(sized, width, height), False
+    k = parse_intrinsics(spec, width, height)
+
+    def off_centre(w: int, h: int) -> float:
+        return abs(k.cx + 0.5 - w / 2) / w + abs(k.cy + 0.5 - h / 2) / h
+
+    if off_centre(height, width) < off_centre(width, height):
+        raw = Intrinsics(k.fx, k.fy, k.cx, k.cy, height, width)
+        return raw.rotated(cw_deg), True
+    return k, False
+
+
 def _fitted_to_size(k: Intrinsics, source: object) -> Intrinsics:
     """Intrinsics given as numbers, checked against the images they are for.
 

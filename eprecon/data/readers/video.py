@@ -1,10 +1,13 @@
 """Video files (anything OpenCV decodes), optionally with poses.
 
-Frames are decoded as they are read (streaming); frame k has timestamp k / fps with the
-container's fps (30 when it reports none). Frames OpenCV fails to decode are skipped and
-counted. Caveat: some OpenCV backends (FFmpeg) drop a corrupt packet silently and hand
-out the next frame instead, which no reader can notice; the frame count from the
-container's metadata is used for pose matching.
+Frames are decoded as they are read (streaming); each has the time the container gives
+it (so a variable frame rate keeps its true times, and the run says the video has one),
+else k / fps (30 fps when the container reports none). A rotation flag (phone videos) is
+applied by OpenCV: frames come upright, the size is the upright one, and the run says so.
+Frames OpenCV fails to decode are skipped and counted. Caveat: some OpenCV backends
+(FFmpeg) drop a corrupt packet silently and hand out the next frame instead, which no
+reader can notice; the frame count from the container's metadata is used for pose
+matching.
 
 Poses (`poses=`), camera-to-world, OpenCV axes:
 - a folder of ScanNet-style 4x4 pose txts (`{i}.txt` or `frame-{i}.pose.txt`): the i-th in
@@ -17,7 +20,10 @@ For the first two the pose count must equal the video's frame count.
 
 Intrinsics (`intrinsics=`): anything `parse_intrinsics` takes (a 3x3/4x4 txt, "fx,fy,cx,cy",
 an Open3D json), else a guess with a warning: square pixels, centred principal point and
-a `hfov_deg` (60 deg) horizontal field of view.
+a `hfov_deg` (60 deg) horizontal field of view. In a video turned by its rotation flag,
+intrinsics made for the unturned (sensor) image (an Open3D json of that size, or numbers
+whose principal point is nearer that image's centre) are turned with the frames, and so
+are the given poses' camera axes (`eprecon.geometry.camera.image_rotation`), with a note.
 
 Gravity: unknown unless `up_axis=` says so (the poses' world is whatever made them).
 """
@@ -38,12 +44,13 @@ from eprecon.data.readers.common import (
     FrameRecord,
     SequenceReader,
     default_intrinsics,
+    intrinsics_for_turned_images,
     numbered_files,
-    parse_intrinsics,
 )
 from eprecon.data.readers.redwood import parse_log
 from eprecon.data.readers.scannet import read_scannet_pose
 from eprecon.data.readers.tum import interpolate_poses, parse_tum_trajectory
+from eprecon.geometry.camera import image_rotation
 
 log = logging.getLogger(__name__)
 
@@ -52,13 +59,25 @@ VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpe
 _POSE_FILE = re.compile(r"^(?:frame-)?(?P<n>\d+)(?:\.pose)?\.txt$")
 
 
+def _clean_times(times: list[float], fps: float) -> np.ndarray:
+    """The container's frame times, seconds, where they are finite and increasing; k / fps
+    elsewhere (streams without timestamps)."""
+    t = np.asarray(times, np.float64)
+    fallback = np.arange(len(t), dtype=np.float64) / fps
+    if len(t) == 0 or not np.isfinite(t).all() or (len(t) > 1 and (np.diff(t) <= 0).any()):
+        return fallback
+    return t
+
+
 def looks_like_video(path: Path) -> bool:
     return path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES
 
 
 def video_poses(poses: Path, frame_count: int, fps: float, time_offset_s: float = 0.0,
-                tolerance_s: float = 0.02) -> tuple[np.ndarray, np.ndarray, str]:
-    """Per-frame poses of a video from a pose folder, `.log` or TUM trajectory.
+                tolerance_s: float = 0.02, frame_times_s: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, str]:
+    """Per-frame poses of a video from a pose folder, `.log` or TUM trajectory (matched
+    at `frame_times_s`, (frame_count,) seconds, default k / fps).
 
     Returns:
         world_from_cam: (frame_count, 4, 4) float64 (identity where not ok).
@@ -92,7 +111,9 @@ def video_poses(poses: Path, frame_count: int, fps: float, time_offset_s: float 
                 out[i] = m
         return out, ok, reason
     stamps, positions, quats = parse_tum_trajectory(poses)
-    times = np.arange(frame_count, dtype=np.float64) / fps + time_offset_s
+    if frame_times_s is None:
+        frame_times_s = np.arange(frame_count, dtype=np.float64) / fps
+    times = np.asarray(frame_times_s, np.float64) + time_offset_s
     out, ok = interpolate_poses(stamps, positions, quats, times, tolerance_s)
     if frame_count and not ok.any():
         span = f"{stamps[0]:.3f}..{stamps[-1]:.3f} s" if len(stamps) else "empty"
@@ -134,11 +155,22 @@ class VideoReader(SequenceReader):
             height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
             fps = float(cap.get(cv2.CAP_PROP_FPS))
             count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-            if count <= 0:
+            # The rotation flag, degrees clockwise, which OpenCV applies as it decodes
+            # (CAP_PROP_ORIENTATION_AUTO): the size above is already the upright one.
+            turn = round(cap.get(cv2.CAP_PROP_ORIENTATION_META) or 0.0) % 360
+            self.rotation_deg = turn if turn in (90, 180, 270) and \
+                cap.get(cv2.CAP_PROP_ORIENTATION_AUTO) else 0
+            # A trajectory is matched by time: the frames' own times, one pass through
+            # the stream (a variable frame rate strays from k / fps).
+            timed = poses is not None and Path(poses).is_file() and \
+                Path(poses).suffix.lower() != ".log"
+            times: list[float] | None = None
+            if count <= 0 or timed:
                 # Streams without an index: count by skipping through once.
-                count = 0
+                count, times = 0, []
                 while cap.grab():
                     count += 1
+                    times.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
         finally:
             cap.release()
         if width <= 0 or height <= 0:
@@ -150,17 +182,34 @@ class VideoReader(SequenceReader):
         self.fps = fps
         self.frame_count = count
 
+        if self.rotation_deg:
+            self._notes.append(f"video turned {self.rotation_deg} deg clockwise by its rotation "
+                               f"flag: {width}x{height} frames, upright")
+        turned = False
         if intrinsics is not None:
-            self.intrinsics = parse_intrinsics(intrinsics, width, height)
+            self.intrinsics, turned = intrinsics_for_turned_images(
+                intrinsics, width, height, self.rotation_deg)
+            if turned:
+                log.warning("%s: the intrinsics are for the unturned %dx%d image; turning "
+                            "them, and the poses' camera axes, with the frames", self.path,
+                            height if self.rotation_deg != 180 else width,
+                            width if self.rotation_deg != 180 else height)
+                self._notes.append("intrinsics and poses given for the unturned image: "
+                                   "turned with the frames")
         else:
             self.intrinsics = default_intrinsics(width, height, hfov_deg)
             log.warning("%s: no intrinsics given; guessing a %g deg horizontal field of view "
                         "(fx = %.1f px)", self.path, hfov_deg, self.intrinsics.fx)
             self._notes.append(f"intrinsics guessed ({hfov_deg:g} deg horizontal FOV)")
 
+        frame_times = _clean_times(times, fps) if times is not None else None
         if poses is not None:
             matrices, ok, reason = video_poses(Path(poses), count, fps, time_offset_s,
-                                               tolerance_s)
+                                               tolerance_s, frame_times)
+            if turned:
+                r = np.eye(4)
+                r[:3, :3] = image_rotation(self.rotation_deg)
+                matrices = matrices @ r.T
         else:
             self.has_poses = False
             matrices, ok, reason = None, np.ones(count, dtype=bool), ""
@@ -170,10 +219,23 @@ class VideoReader(SequenceReader):
                 self._open_skips.add(reason, f"{self.path} frame {k}")
                 continue
             records.append(FrameRecord(
-                frame_id=k, timestamp_s=k / fps, color=self.path,
+                frame_id=k, timestamp_s=k / fps if frame_times is None else frame_times[k],
+                color=self.path,
                 world_from_cam=None if matrices is None else matrices[k],
             ))
         self._set_records(records)
+
+    def _note_frame_rate(self, intervals: list[float]) -> None:
+        """Say when the frames' times are not evenly spaced (a variable frame rate)."""
+        gaps = np.asarray(intervals)
+        gaps = gaps[gaps > 0]
+        if len(gaps) < 2:
+            return
+        lo, hi, mid = np.percentile(gaps, 5), np.percentile(gaps, 95), np.median(gaps)
+        note = (f"variable frame rate: frame intervals {1000 * lo:.0f}-{1000 * hi:.0f} ms "
+                f"(median {1000 * mid:.0f}); frame times from the container")
+        if hi - lo > 0.25 * mid and note not in self._notes:
+            self._notes.append(note)
 
     def _open_capture(self) -> cv2.VideoCapture:
         return cv2.VideoCapture(str(self.path))
@@ -186,6 +248,7 @@ class VideoReader(SequenceReader):
         last = self._records[-1].frame_id
         k = 0
         k_dims = (self.intrinsics.width, self.intrinsics.height)
+        last_stamp, intervals = -1.0, []
         cap = self._open_capture()
         try:
             while k <= last:
@@ -193,8 +256,15 @@ class VideoReader(SequenceReader):
                     return
                 if not cap.grab():
                     break
+                stamp = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
                 record = wanted.get(k)
                 k += 1
+                if math.isfinite(stamp) and stamp >= last_stamp:
+                    if last_stamp >= 0:
+                        intervals.append(stamp - last_stamp)
+                    last_stamp = stamp
+                else:
+                    stamp = (k - 1) / self.fps
                 if record is None:
                     continue
                 ok, bgr = cap.retrieve()
@@ -206,7 +276,7 @@ class VideoReader(SequenceReader):
                     self._iter_skips.add("video frame size differs from the video's", where)
                     continue
                 frame = Frame(
-                    index=self._frames_read, timestamp_s=record.timestamp_s,
+                    index=self._frames_read, timestamp_s=stamp,
                     image=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), intrinsics=self.intrinsics,
                     world_from_cam=None if record.world_from_cam is None
                     else record.world_from_cam.copy(),
@@ -216,6 +286,7 @@ class VideoReader(SequenceReader):
                 yield frame
         finally:
             cap.release()
+            self._note_frame_rate(intervals)
         left = sum(1 for r in self._records if r.frame_id >= k)
         if left:
             self._iter_skips.add("video ended before its reported frame count",
