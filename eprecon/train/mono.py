@@ -53,8 +53,8 @@ from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
 from eprecon.train.dataset import _SceneFrames, read_splits
 from eprecon.train.trainer import (
+    PartStage,
     RunSettings,
-    Stage,
     StageContext,
     TrainResult,
     run_training,
@@ -376,7 +376,7 @@ def _load_all_but_mono(model: EPRecon, path: str) -> None:
                                          f"{list(result.unexpected_keys)[:3]}")
 
 
-class MonoStage(Stage):
+class MonoStage(PartStage):
     """Stage mono: random batches of single views, the cue network alone trained."""
 
     title = "EPRecon cue network, stage mono"
@@ -431,23 +431,10 @@ class MonoStage(Stage):
                 f"{0 if self.val_views is None else len(self.val_views)} validation views "
                 f"({time.perf_counter() - t0:.0f} s to load)")
 
-    def total_steps(self) -> int:
-        return self.cfg.max_steps
-
-    def run_config(self) -> dict[str, Any]:
-        return self.cfg.to_dict()
-
-    def train_mode(self) -> None:
+    @property
+    def trained(self) -> torch.nn.Module:
         assert self.model.mono is not None
-        self.model.eval()
-        self.model.mono.train()
-
-    def state_tensors(self) -> dict[str, Tensor]:
-        return {"rng": self.gen.get_state()}
-
-    def restore(self, meta: dict[str, Any], tensors: dict[str, Tensor]) -> None:
-        if "rng" in tensors:
-            self.gen.set_state(tensors["rng"])
+        return self.model.mono
 
     def step(self, step: int) -> tuple[dict[str, Tensor], bool]:
         """A batch of `batch_size` random training views, augmented."""

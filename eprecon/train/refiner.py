@@ -76,8 +76,8 @@ from eprecon.model.refiner import (
 )
 from eprecon.train.dataset import read_splits
 from eprecon.train.trainer import (
+    PartStage,
     RunSettings,
-    Stage,
     StageContext,
     TrainResult,
     run_training,
@@ -346,7 +346,7 @@ def voxel_miou(pred: Tensor, target: Tensor, num_classes: int = NUM_CLASSES) -> 
     return 100.0 * float(np.mean(ious)) if ious else 0.0
 
 
-class RefinerStage(Stage):
+class RefinerStage(PartStage):
     """Stage refiner: random batches of labelled voxels of the reconstructed training
     scenes, the scene refiner alone trained."""
 
@@ -477,22 +477,12 @@ class RefinerStage(Stage):
         return torch.cat([self.init_refiner(features[i:i + batch]).softmax(1)
                           for i in range(0, len(features), batch)])
 
-    def total_steps(self) -> int:
-        return self.cfg.max_steps
-
-    def run_config(self) -> dict[str, Any]:
-        return self.cfg.to_dict()
-
-    def train_mode(self) -> None:
-        self.model.eval()
-        self.refiner.train()
-
-    def state_tensors(self) -> dict[str, Tensor]:
-        return {"rng": self.gen.get_state()}
+    @property
+    def trained(self) -> torch.nn.Module:
+        return self.refiner
 
     def restore(self, meta: dict[str, Any], tensors: dict[str, Tensor]) -> None:
-        if "rng" in tensors:
-            self.gen.set_state(tensors["rng"])
+        super().restore(meta, tensors)
         if "dropout_rng" in tensors:
             # Checkpoints that keep torch's generator (which dropout draws from) as a
             # tensor rather than in their metadata.

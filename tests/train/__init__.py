@@ -31,3 +31,17 @@ def tiny_dataset(tmp_path_factory) -> Path:
         make_ground_truth(root, config=GT_CONFIG, progress=False)
         _CACHE["root"] = root
     return _CACHE["root"]
+
+
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """The tiny preset's network at its seed-0 initial values, as a checkpoint file."""
+    import torch
+
+    from eprecon.model.checkpoint import save_checkpoint
+    from eprecon.model.network import EPRecon
+    from eprecon.model.presets import get_preset
+
+    torch.manual_seed(0)
+    cfg = get_preset("tiny")
+    path = tmp_path_factory.mktemp("init") / "tiny.safetensors"
+    return save_checkpoint(path, EPRecon(cfg).eval(), cfg)

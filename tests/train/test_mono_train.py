@@ -23,7 +23,7 @@ from eprecon.train.mono import (
     segment_colours,
     train_mono,
 )
-from tests.train import tiny_dataset
+from tests.train import tiny_checkpoint, tiny_dataset
 
 MONO = MonoConfig(image_size=(24, 32), width_mult=0.25, repeats=(1, 1, 1), hidden=8)
 
@@ -35,10 +35,7 @@ def data(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def init(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = get_preset("tiny")
-    path = tmp_path_factory.mktemp("init") / "tiny.safetensors"
-    return save_checkpoint(path, EPRecon(cfg).eval(), cfg)
+    return tiny_checkpoint(tmp_path_factory)
 
 
 def _cfg(data, out, init, **kw):
