@@ -596,6 +596,13 @@ def _run(config: RunConfig) -> RunSummary:
     if result.interrupted:
         warnings.append(f"interrupted: the outputs hold the first {scene.fragments} "
                         f"fragment(s)")
+    recording_notes = []
+    if recorder.mcap is not None and recorder.mcap.stopped is not None:
+        at = recorder.mcap.stopped_at_s
+        recording_notes.append(
+            f"{RECORDING_NAME}.mcap stopped" + (f" at {at:.2f} s of the input" if at else "")
+            + f" ({recorder.mcap.stopped}): it holds the run up to there and replays so far")
+        warnings += recording_notes
 
     # -- outputs, staged then moved into place
     try:
@@ -649,7 +656,7 @@ def _run(config: RunConfig) -> RunSummary:
             "focal_check": None if focal is None else focal.as_dict(),
             "cue_tta": config.cue_tta,
             "device": config.device,
-            "notes": list(cap_summary.notes) + list(pose_summary.notes),
+            "notes": list(cap_summary.notes) + list(pose_summary.notes) + recording_notes,
         }
         _write_text(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
         names.append("summary.json")

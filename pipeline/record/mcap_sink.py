@@ -22,7 +22,10 @@ recording replays in capture time and two runs write the same messages.
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import logging
+import os
 import struct
 import threading
 from collections.abc import Iterable, Iterator
@@ -239,8 +242,19 @@ def recording_format(metadata: dict[str, dict[str, str]]) -> int:
     return value
 
 
+log = logging.getLogger(__name__)
+
+# Write errors that say the disk is full (or the user's quota, or the largest file the
+# file system takes): the recording stops there and the run goes on without it.
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
 class McapSink:
     """Writes a run to an MCAP file (thread-safe).
+
+    When the disk fills up, the sink stops writing (`stopped` says why) and every later
+    call is a no-op: the file then holds every chunk written before, which the readers
+    take as a cut recording (it replays up to there), and the run goes on.
 
     Args:
         path: the `.mcap` file (created / overwritten).
@@ -265,8 +279,24 @@ class McapSink:
         self._channels: dict[str, tuple[int, str]] = {}
         self._sequence: dict[str, int] = {}
         self._closed = False
+        self.stopped: str | None = None
+        self.stopped_at_s: float | None = None
 
     # -- writing
+
+    def _guarded(self, write: Any, *args: Any, at_s: float | None = None, **kw: Any) -> None:
+        """`write(*args, **kw)` unless the recording has stopped; a full disk stops it.
+        The caller holds the lock."""
+        if self.stopped is not None:
+            return
+        try:
+            write(*args, **kw)
+        except OSError as err:
+            if err.errno not in _DISK_FULL:
+                raise
+            self.stopped, self.stopped_at_s = os.strerror(err.errno).lower(), at_s
+            log.warning("%s: %s; recording stops here (the file keeps what was written "
+                        "before) and the run goes on", self.path, self.stopped)
 
     def _write(self, topic: str, message: Any, timestamp_s: float,
                data: bytes | None = None) -> None:
@@ -274,6 +304,11 @@ class McapSink:
         or its class when `data` holds its serialized bytes already."""
         if self._closed:
             raise RuntimeError(f"{self.path}: the MCAP recording is closed")
+        self._guarded(self._write_message, topic, message, timestamp_s, data,
+                      at_s=timestamp_s)
+
+    def _write_message(self, topic: str, message: Any, timestamp_s: float,
+                       data: bytes | None) -> None:
         cls = message if isinstance(message, type) else type(message)
         name = cls.DESCRIPTOR.full_name
         if topic not in self._channels:
@@ -444,7 +479,8 @@ class McapSink:
     def log_summary(self, name: str, data: dict[str, object]) -> None:
         """A key/value summary as an MCAP metadata record."""
         with self._lock:
-            self._writer.add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
+            self._guarded(self._writer.add_metadata, str(name),
+                          {str(k): str(v) for k, v in data.items()})
 
     # -- lifetime
 
@@ -452,7 +488,7 @@ class McapSink:
         """Close the open chunk and write it out: everything so far survives a kill."""
         with self._lock:
             if not self._closed:
-                self._writer.flush()
+                self._guarded(self._writer.flush)
 
     def close(self) -> None:
         """Write the index and footer and close the file (idempotent)."""
@@ -461,9 +497,15 @@ class McapSink:
                 return
             self._closed = True
             try:
-                self._writer.finish()
+                # A stopped recording gets no index or footer: it ends where the disk
+                # did, and reads as a cut recording.
+                self._guarded(self._writer.finish)
             finally:
-                self._file.close()
+                try:
+                    self._file.close()
+                except OSError as err:
+                    if err.errno not in _DISK_FULL:
+                        raise
 
 
 # --------------------------------------------------------------------------- reading

@@ -1,0 +1,88 @@
+"""A disk that fills up mid-run: the MCAP recording stops where the disk did (readable,
+replayable up to there), the run goes on, and its outputs and summary say so."""
+
+from __future__ import annotations
+
+import errno
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.record import iter_tensors, paths
+from pipeline.record import mcap_sink as mcap_module
+from pipeline.record.mcap_sink import McapSink
+from tests.pipeline.test_model_stages import make_scene, tiny_network
+
+
+class _FullAfter:
+    """A binary file that takes `limit` bytes, then fails as a full disk does."""
+
+    def __init__(self, path: Path, limit: int) -> None:
+        self._f = open(path, "wb")
+        self.limit, self.written = limit, 0
+
+    def write(self, data: bytes) -> int:
+        if self.written + len(data) > self.limit:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.written += len(data)
+        return self._f.write(data)
+
+    def __getattr__(self, name: str):
+        return getattr(self._f, name)
+
+
+def _full_disk(monkeypatch, limit: int) -> None:
+    real_open = open
+
+    def fake_open(path, mode="r", *args, **kw):
+        if str(path).endswith(".mcap") and "w" in mode:
+            return _FullAfter(Path(path), limit)
+        return real_open(path, mode, *args, **kw)
+
+    monkeypatch.setattr(mcap_module, "open", fake_open, raising=False)
+
+
+def test_the_sink_stops_at_a_full_disk_and_keeps_what_it_wrote(tmp_path, monkeypatch):
+    _full_disk(monkeypatch, 40_000)
+    sink = McapSink(tmp_path / "r.mcap", chunk_size=4096)
+    rng = np.random.default_rng(0)
+    for i in range(40):
+        sink.log_tensors("t/x", i, {"a": rng.random(2000).astype(np.float32)},
+                         timestamp_s=i / 10, kind="frame")
+        sink.flush()
+    assert sink.stopped == "no space left on device" and sink.stopped_at_s is not None
+    sink.log_summary("after", {"k": 1})  # a no-op now, not an error
+    sink.close()
+    got = [r.index for r in iter_tensors(tmp_path / "r.mcap", "t/x")]
+    assert 0 < len(got) < 40 and got == list(range(len(got)))
+    # Any other write error is still an error.
+    monkeypatch.undo()
+    other = McapSink(tmp_path / "o.mcap")
+    other._file.write = lambda data: (_ for _ in ()).throw(OSError(errno.EIO, "I/O error"))
+    with pytest.raises(OSError, match="I/O error"):
+        other.close()
+
+
+def test_a_run_whose_disk_fills_up_goes_on_and_says_so(tmp_path, monkeypatch, capsys):
+    from eprecon.model.checkpoint import save_checkpoint
+
+    scene = make_scene(tmp_path / "scene")
+    net = tiny_network()
+    ckpt = save_checkpoint(tmp_path / "tiny.safetensors", net, net.config)
+    # The whole recording takes ~4.5 MB: the disk fills up part way.
+    _full_disk(monkeypatch, 3_500_000)
+    out = tmp_path / "out"
+    code = main(["run", str(scene), "--out", str(out), "--checkpoint", str(ckpt),
+                 "--no-rrd", "--threads", "1"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "recording.mcap stopped" in err and "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["fragments"] == 2 and (out / "mesh.ply").stat().st_size > 0
+    assert any("recording.mcap stopped" in n for n in summary["notes"])
+    frames = [r.index for r in iter_tensors(out / "recording.mcap",
+                                            paths.tensor_topic("capture"))]
+    assert 0 < len(frames) < summary["frames"]
