@@ -23,10 +23,14 @@ class DiskSpaceError(RuntimeError):
     """The output folder's disk cannot hold what the run would write."""
 
 
-def recording_estimate_bytes(frames: int, rrd: bool, mcap: bool) -> float:
-    """The recording's expected size for `frames` input frames (see the module docstring)."""
-    return frames * ((MCAP_BYTES_PER_FRAME if mcap else 0.0)
-                     + (RRD_BYTES_PER_FRAME if rrd else 0.0))
+def recording_estimate_bytes(frames: int, rrd: bool, mcap: bool,
+                             max_mcap_bytes: float | None = None) -> float:
+    """The recording's expected size for `frames` input frames (see the module
+    docstring), the MCAP at most `max_mcap_bytes`."""
+    mcap_bytes = frames * MCAP_BYTES_PER_FRAME if mcap else 0.0
+    if max_mcap_bytes is not None:
+        mcap_bytes = min(mcap_bytes, float(max_mcap_bytes))
+    return mcap_bytes + (frames * RRD_BYTES_PER_FRAME if rrd else 0.0)
 
 
 def _existing(path: Path) -> Path:
@@ -35,7 +39,8 @@ def _existing(path: Path) -> Path:
     return path
 
 
-def check_free_space(out: str | Path, frames: int | None, rrd: bool, mcap: bool) -> float:
+def check_free_space(out: str | Path, frames: int | None, rrd: bool, mcap: bool,
+                     max_mcap_bytes: float | None = None) -> float:
     """Raise unless the disk of `out` has room for the recording of `frames` frames.
 
     Args:
@@ -48,10 +53,11 @@ def check_free_space(out: str | Path, frames: int | None, rrd: bool, mcap: bool)
     """
     if not frames or not (rrd or mcap):
         return 0.0
-    need = recording_estimate_bytes(frames, rrd, mcap)
+    need = recording_estimate_bytes(frames, rrd, mcap, max_mcap_bytes)
     free = shutil.disk_usage(_existing(Path(out))).free
     if need * MARGIN > free:
-        less = " or ".join(flag for flag, on in (("--no-mcap", mcap), ("--no-rrd", rrd)) if on)
+        less = " or ".join(flag for flag, on in (("--max-recording-gb G", mcap),
+                                                 ("--no-mcap", mcap), ("--no-rrd", rrd)) if on)
         raise DiskSpaceError(f"{out}: the recording of {frames} frames needs about "
                              f"{need / 1e9:.1f} GB and the disk has {free / 1e9:.1f} GB free "
                              f"(free some space, or run with {less})")

@@ -136,6 +136,9 @@ class RunConfig:
         max_frames: read at most this many frames.
         max_image_side_px: larger frames are resized to this longer side as read
             (`CaptureStage`); None: frames as read.
+        max_recording_gb: the MCAP recording stays within this many GB (`McapSink`:
+            thinned to what a person reviews from 80 % of it, stopped at it); None: no
+            limit.
         handle_sigint: Ctrl-C drains the graph (main thread only).
         torch_profile: also write `trace.json`, a Chrome trace (torch.profiler) of one
             fragment (the second, else the only one) through the model stages, re-run
@@ -164,6 +167,7 @@ class RunConfig:
     progress: bool | None = None
     max_frames: int | None = None
     max_image_side_px: int | None = 1280
+    max_recording_gb: float | None = None
     handle_sigint: bool = True
     torch_profile: bool = False
 
@@ -515,13 +519,15 @@ def _run(config: RunConfig) -> RunSummary:
     frames = capture.frames_listed
     if frames is not None and config.max_frames is not None:
         frames = min(frames, config.max_frames)
+    max_mcap = None if config.max_recording_gb is None else int(config.max_recording_gb * 1e9)
     try:
-        check_free_space(out, frames, config.rrd, config.mcap)
+        check_free_space(out, frames, config.rrd, config.mcap, max_mcap)
     except DiskSpaceError as err:
         raise RunError(str(err)) from None
     staging = _prepare_out_dir(out)
     try:
-        recorder = (Recorder.open(out, rrd=config.rrd, mcap=config.mcap, name=_PARTIAL)
+        recorder = (Recorder.open(out, rrd=config.rrd, mcap=config.mcap, name=_PARTIAL,
+                                  max_mcap_bytes=max_mcap)
                     if config.rrd or config.mcap else Recorder())
     except OSError as err:
         shutil.rmtree(staging, ignore_errors=True)
@@ -597,12 +603,18 @@ def _run(config: RunConfig) -> RunSummary:
         warnings.append(f"interrupted: the outputs hold the first {scene.fragments} "
                         f"fragment(s)")
     recording_notes = []
+    if recorder.mcap is not None and recorder.mcap.thinned_at_s is not None:
+        recording_notes.append(
+            f"{RECORDING_NAME}.mcap thinned from {recorder.mcap.thinned_at_s:.2f} s of the "
+            f"input (80 % of --max-recording-gb): only what a person reviews from there; "
+            f"replay covers the run up to there")
+        warnings.append(recording_notes[-1])
     if recorder.mcap is not None and recorder.mcap.stopped is not None:
         at = recorder.mcap.stopped_at_s
         recording_notes.append(
             f"{RECORDING_NAME}.mcap stopped" + (f" at {at:.2f} s of the input" if at else "")
             + f" ({recorder.mcap.stopped}): it holds the run up to there and replays so far")
-        warnings += recording_notes
+        warnings.append(recording_notes[-1])
 
     # -- outputs, staged then moved into place
     try:
@@ -657,6 +669,7 @@ def _run(config: RunConfig) -> RunSummary:
             "cue_tta": config.cue_tta,
             "device": config.device,
             "notes": list(cap_summary.notes) + list(pose_summary.notes) + recording_notes,
+            "max_recording_gb": config.max_recording_gb,
         }
         _write_text(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
         names.append("summary.json")

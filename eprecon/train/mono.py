@@ -52,8 +52,8 @@ from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.semantic_cue import IGNORE_INDEX, semantic_loss_2d
 from eprecon.train.dataset import _SceneFrames, read_splits
+from eprecon.train.part import PartStage
 from eprecon.train.trainer import (
-    PartStage,
     RunSettings,
     StageContext,
     TrainResult,

@@ -75,8 +75,8 @@ from eprecon.model.refiner import (
     refiner_features,
 )
 from eprecon.train.dataset import read_splits
+from eprecon.train.part import PartStage
 from eprecon.train.trainer import (
-    PartStage,
     RunSettings,
     StageContext,
     TrainResult,

@@ -102,6 +102,10 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-image-side", default="1280", metavar="PX",
                         help="frames with a longer side above PX pixels (a 4K video) are "
                              "resized to it as read (default: 1280; 0: frames as read)")
+    parser.add_argument("--max-recording-gb", default=None, metavar="G",
+                        help="keep recording.mcap within G GB: from 80 %% of it only what a "
+                             "person reviews is written (replay covers the run up to there), "
+                             "at G it stops; summary.json says when (default: no limit)")
     parser.add_argument("--torch-profile", action="store_true",
                         help="also write DIR/trace.json, a Chrome trace (torch.profiler) of "
                              "one fragment through the model stages")
@@ -115,6 +119,8 @@ def run_run(args: argparse.Namespace) -> int:
     camera_height = parse_positive_float("camera-height", args.camera_height)
     scale = None if args.scale is None else parse_positive_float("scale", args.scale)
     threads = None if args.threads is None else parse_int("threads", args.threads, 1)
+    max_gb = (None if args.max_recording_gb is None
+              else parse_positive_float("max-recording-gb", args.max_recording_gb))
     max_side = parse_int("max-image-side", args.max_image_side, 0)
     if 0 < max_side < 16:
         raise UserError("--max-image-side must be 0 (off) or at least 16 pixels")
@@ -132,7 +138,7 @@ def run_run(args: argparse.Namespace) -> int:
                        overlap_model=args.overlap_model, sensor_depth=args.sensor_depth,
                        mvs=not args.no_mvs, cue_tta=not args.no_cue_tta,
                        check_focal=not args.keep_intrinsics,
-                       max_image_side_px=max_side or None)
+                       max_image_side_px=max_side or None, max_recording_gb=max_gb)
     try:
         result = run(config)
     except RunError as err:

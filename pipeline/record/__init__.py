@@ -9,8 +9,7 @@ Entity paths and topics: `pipeline.record.paths`.
 
 from __future__ import annotations
 
-from pipeline.record.mcap_sink import (
-    McapSink,
+from pipeline.record.mcap_read import (
     TensorRecord,
     iter_tensors,
     read_metadata,
@@ -18,6 +17,7 @@ from pipeline.record.mcap_sink import (
     recorded_topics,
     recording_is_complete,
 )
+from pipeline.record.mcap_sink import McapSink
 from pipeline.record.rerun_sink import RerunSink
 from pipeline.record.tee import Recorder
 

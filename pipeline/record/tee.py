@@ -44,14 +44,15 @@ class Recorder:
     @classmethod
     def open(cls, out_dir: str | Path, *, rrd: bool = True, mcap: bool = True,
              recording_id: str | None = None, name: str = "recording",
-             image_jpeg_quality: int = 85) -> Recorder:
-        """Recorder writing `out_dir/<name>.rrd` and/or `out_dir/<name>.mcap`."""
+             image_jpeg_quality: int = 85, max_mcap_bytes: int | None = None) -> Recorder:
+        """Recorder writing `out_dir/<name>.rrd` and/or `out_dir/<name>.mcap` (at most
+        `max_mcap_bytes`: `McapSink`)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         rerun_sink = RerunSink(out / f"{name}.rrd", recording_id=recording_id,
                                image_jpeg_quality=image_jpeg_quality) if rrd else None
-        mcap_sink = McapSink(out / f"{name}.mcap",
-                             image_jpeg_quality=image_jpeg_quality) if mcap else None
+        mcap_sink = McapSink(out / f"{name}.mcap", image_jpeg_quality=image_jpeg_quality,
+                             max_bytes=max_mcap_bytes) if mcap else None
         return cls(rerun_sink, mcap_sink)
 
     @property

@@ -15,7 +15,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 
 from eprecon.data.frames import DataError
-from pipeline.record import mcap_sink, paths
+from pipeline.record import mcap_read, mcap_sink, paths
 from pipeline.replay.compare import MeshData
 from pipeline.run import RECORDING_NAME
 
@@ -46,8 +46,8 @@ class Recording:
             raise ReplayError(f"{self.path}: is not a file (give a .mcap recording)")
         try:
             self.topics = _topics(self.path)
-            self.metadata = mcap_sink.read_metadata(self.path)
-            self.complete = mcap_sink.recording_is_complete(self.path)
+            self.metadata = mcap_read.read_metadata(self.path)
+            self.complete = mcap_read.recording_is_complete(self.path)
         except DataError as err:
             raise ReplayError(str(err)) from None
         except Exception as err:  # any decoding failure of a damaged file
@@ -72,7 +72,7 @@ class Recording:
     def iter_stage(self, stage: str) -> Iterator[Any]:
         """The stage's `TensorRecord`s in file order (checksums verified)."""
         try:
-            yield from mcap_sink.iter_tensors(self.path, paths.tensor_topic(stage))
+            yield from mcap_read.iter_tensors(self.path, paths.tensor_topic(stage))
         except DataError as err:
             raise ReplayError(str(err)) from None
         except ReplayError:
@@ -91,7 +91,7 @@ class Recording:
         """The serialized messages of one topic, in file order."""
         try:
             # The private reader handles a killed run's file (no index) as well.
-            return [m.data for _, _, m in mcap_sink._iter_raw(self.path, {topic})]
+            return [m.data for _, _, m in mcap_read._iter_raw(self.path, {topic})]
         except Exception as err:
             raise ReplayError(f"{self.path}: corrupt recording ({type(err).__name__}: "
                               f"{first_line(err)})") from None
@@ -133,7 +133,7 @@ def _topics(path: Path) -> dict[str, str]:
                 schema = summary.schemas.get(channel.schema_id)
                 out.setdefault(channel.topic, schema.name if schema is not None else "")
         return out
-    return mcap_sink.recorded_topics(path)
+    return mcap_read.recorded_topics(path)
 
 
 def first_line(err: BaseException) -> str:

@@ -36,13 +36,8 @@ from eprecon.geometry.camera import Intrinsics
 from pipeline.graph import Source
 from pipeline.messages import FrameMsg
 from pipeline.record import paths
-from pipeline.record.mcap_sink import (
-    RECORDING_FORMAT,
-    iter_tensors,
-    read_metadata,
-    recording_format,
-    recording_is_complete,
-)
+from pipeline.record.mcap_read import iter_tensors, read_metadata, recording_is_complete
+from pipeline.record.mcap_sink import RECORDING_FORMAT, recording_format
 from pipeline.record.tee import Recorder
 
 log = logging.getLogger(__name__)

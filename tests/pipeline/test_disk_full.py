@@ -86,3 +86,55 @@ def test_a_run_whose_disk_fills_up_goes_on_and_says_so(tmp_path, monkeypatch, ca
     frames = [r.index for r in iter_tensors(out / "recording.mcap",
                                             paths.tensor_topic("capture"))]
     assert 0 < len(frames) < summary["frames"]
+
+
+def test_a_size_limit_thins_then_stops_the_recording(tmp_path):
+    from eprecon.geometry.camera import Intrinsics
+    from pipeline.messages import FrameMsg
+
+    sink = McapSink(tmp_path / "r.mcap", chunk_size=8192, max_bytes=200_000)
+    rng = np.random.default_rng(0)
+    k = Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)
+    for i in range(60):
+        # Each frame: its exact tensors (replay's) and its camera image (a person's).
+        sink.log_tensors(paths.tensor_topic("capture"), i,
+                         {"a": rng.random(3000).astype(np.float32)}, timestamp_s=i / 10,
+                         kind="frame")
+        noise = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
+        sink.log_frame(FrameMsg(i, i / 10, noise, k, np.eye(4)))
+        sink.flush()
+    assert sink.thinned_at_s is not None and sink.stopped == "the 0.0002 GB limit"
+    assert sink.stopped_at_s > sink.thinned_at_s
+    sink.close()
+    assert (tmp_path / "r.mcap").stat().st_size <= 200_000 + 2 * 8192 + 4096
+    got = [r.index for r in iter_tensors(tmp_path / "r.mcap", paths.tensor_topic("capture"))]
+    assert 0 < len(got) < 60 and got == list(range(len(got)))
+    # The images go on after the tensors stop.
+    from pipeline.record.mcap_read import _iter_raw
+
+    images = sum(1 for _ in _iter_raw(tmp_path / "r.mcap", {paths.TOPIC_IMAGE}))
+    assert len(got) < images < 60
+    with pytest.raises(ValueError, match="max_bytes"):
+        McapSink(tmp_path / "bad.mcap", max_bytes=0)
+
+
+def test_run_with_a_recording_limit_says_where_it_thinned(tmp_path, capsys):
+    from eprecon.model.checkpoint import save_checkpoint
+
+    scene = make_scene(tmp_path / "scene")
+    net = tiny_network()
+    ckpt = save_checkpoint(tmp_path / "tiny.safetensors", net, net.config)
+    out = tmp_path / "out"
+    # ~4.5 MB unlimited: 3 MB thins it part way.
+    code = main(["run", str(scene), "--out", str(out), "--checkpoint", str(ckpt),
+                 "--no-rrd", "--threads", "1", "--max-recording-gb", "0.003"])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["max_recording_gb"] == 0.003 and summary["fragments"] == 2
+    assert any("recording.mcap thinned from" in n for n in summary["notes"])
+    assert "thinned" in err
+    assert (out / "recording.mcap").stat().st_size <= 3_000_000 + (4 << 20)
+    code = main(["run", str(scene), "--out", str(tmp_path / "x"), "--checkpoint", str(ckpt),
+                 "--max-recording-gb", "-1"])
+    assert code == 2 and "--max-recording-gb" in capsys.readouterr().err

@@ -19,14 +19,13 @@ from eprecon.geometry.volume import VoxelGrid
 from pipeline.graph import Graph
 from pipeline.messages import DepthPriorMsg, FrameMsg, payload_tensors
 from pipeline.record import McapSink, Recorder, RerunSink, paths, read_tensors
-from pipeline.record.mcap_sink import (
+from pipeline.record.mcap_read import (
     _decode_tensor_set,
-    build_tensor_messages,
-    quaternion_xyzw,
     read_metadata,
     recorded_topics,
     recording_is_complete,
 )
+from pipeline.record.mcap_sink import build_tensor_messages, quaternion_xyzw
 from pipeline.stages import CaptureStage, KeyframeStage, make_pose_stage
 from tests.data import fixtures as fx
 

@@ -8,12 +8,8 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli import main
-from pipeline.record.mcap_sink import (
-    FORMAT_RECORD,
-    RECORDING_FORMAT,
-    read_metadata,
-    recording_format,
-)
+from pipeline.record.mcap_read import read_metadata
+from pipeline.record.mcap_sink import FORMAT_RECORD, RECORDING_FORMAT, recording_format
 from tests.pipeline.mcap_edit import rewrite_recording
 
 REPO = Path(__file__).resolve().parents[2]

@@ -15,7 +15,8 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.record import paths
-from pipeline.record.mcap_sink import build_tensor_messages, recording_is_complete
+from pipeline.record.mcap_read import recording_is_complete
+from pipeline.record.mcap_sink import build_tensor_messages
 from pipeline.replay import (
     GOLDEN_CHECKPOINT,
     GOLDEN_RECORDING,
