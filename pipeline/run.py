@@ -294,6 +294,28 @@ def _check_pose_numbers(path: Path) -> None:
                                   "-inf, as ScanNet does)", line=line)
 
 
+def _intrinsics_origin(config: RunConfig, capture: Any, focal: Any) -> dict:
+    """How the run got its camera (`capture`: its `CaptureStage`): where the intrinsics
+    came from, and the focal check."""
+    k = capture.intrinsics
+    if config.intrinsics is not None:
+        origin = "given (--intrinsics)"
+    elif capture.intrinsics_guessed:
+        origin = (f"guessed ({k.hfov_deg:.0f} deg horizontal field of view)" if k is not None
+                  else "guessed")
+    elif capture.kind == "mcap":
+        origin = "the recording's"
+    else:
+        origin = f"the {capture.kind} input's own"
+    if focal is not None and focal.estimate.used:
+        origin += f"; focal length self-calibrated (x{focal.estimate.scale:.3f})"
+    out: dict[str, Any] = {"from": origin}
+    if k is not None:
+        out.update(fx=round(k.fx, 2), fy=round(k.fy, 2), cx=round(k.cx, 2), cy=round(k.cy, 2),
+                   width=k.width, height=k.height)
+    return out
+
+
 def _check_intrinsics_text(spec: str) -> None:
     """"fx,fy,cx,cy" given on the command line: four finite numbers, positive focals."""
     if Path(spec).exists():
@@ -666,6 +688,7 @@ def _run(config: RunConfig) -> RunSummary:
             "sensor_depth": config.sensor_depth,
             "mvs": mvs is not None,
             "focal_check": None if focal is None else focal.as_dict(),
+            "intrinsics": _intrinsics_origin(config, capture, focal),
             "cue_tta": config.cue_tta,
             "device": config.device,
             "notes": list(cap_summary.notes) + list(pose_summary.notes) + recording_notes,

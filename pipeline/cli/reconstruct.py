@@ -151,7 +151,8 @@ def run_run(args: argparse.Namespace) -> int:
     s = result.summary
     print(f"{s['frames']} frames ({s['skipped_frames']} skipped), {s['keyframes']} keyframes, "
           f"{s['fragments']} fragments in {s['wall_s']:.1f} s ({s['keyframes_per_s']:.2f} "
-          f"keyframes/s, peak {s['peak_rss_mb']:.0f} MB); poses: {s['pose_source']}")
+          f"keyframes/s, peak {s['peak_rss_mb']:.0f} MB); poses: {s['pose_source']}; "
+          f"intrinsics: {s['intrinsics']['from']}")
     print(f"wrote {result.out_dir}/: " + ", ".join(sorted(result.files)))
     if "recording.rrd" in result.files:
         print(f"open the recording: rerun {result.files['recording.rrd']}")

@@ -538,3 +538,20 @@ def test_a_read_only_input_folder_is_read_and_left_as_it_was(scene, checkpoint, 
     assert code == 0, err
     assert {p: (p.stat().st_size, p.stat().st_mtime_ns) for p in source.rglob("*")} == before
     assert _summary(tmp_path / "out")["fragments"] == 2
+
+
+def test_the_summary_and_terminal_say_where_the_intrinsics_came_from(runs, scene, checkpoint,
+                                                                     tmp_path, capsys):
+    own = _summary(runs["sync"])["intrinsics"]
+    assert own["from"] == "the scannet input's own" and own["width"] == 160
+    reader = open_sequence(scene, load_depth=False, load_labels=False)
+    poses = tmp_path / "poses.txt"
+    poses.write_text("".join(" ".join(repr(float(v)) for v in p.reshape(16)) + "\n"
+                             for p in reader.poses))
+    code, out, err = _run(capsys, scene / "video.mp4", "--out", tmp_path / "out", "--poses",
+                          poses, "--checkpoint", checkpoint, "--no-mcap", "--no-rrd",
+                          "--threads", "1", "--keep-intrinsics")
+    assert code == 0, err
+    guessed = _summary(tmp_path / "out")["intrinsics"]
+    assert guessed["from"] == "guessed (60 deg horizontal field of view)"
+    assert "intrinsics: guessed (60 deg" in out
