@@ -43,7 +43,6 @@ import shutil
 import sys
 import threading
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,17 +51,15 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from eprecon.data.annotations import find_label_files
 from eprecon.data.frames import DataError
-from eprecon.eval.scannet_export import write_scannet_submission
 from eprecon.fusion.scene import SceneConfig
 from eprecon.geometry.mvs import MvsConfig
-from eprecon.geometry.ply import PlyError, read_ply
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space
 from pipeline.graph import Graph, StageError, Timings
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 from pipeline.outlock import FolderBusy, OutputLock
+from pipeline.outputs import move_into_place, poses_text, scannet_export, write_synced
 from pipeline.trace import FragmentTrace
 
 log = logging.getLogger(__name__)
@@ -387,65 +384,6 @@ def _load_net(config: RunConfig) -> tuple[Any, Path]:
     return net, path
 
 
-def _write_text(path: Path, text: str) -> None:
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _poses_text(poses: Sequence[tuple[int, np.ndarray]]) -> str:
-    # repr() of a float is its shortest exact decimal: the file round-trips bit for bit.
-    lines = [f"{index} " + " ".join(repr(float(v)) for v in np.asarray(m).reshape(16))
-             for index, m in sorted(poses, key=lambda p: p[0])]
-    return "".join(line + "\n" for line in lines)
-
-
-def _scannet_export(staging: Path, input_path: Path, mesh: Any,
-                    instances: dict[int, tuple[int, float]]) -> Path | None:
-    """The benchmark files of a ScanNet-layout input (see the module docstring)."""
-    from eprecon.eval.transfer import mesh_vertex_normals, nearest_vertex
-
-    labels_ply = find_label_files(input_path).labels_ply
-    if labels_ply is None:
-        return None
-    try:
-        gt = read_ply(labels_ply)
-    except PlyError as err:
-        log.warning("no ScanNet export: %s", err)
-        return None
-    n = gt.num_vertices
-    if mesh.num_vertices == 0 or n == 0:
-        sem, ins = np.zeros(n, np.int64), np.zeros(n, np.int64)
-    else:
-        idx = nearest_vertex(mesh.vertices, gt.vertices, mesh_vertex_normals(mesh),
-                             mesh_vertex_normals(gt))
-        sem = mesh.labels.astype(np.int64)[idx]
-        ins = mesh.instances.astype(np.int64)[idx]
-        ins[~np.isin(ins, np.array(sorted(instances), dtype=np.int64))] = 0
-    folder = staging / "scannet"
-    write_scannet_submission(folder, input_path.name, sem, ins, instances)
-    return folder
-
-
-def _move_into_place(staging: Path, out: Path, names: Sequence[str]) -> dict[str, Path]:
-    """Move the staged outputs into `out`: files by `os.replace` (atomic each), folders
-    by renaming the old one aside first."""
-    placed = {}
-    for name in names:
-        src, dst = staging / name, out / name
-        if src.is_dir():
-            old = out / f".{name}.old-{secrets.token_hex(4)}"
-            if dst.exists():
-                dst.rename(old)
-            src.rename(dst)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(src, dst)
-        placed[name] = dst
-    return placed
-
-
 # --------------------------------------------------------------------------- run
 
 
@@ -641,11 +579,11 @@ def _run(config: RunConfig) -> RunSummary:
     # -- outputs, staged then moved into place
     try:
         save_prediction(staging, scene.mesh, scene.instances)
-        _write_text(staging / "poses.txt", _poses_text(observer.poses))
+        write_synced(staging / "poses.txt", poses_text(observer.poses))
         names = ["mesh.ply", "instances.json", "poses.txt"]
         exported = None
         if capture.kind == "scannet" and pose_summary.method == "dataset":
-            exported = _scannet_export(staging, Path(config.input), scene.mesh,
+            exported = scannet_export(staging, Path(config.input), scene.mesh,
                                        scene.instances)
             if exported is not None:
                 names.append("scannet")
@@ -694,13 +632,13 @@ def _run(config: RunConfig) -> RunSummary:
             "notes": list(cap_summary.notes) + list(pose_summary.notes) + recording_notes,
             "max_recording_gb": config.max_recording_gb,
         }
-        _write_text(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
+        write_synced(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
         names.append("summary.json")
         # After the summary: the traced re-run is not part of the run's timings.
         if trace is not None and trace.write(net, staging / "trace.json", bf16=config.bf16,
                                              threads=threads_used) is not None:
             names.append("trace.json")
-        files = _move_into_place(staging, out, names)
+        files = move_into_place(staging, out, names)
     except OSError as err:
         raise RunError(f"--out {out}: cannot write the outputs ({err})") from None
     finally:
