@@ -43,6 +43,7 @@ import shutil
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -137,6 +138,8 @@ class RunConfig:
             thinned to what a person reviews from 80 % of it, stopped at it); None: no
             limit.
         handle_sigint: Ctrl-C drains the graph (main thread only).
+        on_fragment: called after each fragment is fused, with its `FragmentProgress`
+            (for long-run monitoring; from the graph's thread, so keep it short).
         torch_profile: also write `trace.json`, a Chrome trace (torch.profiler) of one
             fragment (the second, else the only one) through the model stages, re-run
             after the graph (`pipeline.trace.FragmentTrace`).
@@ -167,6 +170,23 @@ class RunConfig:
     max_recording_gb: float | None = None
     handle_sigint: bool = True
     torch_profile: bool = False
+    on_fragment: Callable[[FragmentProgress], None] | None = None
+
+
+@dataclass(frozen=True)
+class FragmentProgress:
+    """Where a run stands after fusing a fragment.
+
+    Attributes:
+        fragment: its index. keyframes: keyframes in fragments emitted so far.
+        elapsed_s: seconds since the graph started. scene_voxels: the global scene's
+        voxels after it.
+    """
+
+    fragment: int
+    keyframes: int
+    elapsed_s: float
+    scene_voxels: int
 
 
 @dataclass
@@ -197,9 +217,11 @@ class _RunObserver:
     drives the progress bars. Each method is called from one stage's thread only."""
 
     def __init__(self, recorder: Any, progress: bool, frames_total: int | None,
-                 trace: Any = None) -> None:
+                 trace: Any = None,
+                 on_fragment: Callable[[FragmentProgress], None] | None = None) -> None:
         self.recorder = recorder
         self.trace = trace
+        self.on_fragment = on_fragment
         self.poses: list[tuple[int, np.ndarray]] = []
         # For the per-fragment run figures (perf/run/... on the fragment timeline).
         self.t0 = time.monotonic()
@@ -222,8 +244,14 @@ class _RunObserver:
                 self.frames_bar.update(1)
         elif stage == "keyframes" and isinstance(msg, KeyframeWindowMsg):
             self.keyframes += len(msg.frames)
-        elif stage == "fusion" and self.fragments_bar is not None:
-            self.fragments_bar.update(1)
+        elif stage == "fusion":
+            if self.fragments_bar is not None:
+                self.fragments_bar.update(1)
+            if self.on_fragment is not None:
+                scene = getattr(getattr(msg, "payload", None), "scene", None)
+                self.on_fragment(FragmentProgress(
+                    int(msg.fragment), self.keyframes, time.monotonic() - self.t0,
+                    int(scene.num_voxels) if scene is not None else 0))
 
     def on_timing(self, stage: str, msg: Any, process_ms: float, wait_ms: float) -> None:
         self.recorder.on_timing(stage, msg, process_ms, wait_ms)
@@ -503,7 +531,8 @@ def _run(config: RunConfig) -> RunSummary:
     trace = None
     if config.torch_profile:
         trace = FragmentTrace()
-    observer = _RunObserver(recorder, progress, capture.frames_listed, trace)
+    observer = _RunObserver(recorder, progress, capture.frames_listed, trace,
+                            config.on_fragment)
     threads_before = torch.get_num_threads()
     if config.threads is not None:
         torch.set_num_threads(int(config.threads))

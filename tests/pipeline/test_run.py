@@ -555,3 +555,18 @@ def test_the_summary_and_terminal_say_where_the_intrinsics_came_from(runs, scene
     guessed = _summary(tmp_path / "out")["intrinsics"]
     assert guessed["from"] == "guessed (60 deg horizontal field of view)"
     assert "intrinsics: guessed (60 deg" in out
+
+
+def test_on_fragment_reports_each_fused_fragment(scene, checkpoint, tmp_path):
+    from pipeline.run import RunConfig, run
+
+    got = []
+    result = run(RunConfig(input=scene, out_dir=tmp_path / "out", checkpoint=checkpoint,
+                           rrd=False, mcap=False, threads=1, handle_sigint=False,
+                           on_fragment=got.append))
+    assert [p.fragment for p in got] == list(range(result.summary["fragments"]))
+    assert got[-1].keyframes == result.summary["keyframes"]
+    import itertools
+
+    assert all(a.elapsed_s <= b.elapsed_s for a, b in itertools.pairwise(got))
+    assert all(p.scene_voxels > 0 for p in got)

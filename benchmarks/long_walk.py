@@ -1,0 +1,194 @@
+"""A long walk: `eprecon run` streaming for many minutes with the recording on, sampled
+every few seconds (RSS, the scene's voxels, bytes written to the output folder,
+keyframes/s), then plotted.
+
+The walk is one room's frames played forward and back again and again (a ScanNet-layout
+folder of links, so that the poses stay continuous): once the first pass has seen the
+room the scene stops growing, so memory should stay flat and throughput should not
+decay. After `--minutes` the run is stopped as Ctrl-C stops it (it drains and writes its
+outputs). Prints the CPU, the figures at minute 5 and at the end, and writes
+`OUT/long_walk.csv` and `OUT/long_walk.png`.
+
+    python benchmarks/long_walk.py --scene data/dev_photo/scene0000_00 --minutes 20 \\
+        [--max-recording-gb 10] [--threads 2] [--out out/long_walk]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import platform
+import signal
+import threading
+import time
+from pathlib import Path
+
+
+def looped_scene(scene: Path, dst: Path, passes: int) -> int:
+    """A ScanNet-layout folder at `dst` whose frames are `scene`'s forward, back, forward
+    ... `passes` times (links; colour, poses and intrinsics only: a monocular run).
+    Returns the frame count."""
+    ids = sorted(int(p.stem) for p in (scene / "color").glob("*.jpg"))
+    order = []
+    for k in range(passes):
+        order += ids if k % 2 == 0 else ids[::-1][1:-1]
+    for sub in ("color", "pose"):
+        (dst / sub).mkdir(parents=True, exist_ok=True)
+    if not (dst / "intrinsic").exists():
+        (dst / "intrinsic").symlink_to((scene / "intrinsic").resolve())
+    for i, j in enumerate(order):
+        for sub, ext in (("color", "jpg"), ("pose", "txt")):
+            link = dst / sub / f"{i}.{ext}"
+            if not link.exists():
+                link.symlink_to((scene / sub / f"{j}.{ext}").resolve())
+    return len(order)
+
+
+def _cpu_summary() -> str:
+    """The CPU model and torch's fp32 matmul peak at the current thread count."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import torch
+    from fragment_latency import matmul_peak_gflops
+
+    name = platform.processor() or platform.machine()
+    try:
+        name = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
+                    if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{name}, fp32 matmul peak {matmul_peak_gflops(torch.float32):.0f} GFLOP/s"
+
+
+def _rss_mb() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _bytes_under(folder: Path) -> int:
+    total = 0
+    for root, _, files in os.walk(folder):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(root, f))
+            except OSError:
+                pass
+    return total
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scene", type=Path, required=True)
+    parser.add_argument("--minutes", type=float, default=20.0)
+    parser.add_argument("--out", type=Path, default=Path("out/long_walk"))
+    parser.add_argument("--threads", default="2")
+    parser.add_argument("--max-recording-gb", type=float, default=10.0)
+    parser.add_argument("--every-s", type=float, default=5.0)
+    args = parser.parse_args()
+
+    import torch
+
+    from pipeline.run import RunConfig, run
+
+    torch.set_num_threads(int(args.threads))
+    cpu = _cpu_summary()
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    # Enough passes for the time at 15 frames/s (this machine reads ~10-12).
+    n = len(list((args.scene / "color").glob("*.jpg")))
+    frames = looped_scene(args.scene, args.out / "input",
+                          passes=math.ceil(args.minutes * 60 * 15 / max(n - 1, 1)) + 1)
+    progress: dict[str, float] = {"fragment": -1, "keyframes": 0, "voxels": 0}
+
+    def on_fragment(p) -> None:
+        progress.update(fragment=p.fragment, keyframes=p.keyframes, voxels=p.scene_voxels)
+
+    rows: list[dict[str, float]] = []
+    t0 = time.monotonic()
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.wait(args.every_s):
+            t = time.monotonic() - t0
+            rows.append({"t_s": round(t, 1), "rss_mb": round(_rss_mb(), 1),
+                         "scene_voxels": progress["voxels"],
+                         "keyframes": progress["keyframes"],
+                         "written_mb": round(_bytes_under(args.out / "run") / 1e6, 1)})
+            if t >= 60.0 * args.minutes:
+                os.kill(os.getpid(), signal.SIGINT)  # a Ctrl-C: drain and write
+                return
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        result = run(RunConfig(input=args.out / "input", out_dir=args.out / "run",
+                               threads=int(args.threads), progress=False,
+                               max_recording_gb=args.max_recording_gb,
+                               on_fragment=on_fragment))
+    finally:
+        done.set()
+    s = result.summary
+    # keyframes/s over each sampling window.
+    for prev, row in zip([{"t_s": 0.0, "keyframes": 0}, *rows[:-1]], rows):
+        dt = row["t_s"] - prev["t_s"]
+        row["keyframes_per_s"] = round((row["keyframes"] - prev["keyframes"]) / dt, 3) \
+            if dt > 0 else 0.0
+    with open(args.out / "long_walk.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+    def rate(lo_s: float, hi_s: float) -> float:
+        inside = [r for r in rows if lo_s <= r["t_s"] <= hi_s]
+        if len(inside) < 2:
+            return float("nan")
+        return (inside[-1]["keyframes"] - inside[0]["keyframes"]) / (
+            inside[-1]["t_s"] - inside[0]["t_s"])
+
+    end = rows[-1]["t_s"]
+    at5 = next((r for r in rows if r["t_s"] >= 300.0), rows[-1])
+    after5 = [r["rss_mb"] for r in rows if r["t_s"] >= 300.0] or [at5["rss_mb"]]
+    print(f"CPU: {cpu}; python {platform.python_version()}; "
+          f"{args.threads} threads")
+    print(f"{s['frames']} frames of {frames} listed, {s['keyframes']} keyframes, "
+          f"{s['fragments']} fragments in {s['wall_s']:.0f} s; "
+          f"recording limit {args.max_recording_gb:g} GB")
+    print(f"RSS at minute 5: {at5['rss_mb']:.0f} MB; from minute 5 on: "
+          f"{min(after5):.0f}-{max(after5):.0f} MB "
+          f"({100 * (max(after5) / at5['rss_mb'] - 1):+.1f} % at most)")
+    print(f"keyframes/s: first 2 minutes {rate(0, 120):.2f}, minutes 2-5 {rate(120, 300):.2f}, "
+          f"last 2 minutes {rate(end - 120, end):.2f}")
+    print(f"scene voxels at minute 5 {at5['scene_voxels']:.0f}, at the end "
+          f"{rows[-1]['scene_voxels']:.0f}; written {rows[-1]['written_mb']:.0f} MB")
+    for n in s["notes"]:
+        print(f"note: {n}")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = [r["t_s"] / 60.0 for r in rows]
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for ax, key, label in zip(axes, ("rss_mb", "scene_voxels", "written_mb",
+                                     "keyframes_per_s"),
+                              ("RSS, MB", "scene voxels", "written to --out, MB",
+                               "keyframes/s (5 s windows)")):
+        ax.plot(t, [r[key] for r in rows])
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("minutes")
+    axes[0].set_title(f"eprecon run, a looped walk, {args.threads} threads ({cpu})",
+                      fontsize=9)
+    fig.tight_layout()
+    fig.savefig(args.out / "long_walk.png", dpi=90)
+    print(f"wrote {args.out / 'long_walk.csv'}, {args.out / 'long_walk.png'}")
+
+
+if __name__ == "__main__":
+    main()
