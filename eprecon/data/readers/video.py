@@ -69,6 +69,12 @@ def _clean_times(times: list[float], fps: float) -> np.ndarray:
     return t
 
 
+def _matched_by_time(poses: Path) -> bool:
+    """Whether a pose source is a TUM trajectory, matched to frames by time (a pose
+    folder or a `.log` is matched by frame number)."""
+    return not (poses.is_dir() or poses.suffix.lower() == ".log")
+
+
 def looks_like_video(path: Path) -> bool:
     return path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES
 
@@ -91,7 +97,7 @@ def video_poses(poses: Path, frame_count: int, fps: float, time_offset_s: float 
     if not poses.exists():
         raise DataError(poses, "pose file/folder is missing")
     out = np.tile(np.eye(4), (frame_count, 1, 1))
-    if poses.is_dir() or poses.suffix.lower() == ".log":
+    if not _matched_by_time(poses):
         if poses.is_dir():
             files = numbered_files(poses, _POSE_FILE)
             if not files:
@@ -162,8 +168,7 @@ class VideoReader(SequenceReader):
                 cap.get(cv2.CAP_PROP_ORIENTATION_AUTO) else 0
             # A trajectory is matched by time: the frames' own times, one pass through
             # the stream (a variable frame rate strays from k / fps).
-            timed = poses is not None and Path(poses).is_file() and \
-                Path(poses).suffix.lower() != ".log"
+            timed = poses is not None and Path(poses).is_file() and _matched_by_time(Path(poses))
             times: list[float] | None = None
             if count <= 0 or timed:
                 # Streams without an index: count by skipping through once.
@@ -190,10 +195,10 @@ class VideoReader(SequenceReader):
             self.intrinsics, turned = intrinsics_for_turned_images(
                 intrinsics, width, height, self.rotation_deg)
             if turned:
+                # Only quarter turns are recognised, so the unturned image is height x width.
                 log.warning("%s: the intrinsics are for the unturned %dx%d image; turning "
                             "them, and the poses' camera axes, with the frames", self.path,
-                            height if self.rotation_deg != 180 else width,
-                            width if self.rotation_deg != 180 else height)
+                            height, width)
                 self._notes.append("intrinsics and poses given for the unturned image: "
                                    "turned with the frames")
         else:
