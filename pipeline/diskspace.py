@@ -23,14 +23,28 @@ class DiskSpaceError(RuntimeError):
     """The output folder's disk cannot hold what the run would write."""
 
 
+def recording_limits(max_bytes: float | None, rrd: bool,
+                     mcap: bool) -> tuple[int | None, int | None]:
+    """`--max-recording-gb` shared between the two files in the ratio they grow by:
+    (MCAP bytes, .rrd bytes), None for a file without a limit or not written."""
+    if max_bytes is None:
+        return None, None
+    if max_bytes <= 0:
+        raise ValueError(f"max_bytes must be positive, got {max_bytes}")
+    rrd_share = RRD_BYTES_PER_FRAME / (RRD_BYTES_PER_FRAME + MCAP_BYTES_PER_FRAME) \
+        if mcap else 1.0
+    rrd_bytes = int(max_bytes * rrd_share) if rrd else None
+    mcap_bytes = int(max_bytes) - (rrd_bytes or 0) if mcap else None
+    return mcap_bytes, rrd_bytes
+
+
 def recording_estimate_bytes(frames: int, rrd: bool, mcap: bool,
-                             max_mcap_bytes: float | None = None) -> float:
+                             max_bytes: float | None = None) -> float:
     """The recording's expected size for `frames` input frames (see the module
-    docstring), the MCAP at most `max_mcap_bytes`."""
-    mcap_bytes = frames * MCAP_BYTES_PER_FRAME if mcap else 0.0
-    if max_mcap_bytes is not None:
-        mcap_bytes = min(mcap_bytes, float(max_mcap_bytes))
-    return mcap_bytes + (frames * RRD_BYTES_PER_FRAME if rrd else 0.0)
+    docstring), at most `max_bytes` (`--max-recording-gb`)."""
+    need = (frames * MCAP_BYTES_PER_FRAME if mcap else 0.0) + \
+        (frames * RRD_BYTES_PER_FRAME if rrd else 0.0)
+    return need if max_bytes is None else min(need, float(max_bytes))
 
 
 def _existing(path: Path) -> Path:
@@ -40,7 +54,7 @@ def _existing(path: Path) -> Path:
 
 
 def check_free_space(out: str | Path, frames: int | None, rrd: bool, mcap: bool,
-                     max_mcap_bytes: float | None = None) -> float:
+                     max_bytes: float | None = None) -> float:
     """Raise unless the disk of `out` has room for the recording of `frames` frames.
 
     Args:
@@ -53,10 +67,10 @@ def check_free_space(out: str | Path, frames: int | None, rrd: bool, mcap: bool,
     """
     if not frames or not (rrd or mcap):
         return 0.0
-    need = recording_estimate_bytes(frames, rrd, mcap, max_mcap_bytes)
+    need = recording_estimate_bytes(frames, rrd, mcap, max_bytes)
     free = shutil.disk_usage(_existing(Path(out))).free
     if need * MARGIN > free:
-        less = " or ".join(flag for flag, on in (("--max-recording-gb G", mcap),
+        less = " or ".join(flag for flag, on in (("--max-recording-gb G", True),
                                                  ("--no-mcap", mcap), ("--no-rrd", rrd)) if on)
         raise DiskSpaceError(f"{out}: the recording of {frames} frames needs about "
                              f"{need / 1e9:.1f} GB and the disk has {free / 1e9:.1f} GB free "

@@ -56,8 +56,9 @@ from eprecon.data.frames import DataError
 from eprecon.fusion.scene import SceneConfig
 from eprecon.geometry.mvs import MvsConfig
 from pipeline.calibrate import check_focal
-from pipeline.diskspace import DiskSpaceError, check_free_space
+from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
 from pipeline.graph import Graph, StageError, Timings
+from pipeline.memory import limit_heap_arenas, release_free_heap
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 from pipeline.outlock import FolderBusy, OutputLock
 from pipeline.outputs import move_into_place, poses_text, scannet_export, write_synced
@@ -134,7 +135,8 @@ class RunConfig:
         max_frames: read at most this many frames.
         max_image_side_px: larger frames are resized to this longer side as read
             (`CaptureStage`); None: frames as read.
-        max_recording_gb: the MCAP recording stays within this many GB (`McapSink`:
+        max_recording_gb: the recording (MCAP and .rrd) stays within this many GB
+            (`recording_limits`; `McapSink`, `RerunSink`:
             thinned to what a person reviews from 80 % of it, stopped at it); None: no
             limit.
         handle_sigint: Ctrl-C drains the graph (main thread only).
@@ -143,6 +145,9 @@ class RunConfig:
         torch_profile: also write `trace.json`, a Chrome trace (torch.profiler) of one
             fragment (the second, else the only one) through the model stages, re-run
             after the graph (`pipeline.trace.FragmentTrace`).
+        bound_heap: keep the heap from growing with the walk (`pipeline.memory`: at most
+            2 malloc arenas from the run's start on, process-wide, and the free heap given
+            back after every fragment; glibc only).
     """
 
     input: str | Path
@@ -171,6 +176,7 @@ class RunConfig:
     handle_sigint: bool = True
     torch_profile: bool = False
     on_fragment: Callable[[FragmentProgress], None] | None = None
+    bound_heap: bool = True
 
 
 @dataclass(frozen=True)
@@ -218,8 +224,10 @@ class _RunObserver:
 
     def __init__(self, recorder: Any, progress: bool, frames_total: int | None,
                  trace: Any = None,
-                 on_fragment: Callable[[FragmentProgress], None] | None = None) -> None:
+                 on_fragment: Callable[[FragmentProgress], None] | None = None,
+                 bound_heap: bool = False) -> None:
         self.recorder = recorder
+        self.bound_heap = bound_heap
         self.trace = trace
         self.on_fragment = on_fragment
         self.poses: list[tuple[int, np.ndarray]] = []
@@ -263,6 +271,8 @@ class _RunObserver:
         self.recorder.log_latency("run", self.keyframes / elapsed if elapsed > 0 else 0.0,
                                   fragment=fragment, what="keyframes_per_s")
         self.recorder.log_latency("run", peak_rss_mb(), fragment=fragment, what="peak_rss_mb")
+        if self.bound_heap:
+            release_free_heap()
 
     def close(self) -> None:
         for bar in (self.frames_bar, self.fragments_bar):
@@ -452,7 +462,9 @@ def run(config: RunConfig) -> RunSummary:
 
 
 def _run(config: RunConfig) -> RunSummary:
-
+    if config.bound_heap:
+        # Before the model and the stage threads allocate: arenas are made on demand.
+        limit_heap_arenas(2)
     from eprecon.eval.evaluate import save_prediction
     from pipeline.record.tee import Recorder
     from pipeline.stages.capture import CaptureStage
@@ -507,15 +519,16 @@ def _run(config: RunConfig) -> RunSummary:
     frames = capture.frames_listed
     if frames is not None and config.max_frames is not None:
         frames = min(frames, config.max_frames)
-    max_mcap = None if config.max_recording_gb is None else int(config.max_recording_gb * 1e9)
+    max_bytes = None if config.max_recording_gb is None else config.max_recording_gb * 1e9
+    max_mcap, max_rrd = recording_limits(max_bytes, config.rrd, config.mcap)
     try:
-        check_free_space(out, frames, config.rrd, config.mcap, max_mcap)
+        check_free_space(out, frames, config.rrd, config.mcap, max_bytes)
     except DiskSpaceError as err:
         raise RunError(str(err)) from None
     staging = _prepare_out_dir(out)
     try:
         recorder = (Recorder.open(out, rrd=config.rrd, mcap=config.mcap, name=_PARTIAL,
-                                  max_mcap_bytes=max_mcap)
+                                  max_mcap_bytes=max_mcap, max_rrd_bytes=max_rrd)
                     if config.rrd or config.mcap else Recorder())
     except OSError as err:
         shutil.rmtree(staging, ignore_errors=True)
@@ -532,7 +545,7 @@ def _run(config: RunConfig) -> RunSummary:
     if config.torch_profile:
         trace = FragmentTrace()
     observer = _RunObserver(recorder, progress, capture.frames_listed, trace,
-                            config.on_fragment)
+                            config.on_fragment, bound_heap=config.bound_heap)
     threads_before = torch.get_num_threads()
     if config.threads is not None:
         torch.set_num_threads(int(config.threads))
@@ -591,19 +604,8 @@ def _run(config: RunConfig) -> RunSummary:
     if result.interrupted:
         warnings.append(f"interrupted: the outputs hold the first {scene.fragments} "
                         f"fragment(s)")
-    recording_notes = []
-    if recorder.mcap is not None and recorder.mcap.thinned_at_s is not None:
-        recording_notes.append(
-            f"{RECORDING_NAME}.mcap thinned from {recorder.mcap.thinned_at_s:.2f} s of the "
-            f"input (80 % of --max-recording-gb): only what a person reviews from there; "
-            f"replay covers the run up to there")
-        warnings.append(recording_notes[-1])
-    if recorder.mcap is not None and recorder.mcap.stopped is not None:
-        at = recorder.mcap.stopped_at_s
-        recording_notes.append(
-            f"{RECORDING_NAME}.mcap stopped" + (f" at {at:.2f} s of the input" if at else "")
-            + f" ({recorder.mcap.stopped}): it holds the run up to there and replays so far")
-        warnings.append(recording_notes[-1])
+    recording_notes = recorder.limit_notes(RECORDING_NAME)
+    warnings += recording_notes
 
     # -- outputs, staged then moved into place
     try:

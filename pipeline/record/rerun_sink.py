@@ -176,12 +176,33 @@ class RerunSink:
             None stores raw RGB (exact, ~30x larger).
         camera_path_max_points: the most camera centres the camera path keeps
             (`CameraPath`).
+        max_bytes: the most the file may take (within what the stream has buffered, about
+            a MB); None: no limit. From `THIN_AT` of it on, the camera images and voxel
+            sets are no longer logged and the mesh only every `THIN_MESH_EVERY`-th time
+            (cameras, camera path, boxes, id changes and timings still are;
+            `thinned_at_frame` says from when); at `max_bytes` nothing more is logged
+            (`stopped`, `stopped_at_frame`). The file stays readable either way.
     """
+
+    # The share of `max_bytes` from which only the light entities are logged.
+    THIN_AT = 0.8
+    THIN_MESH_EVERY = 10
 
     def __init__(self, path: str | Path | None, *, recording_id: str | None = None,
                  app_id: str = paths.APP_ID, stream: rr.RecordingStream | None = None,
                  image_jpeg_quality: int | None = 85,
-                 camera_path_max_points: int = CAMERA_PATH_MAX_POINTS) -> None:
+                 camera_path_max_points: int = CAMERA_PATH_MAX_POINTS,
+                 max_bytes: int | None = None) -> None:
+        if max_bytes is not None and max_bytes <= 0:
+            raise ValueError(f"max_bytes must be positive, got {max_bytes}")
+        if max_bytes is not None and path is None:
+            raise ValueError("max_bytes needs a path: the limit is the .rrd file's size")
+        self.max_bytes = max_bytes
+        self.thinned_at_frame: int | None = None
+        self.stopped: str | None = None
+        self.stopped_at_frame: int | None = None
+        self._meshes_thinned = 0
+        self._last_frame: int | None = None
         if stream is None:
             stream = rr.RecordingStream(app_id, recording_id=recording_id or str(uuid.uuid4()))
         self.stream = stream
@@ -207,6 +228,29 @@ class RerunSink:
     @property
     def recording_id(self) -> str:
         return str(self.stream.get_recording_id())
+
+    def _admit(self, detail: bool, frame: int | None = None) -> bool:
+        """Whether to log the next entity under `max_bytes` (the caller holds the lock);
+        `detail`: one that a thinned recording leaves out."""
+        if frame is not None:
+            self._last_frame = int(frame)
+        if self.max_bytes is None:
+            return True
+        if self.stopped is not None:
+            return False
+        try:
+            size = self.path.stat().st_size  # type: ignore[union-attr]
+        except OSError:
+            size = 0
+        if size >= self.max_bytes:
+            self.stopped = f"the {self.max_bytes / 1e9:g} GB limit"
+            self.stopped_at_frame = self._last_frame
+            return False
+        if size >= self.THIN_AT * self.max_bytes:
+            if self.thinned_at_frame is None:
+                self.thinned_at_frame = self._last_frame
+            return not detail
+        return True
 
     def _set_time(self, frame: int | None = None, fragment: int | None = None) -> None:
         self.stream.reset_time()
@@ -235,6 +279,8 @@ class RerunSink:
             if self.image_jpeg_quality is not None:
                 image = image.compress(jpeg_quality=int(self.image_jpeg_quality))
         with self._lock:
+            if not self._admit(False, frame.index):
+                return
             self._set_time(frame=frame.index)
             self.stream.log(paths.CAMERA, rr.Pinhole(
                 image_from_camera=matrix, resolution=[k.width, k.height],
@@ -247,13 +293,16 @@ class RerunSink:
                     self.stream.log(paths.CAMERA_PATH, rr.LineStrips3D(
                         [self.camera_path.points_m()], colors=[CAMERA_PATH_COLOR],
                         radii=rr.Radius.ui_points(CAMERA_PATH_RADIUS_UI)))
-            self.stream.log(paths.CAMERA_IMAGE, image)
+            if self._admit(True):
+                self.stream.log(paths.CAMERA_IMAGE, image)
 
     # -- per fragment
 
     def log_fbv(self, fragment: int, grid: VoxelGrid, frame: int | None = None) -> None:
         """The fragment bounding volume as a wire box."""
         with self._lock:
+            if not self._admit(False, frame):
+                return
             self._set_time(frame=frame, fragment=fragment)
             self.stream.log(paths.FBV, rr.Boxes3D(
                 mins=[grid.origin_m], sizes=[grid.extent_m], colors=[(255, 200, 0)],
@@ -280,6 +329,8 @@ class RerunSink:
         elif values is not None:
             colors = value_colors(values)
         with self._lock:
+            if not self._admit(True, frame):
+                return
             self._set_time(frame=frame, fragment=fragment)
             self.stream.log(paths.voxel_entity(name), rr.Points3D(
                 pts, class_ids=ids, colors=colors,
@@ -290,6 +341,12 @@ class RerunSink:
         """The scene mesh; vertices coloured by class ("labels") or by `mesh.colors`
         ("colors"), whichever the mesh has, preferring `color_by`."""
         with self._lock:
+            if not self._admit(False, frame):
+                return
+            if self.thinned_at_frame is not None:
+                self._meshes_thinned += 1
+                if (self._meshes_thinned - 1) % self.THIN_MESH_EVERY:
+                    return
             self._set_time(frame=frame, fragment=fragment)
             if mesh.num_faces == 0:
                 self.stream.log(paths.MESH, rr.Clear(recursive=False))
@@ -317,6 +374,8 @@ class RerunSink:
             labels = [f"#{int(i)} {n}".rstrip() for i, n in zip(ids, names)]
             colors = instance_colors(ids)
         with self._lock:
+            if not self._admit(False, frame):
+                return
             self._set_time(frame=frame, fragment=fragment)
             self.stream.log(paths.BOXES, rr.Boxes3D(
                 centers=c, half_sizes=h, labels=labels, colors=colors,
@@ -331,6 +390,8 @@ class RerunSink:
         parts = [f"#{a} merged into #{b}" for a, b in merged] + \
             [f"#{b} split from #{a}" for a, b in split]
         with self._lock:
+            if not self._admit(False, frame):
+                return
             self._set_time(frame=frame, fragment=fragment)
             self.stream.log(paths.ID_CHANGES, rr.TextLog(
                 f"fragment {fragment}: " + "; ".join(parts), level="INFO"))
@@ -341,6 +402,8 @@ class RerunSink:
                     fragment: int | None = None, what: str = "process_ms") -> None:
         """One timing sample of a stage, on the frame or fragment timeline."""
         with self._lock:
+            if not self._admit(False, frame):
+                return
             self._set_time(frame=frame, fragment=fragment)
             self.stream.log(paths.perf_entity(stage, what), rr.Scalars([float(ms)]))
 
@@ -348,6 +411,8 @@ class RerunSink:
         """A key/value summary (e.g. how poses were obtained) as a static text document."""
         text = "\n".join(f"- **{k}**: {v}" for k, v in data.items())
         with self._lock:
+            if not self._admit(False):
+                return
             self.stream.reset_time()
             self.stream.log(paths.summary_entity(name),
                             rr.TextDocument(text, media_type="text/markdown"), static=True)

@@ -44,16 +44,44 @@ class Recorder:
     @classmethod
     def open(cls, out_dir: str | Path, *, rrd: bool = True, mcap: bool = True,
              recording_id: str | None = None, name: str = "recording",
-             image_jpeg_quality: int = 85, max_mcap_bytes: int | None = None) -> Recorder:
+             image_jpeg_quality: int = 85, max_mcap_bytes: int | None = None,
+             max_rrd_bytes: int | None = None) -> Recorder:
         """Recorder writing `out_dir/<name>.rrd` and/or `out_dir/<name>.mcap` (at most
-        `max_mcap_bytes`: `McapSink`)."""
+        `max_rrd_bytes` / `max_mcap_bytes`: `RerunSink`, `McapSink`)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         rerun_sink = RerunSink(out / f"{name}.rrd", recording_id=recording_id,
-                               image_jpeg_quality=image_jpeg_quality) if rrd else None
+                               image_jpeg_quality=image_jpeg_quality,
+                               max_bytes=max_rrd_bytes) if rrd else None
         mcap_sink = McapSink(out / f"{name}.mcap", image_jpeg_quality=image_jpeg_quality,
                              max_bytes=max_mcap_bytes) if mcap else None
         return cls(rerun_sink, mcap_sink)
+
+    def limit_notes(self, name: str) -> list[str]:
+        """One line per file that a limit thinned or stopped (`--max-recording-gb`, a
+        full disk), saying from where; the files named `name`.mcap / .rrd, as the run
+        leaves them."""
+        notes = []
+        m = self.mcap
+        if m is not None and m.thinned_at_s is not None:
+            notes.append(f"{name}.mcap thinned from {m.thinned_at_s:.2f} s of the input "
+                         f"(80 % of --max-recording-gb): only what a person reviews from "
+                         f"there; replay covers the run up to there")
+        if m is not None and m.stopped is not None:
+            at = m.stopped_at_s
+            notes.append(f"{name}.mcap stopped" + (f" at {at:.2f} s of the input" if at
+                                                      else "")
+                         + f" ({m.stopped}): it holds the run up to there and replays so far")
+        r = self.rerun
+        if r is not None and r.thinned_at_frame is not None:
+            notes.append(f"{name}.rrd thinned from frame {r.thinned_at_frame} (80 % of "
+                         f"--max-recording-gb): no camera images or voxels from there, "
+                         f"the mesh every {r.THIN_MESH_EVERY}th fragment")
+        if r is not None and r.stopped is not None:
+            at = r.stopped_at_frame
+            notes.append(f"{name}.rrd stopped" + (f" at frame {at}" if at is not None
+                                                      else "") + f" ({r.stopped})")
+        return notes
 
     @property
     def enabled(self) -> bool:

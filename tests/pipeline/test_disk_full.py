@@ -1,5 +1,6 @@
 """A disk that fills up mid-run: the MCAP recording stops where the disk did (readable,
-replayable up to there), the run goes on, and its outputs and summary say so."""
+replayable up to there), the run goes on, and its outputs and summary say so. A size
+limit (`--max-recording-gb`) thins, then stops, the MCAP and the .rrd alike."""
 
 from __future__ import annotations
 
@@ -135,6 +136,51 @@ def test_run_with_a_recording_limit_says_where_it_thinned(tmp_path, capsys):
     assert any("recording.mcap thinned from" in n for n in summary["notes"])
     assert "thinned" in err
     assert (out / "recording.mcap").stat().st_size <= 3_000_000 + (4 << 20)
+    # With the .rrd as well: it gets its share of the limit.
+    code = main(["run", str(scene), "--out", str(tmp_path / "both"), "--checkpoint",
+                 str(ckpt), "--threads", "1", "--max-recording-gb", "0.003"])
+    assert code == 0, capsys.readouterr().err
+    notes = json.loads((tmp_path / "both" / "summary.json").read_text())["notes"]
+    assert any("recording.rrd thinned from frame" in n for n in notes), notes
+    assert (tmp_path / "both" / "recording.rrd").stat().st_size <= 3_000_000 * 0.07 + 1e6
     code = main(["run", str(scene), "--out", str(tmp_path / "x"), "--checkpoint", str(ckpt),
                  "--max-recording-gb", "-1"])
     assert code == 2 and "--max-recording-gb" in capsys.readouterr().err
+
+
+def _rrd_entity_rows(path: Path, entity: str) -> int:
+    """Rows logged to `entity` in an .rrd (its recording's chunks)."""
+    import rerun as rr
+
+    chunks = rr.chunk.RrdReader(str(path)).stream().to_chunks()
+    return sum(c.num_rows for c in chunks if c.entity_path == f"/{entity}")
+
+
+def test_a_size_limit_thins_then_stops_the_rrd(tmp_path):
+    from eprecon.geometry.camera import Intrinsics
+    from eprecon.geometry.mesh import Mesh
+    from pipeline.messages import FrameMsg
+    from pipeline.record.rerun_sink import RerunSink
+
+    path = tmp_path / "r.rrd"
+    sink = RerunSink(path, max_bytes=400_000)
+    rng = np.random.default_rng(0)
+    k = Intrinsics(100.0, 100.0, 63.5, 47.5, 128, 96)
+    mesh = Mesh(rng.random((300, 3)), np.arange(300).reshape(100, 3), labels=np.full(300, 1))
+    for i in range(80):
+        noise = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
+        sink.log_frame(FrameMsg(i, i / 10, noise, k, np.eye(4)))
+        sink.log_mesh(mesh, i, frame=i)
+        sink.flush()
+    assert sink.thinned_at_frame is not None and sink.stopped == "the 0.0004 GB limit"
+    assert sink.stopped_at_frame > sink.thinned_at_frame
+    sink.close()
+    assert path.stat().st_size <= 400_000 + 64_000
+    images = _rrd_entity_rows(path, paths.CAMERA_IMAGE)
+    cameras = _rrd_entity_rows(path, paths.CAMERA)
+    meshes = _rrd_entity_rows(path, paths.MESH)
+    # Images stop at 80 %, cameras go on to the end, meshes thin to every 10th.
+    assert 0 < images <= sink.thinned_at_frame + 1 < cameras < 2 * 80
+    assert images < meshes < sink.stopped_at_frame + 1
+    with pytest.raises(ValueError, match="max_bytes"):
+        RerunSink(tmp_path / "bad.rrd", max_bytes=0)

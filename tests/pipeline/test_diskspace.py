@@ -10,7 +10,12 @@ import pytest
 
 from pipeline import diskspace
 from pipeline.cli import main
-from pipeline.diskspace import DiskSpaceError, check_free_space, recording_estimate_bytes
+from pipeline.diskspace import (
+    DiskSpaceError,
+    check_free_space,
+    recording_estimate_bytes,
+    recording_limits,
+)
 from tests.data.fixtures import make_scannet
 
 REPO = Path(__file__).resolve().parents[2]
@@ -26,6 +31,22 @@ def test_the_estimate_follows_frames_and_what_is_recorded():
     assert recording_estimate_bytes(100, rrd=True, mcap=True) == pytest.approx(2.35e8)
     assert recording_estimate_bytes(100, rrd=False, mcap=True) == pytest.approx(2.2e8)
     assert recording_estimate_bytes(100, rrd=False, mcap=False) == 0.0
+    # A limit caps the estimate.
+    assert recording_estimate_bytes(100, rrd=True, mcap=True, max_bytes=1e8) == 1e8
+    assert recording_estimate_bytes(100, rrd=True, mcap=True, max_bytes=1e9) == \
+        pytest.approx(2.35e8)
+
+
+def test_the_limit_is_shared_as_the_files_grow():
+    mcap, rrd = recording_limits(2.35e9, rrd=True, mcap=True)
+    assert mcap + rrd == 2_350_000_000
+    assert rrd == pytest.approx(0.15e9, rel=1e-6) and mcap == pytest.approx(2.2e9, rel=1e-6)
+    # One file written: it gets all of it.
+    assert recording_limits(1e9, rrd=True, mcap=False) == (None, 1_000_000_000)
+    assert recording_limits(1e9, rrd=False, mcap=True) == (1_000_000_000, None)
+    assert recording_limits(None, rrd=True, mcap=True) == (None, None)
+    with pytest.raises(ValueError, match="max_bytes"):
+        recording_limits(0, rrd=True, mcap=True)
 
 
 def test_check_passes_with_room_and_names_the_way_out_without(tmp_path, monkeypatch):
@@ -36,7 +57,7 @@ def test_check_passes_with_room_and_names_the_way_out_without(tmp_path, monkeypa
         check_free_space(tmp_path / "out", 1000, True, True)
     msg = str(err.value)
     assert "1000 frames" in msg and "2.4 GB" in msg and "1.0 GB free" in msg
-    assert "--no-mcap or --no-rrd" in msg and "\n" not in msg
+    assert "--max-recording-gb G or --no-mcap or --no-rrd" in msg and "\n" not in msg
     # Unknown length, or nothing recorded: nothing to check.
     assert check_free_space(tmp_path / "out", None, True, True) == 0.0
     assert check_free_space(tmp_path / "out", 1000, False, False) == 0.0
