@@ -113,6 +113,9 @@ class RunConfig:
         sync: run every stage in order in this thread.
         threads: torch intra-op threads during the run (None: leave as is).
         rrd, mcap: write the Rerun / MCAP recording.
+        record: what the MCAP holds (`mcap_sink.RECORD_LEVELS`): "full", every stage's
+            exact tensors (what `eprecon replay` and `diff` read); "review", what a person
+            looks at (images, poses, voxels, meshes, boxes) with the tensors as hashes.
         bf16: run the network under bfloat16 autocast.
         sensor_depth: RGB-D: read the input's depth images and give them to the network's
             depth cue (`FragmentInput.depth_m`); needs a dataset with depth images and its
@@ -161,6 +164,7 @@ class RunConfig:
     threads: int | None = None
     rrd: bool = True
     mcap: bool = True
+    record: str = "review"
     bf16: bool = False
     sensor_depth: bool = False
     mvs: bool = True
@@ -462,6 +466,10 @@ def run(config: RunConfig) -> RunSummary:
 
 
 def _run(config: RunConfig) -> RunSummary:
+    from pipeline.record.mcap_sink import RECORD_LEVELS
+
+    if config.record not in RECORD_LEVELS:
+        raise ValueError(f"record must be one of {RECORD_LEVELS}, got {config.record!r}")
     if config.bound_heap:
         # Before the model and the stage threads allocate: arenas are made on demand.
         limit_heap_arenas(2)
@@ -520,15 +528,17 @@ def _run(config: RunConfig) -> RunSummary:
     if frames is not None and config.max_frames is not None:
         frames = min(frames, config.max_frames)
     max_bytes = None if config.max_recording_gb is None else config.max_recording_gb * 1e9
-    max_mcap, max_rrd = recording_limits(max_bytes, config.rrd, config.mcap)
+    max_mcap, max_rrd = recording_limits(max_bytes, config.rrd, config.mcap,
+                                         config.record)
     try:
-        check_free_space(out, frames, config.rrd, config.mcap, max_bytes)
+        check_free_space(out, frames, config.rrd, config.mcap, max_bytes, config.record)
     except DiskSpaceError as err:
         raise RunError(str(err)) from None
     staging = _prepare_out_dir(out)
     try:
         recorder = (Recorder.open(out, rrd=config.rrd, mcap=config.mcap, name=_PARTIAL,
-                                  max_mcap_bytes=max_mcap, max_rrd_bytes=max_rrd)
+                                  max_mcap_bytes=max_mcap, max_rrd_bytes=max_rrd,
+                                  level=config.record)
                     if config.rrd or config.mcap else Recorder())
     except OSError as err:
         shutil.rmtree(staging, ignore_errors=True)
@@ -558,7 +568,8 @@ def _run(config: RunConfig) -> RunSummary:
         "mvs": json.dumps(None if mvs is None else dataclasses.asdict(mvs)),
         "torch": torch.__version__, "input": str(config.input),
         # Only when off, so that recordings of default runs stay as they were.
-        **({} if config.cue_tta else {"cue_tta": "false"})})
+        **({} if config.cue_tta else {"cue_tta": "false"}),
+        **({} if config.record == "full" else {"record": config.record})})
     graph = Graph(stages, queue_size=config.queue_size, observer=observer,
                   keep_outputs=False)
     t_graph = time.perf_counter()
@@ -662,6 +673,7 @@ def _run(config: RunConfig) -> RunSummary:
             "device": config.device,
             "notes": list(cap_summary.notes) + list(pose_summary.notes) + recording_notes,
             "max_recording_gb": config.max_recording_gb,
+            "record": config.record if config.mcap else "off",
         }
         write_synced(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
         names.append("summary.json")

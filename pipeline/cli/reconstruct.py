@@ -77,6 +77,11 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", default=None, metavar="N", help="torch threads")
     parser.add_argument("--no-rrd", action="store_true", help="do not write recording.rrd")
     parser.add_argument("--no-mcap", action="store_true", help="do not write recording.mcap")
+    parser.add_argument("--record", default="review", metavar="LEVEL",
+                        help="what the recording holds: full (every stage's exact tensors, "
+                             "what replay and diff read; ~2.2 MB a 640x480 frame), review "
+                             "(what a person looks at in Rerun / Foxglove, the tensors as "
+                             "hashes), off (no recording; default: review)")
     parser.add_argument("--bf16", action="store_true",
                         help="run the network under bfloat16 autocast")
     parser.add_argument("--sensor-depth", action="store_true",
@@ -103,9 +108,10 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
                         help="frames with a longer side above PX pixels (a 4K video) are "
                              "resized to it as read (default: 1280; 0: frames as read)")
     parser.add_argument("--max-recording-gb", default=None, metavar="G",
-                        help="keep recording.mcap within G GB: from 80 %% of it only what a "
-                             "person reviews is written (replay covers the run up to there), "
-                             "at G it stops; summary.json says when (default: no limit)")
+                        help="keep the recording (recording.mcap and .rrd) within G GB: "
+                             "from 80 %% of it only what a person reviews is written (replay "
+                             "covers the run up to there), at G it stops; summary.json says "
+                             "where (default: no limit)")
     parser.add_argument("--torch-profile", action="store_true",
                         help="also write DIR/trace.json, a Chrome trace (torch.profiler) of "
                              "one fragment through the model stages")
@@ -122,6 +128,9 @@ def run_run(args: argparse.Namespace) -> int:
     max_gb = (None if args.max_recording_gb is None
               else parse_positive_float("max-recording-gb", args.max_recording_gb))
     max_side = parse_int("max-image-side", args.max_image_side, 0)
+    if args.record not in ("full", "review", "off"):
+        raise UserError(f"--record must be full, review or off, got {args.record!r}")
+    record_on = args.record != "off"
     if 0 < max_side < 16:
         raise UserError("--max-image-side must be 0 (off) or at least 16 pixels")
 
@@ -133,7 +142,9 @@ def run_run(args: argparse.Namespace) -> int:
     config = RunConfig(input=args.input, out_dir=args.out, poses=args.poses,
                        intrinsics=args.intrinsics, checkpoint=args.checkpoint,
                        camera_height_m=camera_height, scale=scale, sync=args.sync,
-                       threads=threads, rrd=not args.no_rrd, mcap=not args.no_mcap,
+                       threads=threads, rrd=record_on and not args.no_rrd,
+                       mcap=record_on and not args.no_mcap,
+                       record="full" if args.record == "off" else args.record,
                        bf16=args.bf16, torch_profile=args.torch_profile,
                        overlap_model=args.overlap_model, sensor_depth=args.sensor_depth,
                        mvs=not args.no_mvs, cue_tta=not args.no_cue_tta,

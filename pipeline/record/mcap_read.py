@@ -143,11 +143,27 @@ def iter_tensors(path: str | Path, topic: str | Iterable[str] | None = None
     for schema, channel, message in _iter_raw(path, topics):
         if schema is None or schema.name != paths.TENSOR_SET_MESSAGE:
             continue
+        if topics is None and channel.topic.endswith("/hashes"):
+            continue  # a review recording's hashes hold no tensors (`iter_hashes`)
         decode = cache.get(schema.id)
         if decode is None:
             decode = decoders.decoder_for(channel.message_encoding, schema)
             cache[schema.id] = decode
         yield _decode_tensor_set(path, channel.topic, decode(message.data))
+
+
+def iter_hashes(path: str | Path, topic: str | Iterable[str]
+                ) -> Iterator[tuple[str, int, dict[str, str]]]:
+    """A review recording's tensor hashes (`paths.hash_topic`), in file order:
+    (kind, index, tensor name -> SHA-256 of its C-order little-endian bytes)."""
+    path = Path(path)
+    topics = {topic} if isinstance(topic, str) else set(topic)
+    decoders = DecoderFactory()
+    for schema, channel, message in _iter_raw(path, topics):
+        if schema is None or schema.name != paths.TENSOR_SET_MESSAGE:
+            continue
+        msg = decoders.decoder_for(channel.message_encoding, schema)(message.data)
+        yield str(msg.kind), int(msg.index), {t.name: t.sha256 for t in msg.tensors}
 
 
 def read_tensors(path: str | Path, topic: str | Iterable[str] | None = None

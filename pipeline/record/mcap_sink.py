@@ -211,6 +211,15 @@ def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
 # without the record predates it and is format 1.
 RECORDING_FORMAT = 1
 FORMAT_RECORD = "eprecon_recording"
+# What a recording holds (`--record`): "full", every stage's exact tensors (replay's
+# input); "review", what a person looks at, the tensors as hashes only.
+RECORD_LEVELS = ("full", "review")
+
+
+def recording_level(metadata: dict[str, dict[str, str]]) -> str:
+    """The `--record` level of a recording from its metadata: "full" without one (the
+    level is written only when it is not)."""
+    return metadata.get(FORMAT_RECORD, {}).get("level", "full")
 
 
 def recording_format(metadata: dict[str, dict[str, str]]) -> int:
@@ -255,15 +264,20 @@ class McapSink:
         image_jpeg_quality: quality of the Foxglove camera images (the exact frames are
             in the capture stage's tensor topic).
         max_bytes: the most the file may take (within a chunk); None: no limit.
+        level: `RECORD_LEVELS`; written to the file's metadata (`recording_level`).
     """
 
     # The share of `max_bytes` from which only the review topics are written.
     THIN_AT = 0.8
 
     def __init__(self, path: str | Path, *, chunk_size: int = 4 << 20,
-                 image_jpeg_quality: int = 85, max_bytes: int | None = None) -> None:
+                 image_jpeg_quality: int = 85, max_bytes: int | None = None,
+                 level: str = "full") -> None:
         if max_bytes is not None and max_bytes <= 0:
             raise ValueError(f"max_bytes must be positive, got {max_bytes}")
+        if level not in RECORD_LEVELS:
+            raise ValueError(f"level must be one of {RECORD_LEVELS}, got {level!r}")
+        self.level = level
         self.max_bytes = max_bytes
         self.thinned_at_s: float | None = None
         self.path = Path(path)
@@ -275,7 +289,10 @@ class McapSink:
         self._writer = Writer(self._file, chunk_size=int(chunk_size),
                               compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="eprecon")
-        self._writer.add_metadata(FORMAT_RECORD, {"format": str(RECORDING_FORMAT)})
+        # The level only when not "full", so that full recordings stay as they were.
+        self._writer.add_metadata(FORMAT_RECORD, {"format": str(RECORDING_FORMAT),
+                                                  **({} if level == "full" else
+                                                     {"level": level})})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._sequence: dict[str, int] = {}
@@ -340,13 +357,16 @@ class McapSink:
         self._sequence[topic] += 1
 
     def log_tensors(self, topic: str, index: int, tensors: dict[str, np.ndarray], *,
-                    timestamp_s: float = 0.0, kind: str = "fragment") -> None:
+                    timestamp_s: float = 0.0, kind: str = "fragment",
+                    hashes_only: bool = False) -> None:
         """One `eprecon.TensorSet` of exact tensors on `topic`.
 
         Args:
             index: the frame or fragment the tensors belong to.
             tensors: name -> array (any numeric/bool dtype; stored C-order little-endian).
             kind: "frame" or "fragment": what `index` counts.
+            hashes_only: each tensor's name, dtype, shape and SHA-256 without its data
+                (a review recording's `paths.hash_topic`).
         """
         msg = self._tensor_set_cls(index=int(index), kind=str(kind),
                                    timestamp_s=float(timestamp_s))
@@ -357,9 +377,12 @@ class McapSink:
                                 f"bool arrays are recorded")
             if arr.dtype.byteorder == ">":
                 arr = arr.astype(arr.dtype.newbyteorder("<"))
-            data = np.ascontiguousarray(arr).tobytes()
+            if not arr.flags.c_contiguous:  # (ascontiguousarray would make 0-d 1-d)
+                arr = np.ascontiguousarray(arr)
+            # The hash reads the array's buffer: no copy where only the hash is kept.
+            digest = hashlib.sha256(arr.reshape(-1).view(np.uint8)).hexdigest()
             msg.tensors.add(name=str(name), dtype=arr.dtype.str, shape=list(arr.shape),
-                            data=data, sha256=hashlib.sha256(data).hexdigest())
+                            data=b"" if hashes_only else arr.tobytes(), sha256=digest)
         with self._lock:
             self._write(topic, msg, timestamp_s)
 

@@ -68,7 +68,7 @@ TOPIC_FBV = "/scene/fbv"  # foxglove.SceneUpdate (one cube)
 TOPIC_MESH = "/scene/mesh"  # foxglove.SceneUpdate (triangle list)
 TOPIC_BOXES = "/scene/instances"  # foxglove.SceneUpdate (cubes)
 TOPIC_VOXELS = "/voxels"  # foxglove.PointCloud per named voxel set: /voxels/<name>
-TOPIC_TENSORS = "/eprecon"  # eprecon.TensorSet: /eprecon/<stage>/out
+TOPIC_TENSORS = "/eprecon"  # eprecon.TensorSet: /eprecon/<stage>/out (or /hashes)
 
 # Protobuf names of the exact-tensor messages (built at runtime, see mcap_sink).
 TENSOR_PACKAGE = "eprecon"
@@ -83,6 +83,12 @@ def voxel_topic(name: str) -> str:
 def tensor_topic(stage: str) -> str:
     """The exact-tensor topic of a stage's outputs (e.g. "/eprecon/capture/out")."""
     return f"{TOPIC_TENSORS}/{_clean(stage)}/out"
+
+
+def hash_topic(stage: str) -> str:
+    """The topic of a stage's tensor hashes in a review recording (e.g.
+    "/eprecon/capture/hashes": names, dtypes, shapes and SHA-256s, no data)."""
+    return f"{TOPIC_TENSORS}/{_clean(stage)}/hashes"
 
 
 def _clean(name: str) -> str:

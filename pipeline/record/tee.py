@@ -32,7 +32,9 @@ class Recorder:
     Args:
         rerun: the run's Rerun sink, or None.
         mcap: the run's MCAP sink, or None.
-        record_tensors: write every stage output's `tensors()` to MCAP.
+        record_tensors: write every stage output's `tensors()` to MCAP: exact on the
+            stage's tensor topic when the MCAP sink's level is "full", as hashes on its
+            hash topic when it is "review".
     """
 
     def __init__(self, rerun: RerunSink | None = None, mcap: McapSink | None = None, *,
@@ -40,21 +42,23 @@ class Recorder:
         self.rerun = rerun
         self.mcap = mcap
         self.record_tensors = record_tensors
+        self.hashes_only = mcap is not None and mcap.level == "review"
 
     @classmethod
     def open(cls, out_dir: str | Path, *, rrd: bool = True, mcap: bool = True,
              recording_id: str | None = None, name: str = "recording",
              image_jpeg_quality: int = 85, max_mcap_bytes: int | None = None,
-             max_rrd_bytes: int | None = None) -> Recorder:
+             max_rrd_bytes: int | None = None, level: str = "full") -> Recorder:
         """Recorder writing `out_dir/<name>.rrd` and/or `out_dir/<name>.mcap` (at most
-        `max_rrd_bytes` / `max_mcap_bytes`: `RerunSink`, `McapSink`)."""
+        `max_rrd_bytes` / `max_mcap_bytes`: `RerunSink`, `McapSink`; the MCAP at `level`,
+        `mcap_sink.RECORD_LEVELS`)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         rerun_sink = RerunSink(out / f"{name}.rrd", recording_id=recording_id,
                                image_jpeg_quality=image_jpeg_quality,
                                max_bytes=max_rrd_bytes) if rrd else None
         mcap_sink = McapSink(out / f"{name}.mcap", image_jpeg_quality=image_jpeg_quality,
-                             max_bytes=max_mcap_bytes) if mcap else None
+                             max_bytes=max_mcap_bytes, level=level) if mcap else None
         return cls(rerun_sink, mcap_sink)
 
     def limit_notes(self, name: str) -> list[str]:
@@ -173,6 +177,10 @@ class Recorder:
             # (pose) would repeat them byte for byte (half of a run's recording). Readers
             # join them back by frame index (`pipeline.replay`).
             data = {k: v for k, v in data.items() if k != "image"}
+        if self.hashes_only:
+            self.mcap.log_tensors(paths.hash_topic(stage), index, data, hashes_only=True,
+                                  timestamp_s=message_timestamp(msg), kind=kind)
+            return
         self.mcap.log_tensors(paths.tensor_topic(stage), index, data,
                               timestamp_s=message_timestamp(msg), kind=kind)
 

@@ -115,6 +115,7 @@ def make_golden(out_dir: str | Path | None = None) -> GoldenResult:
         ckpt = save_checkpoint(work / GOLDEN_CHECKPOINT, net, net.config)
         try:
             result = run(RunConfig(scene, work / "run", checkpoint=ckpt, sync=True, threads=1,
+                                   record="full",
                                    rrd=False, progress=False, handle_sigint=False))
         except RunError as err:
             raise ReplayError(f"the golden run failed: {err}") from None

@@ -65,6 +65,10 @@ class Recording:
         self.stages = [t[len(prefix):-len("/out")] for t, schema in self.topics.items()
                        if t.startswith(prefix) and t.endswith("/out")
                        and schema == paths.TENSOR_SET_MESSAGE]
+        if not self.stages and mcap_sink.recording_level(self.metadata) == "review":
+            raise ReplayError(f"{self.path}: a review recording (--record review: the "
+                              f"tensors as hashes only); replay and diff need one made "
+                              f"with --record full")
         if not self.stages:
             raise ReplayError(f"{self.path}: not an eprecon recording (no "
                               f"{paths.TOPIC_TENSORS}/<stage>/out tensor topics)")

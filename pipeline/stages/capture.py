@@ -37,7 +37,7 @@ from pipeline.graph import Source
 from pipeline.messages import FrameMsg
 from pipeline.record import paths
 from pipeline.record.mcap_read import iter_tensors, read_metadata, recording_is_complete
-from pipeline.record.mcap_sink import RECORDING_FORMAT, recording_format
+from pipeline.record.mcap_sink import RECORDING_FORMAT, recording_format, recording_level
 from pipeline.record.tee import Recorder
 
 log = logging.getLogger(__name__)
@@ -209,6 +209,10 @@ class CaptureStage(Source):
             raise DataError(path, f"recording format {fmt} is newer than this eprecon reads "
                                   f"(up to {RECORDING_FORMAT}): use the eprecon version that "
                                   f"made it")
+        if recording_level(metadata) == "review":
+            raise DataError(path, "a review recording (--record review) holds no exact "
+                                  "frames: run from one made with --record full, or from "
+                                  "the input it was made from")
         self._topic = paths.tensor_topic(self.name)
         first = next((r for r in iter_tensors(path, self._topic) if r.kind == "frame"), None)
         if first is None:

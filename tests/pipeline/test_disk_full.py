@@ -77,7 +77,7 @@ def test_a_run_whose_disk_fills_up_goes_on_and_says_so(tmp_path, monkeypatch, ca
     _full_disk(monkeypatch, 3_500_000)
     out = tmp_path / "out"
     code = main(["run", str(scene), "--out", str(out), "--checkpoint", str(ckpt),
-                 "--no-rrd", "--threads", "1"])
+                 "--no-rrd", "--threads", "1", "--record", "full"])
     err = capsys.readouterr().err
     assert code == 0, err
     assert "recording.mcap stopped" in err and "Traceback" not in err
@@ -128,7 +128,8 @@ def test_run_with_a_recording_limit_says_where_it_thinned(tmp_path, capsys):
     out = tmp_path / "out"
     # ~4.5 MB unlimited: 3 MB thins it part way.
     code = main(["run", str(scene), "--out", str(out), "--checkpoint", str(ckpt),
-                 "--no-rrd", "--threads", "1", "--max-recording-gb", "0.003"])
+                 "--no-rrd", "--threads", "1", "--max-recording-gb", "0.003",
+                 "--record", "full"])
     err = capsys.readouterr().err
     assert code == 0, err
     summary = json.loads((out / "summary.json").read_text())
@@ -138,7 +139,8 @@ def test_run_with_a_recording_limit_says_where_it_thinned(tmp_path, capsys):
     assert (out / "recording.mcap").stat().st_size <= 3_000_000 + (4 << 20)
     # With the .rrd as well: it gets its share of the limit.
     code = main(["run", str(scene), "--out", str(tmp_path / "both"), "--checkpoint",
-                 str(ckpt), "--threads", "1", "--max-recording-gb", "0.003"])
+                 str(ckpt), "--threads", "1", "--max-recording-gb", "0.003",
+                 "--record", "full"])
     assert code == 0, capsys.readouterr().err
     notes = json.loads((tmp_path / "both" / "summary.json").read_text())["notes"]
     assert any("recording.rrd thinned from frame" in n for n in notes), notes

@@ -57,7 +57,8 @@ def test_check_passes_with_room_and_names_the_way_out_without(tmp_path, monkeypa
         check_free_space(tmp_path / "out", 1000, True, True)
     msg = str(err.value)
     assert "1000 frames" in msg and "2.4 GB" in msg and "1.0 GB free" in msg
-    assert "--max-recording-gb G or --no-mcap or --no-rrd" in msg and "\n" not in msg
+    assert "--max-recording-gb G or --record review or --no-mcap or --no-rrd" in msg
+    assert "\n" not in msg
     # Unknown length, or nothing recorded: nothing to check.
     assert check_free_space(tmp_path / "out", None, True, True) == 0.0
     assert check_free_space(tmp_path / "out", 1000, False, False) == 0.0

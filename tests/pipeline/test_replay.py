@@ -293,7 +293,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
                               ("bf16", CKPT, ["--bf16", "--no-rrd"])):
         folder = root / name
         assert main(["run", str(REC), "--out", str(folder), "--checkpoint", str(ckpt),
-                     "--threads", "1", *extra]) == 0
+                     "--threads", "1", "--record", "full", *extra]) == 0
         out[name] = folder
     return out
 

@@ -48,14 +48,17 @@ def runs(scene, checkpoint, tmp_path_factory) -> dict[str, Path]:
     out = {}
     for mode in ("threaded", "sync"):
         folder = tmp_path_factory.mktemp(mode)
-        args = ["run", str(scene), "--out", str(folder), "--checkpoint", str(checkpoint)]
+        args = ["run", str(scene), "--out", str(folder), "--checkpoint", str(checkpoint),
+                "--record", "full"]
         assert main(args + (["--sync"] if mode == "sync" else [])) == 0
         out[mode] = folder
     return out
 
 
 def _run(capsys, *args: str) -> tuple[int, str, str]:
-    code = main(["run", *map(str, args)])
+    # Full recordings: these tests read the stages' exact tensors.
+    extra = [] if "--record" in args else ["--record", "full"]
+    code = main(["run", *map(str, args), *extra])
     captured = capsys.readouterr()
     return code, captured.out, captured.err
 
