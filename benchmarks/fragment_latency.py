@@ -43,29 +43,7 @@ from pathlib import Path
 
 import torch
 
-
-def matmul_peak_gflops(dtype: torch.dtype, n: int = 2048, repeats: int = 4,
-                       max_seconds: float = 0.25) -> float:
-    """Best GFLOP/s of square `torch.mm` in `dtype`. The size grows from 256 up to `n`
-    while one product takes under `max_seconds`: a CPU without native bf16 runs bf16
-    matmuls ~100x slower than fp32 (here a 2048^3 one took over a minute), and the peak
-    is a rate, which a smaller product measures as well."""
-    size = 256
-    while True:
-        a = torch.randn(size, size).to(dtype)
-        b = torch.randn(size, size).to(dtype)
-        t = time.perf_counter()
-        torch.mm(a, b)
-        once = time.perf_counter() - t
-        if size >= n or once * 8 > max_seconds:
-            break
-        size *= 2
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        torch.mm(a, b)
-        best = min(best, time.perf_counter() - t)
-    return 2 * size ** 3 / best / 1e9
+from eprecon.machine import describe_machine, matmul_peak_gflops
 
 
 class _Timer:
@@ -241,6 +219,7 @@ def _main(argv: list[str] | None) -> int:
     trained = None
     if args.checkpoint.is_file():
         trained = load_checkpoint(args.checkpoint)
+    print(f"machine: {describe_machine(peaks=False)}", flush=True)
     peaks = {}
     for threads in args.threads:
         torch.set_num_threads(threads)

@@ -46,23 +46,6 @@ def looped_scene(scene: Path, dst: Path, passes: int) -> int:
     return len(order)
 
 
-def _cpu_summary() -> str:
-    """The CPU model and torch's fp32 matmul peak at the current thread count."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import torch
-    from fragment_latency import matmul_peak_gflops
-
-    name = platform.processor() or platform.machine()
-    try:
-        name = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo")
-                    if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{name}, fp32 matmul peak {matmul_peak_gflops(torch.float32):.0f} GFLOP/s"
-
-
 def _rss_mb() -> float:
     for line in open("/proc/self/status"):
         if line.startswith("VmRSS:"):
@@ -96,7 +79,11 @@ def main() -> None:
     from pipeline.run import RunConfig, run
 
     torch.set_num_threads(int(args.threads))
-    cpu = _cpu_summary()
+    from eprecon.machine import cpu_info, describe_machine, matmul_peak_gflops
+
+    cpu = describe_machine()
+    title = (f"{cpu_info().model}, fp32 matmul peak "
+             f"{matmul_peak_gflops(torch.float32):.0f} GFLOP/s")
 
     args.out.mkdir(parents=True, exist_ok=True)
     # Enough passes for the time at 15 frames/s (this machine reads ~10-12).
@@ -183,7 +170,7 @@ def main() -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("minutes")
-    axes[0].set_title(f"eprecon run, a looped walk, {args.threads} threads ({cpu})",
+    axes[0].set_title(f"eprecon run, a looped walk, {args.threads} threads ({title})",
                       fontsize=9)
     fig.tight_layout()
     fig.savefig(args.out / "long_walk.png", dpi=90)

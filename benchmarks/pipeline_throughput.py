@@ -1,14 +1,18 @@
-"""End-to-end throughput of `eprecon run`: keyframes per second, per-stage latency, memory.
+"""End-to-end throughput of `eprecon run`: keyframes per second, per-stage latency, memory,
+in every mode (threaded / `--sync`, `--record full / review / off`) on one input.
 
     .venv/bin/python benchmarks/pipeline_throughput.py                  # 300-frame video
     .venv/bin/python benchmarks/pipeline_throughput.py --frames 30 --checkpoint CKPT
+    .venv/bin/python benchmarks/pipeline_throughput.py --modes threaded:review
 
 Generates (once, into --work) a room walk in ScanNet's layout with its video, or takes
 --scene, and runs `eprecon run VIDEO --poses SCENE/pose --intrinsics ...` in a fresh
-process, threaded (decode and pose overlap the model), with the shipped weights or
---checkpoint. Prints keyframes/s, the per-stage p50 / p95 / max process times and the
-run's peak RSS, from the run's summary.json. The issue's target on this machine (2 cores):
->= 6 keyframes/s and <= 4 GB for a 10 m x 10 m room.
+process per mode, with the shipped weights or --checkpoint. Prints the machine, then per
+mode the wall time, keyframes/s, peak RSS and recording size, each mode's time against
+`sync:off` (one stage at a time, nothing recorded), and the per-stage p50 / p95 / max
+process times of the first mode. Targets on 2 cores: >= 6 keyframes/s where the 2-thread
+fp32 matmul peak is >= 150 GFLOP/s (>= 3 on the slower AVX2 machines), <= 2 GB for a
+10 m x 10 m room.
 """
 
 from __future__ import annotations
@@ -22,7 +26,9 @@ import time
 from pathlib import Path
 
 TARGET_KEYFRAMES_PER_S = 6.0
-TARGET_PEAK_MB = 4096.0
+TARGET_PEAK_MB = 2048.0
+MODES = ("threaded:review", "threaded:full", "threaded:off", "sync:review", "sync:full",
+         "sync:off")
 
 
 def make_scene(work: Path, frames: int, size: tuple[int, int], seed: int,
@@ -63,9 +69,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="where the scene and the run's outputs go")
     parser.add_argument("--checkpoint", default=None, help="weights (default: the shipped)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
-    parser.add_argument("--no-record", action="store_true",
-                        help="run without the .rrd and .mcap recordings")
-    parser.add_argument("--sync", action="store_true", help="all stages in one thread")
+    parser.add_argument("--modes", nargs="+", default=list(MODES), metavar="GRAPH:LEVEL",
+                        help=f"threaded|sync : full|review|off (default: {' '.join(MODES)})")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages compute at once (eprecon run's option)")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
@@ -77,50 +82,74 @@ def main(argv: list[str] | None = None) -> int:
     if args.generate_only:
         print(scene)
         return 0
-    out = args.work / "out"
-    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(scene / "video.mp4"),
-           "--poses", str(scene / "pose"),
-           "--intrinsics", str(scene / "intrinsic" / "intrinsic_color.txt"),
-           "--out", str(out)]
-    if args.checkpoint:
-        cmd += ["--checkpoint", str(args.checkpoint)]
-    if args.threads:
-        cmd += ["--threads", str(args.threads)]
-    if args.no_record:
-        cmd += ["--no-rrd", "--no-mcap"]
-    if args.sync:
-        cmd.append("--sync")
-    if args.overlap_model:
-        cmd.append("--overlap-model")
-    if args.bf16:
-        cmd.append("--bf16")
-    print("$ " + " ".join(cmd), file=sys.stderr)
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=Path(__file__).resolve().parent.parent)
-    elapsed = time.perf_counter() - t0
-    if proc.returncode != 0:
-        print(f"eprecon run failed with exit code {proc.returncode}", file=sys.stderr)
-        return proc.returncode
-    s = json.loads((out / "summary.json").read_text())
+    for mode in args.modes:
+        graph, _, level = mode.partition(":")
+        if graph not in ("threaded", "sync") or level not in ("full", "review", "off"):
+            parser.error(f"--modes: {mode!r} is not threaded|sync:full|review|off")
+    import torch
 
+    from eprecon.machine import describe_machine
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"machine: {describe_machine()}", flush=True)
+    rows = {}
+    for mode in args.modes:
+        rows[mode] = _run_mode(args, scene, mode)
+        if rows[mode] is None:
+            return 1
+    base = rows.get("sync:off")
+    s = next(iter(rows.values()))[0]
     print()
     print(f"input: {s['frames']} frames of {scene / 'video.mp4'}, given poses; "
           f"{s['keyframes']} keyframes, {s['fragments']} fragments; model {s['model']}, "
-          f"{s['mode']} (model stages {s.get('model_stages', '?')}), {s['threads']} torch "
-          f"threads, bf16 {s.get('bf16')}, recording "
-          f"{'off' if args.no_record else 'on'}")
-    print(f"end to end: {s['wall_s']:.1f} s ({elapsed:.1f} s with process start), "
-          f"{s['keyframes_per_s']:.2f} keyframes/s (target >= {TARGET_KEYFRAMES_PER_S:g}), "
-          f"peak RSS {s['peak_rss_mb']:.0f} MB (target <= {TARGET_PEAK_MB:.0f})")
-    print(f"scene: {s['scene_voxels']} voxels, mesh {s['mesh']['vertices']} vertices, "
-          f"{s['instances']} instances")
+          f"{s['threads']} torch threads, bf16 {s.get('bf16')}")
+    print(f"{'mode':<17}{'wall s':>8}{'keyframes/s':>13}{'peak MB':>9}{'recording MB':>14}"
+          f"{'vs sync:off':>13}")
+    for mode, (summary, recorded_mb) in rows.items():
+        ratio = f"{summary['wall_s'] / base[0]['wall_s']:.2f}x" if base else "-"
+        print(f"{mode:<17}{summary['wall_s']:>8.1f}{summary['keyframes_per_s']:>13.2f}"
+              f"{summary['peak_rss_mb']:>9.0f}{recorded_mb:>14.1f}{ratio:>13}")
+    print(f"targets: >= {TARGET_KEYFRAMES_PER_S:g} keyframes/s (>= 3 on AVX2-only CPUs), "
+          f"peak <= {TARGET_PEAK_MB:.0f} MB")
     print()
+    print(f"stages of {next(iter(rows))}:")
     print(f"{'stage':<12}{'calls':>7}{'p50 ms':>10}{'p95 ms':>10}{'max ms':>10}"
           f"{'total s':>9}{'wait ms':>9}")
     for name, t in s["stages"].items():
         print(f"{name:<12}{t['calls']:>7}{t['p50_ms']:>10.1f}{t['p95_ms']:>10.1f}"
               f"{t['max_ms']:>10.1f}{t['total_s']:>9.2f}{t['mean_wait_ms']:>9.1f}")
     return 0
+
+
+def _run_mode(args: argparse.Namespace, scene: Path, mode: str
+              ) -> tuple[dict, float] | None:
+    """`eprecon run` in a fresh process in `mode`: (its summary.json, recording MB)."""
+    graph, _, level = mode.partition(":")
+    out = args.work / f"out_{graph}_{level}"
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(scene / "video.mp4"),
+           "--poses", str(scene / "pose"),
+           "--intrinsics", str(scene / "intrinsic" / "intrinsic_color.txt"),
+           "--out", str(out), "--record", level]
+    if args.checkpoint:
+        cmd += ["--checkpoint", str(args.checkpoint)]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    if graph == "sync":
+        cmd.append("--sync")
+    if args.overlap_model:
+        cmd.append("--overlap-model")
+    if args.bf16:
+        cmd.append("--bf16")
+    print("$ " + " ".join(cmd), file=sys.stderr, flush=True)
+    proc = subprocess.run(cmd, cwd=Path(__file__).resolve().parent.parent,
+                          stdout=subprocess.DEVNULL)
+    if proc.returncode != 0:
+        print(f"eprecon run ({mode}) failed with exit code {proc.returncode}",
+              file=sys.stderr)
+        return None
+    recorded = sum(p.stat().st_size for p in out.glob("recording.*")) / 1e6
+    return json.loads((out / "summary.json").read_text()), recorded
 
 
 if __name__ == "__main__":

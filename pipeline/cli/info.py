@@ -28,6 +28,17 @@ def run_info(args: argparse.Namespace) -> int:
     print(f"torch {torch.__version__} (threads {torch.get_num_threads()}), "
           f"numpy {numpy.__version__}")
     print(f"cuda available: {torch.cuda.is_available()}")
+    from eprecon.machine import cpu_info, matmul_peak_gflops, torch_blas
+
+    cpu = cpu_info()
+    print(f"cpu: {cpu.model}, {cpu.cores} cores")
+    print(f"vector extensions: {' '.join(cpu.extensions) or 'none listed'}")
+    print(f"math: {torch_blas()}")
+    # Measured, not looked up: the same model name runs at different speeds on
+    # differently shared machines.
+    print(f"matmul peak at {torch.get_num_threads()} threads: fp32 "
+          f"{matmul_peak_gflops(torch.float32):.0f} GFLOP/s, bf16 "
+          f"{matmul_peak_gflops(torch.bfloat16):.0f} GFLOP/s")
     return 0
 
 

@@ -37,9 +37,13 @@ def test_demo_without_weights_is_one_line(capsys, monkeypatch, tmp_path):
     assert err.count("\n") == 1 and str(missing) in err
 
 
-def test_info_runs(capsys):
+def test_info_says_what_the_machine_is(capsys):
     assert main(["info", "--threads", "1"]) == 0
-    assert "torch" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "torch" in out and "cpu: " in out and "vector extensions: " in out
+    assert "math: BLAS " in out
+    fp32 = float(out.split("fp32 ")[1].split(" GFLOP/s")[0])
+    assert fp32 > 0.1
 
 
 def test_config_show_prints_the_resolved_config(capsys, tmp_path):
