@@ -466,14 +466,8 @@ def run(config: RunConfig) -> RunSummary:
 
 
 def _run(config: RunConfig) -> RunSummary:
-    from pipeline.record.mcap_sink import RECORD_LEVELS
-
-    if config.record not in RECORD_LEVELS:
-        raise ValueError(f"record must be one of {RECORD_LEVELS}, got {config.record!r}")
-    if config.bound_heap:
-        # Before the model and the stage threads allocate: arenas are made on demand.
-        limit_heap_arenas(2)
     from eprecon.eval.evaluate import save_prediction
+    from pipeline.record.mcap_sink import RECORD_LEVELS
     from pipeline.record.tee import Recorder
     from pipeline.stages.capture import CaptureStage
     from pipeline.stages.fusion import FusionStage
@@ -481,6 +475,11 @@ def _run(config: RunConfig) -> RunSummary:
     from pipeline.stages.model import model_stages
     from pipeline.stages.pose import SfmPoseStage, make_pose_stage
 
+    if config.record not in RECORD_LEVELS:
+        raise ValueError(f"record must be one of {RECORD_LEVELS}, got {config.record!r}")
+    if config.bound_heap:
+        # Before the model and the stage threads allocate: arenas are made on demand.
+        limit_heap_arenas(2)
     t_start = time.perf_counter()
     out = Path(config.out_dir)
     check_out_dir(out)

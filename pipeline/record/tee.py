@@ -68,9 +68,11 @@ class Recorder:
         notes = []
         m = self.mcap
         if m is not None and m.thinned_at_s is not None:
+            # A review recording has no tensors to drop, only their hashes.
+            dropped = ("only what a person reviews from there; replay covers the run up "
+                       "to there") if m.level == "full" else "no tensor hashes from there"
             notes.append(f"{name}.mcap thinned from {m.thinned_at_s:.2f} s of the input "
-                         f"(80 % of --max-recording-gb): only what a person reviews from "
-                         f"there; replay covers the run up to there")
+                         f"(80 % of --max-recording-gb): {dropped}")
         if m is not None and m.stopped is not None:
             at = m.stopped_at_s
             notes.append(f"{name}.mcap stopped" + (f" at {at:.2f} s of the input" if at

@@ -186,3 +186,19 @@ def test_a_size_limit_thins_then_stops_the_rrd(tmp_path):
     assert images < meshes < sink.stopped_at_frame + 1
     with pytest.raises(ValueError, match="max_bytes"):
         RerunSink(tmp_path / "bad.rrd", max_bytes=0)
+
+
+def test_limit_notes_say_what_each_level_dropped(tmp_path):
+    from pipeline.record.tee import Recorder
+
+    notes = {}
+    for level in ("full", "review"):
+        rec = Recorder.open(tmp_path / level, rrd=False, level=level)
+        rec.mcap.thinned_at_s = 12.5
+        notes[level] = rec.limit_notes("recording")
+        rec.close()
+    assert notes["full"] == ["recording.mcap thinned from 12.50 s of the input (80 % of "
+                             "--max-recording-gb): only what a person reviews from there; "
+                             "replay covers the run up to there"]
+    assert notes["review"] == ["recording.mcap thinned from 12.50 s of the input (80 % of "
+                               "--max-recording-gb): no tensor hashes from there"]
