@@ -52,6 +52,36 @@ def align_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.
     return s, r, mb - s * r @ ma
 
 
+def align_sim3_poses(src: np.ndarray, dst: np.ndarray
+                     ) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity taking camera poses `src` onto `dst`: the rotation from the cameras'
+    orientations (their chordal mean), then scale and translation from their centres.
+
+    Camera centres alone leave the rotation about their line free when they lie near
+    one (a straight walk, a pause), and a map re-aligned that way can turn by tens of
+    degrees; orientations fix it whatever the path.
+
+    Args:
+        src, dst: (N, 4, 4) float camera-to-world poses of the same cameras, N >= 1.
+    Returns:
+        s (float; 1 when the centres do not spread), R (3, 3) float64, t (3,) float64,
+        with dst_pose ~ [s R | t] src_pose (rotations: R @ src_R ~ dst_R).
+    """
+    a = np.asarray(src, dtype=np.float64)
+    b = np.asarray(dst, dtype=np.float64)
+    if a.ndim != 3 or a.shape[1:] != (4, 4) or a.shape != b.shape or len(a) == 0:
+        raise ValueError(f"align_sim3_poses: expected two (N, 4, 4) pose stacks, got "
+                         f"{a.shape} and {b.shape}")
+    m = np.einsum("nij,nkj->ik", b[:, :3, :3], a[:, :3, :3])
+    u, _, vt = np.linalg.svd(m)
+    r = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    ca, cb = a[:, :3, 3], b[:, :3, 3]
+    da, db = ca - ca.mean(0), cb - cb.mean(0)
+    var = float((da ** 2).sum())
+    s = float(((da @ r.T) * db).sum() / var) if var > 1e-18 else 1.0
+    return s, r, cb.mean(0) - s * r @ ca.mean(0)
+
+
 def trajectory_error(estimated: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     """Absolute trajectory error after Sim(3) alignment, and the scale and up errors.
 

@@ -156,6 +156,7 @@ def detect_planes(points: np.ndarray, threshold: float, *, max_planes: int = 8,
 
 
 def fit_floor(points: np.ndarray, world_from_cam: np.ndarray, *, inlier_frac: float = 0.015,
+              cone_deg: float = 10.0,
               seed: int = 0) -> FloorFit:
     """Gravity and the floor of a map, assuming an indoor, roughly Manhattan scene.
 
@@ -163,14 +164,19 @@ def fit_floor(points: np.ndarray, world_from_cam: np.ndarray, *, inlier_frac: fl
     cameras with little roll), (b) vertical planes (walls) are parallel to, and (c)
     horizontal planes (floor, tables) are perpendicular to: the smallest eigenvector of
     sum_x x x^T + sum_walls w n n^T - sum_horizontal w n n^T, re-classifying the
-    planes around the estimate twice. The floor is the lowest horizontal plane under
-    (almost) every camera, with less than 2% of the points below it and at least a third
-    of the best such plane's support; without one, the 0.5th percentile of the points'
+    planes around the estimate twice (within `cone_deg`). The floor is the lowest
+    horizontal plane under (almost) every camera, with less than 2% of the points below
+    it and at least a third of the best such plane's support; without one, the 0.5th percentile of the points'
     heights (the lowest points, e.g. where walls meet the floor, minus a few outliers).
 
     Args:
         points: (M, 3) map points; world_from_cam: (C, 4, 4) the registered cameras.
         inlier_frac: plane distance threshold over the median camera-to-point distance.
+        cone_deg: a plane counts as a wall / a horizontal plane within this angle of
+            vertical / horizontal about the running estimate. Sequential RANSAC on a
+            sparse, noisy map also finds slabs through clouds of points, tilted 15-40
+            deg; a wide cone lets them pull gravity off (a generated walk: 11.5 deg off
+            at 25 deg, 3.0 at 10, against 2.7 from the camera roll alone).
     """
     pts = np.asarray(points, dtype=np.float64)
     poses = np.asarray(world_from_cam, dtype=np.float64)
@@ -188,8 +194,8 @@ def fit_floor(points: np.ndarray, world_from_cam: np.ndarray, *, inlier_frac: fl
     walls: list[tuple[np.ndarray, float, int]] = []
     horizontal: list[tuple[np.ndarray, float, int]] = []
     for _ in range(3):
-        walls = [p for p in planes if abs(p[0] @ up) < np.sin(np.radians(25.0))]
-        horizontal = [p for p in planes if abs(p[0] @ up) > np.cos(np.radians(25.0))]
+        walls = [p for p in planes if abs(p[0] @ up) < np.sin(np.radians(cone_deg))]
+        horizontal = [p for p in planes if abs(p[0] @ up) > np.cos(np.radians(cone_deg))]
         total = sum(p[2] for p in walls + horizontal) or 1
         m = cams.copy()
         for n, _, count in walls:

@@ -1,21 +1,29 @@
 """Incremental structure from motion (`IncrementalSfm`, pycolmap), streaming: every
 frame in, the frames whose pose is decided out:
 
-1. features (SIFT) of each frame, matched to a few earlier frames (mutual nearest
-   neighbours + ratio test, then pycolmap's two-view verification) and stored in a
-   COLMAP database in a work folder;
+1. features of each frame, linked to a few earlier frames and checked by pycolmap's
+   two-view verification, stored in a COLMAP database in a work folder. Either corners
+   tracked from frame to frame (`CornerTracker`: pyramidal Lucas-Kanade with a
+   forward-backward check, new corners where tracks are thin), a frame's links being
+   the tracks it shares with each earlier frame; or SIFT descriptors matched (mutual
+   nearest neighbours + ratio test). Tracking holds on weak and repetitive texture (a
+   tiled floor, a plain wall) where descriptor matching confuses look-alike corners,
+   as long as frames move little (video); SIFT copes with frames far apart (a
+   subsampled sequence). By default (`features="auto"`) the first frames' corner
+   motion decides;
 2. bootstrap: once `bootstrap_frames` (12) frames are in, pycolmap's incremental mapper
    builds a first map from them (retried as frames arrive);
 3. register: each new frame's pose from 2D-3D matches against the map
    (`estimate_and_refine_absolute_pose`), then new points are triangulated against
    earlier frames, so the map grows with the camera;
-4. settle: when `align_frames` (24) frames are registered, all of them are re-mapped
-   with bundle adjustment (and the focal length, when the intrinsics were a guess), and
-   the world is fixed (below); only then do the first frames go out;
+4. settle: when `align_frames` (24) frames are registered and the map holds a floor
+   plane (or `floor_wait_frames` have waited for one), all of them are re-mapped with
+   bundle adjustment (and the focal length, when the intrinsics were a guess), and the
+   world is fixed (below); only then do the first frames go out;
 5. refine: every `refine_every` registered frames, when registrations get thin, or
    after a run of failures, the mapper re-maps the last `refine_window` frames and the
-   new map is aligned (Sim(3), on the most recent shared camera centres) onto the
-   running one.
+   new map is aligned onto the running one (a similarity: the rotation from the shared
+   cameras' orientations, scale and shift from their centres).
 Monocular SfM has neither scale nor gravity. Gravity (`eprecon.geometry.floor.fit_floor`):
 the direction the cameras' x axes are perpendicular to (little roll), walls are parallel
 to and floors and tables are perpendicular to (planes found by sequential RANSAC). The
@@ -48,7 +56,7 @@ import torch
 
 from eprecon.data.frames import DataError
 from eprecon.data.readers import z_up_rotation
-from eprecon.geometry.alignment import align_sim3, invert_pose, to_4x4
+from eprecon.geometry.alignment import align_sim3_poses, invert_pose, to_4x4
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.floor import fit_floor
 from eprecon.geometry.two_view import (
@@ -72,10 +80,27 @@ class SfmConfig:
         min_bootstrap_registered: frames a first map must hold.
         align_frames: registered frames the map holds before gravity, floor and scale
             are fixed (frames are held until then: a bigger map, a better floor).
+        floor_wait_frames: frames held, beyond `align_frames`, while the map has no floor
+            plane (a walk that starts facing a wall): the floor gives the scale (the
+            camera height above it), and the lowest map points, the fallback, may be a
+            metre above it. floor_check_every: frames between looks for the floor;
+            floor_min_points: map points a floor plane needs to end the wait.
         refine_every: registered frames between refinements.
         refine_window: frames re-mapped by a refinement (the most recent).
         relocalize_after: failed registrations in a row that trigger a refinement.
         match_offsets: earlier frames (by distance) each frame is matched against.
+        features: "klt" (tracked corners), "sift" (matched descriptors) or "auto":
+            corners are tracked through the first `auto_frames` frames, and the run
+            tracks when they moved at most `klt_max_motion_px` a frame (median) and at
+            least `klt_min_survival` of them survived each frame, else matches SIFT
+            (frames far apart: a subsampled sequence, a fast pan).
+        klt_max_corners: tracked corners per frame; klt_min_distance_px: between new
+            corners; klt_quality: corner strength relative to the frame's best;
+            klt_fb_max_px: forward-backward disagreement a track survives.
+            klt_long_offsets: further earlier frames a tracked frame is linked to through
+                its tracks, for registration and triangulation only (not verified, not
+                given to the mapper): a turning camera sees new surface with too little
+                parallax to triangulate it from its near neighbours.
         max_features: SIFT features per frame; peak_threshold: SIFT's (lower finds more
             on weak texture); max_image_size: longer side features are computed at;
             upsample: detect on a 2x upsampled first octave too (finer, 4x slower);
@@ -97,10 +122,22 @@ class SfmConfig:
     max_bootstrap_frames: int = 48
     min_bootstrap_registered: int = 5
     align_frames: int = 24
+    floor_wait_frames: int = 120
+    floor_check_every: int = 5
+    floor_min_points: int = 150
     refine_every: int = 30
     refine_window: int = 60
     relocalize_after: int = 8
     match_offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 9)
+    features: str = "auto"
+    auto_frames: int = 6
+    klt_max_motion_px: float = 20.0
+    klt_min_survival: float = 0.8
+    klt_max_corners: int = 1500
+    klt_min_distance_px: int = 8
+    klt_quality: float = 0.003
+    klt_fb_max_px: float = 2.0
+    klt_long_offsets: tuple[int, ...] = (13, 18, 25)
     max_features: int = 2048
     peak_threshold: float = 0.002
     max_image_size: int = 1024
@@ -126,6 +163,7 @@ class _Features:
         unit: (N, 128) float32 unit-length descriptors (dropped once out of match range).
         point_ids: (N,) int64 map point of each keypoint, -1 for none.
         cam_from_world: (4, 4) float64 in the SfM world, None until registered.
+        track_ids: (N,) int64 corner track of each keypoint (tracked features), else None.
     """
 
     index: int
@@ -135,6 +173,72 @@ class _Features:
     point_ids: np.ndarray
     cam_from_world: np.ndarray | None = None
     matches: dict[int, np.ndarray] = field(default_factory=dict)  # j -> (M, 2) [kj, ki]
+    track_ids: np.ndarray | None = None
+
+
+class CornerTracker:
+    """Corners tracked through a video (pyramidal Lucas-Kanade, OpenCV).
+
+    Each call takes the next frame and returns the corners in it with their track ids:
+    the previous frame's corners followed forward, kept where tracking them back lands
+    within `fb_max_px` of where they started, and new corners (Shi-Tomasi) at least
+    `min_distance_px` from every kept one, up to `max_corners`.
+    """
+
+    def __init__(self, max_corners: int = 1500, min_distance_px: int = 8,
+                 quality: float = 0.003, fb_max_px: float = 2.0) -> None:
+        if max_corners < 1 or min_distance_px < 1 or not quality > 0 or not fb_max_px > 0:
+            raise ValueError("CornerTracker: max_corners, min_distance_px, quality and "
+                             "fb_max_px must be positive")
+        self.max_corners = int(max_corners)
+        self.min_distance_px = int(min_distance_px)
+        self.quality = float(quality)
+        self.fb_max_px = float(fb_max_px)
+        self._gray: np.ndarray | None = None
+        self._points = np.zeros((0, 2), np.float32)
+        self._ids = np.zeros(0, np.int64)
+        self._next_id = 0
+        self._lk = dict(winSize=(31, 31), maxLevel=4,
+                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+
+    def track(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Args: gray: (H, W) uint8. Returns (N, 2) float32 pixel positions (OpenCV
+        convention: the first pixel's centre at 0) and (N,) int64 track ids."""
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"CornerTracker.track: expected (H, W) uint8, got "
+                             f"{gray.shape} {gray.dtype}")
+        h, w = gray.shape
+        points, ids = self._points, self._ids
+        if self._gray is not None and self._gray.shape != gray.shape:
+            points, ids = points[:0], ids[:0]
+        if len(points):
+            p0 = points.reshape(-1, 1, 2)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, p0, None, **self._lk)
+            back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, p1, None, **self._lk)
+            p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
+            ok = (st.ravel() == 1) & (st_b.ravel() == 1) \
+                & (np.linalg.norm(back - points, axis=1) < self.fb_max_px) \
+                & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
+            points, ids = p1[ok], ids[ok]
+        room = self.max_corners - len(points)
+        if room > self.max_corners // 10:
+            # Blocked: a square of the minimum distance around every kept corner.
+            r = self.min_distance_px
+            blocked = np.zeros((h, w), np.uint8)
+            xy = np.round(points).astype(np.int64)
+            blocked[xy[:, 1], xy[:, 0]] = 1
+            blocked = cv2.dilate(blocked, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+            mask = np.where(blocked > 0, 0, 255).astype(np.uint8)
+            new = cv2.goodFeaturesToTrack(gray, room, self.quality, self.min_distance_px,
+                                          mask=mask, blockSize=5)
+            if new is not None:
+                new = new.reshape(-1, 2).astype(np.float32)
+                points = np.concatenate([points, new])
+                ids = np.concatenate([ids, np.arange(self._next_id,
+                                                     self._next_id + len(new))])
+                self._next_id += len(new)
+        self._gray, self._points, self._ids = gray, points, ids
+        return points.copy(), ids.copy()
 
 
 @contextlib.contextmanager
@@ -195,6 +299,17 @@ class IncrementalSfm:
         # kinds match each other.
         self._bootstrap_extractor = self._make_extractor(
             self.config.upsample or self.config.upsample_bootstrap)
+        if self.config.features not in ("auto", "klt", "sift"):
+            raise ValueError(f"SfmConfig.features must be 'auto', 'klt' or 'sift', got "
+                             f"{self.config.features!r}")
+        # "klt" or "sift" once decided; frames wait in `_undecided` until then.
+        self.features: str | None = None if self.config.features == "auto" \
+            else self.config.features
+        self._undecided: list[FrameMsg] = []
+        self._motion: list[tuple[float, float]] = []  # (median px, survival) a frame
+        self._tracker = CornerTracker(self.config.klt_max_corners,
+                                      self.config.klt_min_distance_px,
+                                      self.config.klt_quality, self.config.klt_fb_max_px)
         self._db = pycolmap.Database.open(self.db_path)
         self._camera = None  # pycolmap.Camera, set by the first frame
         self._intrinsics: Intrinsics | None = None
@@ -208,6 +323,7 @@ class IncrementalSfm:
         self._since_refine = 0
         self._fail_streak = 0
         self._last_inliers = 0
+        self._floor_checks = 0
         # world_from_sfm similarity, fixed by the settle step (`_release`).
         self._sim_s = 1.0
         self._sim_r = np.eye(3)
@@ -255,28 +371,37 @@ class IncrementalSfm:
 
     def _add_features(self, frame: FrameMsg) -> _Features:
         gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
-        extractor = self._extractor if self.bootstrapped else self._bootstrap_extractor
-        kp, desc = extractor.extract_from_uint8_array(gray)
-        kpm = self._pc.keypoints_to_matrix(kp)
         image = self._pc.Image(name=f"{frame.index:08d}", camera_id=self._camera.camera_id)
         image_id = self._db.write_image(image)
-        self._db.write_keypoints(image_id, kpm)
-        self._db.write_descriptors(image_id, desc)
-        d = torch.from_numpy(np.asarray(desc.data).astype(np.float32))
-        d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
-        feats = _Features(frame.index, image_id, kpm[:, :2].astype(np.float64), d,
-                          np.full(len(kpm), -1, dtype=np.int64))
+        if self.features == "klt":
+            points, track_ids = self._tracker.track(gray)
+            # COLMAP's pixel origin is the image corner.
+            kpm = (points + 0.5).astype(np.float32)
+            self._db.write_keypoints(image_id, kpm)
+            feats = _Features(frame.index, image_id, kpm.astype(np.float64), None,
+                              np.full(len(kpm), -1, dtype=np.int64), track_ids=track_ids)
+        else:
+            extractor = self._extractor if self.bootstrapped else self._bootstrap_extractor
+            kp, desc = extractor.extract_from_uint8_array(gray)
+            kpm = self._pc.keypoints_to_matrix(kp)
+            self._db.write_keypoints(image_id, kpm)
+            self._db.write_descriptors(image_id, desc)
+            d = torch.from_numpy(np.asarray(desc.data).astype(np.float32))
+            d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            feats = _Features(frame.index, image_id, kpm[:, :2].astype(np.float64), d,
+                              np.full(len(kpm), -1, dtype=np.int64))
         self._feats[frame.index] = feats
         self._order.append(frame.index)
         self._match_previous(feats)
         # Frames further back than every match offset are never matched again, and
         # frames before the refinement window are never used again once the world is
         # fixed (until then every frame may still be emitted): memory stays bounded.
-        far = len(self._order) - 1 - max(self.config.match_offsets)
+        far = len(self._order) - 1 - max(self._link_offsets)
         if far >= 0:
             self._feats[self._order[far]].unit = None
+            self._feats[self._order[far]].track_ids = None
         if self.aligned:
-            keep = max(self.config.refine_window, max(self.config.match_offsets)) + 1
+            keep = max(self.config.refine_window, max(self._link_offsets)) + 1
             while len(self._order) > keep:
                 del self._feats[self._order.pop(0)]
         return feats
@@ -285,14 +410,27 @@ class IncrementalSfm:
         opts = self._pc.TwoViewGeometryOptions()
         opts.ransac.random_seed = self.config.seed
         n = len(self._order) - 1
-        for off in self.config.match_offsets:
+        verify = set(self.config.match_offsets)
+        for off in self._link_offsets:
             if off > n:
                 break
             other = self._feats[self._order[n - off]]
-            if other.unit is None:
+            if feats.track_ids is not None:
+                if other.track_ids is None:
+                    continue
+                _, ia, ib = np.intersect1d(other.track_ids, feats.track_ids,
+                                           assume_unique=True, return_indices=True)
+                m = np.stack([ia, ib], 1).astype(np.int64)
+            elif other.unit is None:
                 continue
-            m = mutual_matches(other.unit, feats.unit)
+            else:
+                m = mutual_matches(other.unit, feats.unit)
             if len(m) < 15:
+                continue
+            if off not in verify:
+                # A track's link: RANSAC in registration and the reprojection check of
+                # triangulation reject what drifted.
+                feats.matches[other.index] = m
                 continue
             geom = self._pc.estimate_calibrated_two_view_geometry(
                 self._camera, other.keypoints[m[:, 0]], self._camera, feats.keypoints[m[:, 1]],
@@ -405,13 +543,43 @@ class IncrementalSfm:
             waiting = len(self._held) >= 2 * self.config.align_frames
             if len(registered) < self.config.align_frames and not (force or waiting):
                 return []
+            if not force and len(self._held) < self.config.floor_wait_frames \
+                    and self.user_scale is None and not self._floor_in_view(registered):
+                return []
+            before = {i: invert_pose(self._feats[i].cam_from_world) for i in registered}
+            points_before = self._xyz
             self._settle()
             registered = [i for i in self._order if self._feats[i].cam_from_world is not None]
-            self._set_world(registered)
+            # The mapper keeps fewer points than tracking made, and may drop the newest
+            # (the floor first seen by the last frames): the tracked points, moved into
+            # the settled map's gauge, count for the floor too.
+            common = [i for i in registered if i in before]
+            extra = np.zeros((0, 3))
+            if len(common) >= 3 and self._xyz is not points_before:
+                s, r, t = align_sim3_poses(
+                    np.stack([before[i] for i in common]),
+                    np.stack([invert_pose(self._feats[i].cam_from_world) for i in common]))
+                extra = s * points_before @ r.T + t
+            self._set_world(registered, extra)
             self.aligned = True
         out = [self._emit(f) for f in self._held]
         self._held = []
         return out
+
+    def _floor_in_view(self, registered: list[int]) -> bool:
+        """Whether the map so far has a floor plane (looked for every
+        `floor_check_every` calls; False in between)."""
+        self._floor_checks += 1
+        if (self._floor_checks - 1) % self.config.floor_check_every:
+            return False
+        world_from_cam = np.stack([invert_pose(self._feats[i].cam_from_world)
+                                   for i in registered])
+        floor = fit_floor(self._xyz, world_from_cam, inlier_frac=self.config.floor_inlier_frac,
+                          seed=self.config.seed)
+        # A floor first seen at the bottom of the view is a thin strip of points: wait
+        # for one that a re-mapped map will hold too.
+        return floor.floor_inliers >= max(self.config.floor_min_points,
+                                          0.05 * len(self._xyz))
 
     def _settle(self) -> None:
         """Before anything is emitted: re-map every frame so far (at most
@@ -435,11 +603,15 @@ class IncrementalSfm:
         self._db.update_camera(self._camera)
         self.focal_px = float(self._output_intrinsics().fx)
 
-    def _set_world(self, registered: list[int]) -> None:
-        """Fix world_from_sfm from gravity and the floor of the map (`fit_floor`)."""
+    def _set_world(self, registered: list[int], extra_points: np.ndarray | None = None
+                   ) -> None:
+        """Fix world_from_sfm from gravity and the floor (`fit_floor`) of the map and of
+        `extra_points` ((M, 3), same gauge)."""
         world_from_cam = np.stack([invert_pose(self._feats[i].cam_from_world) for i in registered])
         centers = world_from_cam[:, :3, 3]
-        floor = fit_floor(self._xyz, world_from_cam, inlier_frac=self.config.floor_inlier_frac,
+        points = self._xyz if extra_points is None or not len(extra_points) else \
+            np.concatenate([self._xyz, extra_points])
+        floor = fit_floor(points, world_from_cam, inlier_frac=self.config.floor_inlier_frac,
                           seed=self.config.seed)
         h = float(np.median(centers @ floor.normal - floor.offset))
         self.up_from = floor.up_from
@@ -575,22 +747,29 @@ class IncrementalSfm:
             f = self._feats[i]
             if im is None or f.cam_from_world is None:
                 continue
-            src.append(np.asarray(im.projection_center()))
-            dst.append(invert_pose(f.cam_from_world)[:3, 3])
+            src.append(invert_pose(to_4x4(np.asarray(im.cam_from_world().matrix()))))
+            dst.append(invert_pose(f.cam_from_world))
         if len(src) < 4:
             return
-        src_all, dst_all = np.array(src), np.array(dst)
-        spread = float(np.linalg.norm(dst_all - dst_all.mean(0), axis=1).mean())
+        src_all, dst_all = np.stack(src), np.stack(dst)
+        centres = dst_all[:, :3, 3]
+        spread = float(np.linalg.norm(centres - centres.mean(0), axis=1).mean())
         # Align on the most recent shared frames (continuity where the next frame joins),
         # unless they barely moved (a pause): then on all of them.
         src, dst = src_all[-20:], dst_all[-20:]
-        if float(np.linalg.norm(dst - dst.mean(0), axis=1).mean()) < 0.25 * spread:
+        recent = dst[:, :3, 3]
+        if float(np.linalg.norm(recent - recent.mean(0), axis=1).mean()) < 0.25 * spread:
             src, dst = src_all, dst_all
         if spread < 1e-9:
             return
-        s, r, t = align_sim3(src, dst)
-        resid = np.linalg.norm((s * (r @ src.T)).T + t - dst, axis=1)
-        if not np.isfinite(s) or s <= 0 or float(np.median(resid)) > 0.1 * spread:
+        # The rotation from the cameras' orientations: their centres alone leave it free
+        # about the line of a straight walk.
+        s, r, t = align_sim3_poses(src, dst)
+        resid = np.linalg.norm(s * src[:, :3, 3] @ r.T + t - dst[:, :3, 3], axis=1)
+        turn = np.einsum("nij,nij->n", r @ src[:, :3, :3], dst[:, :3, :3])
+        turn_deg = np.degrees(np.arccos(np.clip((turn - 1) / 2, -1, 1)))
+        if not np.isfinite(s) or s <= 0 or float(np.median(resid)) > 0.1 * spread \
+                or float(np.median(turn_deg)) > 2.0:
             self.rejected_refinements += 1
             return  # the new model disagrees with the running one: keep the running one
         m = np.eye(4)
@@ -602,6 +781,41 @@ class IncrementalSfm:
 
     # -- the stream
 
+    @property
+    def _link_offsets(self) -> tuple[int, ...]:
+        long = self.config.klt_long_offsets if self.features == "klt" else ()
+        return tuple(sorted(set(self.config.match_offsets) | set(long)))
+
+    def _watch(self, frame: FrameMsg) -> None:
+        """Track corners on an undecided frame: how far they move, how many survive."""
+        gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
+        last = (self._tracker._points, self._tracker._ids)
+        points, ids = self._tracker.track(gray)
+        if len(last[1]):
+            _, a, b = np.intersect1d(last[1], ids, assume_unique=True, return_indices=True)
+            moved = float(np.median(np.linalg.norm(points[b] - last[0][a], axis=1))) \
+                if len(a) else float("inf")
+            self._motion.append((moved, len(a) / len(last[1])))
+
+    def _decide(self) -> list[FrameMsg]:
+        """Choose the features from the watched frames; feed the frames waiting."""
+        motion = np.array(self._motion) if self._motion else np.array([[np.inf, 0.0]])
+        moved, survived = float(np.median(motion[:, 0])), float(np.median(motion[:, 1]))
+        track = moved <= self.config.klt_max_motion_px and \
+            survived >= self.config.klt_min_survival
+        self.features = "klt" if track else "sift"
+        self.notes.append(
+            f"features: {'tracked corners' if track else 'SIFT matches'} (corners moved "
+            f"{moved:.1f} px a frame, {100 * survived:.0f} % survived a frame)")
+        self._tracker = CornerTracker(self.config.klt_max_corners,
+                                      self.config.klt_min_distance_px,
+                                      self.config.klt_quality, self.config.klt_fb_max_px)
+        waiting, self._undecided = self._undecided, []
+        out: list[FrameMsg] = []
+        for frame in waiting:
+            out += self._add(frame)
+        return out
+
     def add(self, frame: FrameMsg) -> list[FrameMsg]:
         """Feed one frame; returns the frames whose pose is now decided (in order)."""
         if self._camera is None:
@@ -610,6 +824,15 @@ class IncrementalSfm:
             raise DataError(frame.source or f"frame {frame.index}",
                             "structure from motion needs one camera, but the intrinsics "
                             "changed")
+        if self.features is None:
+            self._undecided.append(frame)
+            self._watch(frame)
+            if len(self._undecided) < self.config.auto_frames:
+                return []
+            return self._decide()
+        return self._add(frame)
+
+    def _add(self, frame: FrameMsg) -> list[FrameMsg]:
         with _quiet_colmap():
             f = self._add_features(frame)
         if not self.bootstrapped:
@@ -639,14 +862,15 @@ class IncrementalSfm:
 
     def finish(self) -> list[FrameMsg]:
         """End of stream: a last bootstrap try on what is buffered; everything goes out."""
+        early = self._decide() if self.features is None else []
         if not self.bootstrapped and len(self._buffer) >= 3:
             self._bootstrap()
         if not self.bootstrapped:
             out = [self._emit(f) for f in self._buffer]
             self._buffer = []
             self.notes.append("structure from motion never built a map")
-            return out
-        return self._release(force=True)
+            return early + out
+        return early + self._release(force=True)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
