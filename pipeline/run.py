@@ -109,6 +109,7 @@ class RunConfig:
             "fx,fy,cx,cy".
         checkpoint: the weights; None: the shipped ones (`shipped_checkpoint()`).
         camera_height_m: SfM only: the cameras' median height above the floor.
+        sfm_log: SfM only: let pycolmap's own log lines through (stderr).
         scale: metres per unit of the poses (`--scale`); for SfM it replaces the height.
         sync: run every stage in order in this thread.
         threads: torch intra-op threads during the run (None: leave as is).
@@ -159,6 +160,7 @@ class RunConfig:
     intrinsics: str | None = None
     checkpoint: str | Path | None = None
     camera_height_m: float = 1.5
+    sfm_log: bool = False
     scale: float | None = None
     sync: bool = False
     threads: int | None = None
@@ -474,6 +476,7 @@ def _run(config: RunConfig) -> RunSummary:
     from pipeline.stages.keyframes import KeyframeStage
     from pipeline.stages.model import model_stages
     from pipeline.stages.pose import SfmPoseStage, make_pose_stage
+    from pipeline.stages.sfm import SfmConfig
 
     if config.record not in RECORD_LEVELS:
         raise ValueError(f"record must be one of {RECORD_LEVELS}, got {config.record!r}")
@@ -493,7 +496,8 @@ def _run(config: RunConfig) -> RunSummary:
                                load_depth=config.sensor_depth,
                                max_image_side_px=config.max_image_side_px)
         pose = make_pose_stage(capture, poses=config.poses, scale=config.scale,
-                               camera_height_m=config.camera_height_m)
+                               camera_height_m=config.camera_height_m,
+                               sfm_config=SfmConfig(quiet=not config.sfm_log))
         if config.sensor_depth and isinstance(pose, SfmPoseStage):
             # Structure-from-motion poses have a guessed scale, the sensor a metric one.
             raise DataError(config.input, "--sensor-depth needs the input's own poses or "

@@ -72,6 +72,8 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
                              "which sets the scale (default: 1.5)")
     parser.add_argument("--scale", default=None, metavar="S",
                         help="metres per unit of the poses (replaces --camera-height)")
+    parser.add_argument("--verbose", action="store_true",
+                        help="structure from motion: show pycolmap's own log lines")
     parser.add_argument("--sync", action="store_true",
                         help="run the stages in order in one thread (debugging)")
     parser.add_argument("--threads", default=None, metavar="N", help="torch threads")
@@ -142,6 +144,7 @@ def run_run(args: argparse.Namespace) -> int:
     config = RunConfig(input=args.input, out_dir=args.out, poses=args.poses,
                        intrinsics=args.intrinsics, checkpoint=args.checkpoint,
                        camera_height_m=camera_height, scale=scale, sync=args.sync,
+                       sfm_log=args.verbose,
                        threads=threads, rrd=record_on and not args.no_rrd,
                        mcap=record_on and not args.no_mcap,
                        record="full" if args.record == "off" else args.record,

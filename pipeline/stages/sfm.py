@@ -115,6 +115,7 @@ class SfmConfig:
         floor_inlier_frac: plane distance threshold, as a fraction of the median
             camera-to-point distance.
         num_threads: pycolmap threads; seed: its random seed.
+        quiet: keep pycolmap's own log lines (glog, on stderr) off the terminal.
     """
 
     bootstrap_frames: int = 12
@@ -152,6 +153,7 @@ class SfmConfig:
     floor_inlier_frac: float = 0.015
     num_threads: int = 2
     seed: int = 0
+    quiet: bool = True
 
 
 @dataclass
@@ -242,8 +244,12 @@ class CornerTracker:
 
 
 @contextlib.contextmanager
-def _quiet_colmap() -> Iterator[None]:
-    """Silence pycolmap's INFO logging (hundreds of lines per mapping) for a while."""
+def _quiet_colmap(quiet: bool = True) -> Iterator[None]:
+    """Silence pycolmap's INFO logging (hundreds of lines per mapping) for a while
+    (`quiet`; else let it through)."""
+    if not quiet:
+        yield
+        return
     # pycolmap is slow to import and only SfM needs it.
     import pycolmap
 
@@ -349,7 +355,8 @@ class IncrementalSfm:
         # keypoint.
         opts.sift.first_octave = -1 if upsample else 0
         opts.sift.max_num_orientations = 1
-        with _quiet_colmap():  # "Creating SIFT CPU feature extractor" on the terminal
+        # "Creating SIFT CPU feature extractor" on the terminal, unless asked for.
+        with _quiet_colmap(self.config.quiet):
             return pc.FeatureExtractor.create(opts, device=pc.Device.cpu)
 
     def _set_camera(self, k: Intrinsics) -> None:
@@ -474,7 +481,7 @@ class IncrementalSfm:
         # The mapper reads the database itself: make this connection's writes visible.
         self._db.close()
         try:
-            with _quiet_colmap():
+            with _quiet_colmap(self.config.quiet):
                 models = pc.incremental_mapping(self.db_path, self.work_dir, out, opts)
         finally:
             self._db = pc.Database.open(self.db_path)
@@ -833,7 +840,7 @@ class IncrementalSfm:
         return self._add(frame)
 
     def _add(self, frame: FrameMsg) -> list[FrameMsg]:
-        with _quiet_colmap():
+        with _quiet_colmap(self.config.quiet):
             f = self._add_features(frame)
         if not self.bootstrapped:
             self._buffer.append(frame)
@@ -845,7 +852,7 @@ class IncrementalSfm:
             if not self.bootstrapped and len(self._buffer) > self.config.max_bootstrap_frames:
                 out.append(self._emit(self._buffer.pop(0)))
             return out + self._release()
-        with _quiet_colmap():
+        with _quiet_colmap(self.config.quiet):
             if self._register(f):
                 self._grow(f)
                 self._fail_streak = 0
