@@ -166,8 +166,9 @@ def fit_floor(points: np.ndarray, world_from_cam: np.ndarray, *, inlier_frac: fl
     sum_x x x^T + sum_walls w n n^T - sum_horizontal w n n^T, re-classifying the
     planes around the estimate twice (within `cone_deg`). The floor is the lowest
     horizontal plane under (almost) every camera, with less than 2% of the points below
-    it and at least a third of the best such plane's support; without one, the 0.5th percentile of the points'
-    heights (the lowest points, e.g. where walls meet the floor, minus a few outliers).
+    it and at least a third of the best such plane's support; without one, the 0.5th
+    percentile of the points' heights (the lowest points, e.g. where walls meet the
+    floor, minus a few outliers).
 
     Args:
         points: (M, 3) map points; world_from_cam: (C, 4, 4) the registered cameras.
