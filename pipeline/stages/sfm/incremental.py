@@ -1,43 +1,4 @@
-"""Incremental structure from motion (`IncrementalSfm`, pycolmap), streaming: every
-frame in, the frames whose pose is decided out:
-
-1. features of each frame, linked to a few earlier frames and checked by pycolmap's
-   two-view verification, stored in a COLMAP database in a work folder. Either corners
-   tracked from frame to frame (`CornerTracker`: pyramidal Lucas-Kanade with a
-   forward-backward check, new corners where tracks are thin), a frame's links being
-   the tracks it shares with each earlier frame; or SIFT descriptors matched (mutual
-   nearest neighbours + ratio test). Tracking holds on weak and repetitive texture (a
-   tiled floor, a plain wall) where descriptor matching confuses look-alike corners,
-   as long as frames move little (video); SIFT copes with frames far apart (a
-   subsampled sequence). By default (`features="auto"`) the first frames' corner
-   motion decides;
-2. bootstrap: once `bootstrap_frames` (12) frames are in, pycolmap's incremental mapper
-   builds a first map from them (retried as frames arrive);
-3. register: each new frame's pose from 2D-3D matches against the map
-   (`estimate_and_refine_absolute_pose`), then new points are triangulated against
-   earlier frames, so the map grows with the camera;
-4. settle: when `align_frames` (24) frames are registered and the map holds a floor
-   plane (or `floor_wait_frames` have waited for one), all of them are re-mapped with
-   bundle adjustment (and the focal length, when the intrinsics were a guess), and the
-   world is fixed (below); only then do the first frames go out;
-5. refine: every `refine_every` registered frames, when registrations get thin, or
-   after a run of failures, the mapper re-maps the last `refine_window` frames and the
-   new map is aligned onto the running one (a similarity: the rotation from the shared
-   cameras' orientations, scale and shift from their centres).
-Monocular SfM has neither scale nor gravity. Gravity (`eprecon.geometry.floor.fit_floor`):
-the direction the cameras' x axes are perpendicular to (little roll), walls are parallel
-to and floors and tables are perpendicular to (planes found by sequential RANSAC). The
-floor is the lowest horizontal plane with nothing under it, else the lowest map points.
-+z becomes up, z = 0 the floor, and the scale puts the cameras' median height at
-`camera_height_m` (1.5 m), unless `scale` (metres per SfM unit) is given. That
-similarity is fixed for the rest of the run, so poses already sent downstream stay
-consistent. `scale_from`, `up_from` and `notes` record which of these was used.
-
-Poses are emitted once and never revised (later stages have already used them);
-refinement only improves the poses of frames still to come. Cost on 2 CPU cores: about
-0.2-0.4 s per 640x480 frame plus a few seconds per refinement; the work database grows
-by ~0.3 MB per frame (features), in a temporary folder removed by `close()`.
-"""
+"""Streaming structure from motion: `IncrementalSfm` (see `pipeline.stages.sfm`)."""
 
 from __future__ import annotations
 
@@ -59,6 +20,7 @@ from eprecon.data.readers import z_up_rotation
 from eprecon.geometry.alignment import align_sim3_poses, invert_pose, to_4x4
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.floor import fit_floor
+from eprecon.geometry.tracking import CornerTracker
 from eprecon.geometry.two_view import (
     mutual_matches,
     normalise_pixels,
@@ -66,94 +28,7 @@ from eprecon.geometry.two_view import (
     triangulation_ok,
 )
 from pipeline.messages import FrameMsg
-
-
-@dataclass(frozen=True)
-class SfmConfig:
-    """Incremental structure from motion.
-
-    Attributes:
-        bootstrap_frames: frames gathered before the first map is tried.
-        bootstrap_retry_every: frames between further tries while there is no map.
-        max_bootstrap_frames: frames held while there is no map; beyond, the oldest go
-            out without a pose (the map then starts later in the video).
-        min_bootstrap_registered: frames a first map must hold.
-        align_frames: registered frames the map holds before gravity, floor and scale
-            are fixed (frames are held until then: a bigger map, a better floor).
-        floor_wait_frames: frames held, beyond `align_frames`, while the map has no floor
-            plane (a walk that starts facing a wall): the floor gives the scale (the
-            camera height above it), and the lowest map points, the fallback, may be a
-            metre above it. floor_check_every: frames between looks for the floor;
-            floor_min_points: map points a floor plane needs to end the wait.
-        refine_every: registered frames between refinements.
-        refine_window: frames re-mapped by a refinement (the most recent).
-        relocalize_after: failed registrations in a row that trigger a refinement.
-        match_offsets: earlier frames (by distance) each frame is matched against.
-        features: "klt" (tracked corners), "sift" (matched descriptors) or "auto":
-            corners are tracked through the first `auto_frames` frames, and the run
-            tracks when they moved at most `klt_max_motion_px` a frame (median) and at
-            least `klt_min_survival` of them survived each frame, else matches SIFT
-            (frames far apart: a subsampled sequence, a fast pan).
-        klt_max_corners: tracked corners per frame; klt_min_distance_px: between new
-            corners; klt_quality: corner strength relative to the frame's best;
-            klt_fb_max_px: forward-backward disagreement a track survives.
-            klt_long_offsets: further earlier frames a tracked frame is linked to through
-                its tracks, for registration and triangulation only (not verified, not
-                given to the mapper): a turning camera sees new surface with too little
-                parallax to triangulate it from its near neighbours.
-        max_features: SIFT features per frame; peak_threshold: SIFT's (lower finds more
-            on weak texture); max_image_size: longer side features are computed at;
-            upsample: detect on a 2x upsampled first octave too (finer, 4x slower);
-            upsample_bootstrap: do so for the frames of the first map only.
-        fast_mapping: fewer and shorter bundle adjustments in the mapper.
-        min_inliers: 2D-3D inliers for a registration.
-        max_error_px: RANSAC threshold of registration, pixels.
-        max_reproj_px: triangulated points must reproject this well in both views.
-        min_tri_angle_deg: triangulation angle of a new point.
-        thin_inliers: a registration with fewer inliers means the map is thinning out
-            ahead of the camera: refine early (at least 5 frames after the last).
-        floor_inlier_frac: plane distance threshold, as a fraction of the median
-            camera-to-point distance.
-        num_threads: pycolmap threads; seed: its random seed.
-        quiet: keep pycolmap's own log lines (glog, on stderr) off the terminal.
-    """
-
-    bootstrap_frames: int = 12
-    bootstrap_retry_every: int = 4
-    max_bootstrap_frames: int = 48
-    min_bootstrap_registered: int = 5
-    align_frames: int = 24
-    floor_wait_frames: int = 120
-    floor_check_every: int = 5
-    floor_min_points: int = 150
-    refine_every: int = 30
-    refine_window: int = 60
-    relocalize_after: int = 8
-    match_offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 9)
-    features: str = "auto"
-    auto_frames: int = 6
-    klt_max_motion_px: float = 20.0
-    klt_min_survival: float = 0.8
-    klt_max_corners: int = 1500
-    klt_min_distance_px: int = 8
-    klt_quality: float = 0.003
-    klt_fb_max_px: float = 2.0
-    klt_long_offsets: tuple[int, ...] = (13, 18, 25)
-    max_features: int = 2048
-    peak_threshold: float = 0.002
-    max_image_size: int = 1024
-    upsample: bool = False
-    upsample_bootstrap: bool = False
-    fast_mapping: bool = True
-    min_inliers: int = 25
-    max_error_px: float = 4.0
-    max_reproj_px: float = 3.0
-    min_tri_angle_deg: float = 1.5
-    thin_inliers: int = 120
-    floor_inlier_frac: float = 0.015
-    num_threads: int = 2
-    seed: int = 0
-    quiet: bool = True
+from pipeline.stages.sfm.config import SfmConfig
 
 
 @dataclass
@@ -176,71 +51,6 @@ class _Features:
     cam_from_world: np.ndarray | None = None
     matches: dict[int, np.ndarray] = field(default_factory=dict)  # j -> (M, 2) [kj, ki]
     track_ids: np.ndarray | None = None
-
-
-class CornerTracker:
-    """Corners tracked through a video (pyramidal Lucas-Kanade, OpenCV).
-
-    Each call takes the next frame and returns the corners in it with their track ids:
-    the previous frame's corners followed forward, kept where tracking them back lands
-    within `fb_max_px` of where they started, and new corners (Shi-Tomasi) at least
-    `min_distance_px` from every kept one, up to `max_corners`.
-    """
-
-    def __init__(self, max_corners: int = 1500, min_distance_px: int = 8,
-                 quality: float = 0.003, fb_max_px: float = 2.0) -> None:
-        if max_corners < 1 or min_distance_px < 1 or not quality > 0 or not fb_max_px > 0:
-            raise ValueError("CornerTracker: max_corners, min_distance_px, quality and "
-                             "fb_max_px must be positive")
-        self.max_corners = int(max_corners)
-        self.min_distance_px = int(min_distance_px)
-        self.quality = float(quality)
-        self.fb_max_px = float(fb_max_px)
-        self._gray: np.ndarray | None = None
-        self._points = np.zeros((0, 2), np.float32)
-        self._ids = np.zeros(0, np.int64)
-        self._next_id = 0
-        self._lk = dict(winSize=(31, 31), maxLevel=4,
-                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-
-    def track(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Args: gray: (H, W) uint8. Returns (N, 2) float32 pixel positions (OpenCV
-        convention: the first pixel's centre at 0) and (N,) int64 track ids."""
-        if gray.ndim != 2 or gray.dtype != np.uint8:
-            raise ValueError(f"CornerTracker.track: expected (H, W) uint8, got "
-                             f"{gray.shape} {gray.dtype}")
-        h, w = gray.shape
-        points, ids = self._points, self._ids
-        if self._gray is not None and self._gray.shape != gray.shape:
-            points, ids = points[:0], ids[:0]
-        if len(points):
-            p0 = points.reshape(-1, 1, 2)
-            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._gray, gray, p0, None, **self._lk)
-            back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray, self._gray, p1, None, **self._lk)
-            p1, back = p1.reshape(-1, 2), back.reshape(-1, 2)
-            ok = (st.ravel() == 1) & (st_b.ravel() == 1) \
-                & (np.linalg.norm(back - points, axis=1) < self.fb_max_px) \
-                & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
-            points, ids = p1[ok], ids[ok]
-        room = self.max_corners - len(points)
-        if room > self.max_corners // 10:
-            # Blocked: a square of the minimum distance around every kept corner.
-            r = self.min_distance_px
-            blocked = np.zeros((h, w), np.uint8)
-            xy = np.round(points).astype(np.int64)
-            blocked[xy[:, 1], xy[:, 0]] = 1
-            blocked = cv2.dilate(blocked, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-            mask = np.where(blocked > 0, 0, 255).astype(np.uint8)
-            new = cv2.goodFeaturesToTrack(gray, room, self.quality, self.min_distance_px,
-                                          mask=mask, blockSize=5)
-            if new is not None:
-                new = new.reshape(-1, 2).astype(np.float32)
-                points = np.concatenate([points, new])
-                ids = np.concatenate([ids, np.arange(self._next_id,
-                                                     self._next_id + len(new))])
-                self._next_id += len(new)
-        self._gray, self._points, self._ids = gray, points, ids
-        return points.copy(), ids.copy()
 
 
 @contextlib.contextmanager
