@@ -123,9 +123,8 @@ class IncrementalSfm:
             else self.config.features
         self._undecided: list[FrameMsg] = []
         self._motion: list[tuple[float, float]] = []  # (median px, survival) a frame
-        self._tracker = CornerTracker(self.config.klt_max_corners,
-                                      self.config.klt_min_distance_px,
-                                      self.config.klt_quality, self.config.klt_fb_max_px)
+        self._watched: tuple[np.ndarray, np.ndarray] | None = None  # the last watched
+        self._tracker = self._new_tracker()
         self._db = pycolmap.Database.open(self.db_path)
         self._camera = None  # pycolmap.Camera, set by the first frame
         self._intrinsics: Intrinsics | None = None
@@ -598,6 +597,11 @@ class IncrementalSfm:
 
     # -- the stream
 
+    def _new_tracker(self) -> CornerTracker:
+        c = self.config
+        return CornerTracker(c.klt_max_corners, c.klt_min_distance_px, c.klt_quality,
+                             c.klt_fb_max_px)
+
     @property
     def _link_offsets(self) -> tuple[int, ...]:
         long = self.config.klt_long_offsets if self.features == "klt" else ()
@@ -606,9 +610,10 @@ class IncrementalSfm:
     def _watch(self, frame: FrameMsg) -> None:
         """Track corners on an undecided frame: how far they move, how many survive."""
         gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
-        last = (self._tracker._points, self._tracker._ids)
+        last = self._watched
         points, ids = self._tracker.track(gray)
-        if len(last[1]):
+        self._watched = (points, ids)
+        if last is not None and len(last[1]):
             _, a, b = np.intersect1d(last[1], ids, assume_unique=True, return_indices=True)
             moved = float(np.median(np.linalg.norm(points[b] - last[0][a], axis=1))) \
                 if len(a) else float("inf")
@@ -624,9 +629,7 @@ class IncrementalSfm:
         self.notes.append(
             f"features: {'tracked corners' if track else 'SIFT matches'} (corners moved "
             f"{moved:.1f} px a frame, {100 * survived:.0f} % survived a frame)")
-        self._tracker = CornerTracker(self.config.klt_max_corners,
-                                      self.config.klt_min_distance_px,
-                                      self.config.klt_quality, self.config.klt_fb_max_px)
+        self._tracker = self._new_tracker()
         waiting, self._undecided = self._undecided, []
         out: list[FrameMsg] = []
         for frame in waiting:
