@@ -108,9 +108,7 @@ def trajectory_error(estimated: np.ndarray, truth: np.ndarray) -> dict[str, floa
     rigid = (r2 @ (e - ma).T).T + mb
     # Gravity error from the orientations (the chordal mean rotation truth <- estimate):
     # camera centres alone leave the roll about a straight path undetermined.
-    m = sum(gp[:3, :3] @ ep[:3, :3].T for ep, gp in zip(estimated, truth))
-    u2, _, vt2 = np.linalg.svd(m)
-    r_rot = u2 @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u2 @ vt2))]) @ vt2
+    _, r_rot, _ = align_sim3_poses(estimated, truth)
     up = r_rot @ np.array([0.0, 0.0, 1.0])
     return {"ate_rmse_m": ate, "scale_error": abs(s - 1.0),
             "ate_se3_rmse_m": float(np.sqrt(((rigid - g) ** 2).sum(1).mean())),

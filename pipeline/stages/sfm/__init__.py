@@ -35,8 +35,9 @@ consistent. `scale_from`, `up_from` and `notes` record which of these was used.
 
 Poses are emitted once and never revised (later stages have already used them);
 refinement only improves the poses of frames still to come. Cost on 2 CPU cores: about
-0.2-0.4 s per 640x480 frame plus a few seconds per refinement; the work database grows
-by ~0.3 MB per frame (features), in a temporary folder removed by `close()`.
+0.3-0.45 s per 640x480 frame (tracked corners or SIFT alike) plus a few seconds per
+refinement; the work database grows by ~0.1-0.3 MB per frame (features), in a
+temporary folder removed by `close()`.
 """
 
 from pipeline.stages.sfm.config import SfmConfig
