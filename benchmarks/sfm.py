@@ -67,13 +67,17 @@ def run(args: list[str], out: Path, threads: str) -> dict:
 
 
 def score(name: str, scene: Path, video: Path, intrinsics: Path, poses: Path, out: Path,
-          threads: str) -> dict:
+          threads: str, reuse_given: bool = False) -> dict:
     from eprecon.data.readers import open_sequence
     from eprecon.geometry.alignment import align_sim3, trajectory_error
     from eprecon.geometry.ply import read_ply
 
-    given_s = run([str(video), "--poses", str(poses), "--intrinsics", str(intrinsics)],
-                  out / "given", threads)
+    if reuse_given and (out / "given" / "summary.json").is_file():
+        # The reference does not change with the SfM: an earlier run of it serves.
+        given_s = json.loads((out / "given" / "summary.json").read_text())
+    else:
+        given_s = run([str(video), "--poses", str(poses), "--intrinsics", str(intrinsics)],
+                      out / "given", threads)
     sfm_s = run([str(video), "--intrinsics", str(intrinsics)], out / "sfm", threads)
     truth, est = run_poses(out / "given"), run_poses(out / "sfm")
     common = sorted(set(truth) & set(est))
@@ -109,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                              "frames in ScanNet layout; 'none' to skip")
     parser.add_argument("--work", type=Path, default=Path("out/sfm"))
     parser.add_argument("--threads", default="2")
+    parser.add_argument("--reuse-given", action="store_true",
+                        help="reuse the given-pose runs already under --work")
     args = parser.parse_args(argv)
 
     from eprecon.machine import describe_machine
@@ -119,12 +125,12 @@ def main(argv: list[str] | None = None) -> int:
         scene = make_walk(args.work, n, args.seed)
         rows.append(score(f"walk {n}f s{args.seed}", scene, scene / "video.mp4",
                           scene / "intrinsic" / "intrinsic_color.txt", scene / "pose",
-                          args.work / f"run_walk{n}", args.threads))
+                          args.work / f"run_walk{n}", args.threads, args.reuse_given))
     if str(args.kitchen) != "none" and (args.kitchen / "video.mp4").is_file():
         nested = [p for p in sorted(args.kitchen.iterdir()) if (p / "color").is_dir()]
         rows.append(score("kitchen", nested[0], args.kitchen / "video.mp4",
                           args.kitchen / "intrinsics.txt", args.kitchen / "poses.txt",
-                          args.work / "run_kitchen", args.threads))
+                          args.work / "run_kitchen", args.threads, args.reuse_given))
     print(f"{'input':<16}{'posed':>9}{'to end':>7}{'ATE cm':>8}{'scale %':>8}{'up deg':>7}"
           f"{'SE3 cm':>8}{'F sfm':>7}{'F given':>8}{'kf/s':>6}{'pose ms':>8}")
     for r in rows:

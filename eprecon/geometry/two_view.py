@@ -1,10 +1,11 @@
-"""Two views of structure from motion: descriptor matching, linear triangulation and
-the checks a triangulated point must pass.
+"""Two views of structure from motion: descriptor matching, linear triangulation, the
+checks a triangulated point must pass, and the rotation of a turning camera.
 
     m = mutual_matches(desc_a, desc_b)                    # (M, 2) [i in a, j in b]
     x = triangulate(p1, p2, normalise_pixels(uv1, kinv), normalise_pixels(uv2, kinv))
     ok = triangulation_ok(x, k, (p1, uv1), (p2, uv2), max_reproj_px=3.0,
                           min_angle_deg=1.5)
+    r, inliers = rotation_from_bearings(xa, xb)            # a look-around's turn
 
 Pixels are in COLMAP's convention (the image corner at 0) wherever `k` is COLMAP's
 calibration matrix; `p` is a (3, 4) cam_from_world.
@@ -85,3 +86,40 @@ def triangulation_ok(x: np.ndarray, k: np.ndarray, *views: tuple[np.ndarray, np.
                                       1e-12)
     ok &= np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) >= min_angle_deg
     return ok
+
+
+def rotation_from_bearings(x_a: np.ndarray, x_b: np.ndarray, *, max_error_deg: float = 1.0,
+                           iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation between two views of the same points, as if the camera only turned.
+
+    For a camera that turns fast and moves little (a look-around) the points are far
+    against the baseline, so their bearings rotate together. The least-squares
+    rotation (Kabsch) of the unit bearings, refitted on the inliers `iterations` times.
+
+    Args:
+        x_a, x_b: (M, 2) normalised image coordinates (`normalise_pixels`) of the same
+            points in views a and b, M >= 3.
+        max_error_deg: a bearing further than this from its rotated partner is an
+            outlier.
+    Returns:
+        ((3, 3) float64 R with bearing_b ~ R @ bearing_a, i.e. cam_b_from_cam_a's
+        rotation; (M,) bool inliers).
+    """
+    if x_a.shape != x_b.shape or x_a.ndim != 2 or x_a.shape[1] != 2 or len(x_a) < 3:
+        raise ValueError(f"need two (M, 2) arrays of the same shape, M >= 3, got "
+                         f"{x_a.shape} and {x_b.shape}")
+    a = np.concatenate([x_a, np.ones((len(x_a), 1))], 1)
+    b = np.concatenate([x_b, np.ones((len(x_b), 1))], 1)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    inliers = np.ones(len(a), dtype=bool)
+    r = np.eye(3)
+    for _ in range(iterations):
+        if inliers.sum() < 3:
+            break
+        u, _, vt = np.linalg.svd(b[inliers].T @ a[inliers])
+        d = np.sign(np.linalg.det(u @ vt))
+        r = u @ np.diag([1.0, 1.0, d]) @ vt
+        cos = np.clip(np.einsum("ij,ij->i", b, a @ r.T), -1.0, 1.0)
+        inliers = np.degrees(np.arccos(cos)) <= max_error_deg
+    return r, inliers

@@ -122,6 +122,7 @@ def test_sfm_on_a_generated_video(generated_video, tmp_path, capfd):
     summary = stage.summary()
     print(f"\nSfM on a generated 640x480 video: {summary}\n  {err}")
     assert summary.method == "sfm" and "camera height" in summary.scale_from
+    assert stage.sfm.adjustments > 0  # local bundle adjustments ran
     assert err["ate_rmse_m"] < 0.08
     assert err["scale_error"] < 0.2
     assert err["up_error_deg"] < 10.0

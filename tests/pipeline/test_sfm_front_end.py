@@ -61,15 +61,15 @@ def test_sfm_decides_at_the_end_of_a_short_stream(tmp_path):
 def test_pycolmap_logging_is_quiet_unless_asked_for():
     import pycolmap
 
-    from pipeline.stages.sfm.incremental import _quiet_colmap
+    from pipeline.stages.sfm.state import quiet_colmap
 
     before = pycolmap.logging.minloglevel
-    with _quiet_colmap(True):
+    with quiet_colmap(True):
         assert pycolmap.logging.minloglevel == 2
     assert pycolmap.logging.minloglevel == before
     pycolmap.logging.minloglevel = 0
     try:
-        with _quiet_colmap(False):
+        with quiet_colmap(False):
             assert pycolmap.logging.minloglevel == 0
     finally:
         pycolmap.logging.minloglevel = before

@@ -22,8 +22,22 @@ class SfmConfig:
             camera height above it), and the lowest map points, the fallback, may be a
             metre above it. floor_check_every: frames between looks for the floor;
             floor_min_points: map points a floor plane needs to end the wait.
-        refine_every: registered frames between refinements.
+        adjust_every: registered frames between local bundle adjustments (0: none);
+            adjust_window: the most recent registered frames one refines (those not
+            emitted yet); adjust_fixed_frames: the frames before them, held fixed (they
+            keep the map's gauge and scale where the emitted poses put it);
+            adjust_loss_px: the adjustment's Cauchy loss scale, pixels.
+        emit_lag: frames a registered frame waits before it goes out, so that local
+            adjustments refine it first (latency: this many frames of video).
+        settle: how the first frames are re-adjusted before the world is fixed:
+            "remap" (pycolmap's mapper from scratch on them, which also registers
+            frames that streaming registration lost) or "bundle" (one bundle adjustment
+            of everything so far: faster by tens of seconds, keeps what was lost).
+        refine_every: registered frames between refinements (re-mapping the recent
+            window with pycolmap's mapper; 0: only after failures).
         refine_window: frames re-mapped by a refinement (the most recent).
+        max_dead_reckoned: tracked frames in a row that may be posed by their turn and
+            the last velocity when registration fails (a look-around outruns the map).
         relocalize_after: failed registrations in a row that trigger a refinement.
         match_offsets: earlier frames (by distance) each frame is matched against.
         features: "klt" (tracked corners), "sift" (matched descriptors) or "auto":
@@ -63,8 +77,15 @@ class SfmConfig:
     floor_wait_frames: int = 120
     floor_check_every: int = 5
     floor_min_points: int = 150
-    refine_every: int = 30
+    adjust_every: int = 4
+    adjust_window: int = 10
+    adjust_fixed_frames: int = 8
+    adjust_loss_px: float = 2.0
+    emit_lag: int = 6
+    settle: str = "remap"
+    refine_every: int = 0
     refine_window: int = 60
+    max_dead_reckoned: int = 30
     relocalize_after: int = 8
     match_offsets: tuple[int, ...] = (1, 2, 3, 4, 6, 9)
     features: str = "auto"

@@ -7,8 +7,6 @@ import shutil
 import tempfile
 import weakref
 from collections import Counter
-from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -16,7 +14,6 @@ import numpy as np
 import torch
 
 from eprecon.data.frames import DataError
-from eprecon.data.readers import z_up_rotation
 from eprecon.geometry.alignment import align_sim3_poses, invert_pose, to_4x4
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.floor import fit_floor
@@ -24,51 +21,21 @@ from eprecon.geometry.tracking import CornerTracker
 from eprecon.geometry.two_view import (
     mutual_matches,
     normalise_pixels,
+    rotation_from_bearings,
     triangulate,
     triangulation_ok,
 )
 from pipeline.messages import FrameMsg
+from pipeline.stages.sfm.bundle import local_bundle_adjust
 from pipeline.stages.sfm.config import SfmConfig
-
-
-@dataclass
-class _Features:
-    """One frame's features and its state in the map (internal SfM world, COLMAP pixels).
-
-    Attributes:
-        keypoints: (N, 2) float64 pixel positions, COLMAP convention (image corner at 0).
-        unit: (N, 128) float32 unit-length descriptors (dropped once out of match range).
-        point_ids: (N,) int64 map point of each keypoint, -1 for none.
-        cam_from_world: (4, 4) float64 in the SfM world, None until registered.
-        track_ids: (N,) int64 corner track of each keypoint (tracked features), else None.
-    """
-
-    index: int
-    image_id: int
-    keypoints: np.ndarray
-    unit: torch.Tensor | None
-    point_ids: np.ndarray
-    cam_from_world: np.ndarray | None = None
-    matches: dict[int, np.ndarray] = field(default_factory=dict)  # j -> (M, 2) [kj, ki]
-    track_ids: np.ndarray | None = None
-
-
-@contextlib.contextmanager
-def _quiet_colmap(quiet: bool = True) -> Iterator[None]:
-    """Silence pycolmap's INFO logging (hundreds of lines per mapping) for a while
-    (`quiet`; else let it through)."""
-    if not quiet:
-        yield
-        return
-    # pycolmap is slow to import and only SfM needs it.
-    import pycolmap
-
-    before = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = 2
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = before
+from pipeline.stages.sfm.state import (
+    FrameFeatures,
+    incremental_map,
+    load_model,
+    quiet_colmap,
+    verify_link,
+)
+from pipeline.stages.sfm.world import fix_world, window_similarity
 
 
 class IncrementalSfm:
@@ -128,7 +95,8 @@ class IncrementalSfm:
         self._db = pycolmap.Database.open(self.db_path)
         self._camera = None  # pycolmap.Camera, set by the first frame
         self._intrinsics: Intrinsics | None = None
-        self._feats: dict[int, _Features] = {}
+        self._feats: dict[int, FrameFeatures] = {}
+        self._verified: set[tuple[int, int]] = set()  # frame pairs checked by `_verify`
         self._order: list[int] = []
         self._xyz = np.zeros((0, 3))
         self._buffer: list[FrameMsg] = []  # frames before the first map
@@ -136,6 +104,7 @@ class IncrementalSfm:
         self.bootstrapped = False
         self.aligned = False
         self._since_refine = 0
+        self._since_adjust = 0
         self._fail_streak = 0
         self._last_inliers = 0
         self._floor_checks = 0
@@ -148,6 +117,9 @@ class IncrementalSfm:
         self.notes: list[str] = []
         self.refinements = 0
         self.rejected_refinements = 0
+        self.adjustments = 0
+        self.dead_reckoned = 0  # frames posed by `_dead_reckon`
+        self._reckoned = 0  # ... in a row
         self.focal_px: float | None = None  # the refined focal length, when refined
         self.unposed: Counter = Counter()
         self.posed = 0
@@ -165,7 +137,7 @@ class IncrementalSfm:
         opts.sift.first_octave = -1 if upsample else 0
         opts.sift.max_num_orientations = 1
         # "Creating SIFT CPU feature extractor" on the terminal, unless asked for.
-        with _quiet_colmap(self.config.quiet):
+        with quiet_colmap(self.config.quiet):
             return pc.FeatureExtractor.create(opts, device=pc.Device.cpu)
 
     def _set_camera(self, k: Intrinsics) -> None:
@@ -185,7 +157,7 @@ class IncrementalSfm:
         return Intrinsics(float(p[0]), float(p[1]), float(p[2]) - 0.5, float(p[3]) - 0.5,
                           k.width, k.height)
 
-    def _add_features(self, frame: FrameMsg) -> _Features:
+    def _add_features(self, frame: FrameMsg) -> FrameFeatures:
         gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
         image = self._pc.Image(name=f"{frame.index:08d}", camera_id=self._camera.camera_id)
         image_id = self._db.write_image(image)
@@ -194,7 +166,7 @@ class IncrementalSfm:
             # COLMAP's pixel origin is the image corner.
             kpm = (points + 0.5).astype(np.float32)
             self._db.write_keypoints(image_id, kpm)
-            feats = _Features(frame.index, image_id, kpm.astype(np.float64), None,
+            feats = FrameFeatures(frame.index, image_id, kpm.astype(np.float64), None,
                               np.full(len(kpm), -1, dtype=np.int64), track_ids=track_ids)
         else:
             extractor = self._extractor if self.bootstrapped else self._bootstrap_extractor
@@ -204,7 +176,7 @@ class IncrementalSfm:
             self._db.write_descriptors(image_id, desc)
             d = torch.from_numpy(np.asarray(desc.data).astype(np.float32))
             d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
-            feats = _Features(frame.index, image_id, kpm[:, :2].astype(np.float64), d,
+            feats = FrameFeatures(frame.index, image_id, kpm[:, :2].astype(np.float64), d,
                               np.full(len(kpm), -1, dtype=np.int64))
         self._feats[frame.index] = feats
         self._order.append(frame.index)
@@ -222,9 +194,7 @@ class IncrementalSfm:
                 del self._feats[self._order.pop(0)]
         return feats
 
-    def _match_previous(self, feats: _Features) -> None:
-        opts = self._pc.TwoViewGeometryOptions()
-        opts.ransac.random_seed = self.config.seed
+    def _match_previous(self, feats: FrameFeatures) -> None:
         n = len(self._order) - 1
         verify = set(self.config.match_offsets)
         for off in self._link_offsets:
@@ -243,89 +213,53 @@ class IncrementalSfm:
                 m = mutual_matches(other.unit, feats.unit)
             if len(m) < 15:
                 continue
-            if off not in verify:
-                # A track's link: RANSAC in registration and the reprojection check of
-                # triangulation reject what drifted.
+            if off not in verify or (self.bootstrapped and feats.track_ids is not None):
+                # A track's link: RANSAC in registration and the reprojection checks of
+                # triangulation and adjustment reject what drifted. Once there is a map,
+                # tracked links are verified only if the mapper needs them
+                # (`_verify_links`): each check costs ~35 ms.
                 feats.matches[other.index] = m
                 continue
-            geom = self._pc.estimate_calibrated_two_view_geometry(
-                self._camera, other.keypoints[m[:, 0]], self._camera, feats.keypoints[m[:, 1]],
-                np.stack([np.arange(len(m)), np.arange(len(m))], 1).astype(np.uint32), opts)
-            inl = np.asarray(geom.inlier_matches, dtype=np.int64).reshape(-1, 2)
-            if len(inl) < 15:
-                continue
-            verified = m[inl[:, 0]]
-            geom.inlier_matches = verified.astype(np.uint32)
-            self._db.write_matches(other.image_id, feats.image_id, m.astype(np.uint32))
-            self._db.write_two_view_geometry(other.image_id, feats.image_id, geom)
-            feats.matches[other.index] = verified
+            verified = self._verify(other, feats, m)
+            if verified is not None:
+                feats.matches[other.index] = verified
+
+    def _verify(self, a: FrameFeatures, b: FrameFeatures, m: np.ndarray) -> np.ndarray | None:
+        self._verified.add((a.index, b.index))
+        return verify_link(self._db, self._camera, a, b, m, self.config.seed)
+    def _verify_links(self, frames: list[int]) -> None:
+        """Verify the links at `match_offsets` among `frames` not yet checked (tracked
+        links after the first map), so that the mapper sees them."""
+        position = {i: n for n, i in enumerate(self._order)}
+        for i in frames:
+            f = self._feats[i]
+            for j, m in list(f.matches.items()):
+                if j not in self._feats or (j, i) in self._verified or \
+                        position.get(i, 0) - position.get(j, 0) not in self.config.match_offsets:
+                    continue
+                verified = self._verify(self._feats[j], f, m)
+                if verified is None:
+                    del f.matches[j]
+                else:
+                    f.matches[j] = verified
 
     # -- map building with pycolmap's mapper
 
     def _map(self, indices: list[int], refine_focal: bool):
         """Run the incremental mapper on some frames; the largest model, or None."""
-        pc = self._pc
-        opts = pc.IncrementalPipelineOptions(
-            ba_refine_focal_length=refine_focal, ba_refine_principal_point=False,
-            ba_refine_extra_params=False, num_threads=self.config.num_threads,
-            extract_colors=False, random_seed=self.config.seed, multiple_models=True,
-            min_model_size=3)
-        # Registration inside the mapper refines the focal length unless told not to.
-        opts.mapper.abs_pose_refine_focal_length = refine_focal
-        opts.mapper.abs_pose_refine_extra_params = False
-        opts.mapper.init_min_tri_angle = 4.0
-        opts.mapper.init_min_num_inliers = 50
-        if self.config.fast_mapping:
-            # Fewer, shorter bundle adjustments: the window is small and re-mapped often.
-            opts.ba_global_frames_ratio = 1.4
-            opts.ba_global_points_ratio = 1.4
-            opts.ba_global_max_num_iterations = 30
-            opts.ba_global_max_refinements = 2
-            opts.ba_local_max_num_iterations = 15
-            opts.ba_local_max_refinements = 1
-        opts.image_names = [f"{i:08d}" for i in indices]
-        out = self.work_dir / "mapper"
-        shutil.rmtree(out, ignore_errors=True)
-        out.mkdir()
         # The mapper reads the database itself: make this connection's writes visible.
         self._db.close()
         try:
-            with _quiet_colmap(self.config.quiet):
-                models = pc.incremental_mapping(self.db_path, self.work_dir, out, opts)
+            with quiet_colmap(self.config.quiet):
+                return incremental_map(self.db_path, self.work_dir, indices,
+                                       refine_focal=refine_focal, config=self.config)
         finally:
-            self._db = pc.Database.open(self.db_path)
-        if not models:
-            return None
-        return max(models.values(), key=lambda r: r.num_reg_images())
+            self._db = self._pc.Database.open(self.db_path)
 
     def _load_model(self, rec, frames: list[int], drop_missing: bool = False
                     ) -> dict[int, np.ndarray]:
-        """Replace the map by a model (in the running SfM world): poses of its frames,
-        its points, and keypoint links; every other frame loses its links, and with
-        `drop_missing` the frames of `frames` that the model lacks lose their pose too.
-        Returns frame index -> cam_from_world of the model's frames."""
-        by_name = {im.name: im for im in rec.images.values() if im.has_pose}
-        ids = {pid: k for k, pid in enumerate(rec.point3D_ids())}
-        xyz = np.zeros((len(ids), 3))
-        for pid, k in ids.items():
-            xyz[k] = rec.point3D(pid).xyz
-        self._xyz = xyz
-        for f in self._feats.values():
-            f.point_ids[:] = -1
-        poses = {}
-        for i in frames:
-            im = by_name.get(f"{i:08d}")
-            if im is None:
-                if drop_missing:
-                    self._feats[i].cam_from_world = None
-                continue
-            f = self._feats[i]
-            cfw = to_4x4(np.asarray(im.cam_from_world().matrix()))
-            f.cam_from_world = cfw
-            poses[i] = cfw
-            for k, p2 in enumerate(im.points2D):
-                if p2.has_point3D():
-                    f.point_ids[k] = ids[p2.point3D_id]
+        """Replace the map by a model (`load_model`); frame -> its cam_from_world."""
+        self._xyz, poses = load_model(rec, self._feats, frames, drop_missing)
         return poses
 
     def _bootstrap(self) -> bool:
@@ -378,8 +312,9 @@ class IncrementalSfm:
                 extra = s * points_before @ r.T + t
             self._set_world(registered, extra)
             self.aligned = True
-        out = [self._emit(f) for f in self._held]
-        self._held = []
+        n = len(self._held) if force else max(len(self._held) - self.config.emit_lag, 0)
+        out = [self._emit(f) for f in self._held[:n]]
+        self._held = self._held[n:]
         return out
 
     def _floor_in_view(self, registered: list[int]) -> bool:
@@ -404,8 +339,16 @@ class IncrementalSfm:
         (its gauge does not matter yet). Kept only if it registers most of the frames
         the running map has."""
         indices = list(self._order)
-        before = sum(self._feats[i].cam_from_world is not None for i in indices)
+        registered = [i for i in indices if self._feats[i].cam_from_world is not None]
+        if self.config.settle == "bundle":
+            self._adjust(registered, [], refine_focal=self.refine_focal)
+            if self.refine_focal:
+                self._db.update_camera(self._camera)
+                self.focal_px = float(self._output_intrinsics().fx)
+            return
+        self._verify_links(indices)
         rec = self._map(indices, self.refine_focal)
+        before = len(registered)
         if rec is None or rec.num_reg_images() < 0.8 * before:
             return
         if self.refine_focal:
@@ -421,34 +364,16 @@ class IncrementalSfm:
 
     def _set_world(self, registered: list[int], extra_points: np.ndarray | None = None
                    ) -> None:
-        """Fix world_from_sfm from gravity and the floor (`fit_floor`) of the map and of
-        `extra_points` ((M, 3), same gauge)."""
+        """Fix world_from_sfm (`fix_world`) from the map and `extra_points` ((M, 3), same
+        gauge)."""
         world_from_cam = np.stack([invert_pose(self._feats[i].cam_from_world) for i in registered])
-        centers = world_from_cam[:, :3, 3]
-        points = self._xyz if extra_points is None or not len(extra_points) else \
-            np.concatenate([self._xyz, extra_points])
-        floor = fit_floor(points, world_from_cam, inlier_frac=self.config.floor_inlier_frac,
-                          seed=self.config.seed)
-        h = float(np.median(centers @ floor.normal - floor.offset))
-        self.up_from = floor.up_from
-        where = "the floor plane" if floor.found else "the lowest map points"
-        if not floor.found:
-            self.notes.append("no floor plane in the map: floor height from the lowest map "
-                              "points")
-        if self.user_scale is not None:
-            s = self.user_scale
-            self.scale_from = "--scale"
-        elif h > 0:
-            s = self.camera_height_m / h
-            self.scale_from = f"camera height {self.camera_height_m:g} m above {where}"
-        else:
-            s = 1.0
-            self.scale_from = "unknown (cameras not above the floor): SfM units"
-            self.notes.append("scale unknown")
-        r = z_up_rotation(floor.normal)[:3, :3]
-        c0 = s * (r @ centers[0])
-        t = np.array([-c0[0], -c0[1], -s * floor.offset])
-        self._sim_s, self._sim_r, self._sim_t = float(s), r, t
+        parts = [self._xyz] if extra_points is None else [self._xyz, extra_points]
+        world = fix_world(np.concatenate(parts), world_from_cam,
+                          camera_height_m=self.camera_height_m, user_scale=self.user_scale,
+                          inlier_frac=self.config.floor_inlier_frac, seed=self.config.seed)
+        self.up_from, self.scale_from = world.up_from, world.scale_from
+        self.notes += world.notes
+        self._sim_s, self._sim_r, self._sim_t = world.scale, world.rotation, world.shift
 
     def _metric_pose(self, cam_from_world: np.ndarray) -> np.ndarray:
         wfc = invert_pose(cam_from_world)
@@ -471,7 +396,7 @@ class IncrementalSfm:
 
     # -- registration and triangulation
 
-    def _register(self, f: _Features) -> bool:
+    def _register(self, f: FrameFeatures) -> bool:
         kis, pids = [], []
         for j, m in f.matches.items():
             other = self._feats.get(j)
@@ -508,7 +433,41 @@ class IncrementalSfm:
         self._last_inliers = n
         return True
 
-    def _grow(self, f: _Features) -> None:
+    def _dead_reckon(self, f: FrameFeatures) -> bool:
+        """A pose for a tracked frame that registration lost (a fast turn outruns the
+        triangulated map): the turn from the tracks it shares with the last registered
+        frame (`rotation_from_bearings`), the centre carried on at the velocity of the
+        frames before; at most `max_dead_reckoned` frames in a row. The points
+        triangulated from it let later frames register again, and the local adjustments
+        refine it before it goes out."""
+        links = [j for j in f.matches if j in self._feats
+                 and self._feats[j].cam_from_world is not None]
+        if self.features != "klt" or not links or \
+                self._reckoned >= self.config.max_dead_reckoned:
+            return False
+        last = self._feats[max(links)]
+        m = f.matches[last.index]
+        kinv = np.linalg.inv(np.asarray(self._camera.calibration_matrix()))
+        r, inl = rotation_from_bearings(normalise_pixels(last.keypoints[m[:, 0]], kinv),
+                                        normalise_pixels(f.keypoints[m[:, 1]], kinv))
+        if inl.sum() < self.config.min_inliers or inl.mean() < 0.5:
+            return False
+        c = invert_pose(last.cam_from_world)[:3, 3]
+        before = [i for i in self._order if i <= last.index - 5
+                  and self._feats[i].cam_from_world is not None]
+        if before:
+            v = (c - invert_pose(self._feats[before[-1]].cam_from_world)[:3, 3]) / \
+                (last.index - before[-1])
+            c = c + v * (f.index - last.index)
+        pose = np.eye(4)
+        pose[:3, :3] = r @ last.cam_from_world[:3, :3]
+        pose[:3, 3] = -pose[:3, :3] @ c
+        f.cam_from_world = pose
+        self._reckoned += 1
+        self.dead_reckoned += 1
+        return True
+
+    def _grow(self, f: FrameFeatures) -> None:
         """Triangulate new points between a registered frame and its registered matches,
         widest baseline first."""
         assert f.cam_from_world is not None
@@ -547,8 +506,43 @@ class IncrementalSfm:
 
     # -- refinement
 
+    def _adjust(self, variable: list[int] | None = None, fixed: list[int] | None = None,
+                refine_focal: bool = False) -> None:
+        """Bundle adjustment of the `variable` frames' poses and the points they see,
+        the `fixed` frames held; by default (local) the last `adjust_window` registered
+        frames not yet emitted, the `adjust_fixed_frames` before them fixed."""
+        self._since_adjust = 0
+        if variable is None:
+            held = {fr.index for fr in self._held}
+            registered = [i for i in self._order if self._feats[i].cam_from_world is not None]
+            n = len(registered)
+            first = max(n - self.config.adjust_window, 0)
+            while first < n and registered[first] not in held:
+                first += 1
+            variable = registered[first:]
+            fixed = registered[max(first - self.config.adjust_fixed_frames, 0):first]
+        fixed = fixed or []
+        frames = {i: (self._feats[i].cam_from_world, self._feats[i].keypoints,
+                      self._feats[i].point_ids) for i in fixed + variable}
+        result = local_bundle_adjust(self._camera, frames, set(fixed), self._xyz,
+                                     loss_px=self.config.adjust_loss_px,
+                                     outlier_px=self.config.max_error_px,
+                                     min_constant=2 if fixed else 0,
+                                     refine_focal=refine_focal,
+                                     max_iterations=50 if not fixed else 20)
+        if result is None:
+            return
+        self._xyz = self._xyz.copy()
+        self._xyz[result.point_ids] = result.xyz
+        for i, pose in result.cam_from_world.items():
+            self._feats[i].cam_from_world = pose
+        for i, bad in result.outliers.items():
+            self._feats[i].point_ids[bad] = -1
+        self.adjustments += 1
+
     def _refine(self) -> None:
         window = self._order[-self.config.refine_window:]
+        self._verify_links(window)
         rec = self._map(window, False)
         self._since_refine = 0
         self._fail_streak = 0
@@ -567,27 +561,11 @@ class IncrementalSfm:
             dst.append(invert_pose(f.cam_from_world))
         if len(src) < 4:
             return
-        src_all, dst_all = np.stack(src), np.stack(dst)
-        centres = dst_all[:, :3, 3]
-        spread = float(np.linalg.norm(centres - centres.mean(0), axis=1).mean())
-        # Align on the most recent shared frames (continuity where the next frame joins),
-        # unless they barely moved (a pause): then on all of them.
-        src, dst = src_all[-20:], dst_all[-20:]
-        recent = dst[:, :3, 3]
-        if float(np.linalg.norm(recent - recent.mean(0), axis=1).mean()) < 0.25 * spread:
-            src, dst = src_all, dst_all
-        if spread < 1e-9:
-            return
-        # The rotation from the cameras' orientations: their centres alone leave it free
-        # about the line of a straight walk.
-        s, r, t = align_sim3_poses(src, dst)
-        resid = np.linalg.norm(s * src[:, :3, 3] @ r.T + t - dst[:, :3, 3], axis=1)
-        turn = np.einsum("nij,nij->n", r @ src[:, :3, :3], dst[:, :3, :3])
-        turn_deg = np.degrees(np.arccos(np.clip((turn - 1) / 2, -1, 1)))
-        if not np.isfinite(s) or s <= 0 or float(np.median(resid)) > 0.1 * spread \
-                or float(np.median(turn_deg)) > 2.0:
+        sim = window_similarity(np.stack(src), np.stack(dst))
+        if sim is None:
             self.rejected_refinements += 1
             return  # the new model disagrees with the running one: keep the running one
+        s, r, t = sim
         m = np.eye(4)
         m[:3, :3] = s * r
         m[:3, 3] = t
@@ -653,7 +631,7 @@ class IncrementalSfm:
         return self._add(frame)
 
     def _add(self, frame: FrameMsg) -> list[FrameMsg]:
-        with _quiet_colmap(self.config.quiet):
+        with quiet_colmap(self.config.quiet):
             f = self._add_features(frame)
         if not self.bootstrapped:
             self._buffer.append(frame)
@@ -665,19 +643,26 @@ class IncrementalSfm:
             if not self.bootstrapped and len(self._buffer) > self.config.max_bootstrap_frames:
                 out.append(self._emit(self._buffer.pop(0)))
             return out + self._release()
-        with _quiet_colmap(self.config.quiet):
-            if self._register(f):
+        with quiet_colmap(self.config.quiet):
+            registered = self._register(f)
+            if registered:
+                self._reckoned = 0
+            if registered or self._dead_reckon(f):
                 self._grow(f)
                 self._fail_streak = 0
                 self._since_refine += 1
+                self._since_adjust += 1
             else:
                 self._fail_streak += 1
             self._held.append(frame)
             thin = self._last_inliers < self.config.thin_inliers and self._since_refine >= 5
             # Before the world is fixed the settle step re-maps everything anyway.
-            if self.aligned and (self._since_refine >= self.config.refine_every or thin
+            every = self.config.refine_every
+            if self.aligned and ((every and self._since_refine >= every) or thin
                                  or self._fail_streak >= self.config.relocalize_after):
                 self._refine()
+            elif self.config.adjust_every and self._since_adjust >= self.config.adjust_every:
+                self._adjust()
         return self._release()
 
     def finish(self) -> list[FrameMsg]:
