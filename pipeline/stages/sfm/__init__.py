@@ -16,7 +16,9 @@ frame in, the frames whose pose is decided out:
    builds a first map from them (retried as frames arrive);
 3. register: each new frame's pose from 2D-3D matches against the map
    (`estimate_and_refine_absolute_pose`), then new points are triangulated against
-   earlier frames, so the map grows with the camera;
+   earlier frames, so the map grows with the camera. A tracked frame that fails (a fast
+   turn outruns the triangulated map) is posed by its turn against the last registered
+   frame and the velocity before it, up to `max_dead_reckoned` frames in a row;
 4. adjust: every `adjust_every` registered frames a local bundle adjustment
    (`pipeline.stages.sfm.bundle`, pycolmap's Ceres adjuster) refines the last frames
    not yet emitted and the points they see, the frames before them held fixed; a
@@ -41,7 +43,7 @@ consistent. `scale_from`, `up_from` and `notes` record which of these was used.
 Poses are emitted once and never revised (later stages have already used them); local
 adjustments and re-maps only improve the poses of frames still to come. Cost on 2 CPU
 cores, 640x480 (2026-12-24, AMD EPYC): 0.15-0.25 s a frame once the world is fixed
-(corner tracking ~65 ms, registration ~16 ms, a local adjustment 0.1-0.3 s every 4th
+(corner tracking ~65 ms, registration ~16 ms, a local adjustment 0.1-0.45 s every 4th
 frame), plus the settle step's re-map (seconds to a minute, once) and any re-maps after
 failures; the work database grows by ~0.1-0.3 MB per frame (features), in a temporary
 folder removed by `close()`.
