@@ -225,8 +225,10 @@ class IncrementalSfm:
                 feats.matches[other.index] = verified
 
     def _verify(self, a: FrameFeatures, b: FrameFeatures, m: np.ndarray) -> np.ndarray | None:
+        """`verify_link`, remembered as checked."""
         self._verified.add((a.index, b.index))
         return verify_link(self._db, self._camera, a, b, m, self.config.seed)
+
     def _verify_links(self, frames: list[int]) -> None:
         """Verify the links at `match_offsets` among `frames` not yet checked (tracked
         links after the first map), so that the mapper sees them."""
