@@ -213,11 +213,12 @@ class IncrementalSfm:
                 m = mutual_matches(other.unit, feats.unit)
             if len(m) < 15:
                 continue
-            if off not in verify or (self.bootstrapped and feats.track_ids is not None):
+            if off not in verify or (self.aligned and feats.track_ids is not None):
                 # A track's link: RANSAC in registration and the reprojection checks of
-                # triangulation and adjustment reject what drifted. Once there is a map,
-                # tracked links are verified only if the mapper needs them
-                # (`_verify_links`): each check costs ~35 ms.
+                # triangulation and adjustment reject what drifted. Until the world is
+                # fixed every frame is re-mapped (the settle step), so its links are
+                # checked now; after that a tracked link is checked only if a re-map
+                # needs it (`_verify_links`): each check costs ~35 ms.
                 feats.matches[other.index] = m
                 continue
             verified = self._verify(other, feats, m)
