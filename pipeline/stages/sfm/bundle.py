@@ -94,7 +94,7 @@ def local_bundle_adjust(camera, frames: dict[int, tuple[np.ndarray, np.ndarray, 
     is_seen = np.zeros(len(xyz), dtype=bool)
     is_seen[seen] = True
     image_of: dict[int, int] = {}
-    obs_frame, obs_kp, obs_pid, obs_idx = [], [], [], []
+    obs_frame, obs_pid, obs_idx = [], [], []
     sq_before = []
     for n, i in enumerate(frames, start=1):
         cfw, kp, pid = frames[i]
@@ -105,7 +105,6 @@ def local_bundle_adjust(camera, frames: dict[int, tuple[np.ndarray, np.ndarray, 
         rec.add_image_with_trivial_frame(image, pc.Rigid3d(cfw[:3]))
         image_of[i] = n
         obs_frame.append(np.full(len(sel), n))
-        obs_kp.append(sel)
         obs_pid.append(pid[sel])
         obs_idx.append(np.arange(len(sel)))
         sq_before.append(_reprojection_px(cfw, xyz[pid[sel]], kp[sel], k) ** 2)
