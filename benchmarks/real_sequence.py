@@ -18,8 +18,7 @@ source says which way is up). Per input it prints:
   share of depth pixels it covers), monocular: the depth images are only read to score;
 - the floor's share labelled floor: of the predicted mesh's surface within 5 cm of the
   floor plane (z = 0), the fraction whose vertices carry the floor class;
-- the focal-length scale the run's focal check chose, and whether it fitted the sweep's
-  sources to the images (`pipeline.calibrate`).
+- the focal-length scale the run's focal check chose (`pipeline.calibrate`).
 
     python benchmarks/real_sequence.py [--data DIR] [--out out/real] [--threads 2]
 """
@@ -106,11 +105,10 @@ def floor_share(mesh, band_m: float = 0.05) -> float:
     return float(np.mean(mesh.labels[near] == FLOOR))
 
 
-def keyframe_depth(scene_dir: Path, focal_scale: float = 1.0,
-                   fit_sources: bool = False) -> dict[str, float]:
+def keyframe_depth(scene_dir: Path, focal_scale: float = 1.0) -> dict[str, float]:
     """The plane sweep's depth at every keyframe (as `eprecon run` computes it, monocular,
-    with the focal length times `focal_scale` and the sources fitted to the images or not,
-    as the run's check chose) against the sequence's depth images."""
+    with the focal length times `focal_scale`, the run's focal check) against the
+    sequence's depth images."""
     import dataclasses
 
     from eprecon.data.readers import open_sequence
@@ -126,8 +124,7 @@ def keyframe_depth(scene_dir: Path, focal_scale: float = 1.0,
     config = InferenceConfig()
     views = [dataclasses.replace(v, intrinsics=scaled_focal(v.intrinsics, focal_scale))
              for v in views_of_reader(open_sequence(scene_dir, load_depth=False))]
-    mvs = dataclasses.replace(config.mvs, fit_sources=fit_sources)
-    windows = with_plane_sweep_depth(views, keyframe_windows(views, config), mvs)
+    windows = with_plane_sweep_depth(views, keyframe_windows(views, config), config.mvs)
     truth = {f.index: f.depth_m for f in open_sequence(scene_dir, load_depth=True)}
     acc = DepthAccumulator()
     import cv2
@@ -188,18 +185,15 @@ def main(argv: list[str] | None = None) -> int:
                       "keyframes_per_s": summary["keyframes_per_s"],
                       "up_from": summary["pose"]["up_from"],
                       "focal_scale": (summary.get("focal_check") or {}).get("focal_scale", 1.0),
-                      "fit_sources": bool((summary.get("focal_check") or {}).get(
-                          "fit_sources", False)),
                       "run_s": round(time.perf_counter() - t0, 1)}
-    depth = keyframe_depth(scene, rows["folder"]["focal_scale"], rows["folder"]["fit_sources"])
+    depth = keyframe_depth(scene, rows["folder"]["focal_scale"])
 
     print(f"{'input':<8} {'F':>6} {'Prec':>6} {'Rec':>6} {'Acc cm':>7} {'Comp cm':>8} "
-          f"{'floor':>6} {'kf/s':>5} {'focal':>6} {'fit':>4}  up")
+          f"{'floor':>6} {'kf/s':>5} {'focal':>6}  up")
     for name, r in rows.items():
         print(f"{name:<8} {r['fscore']:6.3f} {r['precision']:6.3f} {r['recall']:6.3f} "
               f"{r['acc_cm']:7.2f} {r['comp_cm']:8.2f} {r['floor_share']:6.3f} "
-              f"{r['keyframes_per_s']:5.2f} {r['focal_scale']:6.3f} "
-              f"{'yes' if r['fit_sources'] else 'no':>4}  {r['up_from']}")
+              f"{r['keyframes_per_s']:5.2f} {r['focal_scale']:6.3f}  {r['up_from']}")
     print(f"keyframe depth (plane sweep vs depth images): abs rel {depth['abs_rel']:.3f}, "
           f"delta<1.25 {depth['delta_1_25']:.3f}, covers {depth['depth_complete']:.3f} of "
           f"the depth pixels")

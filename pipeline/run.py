@@ -129,9 +129,8 @@ class RunConfig:
             sets it (`MonoConfig.test_scales` / `test_flip`); False (`--no-cue-tta`): each
             view once (faster, lower mIoU).
         check_focal: with metric poses and monocular depth, check the focal length
-            against the first frames' photo-consistency and use the better one, and fit
-            the sweep's sources to the images where the poses disagree with them
-            (`pipeline.calibrate`; False: intrinsics and poses as given).
+            against the first frames' photo-consistency and use the better one
+            (`pipeline.calibrate`; False: the intrinsics as given).
         overlap_model: let the model stages compute at the same time (threaded mode);
             by default they share one gate and take turns (`model_stages`).
         device: torch device of the network ("cpu", "cuda").
@@ -516,9 +515,8 @@ def _run(config: RunConfig) -> RunSummary:
                                 poses=config.poses, scale=config.scale, mvs=mvs)
         except DataError as err:
             raise RunError(str(err)) from None
-        if focal is not None:  # the scale is 1.0 where the given focal length stands
+        if focal is not None and focal.estimate.used:
             capture.focal_scale = focal.estimate.scale
-            mvs = dataclasses.replace(mvs, fit_sources=focal.fit_sources)
     # One gate for the model stages and the keyframe stage's sweeps (all compute-bound).
     gate = None if config.overlap_model else threading.Lock()
     # The FBV floor and the scene's floor rule need +z up.
@@ -615,7 +613,8 @@ def _run(config: RunConfig) -> RunSummary:
                         + ", ".join(f"{n} {r}" for r, n in sorted(
                             pose_summary.unposed.items())) + ")")
     warnings += [f"{config.input}: {n}" for n in cap_summary.notes]
-    warnings += [f"{config.input}: {n}" for n in (focal.notes() if focal else [])]
+    if focal is not None and focal.estimate.used:
+        warnings.append(f"{config.input}: {focal.describe()}")
     if result.interrupted:
         warnings.append(f"interrupted: the outputs hold the first {scene.fragments} "
                         f"fragment(s)")

@@ -75,11 +75,6 @@ class MvsConfig:
         sources_per_side: up to this many source frames before and after the keyframe.
         max_frame_gap: neighbours are searched this many frames away at most (frames of
             the sequence, not keyframes).
-        fit_sources: the sources' poses fitted to the images first where the given poses
-            leave the reference's corners more than `fit_min_error_px` (median) off in
-            them (`eprecon.geometry.source_poses.fitted_source_poses`); needs the
-            full-resolution images. Off by default: a run turns it on when its first
-            frames show poses that disagree with their images (`pipeline.calibrate`).
     """
 
     size: tuple[int, int] = (90, 120)
@@ -95,8 +90,6 @@ class MvsConfig:
     max_rotation_deg: float = 35.0
     sources_per_side: int = 2
     max_frame_gap: int = 30
-    fit_sources: bool = False
-    fit_min_error_px: float = 1.0
 
     def __post_init__(self) -> None:
         if len(self.size) != 2 or min(self.size) < 8:
@@ -113,8 +106,6 @@ class MvsConfig:
                              f"{self.target_baseline_m}, {self.max_baseline_m}")
         if self.sources_per_side < 1 or self.max_frame_gap < 1 or not self.max_cost > 0:
             raise ValueError("need sources_per_side >= 1, max_frame_gap >= 1, max_cost > 0")
-        if not self.fit_min_error_px >= 0:
-            raise ValueError(f"need fit_min_error_px >= 0, got {self.fit_min_error_px}")
 
 
 def _rotation_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -411,47 +402,13 @@ def grey(image: np.ndarray, size: tuple[int, int]) -> Tensor:
     return torch.from_numpy(g.astype(np.float32) / 255.0)
 
 
-def full_grey(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 RGB -> (H, W) uint8 grey at full resolution (for corners)."""
-    import cv2  # as in `grey`
-
-    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError("fitting the sources' poses needs the full-resolution RGB images")
-    return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-
-
-def fit_source_poses(images: Sequence, intrinsics: Sequence, world_from_cam: np.ndarray,
-                     config: MvsConfig) -> np.ndarray:
-    """The sources' poses for the sweep with `config.fit_sources`
-    (`eprecon.geometry.source_poses.fitted_source_poses`).
-
-    Args:
-        images: the reference's and then its sources' (H, W, 3) uint8 RGB images, or
-            their (H, W) uint8 `full_grey` images.
-        intrinsics: their `Intrinsics`; world_from_cam: (1 + S, 4, 4) float poses.
-    Returns:
-        (S, 4, 4) float64 poses of the sources.
-    """
-    # OpenCV's corners and Lucas-Kanade: imported where used, as in `grey`.
-    from eprecon.geometry.source_poses import fitted_source_poses
-
-    greys = [im if isinstance(im, np.ndarray) and im.ndim == 2 else full_grey(im)
-             for im in images]
-    kmat = np.stack([k.matrix(torch.float64).numpy() for k in intrinsics])
-    poses = np.asarray(world_from_cam, np.float64)
-    fitted, _ = fitted_source_poses(greys[0], greys[1:], kmat[0], kmat[1:], poses[0],
-                                    poses[1:], min_error_px=config.fit_min_error_px)
-    return fitted
-
-
 def view_depth(images: Sequence[np.ndarray], intrinsics: Sequence, world_from_cam: np.ndarray,
                ref: int, config: MvsConfig = MvsConfig()) -> tuple[np.ndarray, object] | None:
     """Depth of frame `ref` of a posed sequence from its neighbours (`pick_sources`).
 
     Args:
-        images: the sequence's (H, W, 3) uint8 RGB images, or (without
-            `config.fit_sources`) their (h, w) `grey` images at `config.size` (only `ref`
-            and its sources are read).
+        images: the sequence's (H, W, 3) uint8 RGB images, or their (h, w) `grey` images at
+            `config.size` (only `ref` and its sources are read).
         intrinsics: their `eprecon.geometry.camera.Intrinsics`.
         world_from_cam: (N, 4, 4) float poses, metres.
     Returns:
@@ -465,12 +422,6 @@ def view_depth(images: Sequence[np.ndarray], intrinsics: Sequence, world_from_ca
     k_ref = intrinsics[ref].resized(w, h)
     ks = [intrinsics[j].resized(w, h) for j in src]
     poses = torch.from_numpy(np.asarray(world_from_cam, np.float64))
-    world_from_src = poses[src]
-    if config.fit_sources:
-        world_from_src = torch.from_numpy(fit_source_poses(
-            [images[i] for i in [ref, *src]], [intrinsics[i] for i in [ref, *src]],
-            np.asarray(world_from_cam, np.float64)[[ref, *src]], config))
-
     def g(i: int) -> Tensor:
         im = images[i]
         return im if isinstance(im, Tensor) else grey(im, config.size)
@@ -478,5 +429,5 @@ def view_depth(images: Sequence[np.ndarray], intrinsics: Sequence, world_from_ca
     depth, _ = plane_sweep_depth(
         g(ref), torch.stack([g(j) for j in src]),
         k_ref.matrix(torch.float32), torch.stack([k.matrix(torch.float32) for k in ks]),
-        poses[ref], world_from_src, config)
+        poses[ref], poses[src], config)
     return depth.numpy(), k_ref

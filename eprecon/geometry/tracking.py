@@ -1,10 +1,8 @@
-"""Corners tracked through a video (`CornerTracker`: pyramidal Lucas-Kanade, OpenCV), and
-one image's corners found in another (`match_corners`).
+"""Corners tracked through a video (`CornerTracker`: pyramidal Lucas-Kanade, OpenCV).
 
     tracker = CornerTracker()
     for gray in frames:                      # (H, W) uint8
         points, ids = tracker.track(gray)    # (N, 2) float32 px, (N,) int64 track ids
-    corners, [(i, uv)] = match_corners(gray_a, [gray_b])   # corners[i] is at uv in b
 """
 
 from __future__ import annotations
@@ -78,52 +76,4 @@ class CornerTracker:
         return points.copy(), ids.copy()
 
 
-def match_corners(gray_a: np.ndarray, others: list[np.ndarray], max_corners: int = 400,
-                  min_distance_px: int = 8, max_fb_px: float = 0.5, predict=None
-                  ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
-    """Corners of `gray_a` found in each of `others`: Shi-Tomasi corners, pyramidal
-    Lucas-Kanade forward (from where `predict` expects them, if given), kept where
-    tracking back lands within `max_fb_px` of the start.
-
-    Args:
-        gray_a: (H, W) uint8; others: (H, W) uint8 images of the same size.
-        predict: None, or a function (index into `others`, (N, 2) float32 corner pixels)
-            -> (N, 2) float32 expected pixels in that image (e.g. from given poses, so
-            that a turn of many pixels is not left to the pyramid).
-    Returns:
-        ((N, 2) float64 corner pixels in `gray_a`, and per other image ((K,) int64 indices
-        of the corners found in it, (K, 2) float64 their pixels there)).
-    """
-    if gray_a.ndim != 2 or gray_a.dtype != np.uint8 or any(
-            o.shape != gray_a.shape or o.dtype != np.uint8 for o in others):
-        raise ValueError(f"match_corners: need (H, W) uint8 images of one size, got "
-                         f"{gray_a.shape} {gray_a.dtype} and "
-                         f"{[(o.shape, str(o.dtype)) for o in others]}")
-    p = cv2.goodFeaturesToTrack(gray_a, max_corners, 0.003, min_distance_px, blockSize=5)
-    if p is None:
-        return np.zeros((0, 2)), [(np.zeros(0, np.int64), np.zeros((0, 2))) for _ in others]
-    # A small window and three levels: measured 2026-12-24 as accurate as 21 px and four
-    # levels for the source fit, at three quarters of the time.
-    lk = dict(winSize=(15, 15), maxLevel=3,
-              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-    h, w = gray_a.shape
-    found = []
-    for i, gray_b in enumerate(others):
-        if predict is None:
-            q, st, _ = cv2.calcOpticalFlowPyrLK(gray_a, gray_b, p, None, **lk)
-        else:
-            guess = np.asarray(predict(i, p.reshape(-1, 2)), np.float32).reshape(-1, 1, 2)
-            guess[..., 0] = np.clip(guess[..., 0], 0, w - 1)
-            guess[..., 1] = np.clip(guess[..., 1], 0, h - 1)
-            q, st, _ = cv2.calcOpticalFlowPyrLK(gray_a, gray_b, p, guess.copy(),
-                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
-        back, st_b, _ = cv2.calcOpticalFlowPyrLK(gray_b, gray_a, q, p.copy(),
-                                                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
-        ok = (st.ravel() == 1) & (st_b.ravel() == 1) \
-            & (np.linalg.norm((back - p).reshape(-1, 2), axis=1) < max_fb_px)
-        found.append((np.nonzero(ok)[0].astype(np.int64),
-                      q.reshape(-1, 2)[ok].astype(np.float64)))
-    return p.reshape(-1, 2).astype(np.float64), found
-
-
-__all__ = ["CornerTracker", "match_corners"]
+__all__ = ["CornerTracker"]

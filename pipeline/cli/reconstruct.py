@@ -99,12 +99,10 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
                              "(MonoConfig.test_scales / test_flip; the shipped file sets "
                              "none)")
     parser.add_argument("--keep-intrinsics", action="store_true",
-                        help="use the focal length and poses as given; by default a run "
-                             "with metric poses and monocular depth checks the focal "
-                             "length against the first frames' photo-consistency and "
-                             "uses a clearly better one, and where the poses leave "
-                             "corners over 1 px off in neighbouring frames fits the plane "
-                             "sweep's sources to the images (summary.json: focal_check)")
+                        help="use the focal length as given; by default a run with metric "
+                             "poses and monocular depth checks it against the first "
+                             "frames' photo-consistency and uses a clearly better one "
+                             "(summary.json: focal_check)")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
                              "once (default: one at a time, each with every torch thread)")

@@ -22,10 +22,7 @@ small grey images. Its sweep takes each source as soon as that source is decided
 arrives), so that what is left when the keyframe's sources are all in, or when the
 stream ends, is the last step of the sweep. Its sources are those `pick_sources` picks on
 the whole stream, added in the same order, so the depth is bit for bit the one
-`eprecon.inference.with_plane_sweep_depth` computes offline. With `mvs.fit_sources` the
-sources' poses are fitted to the images together (`eprecon.geometry.mvs.fit_source_poses`),
-so a keyframe is swept once all its sources are in, and the stage keeps the recent
-frames' full-resolution grey images as well (~0.3 MB each at 640 x 480).
+`eprecon.inference.with_plane_sweep_depth` computes offline.
 """
 
 from __future__ import annotations
@@ -40,15 +37,7 @@ import torch
 
 from eprecon.data.keyframes import KEYFRAME_RULES, select_keyframes
 from eprecon.geometry.camera import Intrinsics
-from eprecon.geometry.mvs import (
-    MvsConfig,
-    PlaneSweep,
-    decided_sources,
-    fit_source_poses,
-    full_grey,
-    grey,
-    pick_sources,
-)
+from eprecon.geometry.mvs import MvsConfig, PlaneSweep, decided_sources, grey, pick_sources
 from eprecon.geometry.volume import VoxelGrid, fragment_volume
 from pipeline.graph import Stage
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
@@ -114,9 +103,8 @@ class KeyframeStage(Stage):
         self.mvs = mvs
         self.sweep_gate = sweep_gate
         # State of the stream: the last keyframe's pose, the window being filled, and for
-        # the plane sweep the recent posed frames (stream position, grey image at the
-        # sweep's size, intrinsics, pose, full-resolution grey image or None) and the
-        # keyframes waiting for later frames (`_Waiting`).
+        # the plane sweep the recent posed frames (stream position, grey image, intrinsics,
+        # pose) and the keyframes waiting for later frames (`_Waiting`).
         self._last_pose: np.ndarray | None = None
         self._pending: list[FrameMsg] = []
         self._recent: deque = deque(maxlen=2 * mvs.max_frame_gap + 1 if mvs else 1)
@@ -166,8 +154,6 @@ class KeyframeStage(Stage):
             sources, pending = pick_sources(poses, wait.position - first, self.mvs), False
         else:
             sources, pending = decided_sources(poses, wait.position - first, self.mvs)
-        if self.mvs.fit_sources and pending:
-            return True
         new = sources[wait.added:]
         if new:
             h, w = self.mvs.size
@@ -181,17 +167,10 @@ class KeyframeStage(Stage):
                     wait.k_ref = ref[2].resized(w, h)
                     wait.sweep = PlaneSweep(ref[1], wait.k_ref.matrix(torch.float32),
                                             torch.from_numpy(ref[3]), self.mvs)
-                poses_new = [self._recent[j][3] for j in new]
-                if self.mvs.fit_sources:
-                    views = [self._recent[i] for i in [wait.position - first, *new]]
-                    poses_new = list(fit_source_poses([v[4] for v in views],
-                                                      [v[2] for v in views],
-                                                      np.stack([v[3] for v in views]),
-                                                      self.mvs))
-                for j, pose in zip(new, poses_new):
+                for j in new:
                     src = self._recent[j]
                     wait.sweep.add(src[1], src[2].resized(w, h).matrix(torch.float32),
-                                   torch.from_numpy(pose))
+                                   torch.from_numpy(src[3]))
             wait.added = len(sources)
         return pending
 
@@ -235,8 +214,7 @@ class KeyframeStage(Stage):
         size = self.mvs.size
         # The frame's own intrinsics (`view_depth` resizes them, as offline).
         self._recent.append((self._posed, grey(msg.image, size), msg.intrinsics,
-                             np.asarray(msg.world_from_cam, np.float64),
-                             full_grey(msg.image) if self.mvs.fit_sources else None))
+                             np.asarray(msg.world_from_cam, np.float64)))
         if key:
             self._waiting.append(_Waiting(self._posed, msg))
         self._posed += 1

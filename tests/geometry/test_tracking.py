@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from eprecon.geometry.tracking import CornerTracker, match_corners
+from eprecon.geometry.tracking import CornerTracker
 
 
 def _texture(h: int = 240, w: int = 320, seed: int = 0) -> np.ndarray:
@@ -64,47 +64,3 @@ def test_bad_input():
         tracker.track(np.zeros((10, 10), np.float32))
     with pytest.raises(ValueError, match="positive"):
         CornerTracker(max_corners=0)
-
-
-def _shifted(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    m = np.float32([[1, 0, dx], [0, 1, dy]])
-    return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REFLECT)
-
-
-def test_match_corners_finds_a_shift_in_every_image():
-    img = _texture()
-    shifts = [(3.5, -2.25), (-6.0, 4.75)]
-    corners, found = match_corners(img, [_shifted(img, *s) for s in shifts], max_corners=200)
-    assert corners.shape[1] == 2 and 100 < len(corners) <= 200 and len(found) == 2
-    for (idx, uv), (dx, dy) in zip(found, shifts):
-        assert idx.dtype == np.int64 and uv.shape == (len(idx), 2)
-        # Away from the reflected border, nearly every corner is found at its shift.
-        inner = (corners[idx, 0] > 12) & (corners[idx, 0] < 308) \
-            & (corners[idx, 1] > 12) & (corners[idx, 1] < 228)
-        assert inner.sum() > 0.6 * len(corners)
-        err = uv[inner] - corners[idx][inner] - [dx, dy]
-        assert np.median(np.abs(err)) < 0.05
-
-
-def test_match_corners_follows_a_large_motion_from_a_prediction():
-    img = _texture(seed=1)
-    far = _shifted(img, 90.0, 0.0)
-    corners, [(idx, uv)] = match_corners(img, [far], max_corners=200)
-    lost = len(idx)
-    corners, [(idx, uv)] = match_corners(img, [far], max_corners=200,
-                                         predict=lambda i, p: p + np.array([88.0, 1.0]))
-    visible = corners[idx, 0] < 320 - 90 - 8
-    assert len(idx) > lost and visible.sum() > 50
-    assert np.median(np.abs(uv[visible] - corners[idx][visible] - [90.0, 0.0])) < 0.05
-
-
-def test_match_corners_rejects_bad_images():
-    img = _texture()
-    with pytest.raises(ValueError, match="uint8"):
-        match_corners(img.astype(np.float32), [img])
-    with pytest.raises(ValueError, match="one size"):
-        match_corners(img, [img[:100]])
-    blank = np.zeros_like(img)
-    corners, [(idx, uv)] = match_corners(blank, [img])
-    assert corners.shape == (0, 2) and idx.shape == (0,) and uv.shape == (0, 2)

@@ -71,26 +71,3 @@ def test_images_smaller_than_the_sweep_are_not_checked(tmp_path):
     preset = dataclasses.replace(get_preset("tiny"), width=64, height=48, video=False)
     scene = generate_scene(tmp_path, 0, frames=12, seed=3, preset=preset)
     assert check_focal(scene, poses=None, scale=None, mvs=MvsConfig()) is None
-
-
-def test_poses_that_disagree_with_the_images_get_their_sources_fitted(scenes, tmp_path):
-    from scipy.spatial.transform import Rotation
-
-    right, _ = scenes
-    kept = check_focal(right, poses=None, scale=None, mvs=MvsConfig())
-    assert kept.pose_error_px < 1.0 and not kept.fit_sources
-    assert kept.as_dict()["fit_sources"] is False
-    # The same frames with 0.3 deg and 3 mm of noise on every pose.
-    noisy = tmp_path / right.name
-    shutil.copytree(right, noisy)
-    rng = np.random.default_rng(0)
-    for path in sorted((noisy / "pose").glob("*.txt")):
-        p = np.loadtxt(path)
-        p[:3, :3] = Rotation.from_rotvec(np.radians(0.3) * rng.standard_normal(3)
-                                         ).as_matrix() @ p[:3, :3]
-        p[:3, 3] += 0.003 * rng.standard_normal(3)
-        np.savetxt(path, p)
-    found = check_focal(noisy, poses=None, scale=None, mvs=MvsConfig())
-    assert found.pose_error_px > 1.0 and found.fit_sources
-    assert found.as_dict()["pose_error_px"] == round(found.pose_error_px, 3)
-    assert "fitted to the images" in found.describe_poses()

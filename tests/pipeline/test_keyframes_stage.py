@@ -145,39 +145,3 @@ def test_streamed_sweep_depth_is_the_offline_depth():
                           position[f.index], cfg)
         assert want is not None and (want[0] > 0).mean() > 0.5
         assert np.array_equal(f.depth_m, want[0]) and f.depth_intrinsics == want[1]
-
-
-def test_fitted_sources_stream_as_offline_and_mend_noisy_poses():
-    # The wall 2 m in front of a camera sliding 4 cm a frame, its poses off by 0.3 deg and
-    # 2 mm a frame: with the sources fitted to the images, each keyframe's streamed depth
-    # equals the offline one bit for bit, and lies closer to the wall's true 2 m than the
-    # depth swept on the poses as given.
-    k = Intrinsics(200.0, 200.0, 159.5, 119.5, 320, 240)
-    rng = np.random.default_rng(0)
-    truth = np.repeat(np.eye(4)[None], 24, 0)
-    truth[:, 0, 3] = 0.04 * np.arange(24)
-    noisy = truth.copy()
-    for p in noisy:
-        p[:3, :3] = _rotvec(np.radians(0.3) * rng.standard_normal(3)) @ p[:3, :3]
-        p[:3, 3] += 0.002 * rng.standard_normal(3)
-    frames = [FrameMsg(i, i / 30.0, _plane_image(t, k), k, p, "test", i)
-              for i, (t, p) in enumerate(zip(truth, noisy))]
-    fit = MvsConfig(size=(60, 80), num_planes=32, fit_sources=True)
-    windows, _ = _run(frames, mvs=fit, fragment_size=4, min_fragment_size=1)
-    got = [f for w in windows for f in w.frames]
-    assert len(got) >= 6
-    images, ks = [f.image for f in frames], [k] * len(frames)
-    errors = {True: [], False: []}
-    for f in got:
-        want = view_depth(images, ks, noisy, f.index, fit)
-        assert np.array_equal(f.depth_m, want[0])
-        plain = view_depth(images, ks, noisy, f.index, MvsConfig(size=(60, 80), num_planes=32))
-        for fitted, d in ((True, f.depth_m), (False, plain[0])):
-            errors[fitted].append(np.median(np.abs(d[d > 0] - 2.0)))
-    assert np.mean(errors[True]) < 0.6 * np.mean(errors[False])
-
-
-def _rotvec(v: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(v).as_matrix()
