@@ -12,12 +12,6 @@ after every fragment it stayed within 550-670 MB over 140 fragments.
 
 Both calls are glibc's (`mallopt`, `malloc_trim`); elsewhere (macOS, musl) they do
 nothing and say so by returning False.
-
-The .rrd recording allocates elsewhere: rerun's bindings bring their own mimalloc heap,
-which glibc's calls do not reach and which by default keeps pages it has freed. On the
-looped walk with only the .rrd on (2026-12-24, AMD EPYC, 2 threads; RSS at fragments 10
-and 50) RSS grew 1129 -> 1204 MB; with mimalloc told to give freed pages back at once
-(`bound_mimalloc`) 1203 -> 1210 MB.
 """
 
 from __future__ import annotations
@@ -25,15 +19,11 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
-import os
 import platform
 import sys
 
 # glibc's malloc.h.
 _M_ARENA_MAX = -8
-# mimalloc's options, read from the environment when its heap starts: purge freed pages
-# at once, also those of threads that have ended.
-MIMALLOC_OPTIONS = {"MIMALLOC_PURGE_DELAY": "0", "MIMALLOC_ABANDONED_PAGE_PURGE": "1"}
 
 
 @functools.lru_cache(maxsize=1)
@@ -61,13 +51,3 @@ def release_free_heap() -> bool:
     released; False also where there is no glibc."""
     libc = _glibc()
     return bool(libc is not None and libc.malloc_trim(0) == 1)
-
-
-def bound_mimalloc() -> dict[str, str]:
-    """Have the mimalloc heap of rerun's bindings give freed pages back at once
-    (`MIMALLOC_OPTIONS`, set in the environment where the user has not set them). Only
-    before rerun is first imported in the process: mimalloc reads its options as its
-    heap starts. Returns the options in force now (name -> value)."""
-    for name, value in MIMALLOC_OPTIONS.items():
-        os.environ.setdefault(name, value)
-    return {name: os.environ[name] for name in MIMALLOC_OPTIONS}

@@ -58,7 +58,7 @@ from eprecon.geometry.mvs import MvsConfig
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
 from pipeline.graph import Graph, StageError, Timings
-from pipeline.memory import bound_mimalloc, limit_heap_arenas, release_free_heap
+from pipeline.memory import limit_heap_arenas, release_free_heap
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 from pipeline.outlock import FolderBusy, OutputLock
 from pipeline.outputs import move_into_place, poses_text, scannet_export, write_synced
@@ -150,8 +150,8 @@ class RunConfig:
             fragment (the second, else the only one) through the model stages, re-run
             after the graph (`pipeline.trace.FragmentTrace`).
         bound_heap: keep the heap from growing with the walk (`pipeline.memory`: at most
-            2 malloc arenas, process-wide, the free heap given back after every fragment
-            (glibc only), and rerun's mimalloc heap giving freed pages back at once).
+            2 malloc arenas from the run's start on, process-wide, and the free heap given
+            back after every fragment; glibc only).
     """
 
     input: str | Path
@@ -468,8 +468,6 @@ def run(config: RunConfig) -> RunSummary:
 
 
 def _run(config: RunConfig) -> RunSummary:
-    if config.bound_heap:
-        bound_mimalloc()  # before the recorder imports rerun
     from eprecon.eval.evaluate import save_prediction
     from pipeline.record.mcap_sink import RECORD_LEVELS
     from pipeline.record.tee import Recorder

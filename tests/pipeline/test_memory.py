@@ -67,25 +67,3 @@ def test_without_glibc_nothing_is_done(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(memory, "_glibc", lambda: None)
     assert memory.release_free_heap() is False
     assert memory.limit_heap_arenas(2) is False
-
-
-def test_bound_mimalloc_sets_what_the_user_has_not(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delenv("MIMALLOC_PURGE_DELAY", raising=False)
-    monkeypatch.setenv("MIMALLOC_ABANDONED_PAGE_PURGE", "0")
-    got = memory.bound_mimalloc()
-    assert got == {"MIMALLOC_PURGE_DELAY": "0", "MIMALLOC_ABANDONED_PAGE_PURGE": "0"}
-
-
-def test_rerun_reads_the_options_set_before_it_is_imported() -> None:
-    # mimalloc lists the options it runs with when verbose; a fresh process, as a run's.
-    code = ("from pipeline.memory import bound_mimalloc; bound_mimalloc()\n"
-            "import numpy as np, rerun as rr\n"
-            "s = rr.RecordingStream('test')\n"
-            "s.log('p', rr.Points3D(np.zeros((100, 3))))\n")
-    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith("MIMALLOC")}
-    env["MIMALLOC_VERBOSE"] = "1"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env=env, timeout=120)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "option 'purge_delay': 0" in out.stderr
-    assert "option 'abandoned_page_purge': 1" in out.stderr
