@@ -52,6 +52,7 @@ from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.volume import VoxelGrid
 from eprecon.inference import resize_view
 from eprecon.model.types import FragmentInput, LevelTargets
+from eprecon.train.sweep_input import SceneSweeps, SweepInput, as_input_depth
 
 log = logging.getLogger(__name__)
 
@@ -354,6 +355,28 @@ class _SceneFrames:
             out.append(lut[self._on_colour_grid(nyu, size).astype(np.int64)])
         return np.stack(out)
 
+    def sweeps(self, config: SweepInput, seed: int) -> SceneSweeps:
+        """The scene's `SceneSweeps` over every frame with a valid pose (ScanNet layouts).
+
+        Raises:
+            DataError: not a ScanNet layout, or no valid pose.
+        """
+        if self.color is None or self.pose is None or self.reader.intrinsics is None:
+            raise DataError(self.scene_dir, "plane-sweep input needs a ScanNet layout")
+        poses = {i: p for i in sorted(set(self.color) & set(self.pose))
+                 if (p := read_scannet_pose(self.pose[i])) is not None}
+        if not poses:
+            raise DataError(self.scene_dir, "no frame with a valid pose")
+        color = self.color
+
+        def load(i: int) -> np.ndarray:
+            rgb = read_rgb(color[i])
+            if rgb is None:
+                raise DataError(color[i], "unreadable colour image")
+            return rgb
+
+        return SceneSweeps(poses, load, self.reader.intrinsics, config, seed)
+
     def frames(self, frame_ids: np.ndarray) -> list[tuple[np.ndarray, Intrinsics, np.ndarray]]:
         """Per id: ((H, W, 3) uint8 RGB, its intrinsics, (4, 4) float64 world_from_cam).
 
@@ -451,6 +474,9 @@ class FragmentDataset:
             the depth cue's target; ScanNet layouts).
         load_labels: also read each keyframe's label image (`FragmentSample.view_semantic`,
             the semantic cue's target; ScanNet layouts).
+        sweep_input: give each fragment measured depth (`FragmentInput.depth_m`): its
+            keyframes' plane-sweep depth on poses disturbed per frame, and those poses as
+            the input's (`eprecon.train.sweep_input`; ScanNet layouts). None: none.
 
     Raises:
         DataError: missing folders, splits or ground truth, or ground truth whose levels
@@ -461,8 +487,9 @@ class FragmentDataset:
                  image_size: tuple[int, int] = (240, 320), augment: AugmentConfig | None = None,
                  seed: int = 0, gt_root: str | Path | None = None, shuffle: bool | None = None,
                  scenes: list[str] | None = None, load_depth: bool = False,
-                 load_labels: bool = False) -> None:
+                 load_labels: bool = False, sweep_input: SweepInput | None = None) -> None:
         self.data_dir = Path(data_dir)
+        self.sweep_input = sweep_input
         self.load_depth = bool(load_depth)
         self.load_labels = bool(load_labels)
         self.gt_root = Path(gt_root) if gt_root is not None else None
@@ -490,6 +517,7 @@ class FragmentDataset:
         self._entries = [e for e in self._entries if e.fragments]
         self._by_name = {e.name: e for e in self._entries}
         self._cache: tuple[str, SceneGT, _SceneFrames] | None = None
+        self._sweeps: SceneSweeps | None = None
 
     # -- what is in it
     def _split_scenes(self, split: str | None) -> list[str]:
@@ -589,6 +617,8 @@ class FragmentDataset:
             e = self._by_name[name]
             self._cache = (name, load_scene_gt(e.gt_dir),
                            _SceneFrames(e.scene_dir, self.load_depth, self.load_labels))
+            self._sweeps = None if self.sweep_input is None else \
+                self._cache[2].sweeps(self.sweep_input, self.seed ^ _scene_key(name))
         return self._cache[1], self._cache[2]
 
     def scene_transform(self, scene: str, epoch: int) -> SceneTransform:
@@ -624,6 +654,12 @@ class FragmentDataset:
             ks.append(k.matrix(torch.float32))
             poses.append(pose)
         imgs = torch.stack(images).float() / 255.0
+        h, w = self.image_size
+        quarter = (max(1, h // 4), max(1, w // 4))
+        measured = None
+        if self._sweeps is not None:
+            maps, disturbed = self._sweeps.keyframes(frag.frame_ids, quarter)
+            measured, poses = as_input_depth(maps), list(disturbed)
         transform = self.scene_transform(scene, epoch)
         world_from_cam = transform.apply_poses(np.stack(poses))
         if self.augment is not None:
@@ -642,10 +678,9 @@ class FragmentDataset:
                 torch.from_numpy(transform.apply_volume(t["semantic"]).astype(np.int64)),
                 torch.from_numpy(transform.apply_volume(t["instance"]).astype(np.int64))))
         inp = FragmentInput(imgs.contiguous(), torch.stack(ks),
-                            torch.from_numpy(world_from_cam).float(), fbv, fragment_index)
+                            torch.from_numpy(world_from_cam).float(), fbv, fragment_index,
+                            measured)
         depth = labels = None
-        h, w = self.image_size
-        quarter = (max(1, h // 4), max(1, w // 4))
         if self.load_depth:
             d = frames.depths(frag.frame_ids, quarter)
             depth = None if d is None else torch.from_numpy(d).unsqueeze(1)

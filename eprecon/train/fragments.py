@@ -52,12 +52,14 @@ from torch.nn.parallel import DistributedDataParallel
 
 from eprecon.config import check_choices
 from eprecon.data.frames import DataError
+from eprecon.geometry.mvs import MvsConfig
 from eprecon.model.checkpoint import CheckpointError, load_weights, read_checkpoint
 from eprecon.model.network import EPRecon, ModelConfig
 from eprecon.model.presets import get_preset
 from eprecon.model.types import FragmentInput, LevelTargets, ReconState, SparseState
 from eprecon.train.dataset import AugmentConfig, FragmentDataset, FragmentSample
 from eprecon.train.schedule import LrSchedule, Schedule
+from eprecon.train.sweep_input import SweepInput
 from eprecon.train.trainer import (
     Device,
     RunSettings,
@@ -140,6 +142,9 @@ class TrainConfig:
             Stage "depth_prior" trains it and stage "semantic_cue" freezes it, whatever
             this says (`resolved`: False and True when None).
         freeze_backbone: stage "all" only: freeze the image backbone too.
+        sweep_input: train (and validate) with measured depth: the keyframes' plane-sweep
+            depth on disturbed poses, as `eprecon run` gives the network monocular
+            (`eprecon.train.sweep_input`); None: without measured depth.
         find_unused_parameters: DDP option (parts of the net may see no voxels on a
             fragment of one rank; see the DDP notes in `train`).
         device: "cpu" or "cuda" (under DDP: cuda:LOCAL_RANK).
@@ -178,6 +183,7 @@ class TrainConfig:
     use_depth_prior: bool | None = None
     freeze_depth_prior: bool | None = None
     freeze_backbone: bool = False
+    sweep_input: SweepInput | None = None
     find_unused_parameters: bool = True
     device: Device = "cpu"
     progress: bool = True
@@ -217,11 +223,15 @@ class TrainConfig:
 
     def model_config(self) -> ModelConfig:
         """The network this run trains: the preset's (stages "semantic_cue" and "queries"
-        with `init`: init's own, the finished network whose one part they train), with
-        `image_size` and `use_depth_prior` where given (a resumed run's checkpoint must
-        hold the same)."""
-        if self.stage in ("semantic_cue", "queries") and self.init is not None:
-            mcfg = read_checkpoint(self.init).config
+        with `init`: init's own, the finished network whose one part they train; stage
+        "all" with an `init` that has a cue network or a scene refiner, parts of its own
+        stages: init's own too, so that they come along, frozen, and a fine-tuned file is
+        still the whole network), with `image_size` and `use_depth_prior` where given (a
+        resumed run's checkpoint must hold the same)."""
+        init = None if self.init is None else read_checkpoint(self.init).config
+        if init is not None and (self.stage in ("semantic_cue", "queries") or (
+                self.stage == "all" and (init.mono is not None or init.refiner is not None))):
+            mcfg = init
         else:
             mcfg = get_preset(self.preset)
         if self.image_size is not None:
@@ -285,6 +295,12 @@ class TrainConfig:
             data["augment"] = AugmentConfig(**data["augment"])
         if data.get("image_size") is not None:
             data["image_size"] = tuple(data["image_size"])
+        if isinstance(data.get("sweep_input"), dict):
+            sweep = dict(data["sweep_input"])
+            mvs = dict(sweep.get("mvs", {}))
+            if "size" in mvs:
+                mvs["size"] = tuple(mvs["size"])
+            data["sweep_input"] = SweepInput(**{**sweep, "mvs": MvsConfig(**mvs)})
         return cls(**data)
 
     def lr_schedule(self) -> LrSchedule:
@@ -309,7 +325,8 @@ def sample_to(sample: FragmentSample, device: torch.device) -> FragmentSample:
         return sample
     inp = sample.input
     moved = FragmentInput(inp.images.to(device), inp.intrinsics.to(device),
-                          inp.world_from_cam.to(device), inp.fbv, inp.fragment_index)
+                          inp.world_from_cam.to(device), inp.fbv, inp.fragment_index,
+                          None if inp.depth_m is None else inp.depth_m.to(device))
     targets = [LevelTargets(t.tsdf.to(device), t.observed.to(device), t.semantic.to(device),
                             t.instance.to(device)) for t in sample.targets]
     depth = None if sample.view_depth_m is None else sample.view_depth_m.to(device)
@@ -387,7 +404,7 @@ class FragmentStage(Stage):
         labels = mcfg.panoptic.semantic_cue and not mcfg.mono_semantics
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
                                     cfg.seed, cfg.gt_root, load_depth=depth,
-                                    load_labels=labels)
+                                    load_labels=labels, sweep_input=cfg.sweep_input)
         if len(self.data) == 0:
             raise DataError(cfg.data_dir, "no training fragments (train split empty?)")
         if self.data.levels != tuple(mcfg.recon.level_factors):
@@ -396,7 +413,8 @@ class FragmentStage(Stage):
         self.val = None
         if self.info.is_main:
             val = FragmentDataset(cfg.data_dir, "val", mcfg.image_size, None, cfg.seed,
-                                  cfg.gt_root, load_depth=depth, load_labels=labels)
+                                  cfg.gt_root, load_depth=depth, load_labels=labels,
+                                  sweep_input=cfg.sweep_input)
             self.val = val if len(val) else None
         # Every epoch splits the same scenes across the ranks: with fewer train scenes
         # than ranks, every epoch leaves a rank without fragments.

@@ -65,6 +65,11 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--segment-colour", default=None, metavar="P",
                         help="stage mono: the probability that a training view's regions "
                              "of one class each get their own random colour (default: 0)")
+    parser.add_argument("--sweep-depth", default=None, metavar="DEG,M",
+                        help="fragment stages: give the network measured depth as `eprecon "
+                             "run` does, each keyframe's plane-sweep depth, on poses "
+                             "disturbed per frame by DEG degrees and M metres (e.g. "
+                             "0.1,0.003; 0,0 for the true poses)")
     parser.add_argument("--steps", default=None, help="optimizer steps")
     parser.add_argument("--epochs", default=None, help="epochs (with --steps: the first "
                                                        "reached ends the run)")
@@ -119,7 +124,8 @@ def run_train(args: argparse.Namespace) -> int:
                                ("--refiner-hidden", args.refiner_hidden is not None,
                                 "refiner"),
                                ("--segment-colour", args.segment_colour is not None, "mono"),
-                               ("--mono-encoder", args.mono_encoder is not None, "mono")):
+                               ("--mono-encoder", args.mono_encoder is not None, "mono"),
+                               ("--sweep-depth", args.sweep_depth is not None, "all")):
         if given and args.stage != stage:
             raise UserError(f"{flag} is an option of --stage {stage}, not {args.stage}")
     steps = None if args.steps is None else parse_int("steps", args.steps, 1)
@@ -198,6 +204,7 @@ def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: 
     try:
         config = TrainConfig(preset=args.preset, stage=args.stage, init=args.init,
                              val_max_fragments=max_fragments,
+                             sweep_input=_sweep_input(args.sweep_depth),
                              use_depth_prior=False if args.no_depth_prior else None,
                              progress=sys.stderr.isatty(), **common)
     except ValueError as err:
@@ -208,6 +215,21 @@ def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: 
 
         hook = scene_metrics(scenes, thresholds)
     return lambda say: train(config, hook, say)
+
+
+def _sweep_input(spec: str | None) -> object:
+    """`--sweep-depth DEG,M` as a `SweepInput` (None without the option)."""
+    if spec is None:
+        return None
+    from eprecon.train.sweep_input import SweepInput
+
+    parts = spec.split(",")
+    try:
+        deg, m = (float(v) for v in parts)
+        return SweepInput(pose_noise_deg=deg, pose_noise_m=m)
+    except ValueError:
+        raise UserError(f"--sweep-depth expects DEG,M (two numbers >= 0), got {spec!r}"
+                        ) from None
 
 
 def _train_mono_job(args: argparse.Namespace, common: dict) -> Callable:
