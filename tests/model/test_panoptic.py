@@ -257,6 +257,24 @@ def test_loss_known_answers():
     assert loss["cls"].item() < 1e-6
 
 
+def test_loss_of_a_head_run_without_queries_is_its_semantic_term():
+    sem = torch.tensor([2, 2, 2, 0, 0, 0])  # floor, then voxels without a class
+    logits = torch.zeros(6, 20, requires_grad=True)
+    z = torch.zeros(6, dtype=torch.long)
+    out = PanopticOutput(torch.zeros(6, 3, dtype=torch.long), z, z, z[:0], torch.zeros(0),
+                         [], [], logits)
+    loss = panoptic_loss(out, sem, z, SMALL)
+    # Equal logits over 20 classes: log(20) on the 3 floor voxels; no mask or class term.
+    torch.testing.assert_close(loss["sem"], torch.tensor(math.log(20.0)))
+    assert loss["mask"].item() == 0.0 and loss["cls"].item() == 0.0
+    torch.testing.assert_close(loss["panoptic"], SMALL.semantic_weight * loss["sem"])
+    loss["sem"].backward()
+    assert logits.grad is not None and logits.grad[:3].abs().sum() > 0
+    assert logits.grad[3:].abs().sum() == 0  # voxels without a class say nothing
+    with pytest.raises(ValueError, match="no decoder predictions"):
+        panoptic_loss(dataclasses.replace(out, semantic_logits=None), sem, z, SMALL)
+
+
 def test_inference_semantics():
     cfg = SMALL
     big = 8.0

@@ -96,7 +96,9 @@ def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance:
     CE remains (mask terms are 0).
 
     Args:
-        out: the head's output; `class_logits` / `mask_logits` must be present.
+        out: the head's output; `class_logits` / `mask_logits` must be present, or else
+            `semantic_logits` (a head run without its queries: the mask and class terms
+            are then 0).
         target_semantic: (N,) int64 NYU40 ids at `out.coords`.
         target_instance: (N,) int64 instance ids at `out.coords`.
         config: loss weights and matching costs.
@@ -108,7 +110,8 @@ def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance:
         (= mask_weight * mask + class_weight * cls + semantic_weight * sem)}, each a ()
         tensor.
     """
-    if not out.class_logits or len(out.class_logits) != len(out.mask_logits):
+    if len(out.class_logits) != len(out.mask_logits) or (
+            not out.class_logits and out.semantic_logits is None):
         raise ValueError("the output carries no decoder predictions to train on")
     n = out.coords.shape[0]
     if target_semantic.shape != (n,) or target_instance.shape != (n,):
@@ -116,7 +119,7 @@ def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance:
                          f"and {tuple(target_instance.shape)}")
     masks, classes, valid = target_segments(target_semantic, target_instance)
     tmasks = masks[:, valid].float()
-    dev = out.class_logits[0].device
+    dev = (out.class_logits[0] if out.class_logits else out.semantic_logits).device
     weight = torch.ones(config.num_classes + 1, device=dev)
     weight[config.no_object] = config.no_object_weight
     bce_total = dice_total = cls_total = None
@@ -139,8 +142,13 @@ def panoptic_loss(out: PanopticOutput, target_semantic: Tensor, target_instance:
         bce_total = bce if bce_total is None else bce_total + bce
         dice_total = dice if dice_total is None else dice_total + dice
         cls_total = ce if cls_total is None else cls_total + ce
-    count = float(len(out.class_logits))
-    bce_m, dice_m, cls_m = bce_total / count, dice_total / count, cls_total / count
+    if cls_total is None:
+        # The head ran without its queries (eval mode, `run_queries` off): only the
+        # semantic head's term is there to score.
+        bce_m = dice_m = cls_m = out.semantic_logits.sum() * 0.0
+    else:
+        count = float(len(out.class_logits))
+        bce_m, dice_m, cls_m = bce_total / count, dice_total / count, cls_total / count
     mask = bce_m + dice_m
     if out.semantic_logits is not None:
         train = nyu40_to_train_tensor(target_semantic.long())
