@@ -8,7 +8,9 @@ depth cue: its levels then follow the hand-set vote and blend of `ReconConfig`
 kitchen: recall 0.39 with depth as good as TSDF fusion of it alone turns into F 0.48).
 Training with the same sweep the runtime runs, on poses disturbed per frame as much as
 real ones disagree with their images (0.1 deg / 3 mm gives generated walks the real
-kitchen's 1.5 px epipolar error), lets the network learn what that depth is worth.
+kitchen's 1.5 px epipolar error), lets the network learn what that depth is worth. Not
+yet enough on a CPU budget: 400-500 steps on 22 rooms left F within 0.01-0.05 below the
+shipped file's (docs/findings.md, "Real imagery", 2026-12-24).
 
 The poses the network is given are the disturbed ones, the targets stay where the room
 is: as with real poses, the input's camera is a little off from the truth.
@@ -100,7 +102,8 @@ class _LazyGrey(Sequence):
     def __len__(self) -> int:
         return len(self.ids)
 
-    def __getitem__(self, i: int) -> Tensor:  # type: ignore[override]  # no slices: the sweep reads frames one by one
+    # No slices: the sweep reads frames one at a time.
+    def __getitem__(self, i: int) -> Tensor:  # type: ignore[override]
         if i not in self.cache:
             self.cache[i] = grey(self.load(self.ids[i]), self.size)
         return self.cache[i]
