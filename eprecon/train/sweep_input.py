@@ -15,8 +15,8 @@ shipped file's (docs/findings.md, "Real imagery", 2026-12-24).
 The poses the network is given are the disturbed ones, the targets stay where the room
 is: as with real poses, the input's camera is a little off from the truth.
 
-    sweeps = SceneSweeps(poses_by_id, load_image, SweepInput(), seed)
-    depth_m, world_from_cam = sweeps.keyframes(frame_ids, colour_k, (60, 80))
+    sweeps = SceneSweeps(poses_by_id, load_image, intrinsics, SweepInput(), seed)
+    depth_m, world_from_cam = sweeps.keyframes(frame_ids, (60, 80))  # (V, 60, 80), (V, 4, 4)
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 from torch import Tensor
 
 from eprecon.data.frames import on_colour_grid
@@ -57,16 +58,6 @@ class SweepInput:
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
 
 
-def _rotvec_matrix(v: np.ndarray) -> np.ndarray:
-    """(3,) rotation vector, radians -> (3, 3) rotation (Rodrigues)."""
-    theta = float(np.linalg.norm(v))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = v / theta
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(theta) * kx + (1 - math.cos(theta)) * kx @ kx
-
-
 def disturb_poses(world_from_cam: np.ndarray, rotation_deg: float, translation_m: float,
                   rng: np.random.Generator) -> np.ndarray:
     """Poses with independent errors per frame.
@@ -83,11 +74,10 @@ def disturb_poses(world_from_cam: np.ndarray, rotation_deg: float, translation_m
     if p.ndim != 3 or p.shape[1:] != (4, 4):
         raise ValueError(f"world_from_cam must be (N, 4, 4), got {p.shape}")
     out = p.copy()
-    rot = rng.standard_normal((len(p), 3)) * math.radians(rotation_deg)
+    rot = Rotation.from_rotvec(rng.standard_normal((len(p), 3)) * math.radians(rotation_deg))
     shift = rng.standard_normal((len(p), 3)) * translation_m
-    for i in range(len(p)):
-        out[i, :3, :3] = p[i, :3, :3] @ _rotvec_matrix(rot[i])
-        out[i, :3, 3] = p[i, :3, 3] + shift[i]
+    out[:, :3, :3] = p[:, :3, :3] @ rot.as_matrix()
+    out[:, :3, 3] = p[:, :3, 3] + shift
     return out
 
 
