@@ -14,7 +14,9 @@ which makes it the mode for tests and debugging.
 Gates: stages that share a `gate` (a lock, the `Stage.gate` attribute) take turns in
 threaded mode: a stage takes the gate after its input arrived and releases it before it
 sends its outputs on (the wait counts as input wait). The model stages share one, so that
-each computes with every torch thread instead of two of them halving each other.
+two of them never halve each other. Threads: a stage's `threads` sets torch's intra-op
+threads of its thread in threaded mode (sync mode keeps the caller's), so that stages
+that compute at once can split the cores instead of each spinning a team on all of them.
 
 End of stream: after its last message the source's `finish()` outputs and then an
 `EndOfStream` go down the graph; each stage runs `finish()` (to emit what it still holds,
@@ -67,6 +69,11 @@ class Stage:
     # two at once only makes both slower (thread oversubscription). The wait for the gate
     # counts as input wait, not process time. None: no gate.
     gate: threading.Lock | None = None
+    # Torch intra-op threads of this stage's thread in threaded mode (None: the process's
+    # setting). Stage threads that compute at once share the cores: with one OpenMP team
+    # of every core per thread, the teams' spinning workers take turns on the cores and
+    # each parallel op waits for its descheduled workers.
+    threads: int | None = None
 
     def process(self, msg: Any) -> Iterable[Any] | None:
         """Handle one input message; returns the messages for the next stage."""
@@ -307,6 +314,9 @@ class Graph:
             raise ValueError(f"stage names must be unique, got {names}")
         if int(queue_size) < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        bad = [s.name for s in stages if s.threads is not None and int(s.threads) < 1]
+        if bad:
+            raise ValueError(f"stage threads must be None or >= 1, not for {bad}")
         self.stages = stages
         self.queue_size = int(queue_size)
         self.observer = observer
@@ -491,6 +501,11 @@ class Graph:
         stage = self.stages[i]
         position: list[tuple[str, int] | None] = [None]
         try:
+            if stage.threads is not None:
+                import torch  # only stages that ask for it: the graph itself needs no torch
+
+                # Per thread: OpenMP's and MKL's thread counts are the calling thread's.
+                torch.set_num_threads(int(stage.threads))
             if i == 0:
                 self._source_loop(state, position)
             else:

@@ -1,4 +1,4 @@
-"""The process's heap, kept from growing with the length of a walk.
+"""The process's heap, kept from growing with the length of a walk; its peak.
 
 A run allocates and frees hundreds of MB of tensors per fragment, of sizes that change
 with every fragment's voxels, from several threads. glibc's malloc keeps what is freed
@@ -20,6 +20,7 @@ import ctypes
 import ctypes.util
 import functools
 import platform
+import resource
 import sys
 
 # glibc's malloc.h.
@@ -51,3 +52,10 @@ def release_free_heap() -> bool:
     released; False also where there is no glibc."""
     libc = _glibc()
     return bool(libc is not None and libc.malloc_trim(0) == 1)
+
+
+def peak_rss_mb() -> float:
+    """The process's peak resident memory so far, MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Linux reports KiB, macOS bytes.
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0

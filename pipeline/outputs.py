@@ -1,7 +1,9 @@
-"""The files a run writes into its output folder, staged then moved into place."""
+"""The files a run writes into its output folder, staged then moved into place, and the
+checksum it records of its weights."""
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import secrets
@@ -25,6 +27,15 @@ def write_synced(path: Path, text: str) -> None:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
+
+
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file's bytes, hex (the run's checkpoint, in its recording)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def poses_text(poses: Sequence[tuple[int, np.ndarray]]) -> str:

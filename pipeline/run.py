@@ -32,12 +32,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import json
 import logging
 import math
 import os
-import resource
 import secrets
 import shutil
 import sys
@@ -58,10 +56,10 @@ from eprecon.geometry.mvs import MvsConfig
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
 from pipeline.graph import Graph, StageError, Timings
-from pipeline.memory import limit_heap_arenas, release_free_heap
+from pipeline.memory import limit_heap_arenas, peak_rss_mb, release_free_heap
 from pipeline.messages import FrameMsg, KeyframeWindowMsg
 from pipeline.outlock import FolderBusy, OutputLock
-from pipeline.outputs import move_into_place, poses_text, scannet_export, write_synced
+from pipeline.outputs import file_sha256, move_into_place, poses_text, scannet_export, write_synced
 from pipeline.trace import FragmentTrace
 
 log = logging.getLogger(__name__)
@@ -112,7 +110,8 @@ class RunConfig:
         sfm_log: SfM only: let pycolmap's own log lines through (stderr).
         scale: metres per unit of the poses (`--scale`); for SfM it replaces the height.
         sync: run every stage in order in this thread.
-        threads: torch intra-op threads during the run (None: leave as is).
+        threads: torch intra-op threads during the run (None: leave as is); threaded,
+            each stage thread gets half of them.
         rrd, mcap: write the Rerun / MCAP recording.
         record: what the MCAP holds (`mcap_sink.RECORD_LEVELS`): "full", every stage's
             exact tensors (what `eprecon replay` and `diff` read); "review", what a person
@@ -131,8 +130,8 @@ class RunConfig:
         check_focal: with metric poses and monocular depth, check the focal length
             against the first frames' photo-consistency and use the better one
             (`pipeline.calibrate`; False: the intrinsics as given).
-        overlap_model: let the model stages compute at the same time (threaded mode);
-            by default they share one gate and take turns (`model_stages`).
+        overlap_model: let the model stages and the fusion compute at the same time
+            (threaded mode); by default they share one gate and take turns.
         device: torch device of the network ("cpu", "cuda").
         queue_size: capacity of the queues between stages.
         progress: progress bars on stderr; None: when stderr is a terminal.
@@ -308,13 +307,6 @@ def stage_percentiles(timings: Timings) -> dict[str, dict[str, float]]:
     return out
 
 
-def peak_rss_mb() -> float:
-    """The process's peak resident memory so far, MiB."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    # Linux reports KiB, macOS bytes.
-    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
-
-
 # The readers (cv2), the model and the evaluation (scipy), the recorder (mcap, rerun) and
 # the stages are imported where they run: `eprecon info` and the CLI's error handling
 # import this module for `shipped_checkpoint` and `RunError`.
@@ -402,14 +394,6 @@ def _prepare_out_dir(out: Path) -> Path:
     return staging
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _load_net(config: RunConfig) -> tuple[Any, Path]:
     from eprecon.inference import load_model
     from eprecon.model.checkpoint import CheckpointError
@@ -467,6 +451,13 @@ def run(config: RunConfig) -> RunSummary:
                 out.rmdir()
 
 
+def _lane_threads(threads: int) -> int:
+    """Torch threads of each stage thread in threaded mode: half of the run's, as two
+    lanes compute at once (docs/findings.md, Speed: two OpenMP teams of every core each
+    spin against each other)."""
+    return max(1, int(threads) // 2)
+
+
 def _run(config: RunConfig) -> RunSummary:
     from eprecon.eval.evaluate import save_prediction
     from pipeline.record.mcap_sink import RECORD_LEVELS
@@ -517,15 +508,17 @@ def _run(config: RunConfig) -> RunSummary:
             raise RunError(str(err)) from None
         if focal is not None and focal.estimate.used:
             capture.focal_scale = focal.estimate.scale
-    # One gate for the model stages and the keyframe stage's sweeps (all compute-bound).
+    # Threaded, two lanes compute at once: the model stages and the fusion, taking turns
+    # on one gate, and the plane sweeps in the keyframe stage's thread (`_lane_threads`).
     gate = None if config.overlap_model else threading.Lock()
     # The FBV floor and the scene's floor rule need +z up.
     z_up = bool(getattr(pose, "z_up", False))
     keyframes = KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,
                               dims=tuple(mc.fbv_dims),
                               fbv_z_min_m=-0.2 if z_up else None,
-                              mvs=mvs, sweep_gate=gate)
+                              mvs=mvs)
     fusion = FusionStage(SceneConfig.for_poses(mc.voxel_size_m, z_up), refiner=net.refiner)
+    fusion.gate = gate
 
     frames = capture.frames_listed
     if frames is not None and config.max_frames is not None:
@@ -563,9 +556,12 @@ def _run(config: RunConfig) -> RunSummary:
     if config.threads is not None:
         torch.set_num_threads(int(config.threads))
     threads_used = torch.get_num_threads()
+    stage_threads = None if config.sync else _lane_threads(threads_used)
+    for stage in stages:
+        stage.threads = stage_threads
     # The recording says how it was made, so that a replay needs nothing beside it.
     recorder.log_summary("run_config", {
-        "checkpoint": str(checkpoint), "checkpoint_sha256": _file_sha256(checkpoint),
+        "checkpoint": str(checkpoint), "checkpoint_sha256": file_sha256(checkpoint),
         "model": mc.name, "threads": threads_used, "bf16": bool(config.bf16),
         "sensor_depth": bool(config.sensor_depth),
         "mvs": json.dumps(None if mvs is None else dataclasses.asdict(mvs)),
@@ -667,6 +663,7 @@ def _run(config: RunConfig) -> RunSummary:
             "mode": "sync" if config.sync else "threaded",
             "model_stages": "overlapping" if config.overlap_model else "one at a time",
             "threads": threads_used,
+            "stage_threads": stage_threads,
             "bf16": config.bf16,
             "sensor_depth": config.sensor_depth,
             "mvs": mvs is not None,

@@ -27,9 +27,7 @@ the whole stream, added in the same order, so the depth is bit for bit the one
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import threading
 from collections import deque
 
 import numpy as np
@@ -67,9 +65,6 @@ class KeyframeStage(Stage):
         fbv_z_min_m: world height of the FBV's floor, for worlds with +z up (the pose
             stage's output); None centres the FBV vertically (unknown gravity).
         mvs: keyframe depth by plane sweep (see the module docstring); None: none.
-        sweep_gate: held during each sweep only (the model stages' gate, `model_stages`: a
-            sweep is compute-bound, and beside the model on 2 cores both run at half
-            speed). Not the stage's `gate`, which the graph would hold for every frame.
         recorder: logs each FBV.
     """
 
@@ -80,7 +75,6 @@ class KeyframeStage(Stage):
                  rule: str = "or", max_depth_m: float = 3.0, voxel_size_m: float = 0.04,
                  dims: tuple[int, int, int] | None = (96, 96, 96), snap_voxels: int = 8,
                  fbv_z_min_m: float | None = -0.2, mvs: MvsConfig | None = None,
-                 sweep_gate: threading.Lock | None = None,
                  recorder: Recorder | None = None) -> None:
         if int(fragment_size) < 1:
             raise ValueError(f"fragment_size must be >= 1, got {fragment_size}")
@@ -101,7 +95,6 @@ class KeyframeStage(Stage):
         self.fbv_z_min_m = fbv_z_min_m
         self.recorder = recorder
         self.mvs = mvs
-        self.sweep_gate = sweep_gate
         # State of the stream: the last keyframe's pose, the window being filled, and for
         # the plane sweep the recent posed frames (stream position, grey image, intrinsics,
         # pose) and the keyframes waiting for later frames (`_Waiting`).
@@ -157,20 +150,15 @@ class KeyframeStage(Stage):
         new = sources[wait.added:]
         if new:
             h, w = self.mvs.size
-            # At the end of the stream what is left is a source or two of the last
-            # keyframes (~20 ms each): waiting for the model stages' gate there would
-            # add up to a fragment's time to the end of the input for nothing.
-            gate = None if final else self.sweep_gate
-            with gate if gate is not None else contextlib.nullcontext():
-                if wait.sweep is None:
-                    ref = self._recent[wait.position - first]
-                    wait.k_ref = ref[2].resized(w, h)
-                    wait.sweep = PlaneSweep(ref[1], wait.k_ref.matrix(torch.float32),
-                                            torch.from_numpy(ref[3]), self.mvs)
-                for j in new:
-                    src = self._recent[j]
-                    wait.sweep.add(src[1], src[2].resized(w, h).matrix(torch.float32),
-                                   torch.from_numpy(src[3]))
+            if wait.sweep is None:
+                ref = self._recent[wait.position - first]
+                wait.k_ref = ref[2].resized(w, h)
+                wait.sweep = PlaneSweep(ref[1], wait.k_ref.matrix(torch.float32),
+                                        torch.from_numpy(ref[3]), self.mvs)
+            for j in new:
+                src = self._recent[j]
+                wait.sweep.add(src[1], src[2].resized(w, h).matrix(torch.float32),
+                               torch.from_numpy(src[3]))
             wait.added = len(sources)
         return pending
 
@@ -178,8 +166,6 @@ class KeyframeStage(Stage):
         """The keyframe with its plane-sweep depth (None without a source)."""
         if wait.sweep is None:
             return dataclasses.replace(wait.msg, depth_m=None, depth_intrinsics=None)
-        # The last step (the cost's box filter and the best plane) is a few ms: it does
-        # not wait for the model stages' gate.
         depth, _ = wait.sweep.result()
         return dataclasses.replace(wait.msg, depth_m=depth.numpy(), depth_intrinsics=wait.k_ref)
 

@@ -536,13 +536,13 @@ def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None 
     """The three model stages over one network, in dataflow order.
 
     serialize: the three share one gate, so that in threaded mode only one of them
-        computes at a time, with all of torch's threads. Each is compute-bound and uses
-        every intra-op thread; on a 2-core machine two of them at once (fragment k's
-        panoptic beside fragment k+1's reconstruction) oversubscribe the cores and each
-        takes about twice as long, for no gain. Decode, pose, keyframes, fusion and the
-        recorders still overlap the model. False: no gate (every stage free-running).
-    gate: the gate to share (with serialize), e.g. also held by the keyframe stage's
-        plane sweeps, which are as compute-bound; None: a new one.
+        computes at a time. Each is compute-bound; on a 2-core machine two of them at
+        once (fragment k's panoptic beside fragment k+1's reconstruction) oversubscribe
+        the cores and each takes about twice as long, for no gain. Decode, pose,
+        keyframes and the recorders still overlap the model. False: no gate (every
+        stage free-running).
+    gate: the gate to share (with serialize), e.g. also held by the fusion stage, which
+        is as compute-bound; None: a new one.
     """
     gate = (gate or threading.Lock()) if serialize else None
     return [DepthPriorStage(net, bf16=bf16, recorder=recorder, gate=gate),

@@ -475,6 +475,40 @@ def test_stages_sharing_a_gate_never_process_at_once(lazy):
     assert peak_free > 1   # without the gate the three do overlap (the test can fail)
 
 
+class Threads(Stage):
+    """Records torch's intra-op thread count in the thread that processes."""
+
+    def __init__(self, name: str, threads: int | None, seen: dict) -> None:
+        self.name, self.threads, self.seen = name, threads, seen
+
+    def process(self, msg):
+        import torch
+
+        self.seen[self.name] = torch.get_num_threads()
+        return [msg]
+
+
+def test_a_stage_runs_with_its_own_torch_threads_in_threaded_mode():
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        seen: dict = {}
+        stages = [Threads("one", 1, seen), Threads("two", 2, seen)]
+        Graph([Counter(3), *stages, Collect()]).run()
+        assert seen == {"one": 1, "two": 2}
+        assert torch.get_num_threads() == 3   # the calling thread's setting is its own
+        # Sync mode runs every stage in the calling thread, with its setting.
+        seen.clear()
+        Graph([Counter(3), *stages, Collect()]).run(sync=True)
+        assert seen == {"one": 3, "two": 3}
+        with pytest.raises(ValueError, match=r"stage threads .* \['bad'\]"):
+            Graph([Counter(1), Threads("bad", 0, {}), Collect()])
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_stop_while_waiting_for_a_gate_does_not_hang():
     gate = threading.Lock()
     gate.acquire()  # held forever: the gated stage can never start

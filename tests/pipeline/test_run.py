@@ -95,6 +95,27 @@ def test_sync_and_threaded_runs_give_identical_outputs(runs):
         assert all(np.array_equal(ra.tensors[k], rb.tensors[k]) for k in ra.tensors), ra.topic
 
 
+def test_a_threaded_run_gives_each_stage_thread_half_the_threads(runs, scene, checkpoint,
+                                                                 tmp_path):
+    """Two lanes compute at once, so each stage thread gets half of --threads: a threaded
+    run at 2n threads gives exactly the outputs of the `runs` fixture's sync run at n
+    (the tests' torch threads)."""
+    import torch
+
+    n = torch.get_num_threads()
+    folder = tmp_path / "double"
+    assert main(["run", str(scene), "--out", str(folder), "--checkpoint", str(checkpoint),
+                 "--record", "off", "--threads", str(2 * n)]) == 0
+    double, sync = _summary(folder), _summary(runs["sync"])
+    assert (double["threads"], double["stage_threads"]) == (2 * n, n)
+    assert (sync["threads"], sync["stage_threads"]) == (n, None)
+    assert _summary(runs["threaded"])["stage_threads"] == max(1, n // 2)
+    ma, mb = read_ply(folder / "mesh.ply"), read_ply(runs["sync"] / "mesh.ply")
+    for name in ("vertices", "faces", "labels", "instances"):
+        assert np.array_equal(getattr(ma, name), getattr(mb, name)), name
+    assert torch.get_num_threads() == n   # the run restores the caller's setting
+
+
 def test_every_output_exists_and_parses(runs, scene):
     import rerun as rr
 
