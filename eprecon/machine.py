@@ -61,6 +61,18 @@ def cpu_info() -> CpuInfo:
     return CpuInfo(model or platform.processor() or platform.machine(), extensions, cores)
 
 
+def cpu_kernels() -> str:
+    """What picks torch's CPU kernels here, as one comparable line: its CPU capability
+    ("AVX2", "AVX512", ...), the CPU's model and its vector extensions. Dense convolutions
+    (oneDNN) split their sums by these, so runs agree bit for bit only where this line
+    does (and the thread count)."""
+    import torch
+
+    info = cpu_info()
+    return (f"{torch.backends.cpu.get_cpu_capability()}; {info.model}; "
+            f"{' '.join(info.extensions)}")
+
+
 def torch_blas() -> str:
     """The BLAS torch was built with, as its build configuration names it (e.g. "mkl",
     "open"), and whether oneDNN (mkldnn) is available."""

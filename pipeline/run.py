@@ -53,6 +53,7 @@ from tqdm import tqdm
 from eprecon.data.frames import DataError
 from eprecon.fusion.scene import SceneConfig
 from eprecon.geometry.mvs import MvsConfig
+from eprecon.machine import cpu_kernels
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
 from pipeline.graph import Graph, StageError, Timings
@@ -664,6 +665,7 @@ def _run(config: RunConfig) -> RunSummary:
             "model_stages": "overlapping" if config.overlap_model else "one at a time",
             "threads": threads_used,
             "stage_threads": stage_threads,
+            "cpu_kernels": cpu_kernels(),
             "bf16": config.bf16,
             "sensor_depth": config.sensor_depth,
             "mvs": mvs is not None,

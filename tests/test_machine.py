@@ -5,7 +5,13 @@ from __future__ import annotations
 
 import torch
 
-from eprecon.machine import cpu_info, describe_machine, matmul_peak_gflops, parse_cpuinfo
+from eprecon.machine import (
+    cpu_info,
+    cpu_kernels,
+    describe_machine,
+    matmul_peak_gflops,
+    parse_cpuinfo,
+)
 
 _EPYC = """processor\t: 0
 vendor_id\t: AuthenticAMD
@@ -37,6 +43,15 @@ def test_this_machine_is_described():
     assert cpu.model and cpu.cores >= 1
     text = describe_machine(peaks=False)
     assert cpu.model in text and "threads" in text and "GFLOP/s" not in text
+
+
+def test_the_kernels_line_names_the_capability_model_and_extensions():
+    line = cpu_kernels()
+    capability, model, extensions = line.split("; ")
+    assert capability == torch.backends.cpu.get_cpu_capability()
+    assert model == cpu_info().model
+    assert extensions.split() == list(cpu_info().extensions)
+    assert cpu_kernels() == line
 
 
 def test_the_peak_is_a_positive_rate():

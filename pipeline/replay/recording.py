@@ -155,6 +155,8 @@ class RunFacts:
         checkpoint_named: the checkpoint as the summary names it.
         threads: the torch thread count it ran with.
         model: the model preset name.
+        cpu_kernels: what picked torch's CPU kernels there (`eprecon.machine.cpu_kernels`:
+            the CPU capability, model and vector extensions), or None (not recorded).
     """
 
     summary_path: Path | None
@@ -162,6 +164,7 @@ class RunFacts:
     checkpoint_named: str | None
     threads: int | None
     model: str | None
+    cpu_kernels: str | None = None
 
 
 def run_facts(recording: Path) -> RunFacts:
@@ -184,9 +187,11 @@ def run_facts(recording: Path) -> RunFacts:
                 resolved = candidate
                 break
     threads = summary.get("threads")
+    cpu = summary.get("cpu_kernels")
     return RunFacts(path, resolved, named if isinstance(named, str) else None,
                     int(threads) if isinstance(threads, int) else None,
-                    summary.get("model") if isinstance(summary.get("model"), str) else None)
+                    summary.get("model") if isinstance(summary.get("model"), str) else None,
+                    cpu if isinstance(cpu, str) else None)
 
 
 def content_digest(path: str | Path) -> str:

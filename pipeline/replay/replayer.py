@@ -19,10 +19,13 @@ thread count matters for one kernel family: dense convolutions (the backbone's c
 oneDNN) split their reductions by thread count, so at another count the backbone
 features differ by ~1e-6 (7e-7 max-abs on the tiny test scene at 1 vs 2 threads) and
 everything after them by as much (TSDF ~4e-7); the pure-PyTorch sparse convolutions are
-thread-count independent. Replay therefore runs at the recorded thread count
-(`summary.json` beside the recording) unless `--threads` says otherwise; to replay at
-another count or on another CPU, give `--atol 1e-4` (floats), knowing that a voxel whose
-occupancy sits on the threshold could still flip.
+thread-count independent. The CPU's vector instructions choose those kernels too (the
+tiny test scene's backbone features differ by up to 2.6e-6 between AVX2 and AVX-512
+machines). Replay therefore runs at the recorded thread count (`summary.json` beside the
+recording) unless `--threads` says otherwise, and says when the recording was made with
+another CPU (its `cpu_kernels`); to replay at another count or on
+another CPU, give `--atol 1e-4` (floats), knowing that a voxel whose occupancy sits on the
+threshold could still flip.
 
 Defaults read from the run's `summary.json` beside the recording (when there is one):
 its `checkpoint` (a relative path is taken relative to that folder, then to the current
@@ -48,6 +51,7 @@ from eprecon.fusion.mesh import scene_mesh
 from eprecon.fusion.scene import SceneConfig
 from eprecon.geometry.mvs import MvsConfig
 from eprecon.geometry.volume import VoxelGrid
+from eprecon.machine import cpu_kernels
 from eprecon.model.types import LevelOutput, PanopticOutput
 from pipeline.messages import DepthPriorMsg, FrameMsg, KeyframeWindowMsg, PanopticMsg, VolumeMsg
 from pipeline.replay.compare import (
@@ -204,9 +208,15 @@ def replay(config: ReplayConfig) -> Report:
     if facts.threads is not None and threads_used != facts.threads:
         notes.append(f"replayed at {threads_used} threads, recorded at {facts.threads}: "
                      f"dense-convolution outputs may differ by ~1e-6 (see --atol)")
+    cpu = cpu_kernels()
+    if facts.cpu_kernels is not None and cpu != facts.cpu_kernels:
+        notes.append(f"replayed on {cpu!r}, recorded on {facts.cpu_kernels!r}: "
+                     f"dense-convolution outputs may differ by ~1e-6 (see --atol)")
     settings = {"checkpoint": str(checkpoint), "checkpoint_from": source,
                 "model": net.config.name, "threads": threads_used,
-                "recorded_threads": facts.threads, "bf16": bf16, "device": config.device,
+                "recorded_threads": facts.threads, "cpu_kernels": cpu,
+                "recorded_cpu_kernels": facts.cpu_kernels,
+                "bf16": bf16, "device": config.device,
                 "atol": config.tolerance.atol, "rtol": config.tolerance.rtol,
                 "stages": list(wanted)}
     return Report("replay", str(rec.path), str(checkpoint), settings, rows, notes)

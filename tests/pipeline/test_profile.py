@@ -14,6 +14,7 @@ import pytest
 from pipeline.cli import main
 from pipeline.record import paths
 from pipeline.replay import GOLDEN_CHECKPOINT, GOLDEN_RECORDING, golden_dir
+from tests.pipeline.golden_cpu import SAME_CPU
 
 GOLDEN = golden_dir()
 REC = GOLDEN / GOLDEN_RECORDING
@@ -122,7 +123,8 @@ def test_a_recording_alone_is_profiled_by_replaying_it(tmp_path, capsys):
                for st in p["stages"].values())
     assert p["keyframes_per_s"] > 0 and p["peak_rss_mb"] > 0
     assert any("measured by replaying" in n for n in p["notes"])
-    assert not any("differs" in n for n in p["notes"])
+    if SAME_CPU:  # bit for bit where the golden was recorded with these kernels
+        assert not any("differs" in n for n in p["notes"])
     assert (tmp_path / "profile.png").is_file()
 
 

@@ -10,6 +10,7 @@ import pytest
 from pipeline.cli import main
 from pipeline.record.mcap_read import read_metadata
 from pipeline.record.mcap_sink import FORMAT_RECORD, RECORDING_FORMAT, recording_format
+from tests.pipeline.golden_cpu import ATOL_ARGS
 from tests.pipeline.mcap_edit import rewrite_recording
 
 REPO = Path(__file__).resolve().parents[2]
@@ -54,5 +55,5 @@ def test_a_recording_without_the_record_replays_as_format_1(tmp_path, capsys):
     older = with_format(GOLDEN / "recording.mcap", tmp_path / "older.mcap", None)
     assert FORMAT_RECORD not in read_metadata(older)
     code = main(["replay", str(older), "--checkpoint", str(GOLDEN / "tiny.safetensors"),
-                 "--threads", "1", "--report", str(tmp_path / "replay.json")])
+                 "--threads", "1", "--report", str(tmp_path / "replay.json"), *ATOL_ARGS])
     assert code == 0, capsys.readouterr().out

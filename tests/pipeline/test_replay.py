@@ -32,6 +32,13 @@ from pipeline.replay import (
     replay,
     set_iou,
 )
+from tests.pipeline.golden_cpu import (
+    ATOL_ARGS,
+    GOLDEN_ATOL,
+    GOLDEN_TOLERANCE,
+    RECORDED_CPU,
+    SAME_CPU,
+)
 from tests.pipeline.mcap_edit import rewrite_recording
 
 GOLDEN = golden_dir()
@@ -113,21 +120,25 @@ def test_the_golden_is_small_complete_and_self_describing():
 
 def test_replaying_the_golden_passes_bit_for_bit(tmp_path, capsys):
     report_path = tmp_path / "replay.json"
-    code, out, err = _cli(capsys, "replay", REC, "--report", report_path)
+    code, out, err = _cli(capsys, "replay", REC, "--report", report_path, *ATOL_ARGS)
     assert code == 0, out + err
     r = _report(report_path)
     assert r["passed"] and r["first_failure"] is None
     # Defaults come from the golden's summary.json: its checkpoint and thread count.
     assert Path(r["settings"]["checkpoint"]).resolve() == CKPT.resolve()
-    assert r["settings"]["threads"] == 1 and r["settings"]["atol"] == 0
+    assert r["settings"]["threads"] == 1 and r["settings"]["atol"] == GOLDEN_ATOL
+    # On a CPU of other vector instructions the replay says so.
+    assert any("recorded on" in n for n in r["notes"]) == (
+        RECORDED_CPU is not None and not SAME_CPU)
     rows = {(row["stage"], row["where"]) for row in r["rows"]}
     assert ("pose", "frames") in rows and ("fusion", "final") in rows
     for stage in ("keyframes", "depth_prior", "recon", "panoptic", "fusion"):
         assert {(stage, str(f)) for f in range(3)} <= rows, stage
     for row in r["rows"]:
-        assert row["ok"] and row["max_abs"] == 0, row["stage"]
+        assert row["ok"] and row["max_abs"] <= GOLDEN_ATOL, row["stage"]
         assert row["voxel_iou"] in (None, 1.0) and row["label_agreement"] in (None, 1.0)
-    assert all(row["chamfer_m"] == 0 for row in r["rows"] if row["stage"] == "fusion")
+    assert all(row["chamfer_m"] <= GOLDEN_ATOL for row in r["rows"]
+               if row["stage"] == "fusion")
     # The table: a header and one line per row, then the verdict.
     lines = out.splitlines()
     assert lines[0].split()[:4] == ["stage", "fragment", "tensors", "differ"]
@@ -138,7 +149,8 @@ def test_replaying_the_golden_passes_bit_for_bit(tmp_path, capsys):
 def test_a_changed_reconstruction_weight_fails_and_names_recon(tmp_path, capsys):
     ckpt = changed_checkpoint(CKPT, tmp_path / "changed.safetensors")
     report_path = tmp_path / "replay.json"
-    code, out, _ = _cli(capsys, "replay", REC, "--checkpoint", ckpt, "--report", report_path)
+    code, out, _ = _cli(capsys, "replay", REC, "--checkpoint", ckpt, "--report", report_path,
+                        *ATOL_ARGS)
     assert code == 1
     assert "first: stage 'recon' fragment 0: tensor 'levels/2/tsdf'" in out
     r = _report(report_path)
@@ -170,7 +182,7 @@ def test_a_changed_recorded_tensor_fails_and_names_its_stage(tmp_path, capsys):
                          1, "fine/tsdf", bump)
     report_path = tmp_path / "replay.json"
     code, out, _ = _cli(capsys, "replay", rec, "--checkpoint", CKPT, "--threads", "1",
-                        "--report", report_path)
+                        "--report", report_path, *ATOL_ARGS)
     assert code == 1
     assert "first: stage 'panoptic' fragment 1: tensor 'fine/tsdf'" in out
     r = _report(report_path)
@@ -183,7 +195,8 @@ def test_a_changed_recorded_tensor_fails_and_names_its_stage(tmp_path, capsys):
 
 
 def test_replay_in_python_selects_stages_and_reports_timings():
-    report = replay(ReplayConfig(REC, stages=("depth_prior", "recon")))
+    report = replay(ReplayConfig(REC, stages=("depth_prior", "recon"),
+                                 tolerance=GOLDEN_TOLERANCE))
     assert report.passed
     assert {r.stage for r in report.rows} == {"depth_prior", "recon"}
     assert all(r.ms is not None and r.ms > 0 for r in report.rows)
@@ -197,7 +210,7 @@ def test_a_killed_runs_recording_replays_what_it_holds(tmp_path, capsys):
     assert not recording_is_complete(cut)
     report_path = tmp_path / "replay.json"
     code, out, err = _cli(capsys, "replay", cut, "--checkpoint", CKPT, "--report",
-                          report_path)
+                          report_path, *ATOL_ARGS)
     assert code == 0, out + err
     r = _report(report_path)
     assert any("incomplete" in n for n in r["notes"])
@@ -312,8 +325,13 @@ def test_two_runs_of_one_input_are_bit_identical(runs, tmp_path, capsys):
     assert code == 0, out
     assert "equal" in out
     # The whole pipeline run on the golden's input reproduces the golden itself.
-    code, out, _ = _cli(capsys, "diff", REC, a / "recording.mcap")
-    assert code == 0, out
+    code, out, _ = _cli(capsys, "diff", REC, a / "recording.mcap", *ATOL_ARGS,
+                        "--report", tmp_path / "golden.json")
+    if SAME_CPU:
+        assert code == 0, out
+    else:  # the tensors within tolerance; the Foxglove messages' floats are compared as bytes
+        rows = _report(tmp_path / "golden.json")["rows"]
+        assert all(row["ok"] for row in rows if not row["stage"].startswith("topic ")), out
 
 
 def test_a_changed_run_diffs_different(runs, capsys):
@@ -342,7 +360,12 @@ def test_regenerating_the_golden_reproduces_it(tmp_path, capsys):
     for name in (GOLDEN_RECORDING, GOLDEN_CHECKPOINT):
         _, size, before, after = made.files[name]
         assert before is None and size > 0
-        assert after == content_digest(GOLDEN / name), name
+        # The recording bit for bit on the CPU kind that made it (elsewhere even the
+        # generated room's pixels differ); the checkpoint everywhere.
+        if SAME_CPU or name == GOLDEN_CHECKPOINT:
+            assert after == content_digest(GOLDEN / name), name
+    code, out, _ = _cli(capsys, "replay", tmp_path / "golden" / GOLDEN_RECORDING)
+    assert code == 0, out   # and the new golden replays on the machine that made it
     code, out, _ = _cli(capsys, "replay", "--regenerate-golden", tmp_path / "golden")
     assert code == 0
     assert out.count("(unchanged)") == 2 and "summary.json" in out

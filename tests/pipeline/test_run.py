@@ -102,12 +102,15 @@ def test_a_threaded_run_gives_each_stage_thread_half_the_threads(runs, scene, ch
     (the tests' torch threads)."""
     import torch
 
+    from eprecon.machine import cpu_kernels
+
     n = torch.get_num_threads()
     folder = tmp_path / "double"
     assert main(["run", str(scene), "--out", str(folder), "--checkpoint", str(checkpoint),
                  "--record", "off", "--threads", str(2 * n)]) == 0
     double, sync = _summary(folder), _summary(runs["sync"])
     assert (double["threads"], double["stage_threads"]) == (2 * n, n)
+    assert double["cpu_kernels"] == cpu_kernels()   # what replay compares runs by
     assert (sync["threads"], sync["stage_threads"]) == (n, None)
     assert _summary(runs["threaded"])["stage_threads"] == max(1, n // 2)
     ma, mb = read_ply(folder / "mesh.ply"), read_ply(runs["sync"] / "mesh.ply")
