@@ -153,7 +153,7 @@ class RunFacts:
         summary_path: the summary found beside the recording, or None.
         checkpoint: the checkpoint it names, resolved (None: none named or not found).
         checkpoint_named: the checkpoint as the summary names it.
-        threads: the torch thread count it ran with.
+        threads: the torch thread count its stages computed with.
         model: the model preset name.
         cpu_kernels: what picked torch's CPU kernels there (`eprecon.machine.cpu_kernels`:
             the CPU capability, model and vector extensions), or None (not recorded).
@@ -186,7 +186,9 @@ def run_facts(recording: Path) -> RunFacts:
             if candidate.is_file():
                 resolved = candidate
                 break
-    threads = summary.get("threads")
+    # A threaded run's stages computed at `stage_threads` (`pipeline.run`), not at the
+    # run's thread count.
+    threads = summary.get("stage_threads") or summary.get("threads")
     cpu = summary.get("cpu_kernels")
     return RunFacts(path, resolved, named if isinstance(named, str) else None,
                     int(threads) if isinstance(threads, int) else None,

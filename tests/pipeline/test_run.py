@@ -107,7 +107,7 @@ def test_a_threaded_run_gives_each_stage_thread_half_the_threads(runs, scene, ch
     n = torch.get_num_threads()
     folder = tmp_path / "double"
     assert main(["run", str(scene), "--out", str(folder), "--checkpoint", str(checkpoint),
-                 "--record", "off", "--threads", str(2 * n)]) == 0
+                 "--record", "full", "--no-rrd", "--threads", str(2 * n)]) == 0
     double, sync = _summary(folder), _summary(runs["sync"])
     assert (double["threads"], double["stage_threads"]) == (2 * n, n)
     assert double["cpu_kernels"] == cpu_kernels()   # what replay compares runs by
@@ -117,6 +117,10 @@ def test_a_threaded_run_gives_each_stage_thread_half_the_threads(runs, scene, ch
     for name in ("vertices", "faces", "labels", "instances"):
         assert np.array_equal(getattr(ma, name), getattr(mb, name)), name
     assert torch.get_num_threads() == n   # the run restores the caller's setting
+    # Its recording replays bit for bit, at the threads its stages computed with.
+    report = tmp_path / "replay.json"
+    assert main(["replay", str(folder / "recording.mcap"), "--report", str(report)]) == 0
+    assert json.loads(report.read_text())["settings"]["threads"] == n
 
 
 def test_every_output_exists_and_parses(runs, scene):
