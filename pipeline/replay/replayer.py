@@ -20,16 +20,17 @@ oneDNN) split their reductions by thread count, so at another count the backbone
 features differ by ~1e-6 (7e-7 max-abs on the tiny test scene at 1 vs 2 threads) and
 everything after them by as much (TSDF ~4e-7); the pure-PyTorch sparse convolutions are
 thread-count independent. The CPU's vector instructions choose those kernels too (the
-tiny test scene's backbone features differ by up to 2.6e-6 between AVX2 and AVX-512
+golden recording's backbone features differ by up to 2.6e-6 between AVX2 and AVX-512
 machines). Replay therefore runs at the recorded thread count (`summary.json` beside the
-recording) unless `--threads` says otherwise, and says when the recording was made with
-another CPU (its `cpu_kernels`); to replay at another count or on
-another CPU, give `--atol 1e-4` (floats), knowing that a voxel whose occupancy sits on the
-threshold could still flip.
+recording) unless `--threads` says otherwise, and says when the recording was made on
+another CPU (its `cpu_kernels`); to replay at another count or on another CPU, give
+`--atol 1e-4` (floats), knowing that a voxel whose occupancy sits on the threshold could
+still flip.
 
 Defaults read from the run's `summary.json` beside the recording (when there is one):
 its `checkpoint` (a relative path is taken relative to that folder, then to the current
-folder) and its `threads`; else the shipped weights and torch's current thread count.
+folder) and the threads its stages computed with (`stage_threads` of a threaded run, else
+`threads`); else the shipped weights and torch's current thread count.
 """
 
 from __future__ import annotations
