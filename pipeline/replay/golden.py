@@ -132,12 +132,12 @@ def make_golden(out_dir: str | Path | None = None) -> GoldenResult:
                           ("summary.json", work / "run" / "summary.json"),
                           (GOLDEN_CHECKPOINT, ckpt)):
             dst = out / name
-            before = _digest_or_none(dst)
+            before, after = _digest_or_none(dst), content_digest(src)
             # A file meaning the same is left as it is: the golden checkpoint's bytes are
             # also a test's file of the first config version (`tests/model/test_migrate.py`).
-            if before is None or before != content_digest(src):
+            if before != after:
                 tmp_dst = out / f".{name}.tmp"
                 shutil.copyfile(src, tmp_dst)
                 tmp_dst.replace(dst)
-            files[name] = (dst, dst.stat().st_size, before, content_digest(dst))
+            files[name] = (dst, dst.stat().st_size, before, after)
     return GoldenResult(out, files, summary)
