@@ -15,6 +15,7 @@ from pipeline.cli import main
 from pipeline.record import iter_tensors, paths
 from pipeline.record import mcap_sink as mcap_module
 from pipeline.record.mcap_sink import McapSink
+from pipeline.replay.recording import Recording
 from tests.pipeline.test_model_stages import make_scene, tiny_network
 
 
@@ -84,9 +85,14 @@ def test_a_run_whose_disk_fills_up_goes_on_and_says_so(tmp_path, monkeypatch, ca
     summary = json.loads((out / "summary.json").read_text())
     assert summary["fragments"] == 2 and (out / "mesh.ply").stat().st_size > 0
     assert any("recording.mcap stopped" in n for n in summary["notes"])
-    frames = [r.index for r in iter_tensors(out / "recording.mcap",
-                                            paths.tensor_topic("capture"))]
-    assert 0 < len(frames) < summary["frames"]
+    # The stages run in threads, so how far each stage's topic got before the disk
+    # filled depends on their order: what holds in every order is that each topic is
+    # an unbroken prefix, something was kept, and the run's last output was not.
+    rec = Recording(out / "recording.mcap")
+    assert not rec.complete
+    kept = {s: sorted(rec.stage(s)) for s in rec.stages}
+    assert kept["capture"] and all(v == list(range(len(v))) for v in kept.values())
+    assert len(kept.get("fusion", [])) < summary["fragments"]
 
 
 def test_a_size_limit_thins_then_stops_the_recording(tmp_path):
