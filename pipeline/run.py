@@ -48,7 +48,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from eprecon.data.frames import DataError
 from eprecon.fusion.scene import SceneConfig
@@ -57,8 +56,8 @@ from eprecon.machine import cpu_kernels
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
 from pipeline.graph import Graph, StageError, Timings
-from pipeline.memory import limit_heap_arenas, peak_rss_mb, release_free_heap
-from pipeline.messages import FrameMsg, KeyframeWindowMsg
+from pipeline.memory import limit_heap_arenas, peak_rss_mb
+from pipeline.observer import FragmentProgress, RunObserver
 from pipeline.outlock import FolderBusy, OutputLock
 from pipeline.outputs import file_sha256, move_into_place, poses_text, scannet_export, write_synced
 from pipeline.trace import FragmentTrace
@@ -185,22 +184,6 @@ class RunConfig:
     bound_heap: bool = True
 
 
-@dataclass(frozen=True)
-class FragmentProgress:
-    """Where a run stands after fusing a fragment.
-
-    Attributes:
-        fragment: its index. keyframes: keyframes in fragments emitted so far.
-        elapsed_s: seconds since the graph started. scene_voxels: the global scene's
-        voxels after it.
-    """
-
-    fragment: int
-    keyframes: int
-    elapsed_s: float
-    scene_voxels: int
-
-
 @dataclass
 class RunSummary:
     """What a run did.
@@ -219,71 +202,6 @@ class RunSummary:
     summary: dict[str, Any]
     interrupted: bool
     warnings: list[str] = field(default_factory=list)
-
-
-# --------------------------------------------------------------------------- observer
-
-
-class _RunObserver:
-    """The graph's observer for a run: forwards to the recorder, keeps the poses used,
-    drives the progress bars. Each method is called from one stage's thread only."""
-
-    def __init__(self, recorder: Any, progress: bool, frames_total: int | None,
-                 trace: Any = None,
-                 on_fragment: Callable[[FragmentProgress], None] | None = None,
-                 bound_heap: bool = False) -> None:
-        self.recorder = recorder
-        self.bound_heap = bound_heap
-        self.trace = trace
-        self.on_fragment = on_fragment
-        self.poses: list[tuple[int, np.ndarray]] = []
-        # For the per-fragment run figures (perf/run/... on the fragment timeline).
-        self.t0 = time.monotonic()
-        self.keyframes = 0
-        self.frames_bar = self.fragments_bar = None
-        if progress:
-            self.frames_bar = tqdm(total=frames_total, desc="frames", unit="frame",
-                                   position=0, leave=True)
-            self.fragments_bar = tqdm(desc="fragments", unit="fragment", position=1,
-                                      leave=True)
-
-    def on_output(self, stage: str, msg: Any) -> None:
-        self.recorder.on_output(stage, msg)
-        if self.trace is not None:
-            self.trace.observe(stage, msg)
-        if stage == "pose" and isinstance(msg, FrameMsg):
-            if msg.world_from_cam is not None:
-                self.poses.append((msg.index, msg.world_from_cam))
-            if self.frames_bar is not None:
-                self.frames_bar.update(1)
-        elif stage == "keyframes" and isinstance(msg, KeyframeWindowMsg):
-            self.keyframes += len(msg.frames)
-        elif stage == "fusion":
-            if self.fragments_bar is not None:
-                self.fragments_bar.update(1)
-            if self.on_fragment is not None:
-                scene = getattr(getattr(msg, "payload", None), "scene", None)
-                self.on_fragment(FragmentProgress(
-                    int(msg.fragment), self.keyframes, time.monotonic() - self.t0,
-                    int(scene.num_voxels) if scene is not None else 0))
-
-    def on_timing(self, stage: str, msg: Any, process_ms: float, wait_ms: float) -> None:
-        self.recorder.on_timing(stage, msg, process_ms, wait_ms)
-
-    def on_fragment_done(self, fragment: int) -> None:
-        self.recorder.on_fragment_done(fragment)
-        # Throughput and memory so far, beside the stage latencies under perf/.
-        elapsed = time.monotonic() - self.t0
-        self.recorder.log_latency("run", self.keyframes / elapsed if elapsed > 0 else 0.0,
-                                  fragment=fragment, what="keyframes_per_s")
-        self.recorder.log_latency("run", peak_rss_mb(), fragment=fragment, what="peak_rss_mb")
-        if self.bound_heap:
-            release_free_heap()
-
-    def close(self) -> None:
-        for bar in (self.frames_bar, self.fragments_bar):
-            if bar is not None:
-                bar.close()
 
 
 # --------------------------------------------------------------------------- helpers
@@ -551,7 +469,7 @@ def _run(config: RunConfig) -> RunSummary:
     trace = None
     if config.torch_profile:
         trace = FragmentTrace()
-    observer = _RunObserver(recorder, progress, capture.frames_listed, trace,
+    observer = RunObserver(recorder, progress, capture.frames_listed, trace,
                             config.on_fragment, bound_heap=config.bound_heap)
     threads_before = torch.get_num_threads()
     if config.threads is not None:
