@@ -148,9 +148,14 @@ def estimate_focal_scale(images: Sequence[np.ndarray], intrinsics: Sequence,
     if min(cost(1.0 - step), cost(1.0 + step)) > given_cost * (1.0 - search.min_gain / 2):
         return FocalEstimate(1.0, False, given_cost, given_cost, tuple(sorted(tried.items())),
                              tuple(rs))
+    # Downhill from the better neighbour in coarse steps while the cost falls: with one
+    # minimum, where the walk stops is the coarse grid's best, found with 5 sweeps of
+    # the references instead of all 9 (a focal length 11 % off: 9 of 13 in all).
     n = round(search.max_change / step)
-    for k in range(-n, n + 1):
-        cost(1.0 + k * step)
+    sign = -1 if cost(1.0 - step) < cost(1.0 + step) else 1
+    k = 1
+    while k < n and cost(1.0 + sign * (k + 1) * step) < cost(1.0 + sign * k * step):
+        k += 1
     best = min(tried, key=tried.get)
     for d in (-2, -1, 1, 2):
         cost(best + d * search.fine_step)

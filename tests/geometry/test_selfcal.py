@@ -54,6 +54,11 @@ def test_a_wrong_focal_length_is_found_and_a_right_one_kept():
     assert wrong.cost_best < wrong.cost_given * 0.97
     tried = dict(wrong.tried)
     assert min(tried, key=tried.get) == pytest.approx(1 / 1.12, abs=0.02)
+    # The coarse pass walks downhill (1, 0.95, 1.05, 0.90, 0.85) instead of trying all
+    # nine coarse scales, and stops where the cost rises again; then four fine ones.
+    coarse = sorted(x for x in tried if abs(x / 0.05 - round(x / 0.05)) < 1e-6)
+    assert coarse == pytest.approx([0.85, 0.9, 0.95, 1.0, 1.05]) and len(tried) == 9
+    assert tried[0.85] > tried[0.9] < tried[0.95] < tried[1.0]
 
 
 def test_nothing_to_compare_keeps_the_focal_length():
