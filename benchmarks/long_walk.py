@@ -72,6 +72,8 @@ def main() -> None:
     parser.add_argument("--threads", default="2")
     parser.add_argument("--max-recording-gb", type=float, default=10.0)
     parser.add_argument("--every-s", type=float, default=5.0)
+    parser.add_argument("--record", default="review", choices=("full", "review", "off"),
+                        help="the run's recording level (off: none, to compare)")
     args = parser.parse_args()
 
     import torch
@@ -116,6 +118,8 @@ def main() -> None:
         result = run(RunConfig(input=args.out / "input", out_dir=args.out / "run",
                                threads=int(args.threads), progress=False,
                                max_recording_gb=args.max_recording_gb,
+                               rrd=args.record != "off", mcap=args.record != "off",
+                               record="full" if args.record == "off" else args.record,
                                on_fragment=on_fragment))
     finally:
         done.set()
@@ -144,7 +148,7 @@ def main() -> None:
           f"{args.threads} threads")
     print(f"{s['frames']} frames of {frames} listed, {s['keyframes']} keyframes, "
           f"{s['fragments']} fragments in {s['wall_s']:.0f} s; "
-          f"recording limit {args.max_recording_gb:g} GB")
+          f"recording {args.record}, limit {args.max_recording_gb:g} GB")
     print(f"RSS at minute 5: {at5['rss_mb']:.0f} MB; from minute 5 on: "
           f"{min(after5):.0f}-{max(after5):.0f} MB "
           f"({100 * (max(after5) / at5['rss_mb'] - 1):+.1f} % at most)")
