@@ -101,10 +101,23 @@ def main() -> None:
     t0 = time.monotonic()
     done = threading.Event()
 
+    # The machine's own speed moves over minutes (on the 2-core EPYC the fp32 peak read
+    # 104 and 183 GFLOP/s within one hour): a fixed matmul timed at every
+    # sample says whether a change of keyframes/s is the run's or the machine's.
+    a = torch.randn(384, 384)
+
+    def control_ms() -> float:
+        t = time.perf_counter()
+        for _ in range(10):
+            a @ a
+        return (time.perf_counter() - t) * 1e3
+
     def sample() -> None:
+        # At the run's torch threads (torch's setting is the process's, not a thread's).
         while not done.wait(args.every_s):
             t = time.monotonic() - t0
             rows.append({"t_s": round(t, 1), "rss_mb": round(_rss_mb(), 1),
+                         "control_ms": round(control_ms(), 2),
                          "scene_voxels": progress["voxels"],
                          "keyframes": progress["keyframes"],
                          "written_mb": round(_bytes_under(args.out / "run") / 1e6, 1)})
@@ -141,6 +154,10 @@ def main() -> None:
         return (inside[-1]["keyframes"] - inside[0]["keyframes"]) / (
             inside[-1]["t_s"] - inside[0]["t_s"])
 
+    def control(lo_s: float, hi_s: float) -> float:
+        inside = sorted(r["control_ms"] for r in rows if lo_s <= r["t_s"] <= hi_s)
+        return inside[len(inside) // 2] if inside else float("nan")
+
     end = rows[-1]["t_s"]
     at5 = next((r for r in rows if r["t_s"] >= 300.0), rows[-1])
     after5 = [r["rss_mb"] for r in rows if r["t_s"] >= 300.0] or [at5["rss_mb"]]
@@ -154,6 +171,9 @@ def main() -> None:
           f"({100 * (max(after5) / at5['rss_mb'] - 1):+.1f} % at most)")
     print(f"keyframes/s: first 2 minutes {rate(0, 120):.2f}, minutes 2-5 {rate(120, 300):.2f}, "
           f"last 2 minutes {rate(end - 120, end):.2f}")
+    print(f"the machine's control (a 384 x 384 matmul 10 times; median ms): "
+          f"first 2 minutes {control(0, 120):.1f}, minutes 2-5 {control(120, 300):.1f}, "
+          f"last 2 minutes {control(end - 120, end):.1f}")
     print(f"scene voxels at minute 5 {at5['scene_voxels']:.0f}, at the end "
           f"{rows[-1]['scene_voxels']:.0f}; written {rows[-1]['written_mb']:.0f} MB")
     for n in s["notes"]:
@@ -165,11 +185,12 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     t = [r["t_s"] / 60.0 for r in rows]
-    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    fig, axes = plt.subplots(5, 1, figsize=(8, 11), sharex=True)
     for ax, key, label in zip(axes, ("rss_mb", "scene_voxels", "written_mb",
-                                     "keyframes_per_s"),
+                                     "keyframes_per_s", "control_ms"),
                               ("RSS, MB", "scene voxels", "written to --out, MB",
-                               "keyframes/s (5 s windows)")):
+                               "keyframes/s (5 s windows)",
+                               "machine control, ms")):
         ax.plot(t, [r[key] for r in rows])
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
