@@ -149,7 +149,11 @@ def test_run_with_a_recording_limit_says_where_it_thinned(tmp_path, capsys):
                  "--record", "full"])
     assert code == 0, capsys.readouterr().err
     notes = json.loads((tmp_path / "both" / "summary.json").read_text())["notes"]
-    assert any("recording.rrd thinned from frame" in n for n in notes), notes
+    # The .rrd's size is its file's, which Rerun's writer grows in batches: at this tiny
+    # share (0.2 MB) one batch can carry it past 80 % and 100 % at once, so it may stop
+    # without having thinned (`test_a_size_limit_thins_then_stops_the_rrd` thins it).
+    assert any(n.startswith(("recording.rrd thinned from frame", "recording.rrd stopped"))
+               for n in notes), notes
     assert (tmp_path / "both" / "recording.rrd").stat().st_size <= 3_000_000 * 0.07 + 1e6
     code = main(["run", str(scene), "--out", str(tmp_path / "x"), "--checkpoint", str(ckpt),
                  "--max-recording-gb", "-1"])
