@@ -32,7 +32,6 @@ class FragmentProgress:
     scene_voxels: int
 
 
-
 class RunObserver:
     """The graph's observer for a run: forwards to the recorder, keeps the poses used,
     drives the progress bars. Each method is called from one stage's thread only."""
