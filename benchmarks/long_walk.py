@@ -113,7 +113,7 @@ def main() -> None:
         return (time.perf_counter() - t) * 1e3
 
     def sample() -> None:
-        # At the run's torch threads (torch's setting is the process's, not a thread's).
+        # Left at this thread's default torch threads, the same all walk long.
         while not done.wait(args.every_s):
             t = time.monotonic() - t0
             rows.append({"t_s": round(t, 1), "rss_mb": round(_rss_mb(), 1),

@@ -33,7 +33,8 @@ class FocalSearch:
     """How the focal scale is searched.
 
     Attributes:
-        coarse_step: the first pass tries 1 +- k * coarse_step up to `max_change`.
+        coarse_step: the first pass tries 1 +- coarse_step, then walks on in these steps
+            towards the lower cost while it falls, up to `max_change`.
         fine_step: the second pass tries the coarse best +- fine_step; a parabola through
             the best three costs gives the estimate.
         max_change: the largest relative change considered (0.2: 0.8x to 1.2x).
