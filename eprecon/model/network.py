@@ -362,11 +362,12 @@ class EPRecon(nn.Module):
         and classes); "semantic_cue" runs the backbone without autograd and the semantic
         cue's image head (training that head alone on a trained network); "queries" runs
         everything but the panoptic head without autograd (training its mask-transformer
-        queries alone, `PanopticHead.query_parameters`); "all" runs everything."""
-        if stage not in ("all", "depth_prior", "semantic_cue", "queries"):
-            raise ValueError(f"stage must be 'all', 'depth_prior', 'semantic_cue' or "
-                             f"'queries', got {stage!r}")
-        if stage == "queries":
+        queries alone, `PanopticHead.query_parameters`), and so does "panoptic" (training
+        the whole panoptic head on a trained network); "all" runs everything."""
+        if stage not in ("all", "depth_prior", "semantic_cue", "queries", "panoptic"):
+            raise ValueError(f"stage must be 'all', 'depth_prior', 'semantic_cue', "
+                             f"'queries' or 'panoptic', got {stage!r}")
+        if stage in ("queries", "panoptic"):
             with torch.no_grad():
                 features = self.encode(inp.images)
                 prior = self.prior(inp, features)
@@ -466,6 +467,7 @@ class EPRecon(nn.Module):
         if replaced:
             weights = {k: v for k, v in weights.items()
                        if not (k.startswith(tuple(replaced)) and k not in own)}
+        weights = self._narrow_panoptic(weights, stored)
         if stored.recon.depth_cue or not self.config.recon.depth_cue:
             return weights
         out = dict(weights)
@@ -480,6 +482,28 @@ class EPRecon(nn.Module):
             if cue <= 0:
                 continue
             out[key] = torch.cat([w[:, :at], w.new_zeros(w.shape[0], cue), w[:, at:]], 1)
+        return out
+
+    def _narrow_panoptic(self, weights: dict[str, Tensor], stored: ModelConfig
+                         ) -> dict[str, Tensor]:
+        """Weights of a panoptic head that fused voxel and image features, fitted to this
+        one that reads only one of them (`PanopticConfig.features_from`, Table V): the
+        other part's layers (and the semantic cue's, without images) are dropped and
+        each fusion layer keeps the columns of the part it still reads, so that it
+        computes what the stored head did with the other part's features at zero."""
+        mine, theirs = self.config.panoptic.features_from, stored.panoptic.features_from
+        if mine == theirs or theirs != "both":
+            return weights
+        d = self.config.panoptic.hidden
+        gone = ["panoptic.image_attn." if mine == "voxels" else "panoptic.voxel_proj."]
+        if not self.panoptic.uses_semantic_cue:
+            gone += ["panoptic.cue_gain", "panoptic.view_head."]
+        out = {k: v for k, v in weights.items() if not k.startswith(tuple(gone))}
+        # `PanopticHead._scale` concatenates the voxel part first, then the image part.
+        cols = slice(0, d) if mine == "voxels" else slice(d, 2 * d)
+        for k, v in weights.items():
+            if k.startswith("panoptic.fuse.") and k.endswith(".weight") and v.shape[1] == 2 * d:
+                out[k] = v[:, cols].clone()
         return out
 
     # -- helpers ------------------------------------------------------------------------

@@ -1,6 +1,6 @@
-"""The fragment stages (EPRecon sec. IV): "depth_prior", "all", "semantic_cue" and
-"queries", run by the shared training loop (`eprecon.train.trainer`), resumable,
-optionally data-parallel.
+"""The fragment stages (EPRecon sec. IV): "depth_prior", "all", "semantic_cue",
+"queries" and "panoptic", run by the shared training loop (`eprecon.train.trainer`),
+resumable, optionally data-parallel.
 
     result = train(TrainConfig(data_dir="data/train", out_dir="runs/prior",
                                stage="depth_prior", max_steps=2000))
@@ -55,6 +55,7 @@ from eprecon.data.frames import DataError
 from eprecon.geometry.mvs import MvsConfig
 from eprecon.model.checkpoint import CheckpointError, load_weights, read_checkpoint
 from eprecon.model.network import EPRecon, ModelConfig
+from eprecon.model.panoptic.config import FeaturesFrom
 from eprecon.model.presets import get_preset
 from eprecon.model.types import FragmentInput, LevelTargets, ReconState, SparseState
 from eprecon.train.dataset import AugmentConfig, FragmentDataset, FragmentSample
@@ -74,8 +75,10 @@ log = logging.getLogger(__name__)
 __all__ = ["STAGES", "FragmentStage", "StageName", "TrainConfig", "sample_to", "train",
            "validation_losses"]
 
-StageName = Literal["depth_prior", "all", "semantic_cue", "queries"]
+StageName = Literal["depth_prior", "all", "semantic_cue", "queries", "panoptic"]
 STAGES: tuple[str, ...] = typing.get_args(StageName)
+# Stages that train one part of a finished network (`init`), the rest frozen.
+_PART_STAGES = ("semantic_cue", "queries", "panoptic")
 
 # (model, validation dataset, step) -> {metric name: value}; see `train`.
 ValMetricsFn = Callable[[EPRecon, FragmentDataset, int], dict[str, float]]
@@ -94,7 +97,9 @@ class TrainConfig:
             on the features of a finished network; ~1 s a step on 1 thread here,
             against ~6 s for a stage-2 step on 2), or "queries" (the panoptic head's
             mask-transformer queries alone, `PanopticHead.query_parameters`, on the voxels
-            and features of a finished network, everything else frozen, from `init`).
+            and features of a finished network, everything else frozen, from `init`), or
+            "panoptic" (the whole panoptic head likewise: what the Table V rows of
+            `features_from` retrain).
         init: weights to start from (stage 2: stage 1's final.safetensors); None: the
             preset's initial values. Ignored when resuming (the run's own checkpoint
             wins).
@@ -142,6 +147,10 @@ class TrainConfig:
             Stage "depth_prior" trains it and stage "semantic_cue" freezes it, whatever
             this says (`resolved`: False and True when None).
         freeze_backbone: stage "all" only: freeze the image backbone too.
+        features_from: override of the panoptic head's `features_from` ("both", "voxels"
+            or "images", the paper's Table V); None: the model's. From an `init` made with
+            "both", the kept part's weights are loaded and the fusion layer keeps its
+            columns (`EPRecon.widen_weights`).
         sweep_input: train (and validate) with measured depth: the keyframes' plane-sweep
             depth on disturbed poses, as `eprecon run` gives the network monocular
             (`eprecon.train.sweep_input`); None: without measured depth.
@@ -183,6 +192,7 @@ class TrainConfig:
     use_depth_prior: bool | None = None
     freeze_depth_prior: bool | None = None
     freeze_backbone: bool = False
+    features_from: FeaturesFrom | None = None
     sweep_input: SweepInput | None = None
     find_unused_parameters: bool = True
     device: Device = "cpu"
@@ -229,7 +239,7 @@ class TrainConfig:
         still the whole network), with `image_size` and `use_depth_prior` where given (a
         resumed run's checkpoint must hold the same)."""
         init = None if self.init is None else read_checkpoint(self.init).config
-        if init is not None and (self.stage in ("semantic_cue", "queries") or (
+        if init is not None and (self.stage in _PART_STAGES or (
                 self.stage == "all" and (init.mono is not None or init.refiner is not None))):
             mcfg = init
         else:
@@ -238,6 +248,9 @@ class TrainConfig:
             mcfg = dataclasses.replace(mcfg, image_size=tuple(self.image_size))
         if self.use_depth_prior is not None:
             mcfg = dataclasses.replace(mcfg, use_depth_prior=bool(self.use_depth_prior))
+        if self.features_from is not None:
+            mcfg = dataclasses.replace(mcfg, panoptic=dataclasses.replace(
+                mcfg.panoptic, features_from=self.features_from))
         return mcfg
 
     def resolved(self, model: ModelConfig, epoch_steps: Callable[[int], int],
@@ -271,7 +284,7 @@ class TrainConfig:
         freeze = self.freeze_depth_prior
         if freeze is None:
             freeze = {"depth_prior": False, "all": self.init is not None,
-                      "semantic_cue": True, "queries": True}[self.stage]
+                      "semantic_cue": True, "queries": True, "panoptic": True}[self.stage]
         return dataclasses.replace(
             self, image_size=tuple(model.image_size),
             use_depth_prior=bool(model.use_depth_prior), freeze_depth_prior=freeze,
@@ -399,9 +412,10 @@ class FragmentStage(Stage):
         self.model_config: ModelConfig = mcfg
         # Depth / label images only when the model has a depth / semantic cue to supervise.
         # The cue network's cues are trained in its own stage (`eprecon.train.mono`).
-        depth = mcfg.recon.depth_cue and cfg.stage not in ("semantic_cue", "queries") \
+        depth = mcfg.recon.depth_cue and cfg.stage not in _PART_STAGES \
             and not mcfg.mono_depth
-        labels = mcfg.panoptic.semantic_cue and not mcfg.mono_semantics
+        labels = (mcfg.panoptic.semantic_cue and not mcfg.mono_semantics
+                  and mcfg.panoptic.features_from != "voxels")
         self.data = FragmentDataset(cfg.data_dir, "train", mcfg.image_size, cfg.augment,
                                     cfg.seed, cfg.gt_root, load_depth=depth,
                                     load_labels=labels, sweep_input=cfg.sweep_input)
@@ -480,9 +494,10 @@ class FragmentStage(Stage):
             m.panoptic.view_head.requires_grad_(True)
             return [part for part in (m.backbone, m.depth_prior, m.recon, m.depth_head)
                     if part is not None] + mono
-        if cfg.stage == "queries":
+        if cfg.stage in ("queries", "panoptic"):
             m.requires_grad_(False)
-            for p in m.panoptic.query_parameters():
+            for p in (m.panoptic.query_parameters() if cfg.stage == "queries"
+                      else m.panoptic.parameters()):
                 p.requires_grad_(True)
             return [part for part in (m.backbone, m.depth_prior, m.recon, m.depth_head)
                     if part is not None] + mono
@@ -569,7 +584,7 @@ class FragmentStage(Stage):
                 self.state = ReconState()
             sample = sample_to(self.data.load(scene, index, self.epoch), self.device)
             if (sample.view_depth_m is None and self.module.depth_head is not None
-                    and cfg.stage not in ("semantic_cue", "queries")
+                    and cfg.stage not in _PART_STAGES
                     and scene not in self.no_depth_scenes):
                 self.no_depth_scenes.add(scene)
                 log.warning("%s has no depth images: the depth cue's head gets no loss on "

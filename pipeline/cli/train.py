@@ -28,7 +28,8 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
                         help="depth_prior (stage 1), all (stage 2; default), "
                              "semantic_cue (the semantic cue's image head alone, the rest "
                              "of --init frozen), queries (the panoptic head's mask-"
-                             "transformer queries alone, the rest of --init frozen), mono "
+                             "transformer queries alone, the rest of --init frozen), "
+                             "panoptic (the whole panoptic head alone, likewise), mono "
                              "(the cue network alone, on single "
                              "views' depth and label images; the rest of --init kept), or "
                              "refiner (the scene refiner alone, on the scenes --init "
@@ -89,6 +90,9 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
                              "and after the last step)")
     parser.add_argument("--val-max-fragments", default=None,
                         help="validate on at most this many fragments (default: all)")
+    parser.add_argument("--features-from", default=None, metavar="F",
+                        help="fragment stages: what the panoptic head reads, both, voxels "
+                             "or images (the paper's Table V rows; default: the model's)")
     parser.add_argument("--no-depth-prior", action="store_true",
                         help="stage all: start reconstruction from every in-view coarse "
                              "voxel instead of the depth prior's selection")
@@ -113,9 +117,16 @@ def run_train(args: argparse.Namespace) -> int:
         raise UserError(f"--data {data} is not a folder")
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out} exists and is not a folder")
-    if args.stage not in ("depth_prior", "all", "semantic_cue", "queries", "mono", "refiner"):
-        raise UserError(f"--stage must be depth_prior, all, semantic_cue, queries, mono or "
-                        f"refiner, got {args.stage!r}")
+    if args.stage not in ("depth_prior", "all", "semantic_cue", "queries", "panoptic", "mono",
+                          "refiner"):
+        raise UserError(f"--stage must be depth_prior, all, semantic_cue, queries, panoptic, "
+                        f"mono or refiner, got {args.stage!r}")
+    if args.features_from not in (None, "both", "voxels", "images"):
+        raise UserError(f"--features-from must be both, voxels or images, got "
+                        f"{args.features_from!r}")
+    if args.features_from is not None and args.stage in ("mono", "refiner"):
+        raise UserError(f"--features-from is an option of the fragment stages, not "
+                        f"{args.stage}")
     # A stage's own options given to another stage would be ignored without a word.
     for flag, given, stage in (("--scenes-by", bool(args.scenes_by), "refiner"),
                                ("--fresh-refiner", args.fresh_refiner, "refiner"),
@@ -198,7 +209,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: int | None,
                          scenes: int, thresholds: tuple[float, ...]) -> Callable:
-    """Stages depth_prior, all, semantic_cue and queries (`eprecon.train.fragments`)."""
+    """Stages depth_prior, all, semantic_cue, queries and panoptic
+    (`eprecon.train.fragments`)."""
     from eprecon.train.fragments import TrainConfig, train
 
     try:
@@ -206,6 +218,7 @@ def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: 
                              val_max_fragments=max_fragments,
                              sweep_input=_sweep_input(args.sweep_depth),
                              use_depth_prior=False if args.no_depth_prior else None,
+                             features_from=args.features_from,
                              progress=sys.stderr.isatty(), **common)
     except ValueError as err:
         raise UserError(str(err)) from None

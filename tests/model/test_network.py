@@ -216,3 +216,28 @@ def test_fine_occ_threshold_shifts_only_the_fine_logits_in_eval():
         ta, _ = ref(fragment(), ReconState())
         tb, _ = net(fragment(), ReconState())
     torch.testing.assert_close(tb.recon.levels[-1].occ_logits, ta.recon.levels[-1].occ_logits)
+
+
+@pytest.mark.parametrize("mode, cols", [("voxels", 0), ("images", 1)])
+def test_a_head_of_both_features_narrows_to_one_kind(mode, cols):
+    both = get_preset("tiny")
+    torch.manual_seed(0)
+    stored = EPRecon(both).state_dict()
+    cfg = dataclasses.replace(both, panoptic=dataclasses.replace(both.panoptic,
+                                                                 features_from=mode))
+    net = EPRecon(cfg)
+    weights = net.widen_weights(stored, both)
+    # Every parameter of the narrow head is there and nothing else: a strict load.
+    net.load_state_dict(weights, strict=True)
+    gone = "panoptic.image_attn." if mode == "voxels" else "panoptic.voxel_proj."
+    assert any(k.startswith(gone) for k in stored)
+    assert not any(k.startswith(gone) for k in weights)
+    d = both.panoptic.hidden
+    fused = [k for k in stored if k.startswith("panoptic.fuse.") and k.endswith(".weight")]
+    assert fused
+    for k in fused:
+        # The kept kind's columns: the voxel part comes first in the concatenation.
+        assert torch.equal(weights[k], stored[k][:, cols * d:(cols + 1) * d])
+    # The same kind stored as wanted: nothing changes.
+    same = net.widen_weights(net.state_dict(), cfg)
+    assert all(torch.equal(same[k], v) for k, v in net.state_dict().items())

@@ -44,7 +44,7 @@ def test_choices_are_one_line_errors_naming_the_field(make, field, value):
 
 
 def test_the_choices_constants_are_the_literals():
-    assert STAGES == ("depth_prior", "all", "semantic_cue", "queries")
+    assert STAGES == ("depth_prior", "all", "semantic_cue", "queries", "panoptic")
     assert SCHEDULES == ("cosine", "step", "constant")
     for stage in STAGES:
         TrainConfig("d", "o", max_steps=1, stage=stage)
@@ -127,6 +127,7 @@ def test_train_config_resolved_spells_out_every_dependent_none():
     ("depth_prior", "x.safetensors", None, False),
     ("semantic_cue", "s2.safetensors", None, True),
     ("queries", "s2.safetensors", None, True),
+    ("panoptic", "s2.safetensors", None, True),
 ])
 def test_freeze_depth_prior_is_resolved_per_stage(stage, init, given, want):
     cfg = TrainConfig("d", "o", max_steps=1, stage=stage, init=init,

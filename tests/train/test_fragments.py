@@ -179,6 +179,19 @@ def test_two_stages_freeze_the_depth_prior(data, tmp_path):
     assert not any(k.startswith(("panoptic.semantic_head", view_head)) for k in query)
     assert all(torch.equal(sd4[k], sd2[k]) for k in sd2 if k not in query)
     assert not all(torch.equal(sd4[k], sd2[k]) for k in query)
+    # Table V's "panoptic from voxels": the whole panoptic head retrained without the
+    # image features, from stage 2's file; nothing outside the head moves.
+    s5 = train(TrainConfig(str(data), str(tmp_path / "s5"), preset="tiny", stage="panoptic",
+                           features_from="voxels", init=str(s2.final), max_steps=2,
+                           warmup_steps=1, threads=1, progress=False))
+    assert "pan_sem" in s5.last_losses and "semantic_cue" not in s5.last_losses
+    net5, cfg5, _ = load_checkpoint(s5.final)
+    assert cfg5.panoptic.features_from == "voxels" and net5.panoptic.view_head is None
+    sd5 = net5.state_dict()
+    assert not any(k.startswith(("panoptic.image_attn.", view_head)) for k in sd5)
+    assert all(torch.equal(sd5[k], sd2[k]) for k in sd5 if not k.startswith("panoptic."))
+    assert not all(torch.equal(sd5[k], sd2[k]) for k in sd5
+                   if k.startswith("panoptic.semantic_head."))
     # A stage-1 run folder cannot be resumed as stage 2.
     with pytest.raises(CheckpointError, match="stage"):
         train(TrainConfig(str(data), str(tmp_path / "s1"), preset="tiny", stage="all",

@@ -238,6 +238,14 @@ def test_cli_segment_colour_bad_values_are_one_line_errors(data, init, tmp_path,
                      str(init), "--steps", "2", *argv])
         err = capsys.readouterr().err.strip()
         assert code == 2 and "is an option of --stage" in err and "\n" not in err, err
+    for argv, said in ((["--stage", "panoptic", "--features-from", "pixels"],
+                        "--features-from must be both, voxels or images, got 'pixels'"),
+                       (["--stage", "mono", "--features-from", "voxels"],
+                        "--features-from is an option of the fragment stages, not mono")):
+        code = main(["train", "--data", str(data), "--out", str(tmp_path / "y"), "--init",
+                     str(init), "--steps", "2", *argv])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and said in err and "\n" not in err, err
     assert not (tmp_path / "y").exists()
 
 
