@@ -96,6 +96,9 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-depth-prior", action="store_true",
                         help="stage all: start reconstruction from every in-view coarse "
                              "voxel instead of the depth prior's selection")
+    parser.add_argument("--depth-prior", action="store_true",
+                        help="stage all: start reconstruction from the depth prior's "
+                             "selection even where --init's model does not")
     parser.add_argument("--val-scenes", default="2",
                         help="stage all: reconstruct this many whole validation scenes at "
                              "each validation and log their eval metrics (F-score, mIoU, "
@@ -136,9 +139,12 @@ def run_train(args: argparse.Namespace) -> int:
                                 "refiner"),
                                ("--segment-colour", args.segment_colour is not None, "mono"),
                                ("--mono-encoder", args.mono_encoder is not None, "mono"),
-                               ("--sweep-depth", args.sweep_depth is not None, "all")):
+                               ("--sweep-depth", args.sweep_depth is not None, "all"),
+                               ("--depth-prior", args.depth_prior, "all")):
         if given and args.stage != stage:
             raise UserError(f"{flag} is an option of --stage {stage}, not {args.stage}")
+    if args.depth_prior and args.no_depth_prior:
+        raise UserError("give --depth-prior or --no-depth-prior, not both")
     steps = None if args.steps is None else parse_int("steps", args.steps, 1)
     epochs = None if args.epochs is None else parse_int("epochs", args.epochs, 1)
     if steps is None and epochs is None:
@@ -217,7 +223,8 @@ def _train_fragments_job(args: argparse.Namespace, common: dict, max_fragments: 
         config = TrainConfig(preset=args.preset, stage=args.stage, init=args.init,
                              val_max_fragments=max_fragments,
                              sweep_input=_sweep_input(args.sweep_depth),
-                             use_depth_prior=False if args.no_depth_prior else None,
+                             use_depth_prior=(False if args.no_depth_prior else
+                                              True if args.depth_prior else None),
                              features_from=args.features_from,
                              progress=sys.stderr.isatty(), **common)
     except ValueError as err:

@@ -241,7 +241,11 @@ def test_cli_segment_colour_bad_values_are_one_line_errors(data, init, tmp_path,
     for argv, said in ((["--stage", "panoptic", "--features-from", "pixels"],
                         "--features-from must be both, voxels or images, got 'pixels'"),
                        (["--stage", "mono", "--features-from", "voxels"],
-                        "--features-from is an option of the fragment stages, not mono")):
+                        "--features-from is an option of the fragment stages, not mono"),
+                       (["--stage", "all", "--depth-prior", "--no-depth-prior"],
+                        "give --depth-prior or --no-depth-prior, not both"),
+                       (["--stage", "panoptic", "--depth-prior"],
+                        "--depth-prior is an option of --stage all, not panoptic")):
         code = main(["train", "--data", str(data), "--out", str(tmp_path / "y"), "--init",
                      str(init), "--steps", "2", *argv])
         err = capsys.readouterr().err.strip()
