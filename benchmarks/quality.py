@@ -165,9 +165,12 @@ def ablation_variants(net):
     name = "with_depth_prior" if not net.config.use_depth_prior else "no_depth_prior"
     variants[name] = variant(dataclasses.replace(
         net.config, use_depth_prior=not net.config.use_depth_prior))
+    # The variants of the paper's queries run them whatever the network's own setting
+    # (`PanopticConfig.run_queries`).
     if pan.semantic_from == "voxels":
         variants["classes_from_queries"] = variant(dataclasses.replace(
-            net.config, panoptic=dataclasses.replace(pan, semantic_from="queries")))
+            net.config, panoptic=dataclasses.replace(pan, semantic_from="queries",
+                                                     run_queries=True)))
     if pan.semantic_cue and net.panoptic.uses_semantic_cue:
         variants["no_semantic_cue"] = variant(dataclasses.replace(
             net.config, panoptic=dataclasses.replace(pan, semantic_cue=False)))
@@ -182,10 +185,12 @@ def ablation_variants(net):
         variants["no_refiner"] = variant(dataclasses.replace(net.config, refiner=None))
     variants["newest_classes"] = net
     variants["query_instances"] = variant(dataclasses.replace(
-        net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0)))
+        net.config, panoptic=dataclasses.replace(pan, component_min_voxels=0,
+                                                 run_queries=True)))
     if pan.semantic_from == "voxels":
         variants["query_and_fragment_components"] = variant(dataclasses.replace(
-            net.config, panoptic=dataclasses.replace(pan, component_min_voxels=1000)))
+            net.config, panoptic=dataclasses.replace(pan, component_min_voxels=1000,
+                                                     run_queries=True)))
     return variants
 
 

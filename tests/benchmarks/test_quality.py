@@ -88,3 +88,11 @@ def test_the_query_instance_variants_change_only_the_component_setting():
             net.config.panoptic
         sd = v.state_dict()
         assert all(torch.equal(sd[k], t) for k, t in net.state_dict().items())
+
+
+def test_the_query_variants_of_a_network_that_skips_its_queries_run_them():
+    net = _net(run_queries=False)
+    variants = _quality().ablation_variants(net)
+    for name in ("classes_from_queries", "query_instances", "query_and_fragment_components"):
+        assert variants[name].config.panoptic.run_queries, name
+    assert variants["newest_classes"] is net and not net.config.panoptic.run_queries
