@@ -3,25 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import torch
 
 from eprecon.model.network import EPRecon
 from eprecon.model.types import ReconState
+from tests.benchmarks import load_benchmark
 from tests.model.test_mono import _tiny
 from tests.model.test_network import fragment
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "quality.py"
-
 
 def _quality():
-    spec = importlib.util.spec_from_file_location("quality_benchmark", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("quality")
 
 
 def _net(**panoptic) -> EPRecon:

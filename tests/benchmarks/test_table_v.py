@@ -2,20 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "table_v.py"
+from tests.benchmarks import load_benchmark
 
 
 def _table_v():
-    spec = importlib.util.spec_from_file_location("table_v_benchmark", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("table_v")
 
 
 def test_rows_in_the_papers_columns_with_and_without_the_refiner():
