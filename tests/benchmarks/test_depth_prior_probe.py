@@ -3,21 +3,15 @@ known inputs."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "depth_prior_probe.py"
+from tests.benchmarks import load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("depth_prior_probe_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("depth_prior_probe")
 
 
 def test_auc_known_answers():

@@ -3,22 +3,15 @@ hand-made mesh."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
 from pipeline.record.rerun_sink import label_colors
+from tests.benchmarks import load_benchmark
 from tests.benchmarks.test_real_sequence import _floor_and_wall
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "labelled_views.py"
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("labelled_views_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("labelled_views")
 
 
 def test_render_labels_colours_what_it_hits_by_class():

@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
 from eprecon.data.readers import open_sequence
+from tests.benchmarks import load_benchmark
 from tests.pipeline.test_model_stages import make_scene
 
-_SPEC = importlib.util.spec_from_file_location(
-    "long_walk", Path(__file__).resolve().parents[2] / "benchmarks" / "long_walk.py")
-long_walk = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(long_walk)
+long_walk = load_benchmark("long_walk")
 
 
 def test_the_looped_walk_goes_forward_and_back_with_continuous_poses(tmp_path):

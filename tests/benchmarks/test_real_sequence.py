@@ -3,8 +3,6 @@ is measured by running the script, not in tests)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -13,15 +11,11 @@ import pytest
 from eprecon.eval.geometry import sample_surface
 from eprecon.geometry.camera import Intrinsics
 from eprecon.geometry.mesh import Mesh
-
-SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "real_sequence.py"
+from tests.benchmarks import load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("real_sequence_benchmark", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("real_sequence")
 
 
 def _floor_and_wall():
