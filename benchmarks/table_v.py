@@ -1,8 +1,8 @@
 """The paper's Table V (ablations) from trained models: one checkpoint per row, every row
 scored on the same scenes by `benchmarks/quality.py`, printed in the paper's columns.
 
-Each row is NAME=CHECKPOINT; a row is reconstructed twice, with the checkpoint's scene
-refiner and without it (`no_refiner`), since the refiner was trained on the classes of
+Each row is NAME=CHECKPOINT; a row whose model has a scene refiner is reconstructed
+twice, with it and without it (`no_refiner`), since the refiner was trained on the classes of
 the model that reads both kinds of features and may repaint another row's classes. The
 paper's rows are "w/o depth prior", "panoptic from voxels", "panoptic from images" and
 the full model; `eprecon train --stage panoptic --features-from voxels|images` retrains
@@ -29,6 +29,12 @@ COLUMNS = (("Recall", "recall", 3), ("Prec", "precision", 3), ("F-score", "fscor
 
 def _slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_") or "row"
+
+
+def variants_for(config) -> str:
+    """`quality.py --only` for a row's `ModelConfig`: without the scene refiner too,
+    where the model has one."""
+    return "full,no_refiner" if config.refiner is not None else "full"
 
 
 def format_rows(rows: dict[str, dict], protocol: str) -> str:
@@ -75,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import quality
 
+    from eprecon.model.checkpoint import read_checkpoint
+
     summaries: dict[str, dict] = {}
     for name, ckpt in rows.items():
         out = args.out / _slug(name)
@@ -82,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"== row {name}: {ckpt}", flush=True)
             code = quality.main(["--checkpoint", str(ckpt), "--out", str(out),
                                  "--threads", str(args.threads), "--ablations",
-                                 "--only", "full,no_refiner", "--protocols", args.protocols,
+                                 "--only", variants_for(read_checkpoint(ckpt).config),
+                                 "--protocols", args.protocols,
                                  "--scenes", *map(str, args.scenes)])
             if code:
                 return code

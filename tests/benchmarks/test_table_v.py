@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
+from eprecon.model.presets import get_preset
+from eprecon.model.refiner import RefinerConfig
 from tests.benchmarks import load_benchmark
 
 
@@ -31,3 +35,10 @@ def test_bad_rows_are_refused(tmp_path, capsys):
         with pytest.raises(SystemExit) as err:
             main(["--scenes", str(tmp_path), "--row", row])
         assert err.value.code == 2 and said in capsys.readouterr().err
+
+
+def test_rows_without_a_refiner_are_run_once():
+    variants_for = _table_v().variants_for
+    tiny = get_preset("tiny")
+    assert tiny.refiner is None and variants_for(tiny) == "full"
+    assert variants_for(dataclasses.replace(tiny, refiner=RefinerConfig())) == "full,no_refiner"
