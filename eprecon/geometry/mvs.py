@@ -34,6 +34,13 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+# Planes swept at once (`PlaneSweep.add`). Measured 2026-12-24 (AMD EPYC with AVX-512,
+# keyframes of a photometric generated room, 90 x 120, 48 planes, four sources): CPU time
+# per keyframe 84 -> 57 ms at 1 thread, 159 -> 56 ms at 2 (wall time there about equal,
+# 35-40 ms: one pass over the whole volume kept both cores busy waiting on memory);
+# chunks of 4 and 16 planes did about as well.
+_PLANE_CHUNK = 8
+
 
 @dataclass(frozen=True)
 class MvsConfig:
@@ -217,10 +224,17 @@ def _window_sum(x: Tensor, r: int) -> Tensor:
     return out
 
 
-def _box(x: Tensor, r: int) -> Tensor:
+def _window_count(shape: tuple[int, int], r: int, dtype: torch.dtype) -> Tensor:
+    """(1, 1, h, w): how many pixels of the image each clipped window holds."""
+    return _window_sum(torch.ones((1, 1, *shape), dtype=dtype), r)
+
+
+def _box(x: Tensor, r: int, count: Tensor | None = None) -> Tensor:
     """Mean over a (2r+1)^2 window clipped at the borders (avg_pool2d with
-    count_include_pad=False), of (N, C, h, w) float."""
-    count = _window_sum(torch.ones((1, 1, *x.shape[-2:]), dtype=x.dtype), r)
+    count_include_pad=False), of (N, C, h, w) float; `count`: `_window_count` of its
+    size, when the caller has it."""
+    if count is None:
+        count = _window_count(tuple(x.shape[-2:]), r, x.dtype)
     return _window_sum(x, r) / count
 
 
@@ -260,8 +274,9 @@ class PlaneSweep:
         self._rays = pix @ torch.linalg.inv(k_ref.to(dt)).T  # (P, 3), z = 1
         self._world_from_ref = world_from_ref.to(torch.float64)
         r = config.ncc_radius
-        self._mu_a = _box(self._a, r)
-        self._sd_a = (_box(self._a * self._a, r) - self._mu_a * self._mu_a
+        self._count = _window_count((h, w), r, dt)
+        self._mu_a = _box(self._a, r, self._count)
+        self._sd_a = (_box(self._a * self._a, r, self._count) - self._mu_a * self._mu_a
                       ).clamp_min(1e-6).sqrt()
         n = config.num_planes
         self._inv_lo, self._inv_hi = 1.0 / config.max_depth_m, 1.0 / config.min_depth_m
@@ -295,24 +310,31 @@ class PlaneSweep:
         k_s = k_source.to(dt)
         a_i, b_i = self._rays @ rot.T @ k_s.T, k_s @ trans
         sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
-        n, depth = self.config.num_planes, self._depth
-        z = depth * a_i[:, 2] + b_i[2]  # (D, P)
-        zc = z.clamp_min(1e-6)
-        gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
-        gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
-        grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
-        ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
-        b = F.grid_sample(source.to(dt)[None, None].expand(n, 1, h, w), grid,
-                          mode="bilinear", padding_mode="border", align_corners=True)
-        # One box filter over the three window sums ZNCC needs.
-        mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1),
-                                  self.config.ncc_radius).unbind(1)
-        mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
-        sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
-        ncc = (mu_ab - self._mu_a * mu_b) / (self._sd_a * sd_b)
-        c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
-        self._cost_sum += torch.where(ok, c, torch.zeros_like(c))
-        self._seen += ok.to(dt)
+        src = source.to(dt)[None, None]
+        r = self.config.ncc_radius
+        # A few planes at a time (`_PLANE_CHUNK`): every step below is per plane, and a
+        # chunk's tensors stay in cache where the whole volume's (48 planes at 90 x 120,
+        # ~2 MB each) do not; the values are bit for bit those of one pass.
+        for lo in range(0, self.config.num_planes, _PLANE_CHUNK):
+            depth = self._depth[lo:lo + _PLANE_CHUNK]
+            n = depth.shape[0]
+            z = depth * a_i[:, 2] + b_i[2]  # (n, P)
+            zc = z.clamp_min(1e-6)
+            gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
+            gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
+            grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
+            ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
+            b = F.grid_sample(src.expand(n, 1, h, w), grid, mode="bilinear",
+                              padding_mode="border", align_corners=True)
+            # One box filter over the three window sums ZNCC needs.
+            mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1), r,
+                                      self._count).unbind(1)
+            mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
+            sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
+            ncc = (mu_ab - self._mu_a * mu_b) / (self._sd_a * sd_b)
+            c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
+            self._cost_sum[lo:lo + n] += torch.where(ok, c, torch.zeros_like(c))
+            self._seen[lo:lo + n] += ok.to(dt)
         self.sources += 1
 
     def result(self) -> tuple[Tensor, Tensor]:
@@ -330,7 +352,9 @@ class PlaneSweep:
         cost = torch.where(seen > 0, self._cost_sum / seen.clamp_min(1.0),
                            torch.full_like(self._cost_sum, 2.0))
         if config.aggregate_radius > 0:
-            cost = _box(cost[:, None], config.aggregate_radius)[:, 0]
+            count = _window_count(tuple(cost.shape[-2:]), config.aggregate_radius, cost.dtype)
+            cost = torch.cat([_box(cost[lo:lo + _PLANE_CHUNK, None], config.aggregate_radius,
+                                   count)[:, 0] for lo in range(0, n, _PLANE_CHUNK)])
         # The best plane, moved to the vertex of the parabola through it and its two
         # neighbours (planes are equally spaced in inverse depth).
         best_cost, best = cost.min(0)

@@ -157,12 +157,25 @@ class MnasNetFPN(nn.Module):
     def forward(self, images: Tensor) -> list[Tensor]:
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (V, 3, H, W), got {tuple(images.shape)}")
-        x = (images - self.mean) / self.std
+        x = _channels_last((images - self.mean) / self.std)
         x = self.stem(x)
         f4 = self.stages[0](x)
         f8 = self.stages[1](f4)
         f16 = self.stages[2](f8)
-        return _top_down(f4, f8, f16, self.lateral, self.smooth)
+        return _contiguous(_top_down(f4, f8, f16, self.lateral, self.smooth))
+
+
+def _channels_last(x: Tensor) -> Tensor:
+    """The encoders run on channels-last images: oneDNN's depthwise and 1x1 convolutions
+    are faster in that layout. Measured 2026-12-24 (AMD EPYC with AVX-512, 9 images of
+    240 x 320, the shipped MnasNet FPN): 227 -> 100 ms at 2 threads, 234 -> 187 ms at 1;
+    the features differ by rounding only (2e-6 of their magnitude)."""
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+def _contiguous(features: list[Tensor]) -> list[Tensor]:
+    # Back to the usual layout for the consumers (grid sampling, views, reshapes).
+    return [f.contiguous() for f in features]
 
 
 def _fpn_layers(channels: tuple[int, int, int]) -> tuple[nn.ModuleList, nn.ModuleList]:
@@ -200,8 +213,9 @@ class EfficientLiteFPN(nn.Module):
     def forward(self, images: Tensor) -> list[Tensor]:
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (V, 3, H, W), got {tuple(images.shape)}")
-        f4, f8, f16 = self.encoder.features(normalize_imagenet(images), (4, 8, 16))
-        return _top_down(f4, f8, f16, self.lateral, self.smooth)
+        f4, f8, f16 = self.encoder.features(_channels_last(normalize_imagenet(images)),
+                                            (4, 8, 16))
+        return _contiguous(_top_down(f4, f8, f16, self.lateral, self.smooth))
 
 
 def build_backbone(config: BackboneConfig) -> nn.Module:

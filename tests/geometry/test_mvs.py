@@ -205,6 +205,27 @@ def test_sources_pending_until_the_later_side_is_decided():
     assert pick_sources(far, 10, cfg) == [7, 8]
 
 
+def test_planes_swept_in_chunks_equal_one_pass(monkeypatch):
+    # The sweep takes a few planes at a time for speed; the depth and cost must be bit
+    # for bit those of one pass over every plane, chunks of any size, a short last one.
+    import eprecon.geometry.mvs as mvs
+
+    pose_list = [_pose(0.06 * i, yaw_deg=2 * i) for i in (-1, 0, 1)]
+    ref = torch.from_numpy(_render_plane(pose_list[1], 2.0))
+    src = torch.stack([torch.from_numpy(_render_plane(pose_list[i], 2.0)) for i in (0, 2)])
+    k = K.matrix(torch.float32)
+    poses = torch.from_numpy(np.stack(pose_list))
+    got = {}
+    for chunk in (CFG.num_planes, 8, 5):
+        monkeypatch.setattr(mvs, "_PLANE_CHUNK", chunk)
+        got[chunk] = plane_sweep_depth(ref, src, k, k.expand(2, 3, 3), poses[1],
+                                       poses[[0, 2]], CFG)
+    for chunk in (8, 5):
+        assert torch.equal(got[chunk][0], got[CFG.num_planes][0])
+        assert torch.equal(got[chunk][1], got[CFG.num_planes][1])
+    assert (got[8][0] > 0).float().mean() > 0.5
+
+
 def test_plane_sweep_added_over_time_equals_one_call():
     torch.manual_seed(0)
     ref, src = torch.rand(60, 80), torch.rand(3, 60, 80)

@@ -47,6 +47,22 @@ def test_views_are_independent():
         torch.testing.assert_close(a[1:2], b, atol=1e-5, rtol=1e-4)
 
 
+def test_channels_last_encoder_gives_the_usual_layout_and_values(monkeypatch):
+    # The encoder runs channels-last for speed: its features come back contiguous, and
+    # equal the plain layout's up to rounding.
+    import eprecon.model.backbone as backbone
+
+    m = MnasNetFPN().eval()
+    x = torch.rand(2, 3, 48, 64)
+    with torch.no_grad():
+        fast = m(x)
+        monkeypatch.setattr(backbone, "_channels_last", lambda t: t)
+        plain = m(x)
+    for a, b in zip(fast, plain):
+        assert a.is_contiguous()
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
 def test_torchvision_weight_mapping_round_trip():
     src = MnasNetFPN(BackboneConfig(norm="batch"))
     state = {torchvision_name(k): v.clone() for k, v in src.state_dict().items()
