@@ -91,6 +91,13 @@ def main(argv: list[str] | None = None) -> int:
         scenes = scenes[:args.max_scenes]
     if not scenes:
         parser.error("no scenes: give --data or --scenes")
+    # Each scene's prediction is written under its folder's name: two of one name would
+    # overwrite each other's and both be scored on the last one.
+    names = [s.name for s in scenes]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        parser.error(f"scenes of the same folder name {twice}: their predictions would "
+                     f"share one folder under --out; score them in separate runs")
     net = load_model(args.checkpoint)
     variants = {"full": net}
     # Variants that change the scene's settings, not the network.

@@ -344,6 +344,27 @@ def transfer_sparse_voxel_attributes(
     return _like(out, values, vals.dtype)
 
 
+def transfer_looked_up_attributes(
+    vertices_world: np.ndarray | torch.Tensor,
+    grid: VoxelGrid,
+    lookup: Callable[[torch.Tensor], torch.Tensor],
+    ignore: int = 0,
+) -> torch.Tensor:
+    """`transfer_voxel_attributes` over voxels that `lookup` finds: for voxels held in
+    some other structure (a scene's sorted keys), without copying them into a grid.
+
+    Args:
+        vertices_world: (V, 3) float, world metres.
+        grid: the lattice the voxel indices refer to.
+        lookup: (M, 3) int64 voxel indices -> (M,) int64 values, `ignore` for voxels
+            that hold none.
+        ignore: the "no value" marker.
+    Returns:
+        (V,) int64 values.
+    """
+    return _transfer(vertices_world, grid, lookup, ignore, torch.device("cpu"))
+
+
 def _transfer(vertices_world: np.ndarray | torch.Tensor, grid: VoxelGrid,
               lookup: Callable[[torch.Tensor], torch.Tensor], ignore: int,
               device: torch.device) -> torch.Tensor:

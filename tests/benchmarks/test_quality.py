@@ -89,3 +89,19 @@ def test_the_query_variants_of_a_network_that_skips_its_queries_run_them():
     for name in ("classes_from_queries", "query_instances", "query_and_fragment_components"):
         assert variants[name].config.panoptic.run_queries, name
     assert variants["newest_classes"] is net and not net.config.panoptic.run_queries
+
+
+def test_two_scenes_of_one_folder_name_are_refused(tmp_path, capsys):
+    # Their predictions would share one folder under --out and both be scored on the last.
+    a, b = tmp_path / "a" / "scene0000_00", tmp_path / "b" / "scene0000_00"
+    for d in (a, b):
+        d.mkdir(parents=True)
+    try:
+        _quality().main(["--scenes", str(a), str(b), "--out", str(tmp_path / "out")])
+    except SystemExit as err:
+        assert err.code == 2
+    else:
+        raise AssertionError("two scenes of one name were accepted")
+    err = capsys.readouterr().err
+    assert "same folder name ['scene0000_00']" in err
+    assert not (tmp_path / "out").exists()

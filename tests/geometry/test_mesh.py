@@ -9,6 +9,7 @@ import torch
 from eprecon.geometry.mesh import (
     Mesh,
     extract_mesh,
+    transfer_looked_up_attributes,
     transfer_sparse_voxel_attributes,
     transfer_voxel_attributes,
     vertex_normals,
@@ -289,6 +290,14 @@ def test_sparse_equals_dense():
     empty = transfer_sparse_voxel_attributes(verts[:3], grid, np.zeros((0, 3), np.int64),
                                              np.zeros(0, np.int32))
     assert empty.tolist() == [0, 0, 0] and empty.dtype == np.int32
+    # The same rule over voxels that a lookup function finds.
+    table = {tuple(c): int(v) for c, v in zip(coords.tolist(), values.tolist())}
+
+    def lookup(ijk):
+        return torch.tensor([table.get(tuple(c), 0) for c in ijk.tolist()], dtype=torch.int64)
+
+    looked = transfer_looked_up_attributes(verts, grid, lookup)
+    assert looked.dtype == torch.int64 and looked.tolist() == want.tolist()
 
 
 @pytest.mark.parametrize("call, match", [
