@@ -27,7 +27,7 @@ whole-scene transfer gives.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -233,7 +233,7 @@ def _with_attributes(state: SceneState, meshes: list[Mesh | None]) -> list[Mesh 
     vertices = torch.from_numpy(np.concatenate([m.vertices for m in kept]))
     keys = state.keys
 
-    def lookup_in(values: Tensor, ignore: int):
+    def lookup_in(values: Tensor, ignore: int) -> Callable[[Tensor], Tensor]:
         def lookup(ijk: Tensor) -> Tensor:
             q = encode_coords(ijk)
             pos = torch.searchsorted(keys, q).clamp_(max=keys.shape[0] - 1)
