@@ -15,8 +15,8 @@ whose TSDF is ~0 puts several edges' vertices on its centre; welding merges them
 the faces that degenerate). `weld=False` keeps the seam duplicates (cheaper, the same
 triangles, but the blocks are not connected as a graph).
 
-Vertex labels and instances come from the scene's voxels by `transfer_sparse_voxel_attributes`
-on the global lattice: a vertex takes its nearest voxel's values. For labels 0 (unlabelled)
+Vertex labels and instances come from the scene's voxels by `transfer_sparse_voxel_attributes`'
+rule on the global lattice: a vertex takes its nearest voxel's values. For labels 0 (unlabelled)
 defers to the neighbours' majority; for instances 0 is a value like any other (stuff and
 unlabelled voxels have instance 0), else every floor vertex next to a chair would join the
 chair. A block reads the labels of [b * B - 1, (b + 1) * B + 1] (the 8-voxel
@@ -39,7 +39,6 @@ from eprecon.geometry.mesh import (
     Mesh,
     extract_mesh,
     transfer_looked_up_attributes,
-    transfer_sparse_voxel_attributes,
     vertex_normals,
 )
 from eprecon.geometry.sparse import decode_keys, encode_coords
@@ -177,11 +176,8 @@ def extract_scene_mesh(state: SceneState, max_dense_voxels: int = 1 << 27) -> Me
     mesh = extract_mesh(tsdf, seen, grid)
     if mesh.is_empty:
         return Mesh.empty()
-    lattice = cfg.lattice()
-    labels = transfer_sparse_voxel_attributes(mesh.vertices, lattice, c, state.semantic)
-    instances = transfer_sparse_voxel_attributes(mesh.vertices, lattice, c, state.instance,
-                                                 ignore=-1)
-    return mesh.replace(labels=labels.numpy(), instances=instances.numpy())
+    labels, instances = _vertex_attributes(state, torch.from_numpy(mesh.vertices))
+    return mesh.replace(labels=labels, instances=instances)
 
 
 # -- internals ------------------------------------------------------------------------------
@@ -217,20 +213,10 @@ def _extract_blocks(state: SceneState, blocks: Tensor) -> list[Mesh | None]:
     return _with_attributes(state, out)
 
 
-def _with_attributes(state: SceneState, meshes: list[Mesh | None]) -> list[Mesh | None]:
-    """The block meshes with each vertex's class and instance from the scene's voxels
-    (`transfer_sparse_voxel_attributes`' rule), for all blocks in one pass.
-
-    Every voxel the rule reads for a vertex of a block (the nearest and the 8 around it)
-    lies in the block's voxels and the one-voxel border around them, so looking them up
-    in the whole scene gives what a lookup in that window gives; one pass over every
-    vertex costs a fraction of one per block (measured 2026-12-24, AMD EPYC, 2 threads:
-    ~80 blocks a fragment, 63 ms of the mesh update in two calls per block).
-    """
-    kept = [m for m in meshes if m is not None]
-    if not kept:
-        return meshes
-    vertices = torch.from_numpy(np.concatenate([m.vertices for m in kept]))
+def _vertex_attributes(state: SceneState, vertices: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The class and instance of each of the (V, 3) float vertices (world metres) from the
+    scene's voxels, by `transfer_sparse_voxel_attributes`' rule, looked up in the scene's
+    sorted keys: (V,) labels and (V,) instances in the scene's dtypes."""
     keys = state.keys
 
     def lookup_in(values: Tensor, ignore: int) -> Callable[[Tensor], Tensor]:
@@ -242,11 +228,28 @@ def _with_attributes(state: SceneState, meshes: list[Mesh | None]) -> list[Mesh 
         return lookup
 
     lattice = state.config.lattice()
-    labels = transfer_looked_up_attributes(vertices, lattice, lookup_in(state.semantic, 0),
-                                           0).to(state.semantic.dtype).numpy()
+    labels = transfer_looked_up_attributes(vertices, lattice, lookup_in(state.semantic, 0), 0)
     instances = transfer_looked_up_attributes(vertices, lattice,
-                                              lookup_in(state.instance, -1), -1
-                                              ).to(state.instance.dtype).numpy()
+                                              lookup_in(state.instance, -1), -1)
+    return (labels.to(state.semantic.dtype).numpy(),
+            instances.to(state.instance.dtype).numpy())
+
+
+def _with_attributes(state: SceneState, meshes: list[Mesh | None]) -> list[Mesh | None]:
+    """The block meshes with each vertex's class and instance (`_vertex_attributes`), for
+    all blocks in one pass.
+
+    Every voxel the rule reads for a vertex of a block (the nearest and the 8 around it)
+    lies in the block's voxels and the one-voxel border around them, so looking them up
+    in the whole scene gives what a lookup in that window gives; one pass over every
+    vertex costs a fraction of one per block (measured 2026-12-24, AMD EPYC, 2 threads:
+    ~80 blocks a fragment, 63 ms of the mesh update in two calls per block).
+    """
+    kept = [m for m in meshes if m is not None]
+    if not kept:
+        return meshes
+    labels, instances = _vertex_attributes(
+        state, torch.from_numpy(np.concatenate([m.vertices for m in kept])))
     out: list[Mesh | None] = []
     start = 0
     for m in meshes:

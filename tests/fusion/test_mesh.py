@@ -19,7 +19,7 @@ from eprecon.fusion import (
     scene_mesh,
     update_mesh,
 )
-from eprecon.geometry.mesh import Mesh
+from eprecon.geometry.mesh import Mesh, transfer_sparse_voxel_attributes
 from eprecon.geometry.sparse import encode_coords
 from tests.fusion import (
     CHAIR,
@@ -90,6 +90,14 @@ def test_incremental_mesh_equals_full_extraction():
     assert_same_mesh(scene_mesh(fresh), m)
     # The block-wise fallback of the full extraction agrees.
     assert_same_mesh(extract_scene_mesh(s, max_dense_voxels=1000), m)
+    # The vertices' classes and instances follow the sparse transfer over the scene's voxels.
+    full = extract_scene_mesh(s)
+    lattice, coords = s.config.lattice(), s.coords()
+    want_labels = transfer_sparse_voxel_attributes(full.vertices, lattice, coords, s.semantic)
+    want_instances = transfer_sparse_voxel_attributes(full.vertices, lattice, coords,
+                                                      s.instance, ignore=-1)
+    assert np.array_equal(full.labels, want_labels.numpy())
+    assert np.array_equal(full.instances, want_instances.numpy())
 
 
 def test_unwelded_blocks_duplicate_seam_vertices_only():
