@@ -11,10 +11,11 @@ checks the run's stop flag, so nothing waits forever. Sync mode (`--sync`) runs 
 stages in the same order in the calling thread, depth first; its outputs are identical,
 which makes it the mode for tests and debugging.
 
-Gates: stages that share a `gate` (a lock, the `Stage.gate` attribute) take turns in
-threaded mode: a stage takes the gate after its input arrived and releases it before it
-sends its outputs on (the wait counts as input wait). The model stages share one, so that
-two of them never halve each other. Threads: a stage's `threads` sets torch's intra-op
+Gates: stages that share a `gate` (a `StageGate`, the `Stage.gate` attribute) take turns
+in threaded mode: a stage takes the gate after its input arrived and releases it before it
+sends its outputs on (the wait counts as input wait); of the stages waiting, the one
+furthest down the graph goes first. The model stages share one, so that two of them never
+halve each other. Threads: a stage's `threads` sets torch's intra-op
 threads of its thread in threaded mode (sync mode keeps the caller's), so that stages
 that compute at once can split the cores instead of each spinning a team on all of them.
 
@@ -68,7 +69,7 @@ class Stage:
     # for compute-bound stages that each use every core (the model stages), where running
     # two at once only makes both slower (thread oversubscription). The wait for the gate
     # counts as input wait, not process time. None: no gate.
-    gate: threading.Lock | None = None
+    gate: StageGate | None = None
     # Torch intra-op threads of this stage's thread in threaded mode (None: the process's
     # setting). Stage threads that compute at once share the cores: with one OpenMP team
     # of every core per thread, the teams' spinning workers take turns on the cores and
@@ -85,6 +86,78 @@ class Stage:
 
     def close(self) -> None:
         """Release resources; called once per run, also after a failure."""
+
+
+class StageGate:
+    """A lock that stages take turns on, the stage furthest down the graph first.
+
+    With a plain lock whichever waiter happens to win runs next. On a saturated lane (the
+    model stages and the fusion on one gate) the first stage wins often enough to run a
+    queue's worth of fragments ahead: every queue between the gated stages fills with
+    fragments' tensors (a looped walk, 2026-12-25: all six queues at their bound of 4,
+    glibc's bytes in use at the end of a fragment rising 460 -> 680 MB over 10 minutes),
+    and a fragment's scene update lands a dozen fragments after its keyframes. Downstream
+    first, the lane finishes fragment k before it starts fragment k + 1: the same work,
+    one fragment in flight, each update as early as the lane allows.
+
+    A stage that hands its outputs to the next gated stage says so when it releases
+    (`release(expect=...)`): the next stage's thread has yet to wake and ask, and until it
+    does, its claim keeps the stage upstream from taking the gate back first.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._held = False
+        # Priorities of the threads waiting now (one entry per waiting thread).
+        self._waiting: list[int] = []
+        # Announced acquisitions not yet made, per priority.
+        self._claims: dict[int, int] = {}
+
+    def _first(self) -> int:
+        return max([*self._waiting, *(p for p, n in self._claims.items() if n > 0)])
+
+    def acquire(self, priority: int = 0, timeout: float | None = None,
+                cancelled: Callable[[], bool] | None = None) -> bool:
+        """Wait until the gate is free and no waiter or claim of a higher `priority`
+        is pending, then take it. Returns False (without the gate) after `timeout`
+        seconds (None: no limit) or as soon as `cancelled()` is true (polled every
+        50 ms)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            if self._claims.get(priority, 0) > 0:
+                self._claims[priority] -= 1   # the acquisition announced for this stage
+            self._waiting.append(priority)
+            try:
+                while self._held or priority < self._first():
+                    if cancelled is not None and cancelled():
+                        return False
+                    left = _POLL_S if deadline is None else min(_POLL_S,
+                                                                deadline - time.monotonic())
+                    if left <= 0:
+                        return False
+                    self._cond.wait(left)
+                self._held = True
+                return True
+            finally:
+                self._waiting.remove(priority)
+                # A waiter that leaves may unblock one of lower priority.
+                self._cond.notify_all()
+
+    def release(self, expect: int | None = None, count: int = 1) -> None:
+        """Free the gate; `expect`: the priority of a stage that will ask for it `count`
+        more times (the gated stage the outputs go to), served before any lower."""
+        with self._cond:
+            if not self._held:
+                raise RuntimeError("release of a StageGate that is not held")
+            self._held = False
+            if expect is not None and count > 0:
+                self._claims[expect] = self._claims.get(expect, 0) + int(count)
+            self._cond.notify_all()
+
+    @property
+    def locked(self) -> bool:
+        with self._cond:
+            return self._held
 
 
 class Source(Stage):
@@ -435,7 +508,8 @@ class Graph:
             result = stage.process(msg)
             seconds = time.perf_counter() - t0
         else:
-            wait_ms += self._acquire(state, gate)
+            wait_ms += self._acquire(state, gate, priority=i)
+            result = None
             try:
                 t0 = time.perf_counter()
                 # Materialised under the gate: a generator would otherwise compute outside
@@ -445,16 +519,18 @@ class Graph:
                 result = list(result) if result is not None else None
                 seconds = time.perf_counter() - t0
             finally:
-                gate.release()
+                nxt = i + 1 if i + 1 < len(self.stages) and \
+                    self.stages[i + 1].gate is gate else None
+                gate.release(expect=nxt, count=len(result) if isinstance(result, list) else 0)
         seconds += self._drive(state, i, result, send)
         self._after_process(state, i, msg, seconds, wait_ms)
 
-    def _acquire(self, state: _RunState, gate: threading.Lock) -> float:
-        """Take `gate`, polling the stop flag; returns the ms waited."""
+    def _acquire(self, state: _RunState, gate: StageGate, priority: int) -> float:
+        """Take `gate` (stage `priority` = its index: downstream first), polling the stop
+        flag; returns the ms waited."""
         t0 = time.perf_counter()
-        while not gate.acquire(timeout=_POLL_S):
-            if state.stop.is_set():
-                raise _Stopped
+        if not gate.acquire(priority, cancelled=state.stop.is_set):
+            raise _Stopped
         return (time.perf_counter() - t0) * 1000.0
 
     def _produce(self, state: _RunState, source_iter: Iterator[Any]) -> tuple[Any, bool]:

@@ -39,7 +39,6 @@ import os
 import secrets
 import shutil
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -55,7 +54,7 @@ from eprecon.geometry.mvs import MvsConfig
 from eprecon.machine import cpu_kernels
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
-from pipeline.graph import Graph, StageError, Timings
+from pipeline.graph import Graph, StageError, StageGate, Timings
 from pipeline.memory import limit_heap_arenas, peak_rss_mb
 from pipeline.observer import FragmentProgress, RunObserver
 from pipeline.outlock import FolderBusy, OutputLock
@@ -429,7 +428,7 @@ def _run(config: RunConfig) -> RunSummary:
             capture.focal_scale = focal.estimate.scale
     # Threaded, two lanes compute at once: the model stages and the fusion, taking turns
     # on one gate, and the plane sweeps in the keyframe stage's thread (`_lane_threads`).
-    gate = None if config.overlap_model else threading.Lock()
+    gate = None if config.overlap_model else StageGate()
     # The FBV floor and the scene's floor rule need +z up.
     z_up = bool(getattr(pose, "z_up", False))
     keyframes = KeyframeStage(max_depth_m=mc.max_depth_m, voxel_size_m=mc.voxel_size_m,

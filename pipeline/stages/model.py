@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,7 +65,7 @@ from eprecon.model.types import (
     SparseState,
     lattice_offset,
 )
-from pipeline.graph import Stage
+from pipeline.graph import Stage, StageGate
 from pipeline.messages import DepthPriorMsg, KeyframeWindowMsg, PanopticMsg, VolumeMsg
 from pipeline.record.tee import Recorder
 
@@ -364,7 +363,7 @@ class _ModelStage(Stage):
 
     def __init__(self, net: EPRecon, *, bf16: bool = False,
                  recorder: Recorder | None = None,
-                 gate: threading.Lock | None = None) -> None:
+                 gate: StageGate | None = None) -> None:
         _check_eval(net)
         self.gate = gate
         self.net = net
@@ -439,7 +438,7 @@ class ReconStage(_ModelStage):
 
     def __init__(self, net: EPRecon, *, bf16: bool = False,
                  recorder: Recorder | None = None,
-                 gate: threading.Lock | None = None) -> None:
+                 gate: StageGate | None = None) -> None:
         super().__init__(net, bf16=bf16, recorder=recorder, gate=gate)
         self.state = ReconState()
 
@@ -532,7 +531,7 @@ class PanopticStage(_ModelStage):
 
 
 def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None = None,
-                 serialize: bool = True, gate: threading.Lock | None = None) -> list[Stage]:
+                 serialize: bool = True, gate: StageGate | None = None) -> list[Stage]:
     """The three model stages over one network, in dataflow order.
 
     serialize: the three share one gate, so that in threaded mode only one of them
@@ -544,7 +543,7 @@ def model_stages(net: EPRecon, *, bf16: bool = False, recorder: Recorder | None 
     gate: the gate to share (with serialize), e.g. also held by the fusion stage, which
         is as compute-bound; None: a new one.
     """
-    gate = (gate or threading.Lock()) if serialize else None
+    gate = (gate or StageGate()) if serialize else None
     return [DepthPriorStage(net, bf16=bf16, recorder=recorder, gate=gate),
             ReconStage(net, bf16=bf16, recorder=recorder, gate=gate),
             PanopticStage(net, bf16=bf16, recorder=recorder, gate=gate)]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.graph import Graph, Source, Stage, StageError
+from pipeline.graph import Graph, Source, Stage, StageError, StageGate
 from pipeline.messages import EndOfStream
 
 REPO = Path(__file__).resolve().parents[2]
@@ -437,7 +437,7 @@ class Busy(Stage):
     """Sleeps in `process` and records how many gated stages were busy at once."""
 
     def __init__(self, name: str, active: list[int], peak: list[int],
-                 lock: threading.Lock, gate: threading.Lock | None,
+                 lock: threading.Lock, gate: StageGate | None,
                  lazy: bool = False) -> None:
         self.name = name
         self.active, self.peak, self.lock = active, peak, lock
@@ -467,7 +467,7 @@ def test_stages_sharing_a_gate_never_process_at_once(lazy):
         assert [m.value for m in result.outputs] == list(range(20))
         return peak[0], result
 
-    peak, result = run(threading.Lock())
+    peak, result = run(StageGate())
     assert peak == 1
     # The time spent waiting for the gate is input wait, not process time.
     assert all(ms < 1000 for ms in result.timings["s1"].process_ms)
@@ -510,7 +510,7 @@ def test_a_stage_runs_with_its_own_torch_threads_in_threaded_mode():
 
 
 def test_a_stop_while_waiting_for_a_gate_does_not_hang():
-    gate = threading.Lock()
+    gate = StageGate()
     gate.acquire()  # held forever: the gated stage can never start
     active, peak, lock = [0], [0], threading.Lock()
     stages = [Boom(at=3), Busy("gated", active, peak, lock, gate)]
@@ -519,3 +519,80 @@ def test_a_stop_while_waiting_for_a_gate_does_not_hang():
         Graph([Counter(10), *stages], queue_size=2).run()
     assert time.monotonic() - t0 < 5.0
     assert peak[0] == 0
+
+
+def _wait_until(cond, timeout_s: float = 5.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        assert time.monotonic() - t0 < timeout_s, "timed out"
+        time.sleep(0.001)
+
+
+def test_a_stage_gate_serves_the_highest_priority_waiting_first():
+    gate = StageGate()
+    assert gate.acquire(0)
+    order: list[int] = []
+    started: list[int] = []
+
+    def worker(p: int) -> None:
+        started.append(p)
+        assert gate.acquire(p, timeout=10.0)
+        order.append(p)
+        gate.release()
+
+    threads = []
+    for p in (1, 3, 2):   # the lowest asks first
+        th = threading.Thread(target=worker, args=(p,))
+        th.start()
+        threads.append(th)
+        _wait_until(lambda n=len(threads): len(started) == n)
+    _wait_until(lambda: len(gate._waiting) == 3)
+    gate.release()
+    for th in threads:
+        th.join(5.0)
+    assert order == [3, 2, 1]
+    assert not gate.locked
+
+
+def test_a_stage_gate_times_out_is_cancelled_and_refuses_a_stray_release():
+    gate = StageGate()
+    with pytest.raises(RuntimeError, match="not held"):
+        gate.release()
+    assert gate.acquire(0, timeout=0.1)
+    t0 = time.monotonic()
+    assert not gate.acquire(1, timeout=0.1)
+    assert 0.05 < time.monotonic() - t0 < 2.0
+    assert not gate.acquire(1, cancelled=lambda: True)
+    gate.release()
+    # A claim announced for priority 2 keeps priority 1 out until 2 has taken its turn.
+    assert gate.acquire(0)
+    gate.release(expect=2)
+    assert not gate.acquire(1, timeout=0.1)
+    assert gate.acquire(2, timeout=0.1)
+    gate.release()
+    assert gate.acquire(1, timeout=0.1)
+    gate.release()
+
+
+class Ordered(Stage):
+    """Sleeps in `process`; appends (stage, message index) to a shared log."""
+
+    def __init__(self, name: str, gate: StageGate, log: list) -> None:
+        self.name, self.gate, self.log = name, gate, log
+
+    def process(self, msg):
+        self.log.append((self.name, msg.index))
+        time.sleep(0.005)
+        return [msg]
+
+
+def test_a_saturated_gated_lane_finishes_each_message_before_the_next():
+    # The source is far faster than the lane: with a plain lock the first gated stage
+    # would run ahead and fill the queues between the gated stages.
+    gate, log = StageGate(), []
+    stages = [Ordered(f"g{k}", gate, log) for k in range(3)]
+    result = Graph([Counter(12), *stages, Collect()], queue_size=4).run()
+    assert [m.value for m in result.outputs] == list(range(12))
+    assert log == [(f"g{k}", i) for i in range(12) for k in range(3)]
+    # One message between two gated stages, and at the end the sentinel behind it.
+    assert result.queue_high_water["g1"] <= 2 and result.queue_high_water["g2"] <= 2
