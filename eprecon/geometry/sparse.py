@@ -19,6 +19,7 @@ in a `CoordinateCache` shared by all tensors with those coordinates, see
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -148,6 +149,7 @@ class KernelMap:
         self._neighbors = neighbors
         self._pairs = None if pairs is None else tuple(pairs)
         self._transposed: KernelMap | None = None
+        self._transpose_of: weakref.ref[KernelMap] | None = None
         self._padded: Tensor | None = None
 
     @property
@@ -195,6 +197,10 @@ class KernelMap:
 
     def transpose(self) -> KernelMap:
         """The same contributions with inputs and outputs swapped (cached)."""
+        if self._transposed is None and self._transpose_of is not None:
+            original = self._transpose_of()
+            if original is not None:
+                return original
         if self._transposed is None:
             t = KernelMap(
                 self.num_out,
@@ -202,7 +208,11 @@ class KernelMap:
                 self.kernel_volume,
                 pairs=[(o, i) for i, o in self.pairs],
             )
-            t._transposed = self
+            # Weak back to this map: two maps holding each other would be a reference
+            # cycle, freed only by Python's cycle collector, which runs rarely once a
+            # process holds many objects; a fragment's maps (~20 MB) then pile up by
+            # hundreds of MB between its runs.
+            t._transpose_of = weakref.ref(self)
             self._transposed = t
         return self._transposed
 
@@ -217,7 +227,6 @@ class CoordinateCache:
     Attributes:
         coords: (N, 3) int64, unique voxel indices.
         stride: how many finest-level voxels one voxel spans per axis.
-        parent: the finer coordinate set this one was down-sampled from, or None.
         num_builds: how many kernel maps (of any kind) were computed on this object; for
             tests and profiling.
         maps: the cached maps, keyed by a tuple naming the op and its parameters.
@@ -228,7 +237,6 @@ class CoordinateCache:
         coords: Tensor,
         stride: int = 1,
         *,
-        parent: CoordinateCache | None = None,
         _sorted_keys: Tensor | None = None,
     ) -> None:
         if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
@@ -253,7 +261,6 @@ class CoordinateCache:
             perm = torch.arange(coords.shape[0], device=coords.device)
         self.coords = coords
         self.stride = stride
-        self.parent = parent
         self.num_builds = 0
         self.maps: dict[tuple[Any, ...], Any] = {}
         self._sorted_keys = sorted_keys

@@ -1,5 +1,8 @@
 from __future__ import annotations
 
+import gc
+import weakref
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -263,6 +266,17 @@ def test_kernel_map_forms_agree_and_transpose() -> None:
     assert torch.equal(km2.neighbors, nbr) and km2.num_pairs == 4
     t = km.transpose()
     assert t.transpose() is km and km.transpose() is t
+    # No reference cycle: held alone, the transposed map lets the original go at once.
+    gc.disable()
+    try:
+        alone = KernelMap(3, 3, 2, neighbors=nbr)
+        t = alone.transpose()
+        gone = weakref.ref(alone)
+        del alone
+        assert gone() is None
+        assert t.transpose().num_pairs == 4   # rebuilt
+    finally:
+        gc.enable()
     assert [p[0].tolist() for p in t.pairs] == [[0, 2], [1, 2]]
     with pytest.raises(ValueError, match="exactly one"):
         KernelMap(1, 1, 1)

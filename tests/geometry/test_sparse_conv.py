@@ -125,12 +125,12 @@ def test_submanifold_map_rejects_even_kernel() -> None:
         submanifold_kernel_map(x.coords, 3)  # type: ignore[arg-type]
 
 
-def test_downsample_map_coords_and_parent() -> None:
+def test_downsample_map_coords() -> None:
     x = random_sparse((7, 6, 5), 1, 0.5, origin=(-5, -2, 3), stride=2)
     coarse, km = downsample_kernel_map(x, 2, 2)
     expect = torch.unique(torch.div(x.coords, 2, rounding_mode="floor"), dim=0)
     assert torch.equal(coarse.coords, expect)
-    assert coarse.stride == 4 and coarse.parent is x.cache
+    assert coarse.stride == 4
     assert km.num_in == x.num_voxels and km.num_out == len(coarse)
     assert km.num_pairs == x.num_voxels  # kernel 2, stride 2: every input used exactly once
     coarse3, km3 = downsample_kernel_map(x, 3, 2)

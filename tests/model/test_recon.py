@@ -1,3 +1,4 @@
+import gc
 import math
 
 import pytest
@@ -125,6 +126,28 @@ def test_teacher_forcing_adds_children_of_gt_occupied():
     force_occupancy(m2, -10.0)
     out, _ = m2(fragment(), features(), INIT, ReconState(), tg)
     assert out.levels[1].coords.shape[0] == 0
+
+
+def test_a_fragment_leaves_no_reference_cycles():
+    # Cyclic garbage waits for Python's cycle collector, which runs rarely in a process
+    # holding many objects: a fragment's kernel maps would pile up by hundreds of MB.
+    m = model().eval()
+    inp, feats = fragment(), features()
+    gc.collect()
+    gc.disable()
+    gc.set_debug(gc.DEBUG_SAVEALL)
+    try:
+        with torch.no_grad():
+            for _ in range(2):
+                out, state = m(inp, feats, INIT, ReconState())
+                del out, state
+        gc.collect()
+        left = [type(o).__name__ for o in gc.garbage]
+    finally:
+        gc.set_debug(0)
+        gc.garbage.clear()
+        gc.enable()
+    assert left == []
 
 
 def test_state_threading():

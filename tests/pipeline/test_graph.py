@@ -9,6 +9,7 @@ import textwrap
 import threading
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -521,6 +522,10 @@ def test_a_stop_while_waiting_for_a_gate_does_not_hang():
     assert peak[0] == 0
 
 
+def _has_length(items: list, n: int) -> bool:
+    return len(items) == n
+
+
 def _wait_until(cond, timeout_s: float = 5.0) -> None:
     t0 = time.monotonic()
     while not cond():
@@ -545,7 +550,7 @@ def test_a_stage_gate_serves_the_highest_priority_waiting_first():
         th = threading.Thread(target=worker, args=(p,))
         th.start()
         threads.append(th)
-        _wait_until(lambda n=len(threads): len(started) == n)
+        _wait_until(partial(_has_length, started, len(threads)))
     _wait_until(lambda: len(gate._waiting) == 3)
     gate.release()
     for th in threads:

@@ -120,7 +120,7 @@ def downsample_kernel_map(
 
     Returns:
         `(coarse, kmap)`: the coordinate set `unique(floor(coords / s))` at stride `S * s`
-        (its `parent` is the input's), and a KernelMap from the N input to the coarse voxels:
+        and a KernelMap from the N input to the coarse voxels:
         output `o` reads input `s * o + t - (k - 1) // 2` through weight `t`.
     """
     cache = _as_cache(x)
@@ -135,7 +135,7 @@ def _build_down_map(
 ) -> tuple[CoordinateCache, KernelMap]:
     keys = torch.unique(encode_coords(torch.div(cache.coords, stride, rounding_mode="floor")))
     coarse = CoordinateCache(
-        decode_keys(keys), cache.stride * stride, parent=cache, _sorted_keys=keys
+        decode_keys(keys), cache.stride * stride, _sorted_keys=keys
     )
     nbr = _strided_neighbors(coarse.coords, cache, kernel_size, stride, down=True)
     return coarse, KernelMap(len(cache), len(coarse), kernel_size**3, neighbors=nbr)
