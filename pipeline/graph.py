@@ -75,6 +75,10 @@ class Stage:
     # of every core per thread, the teams' spinning workers take turns on the cores and
     # each parallel op waits for its descheduled workers.
     threads: int | None = None
+    # Capacity of this stage's input queue in threaded mode (None: the graph's
+    # `queue_size`). A compute-bound stage gains nothing from inputs waiting beyond the
+    # next one; each waiting input adds its memory and a stage's time to the latency.
+    input_queue_size: int | None = None
 
     def process(self, msg: Any) -> Iterable[Any] | None:
         """Handle one input message; returns the messages for the next stage."""
@@ -320,7 +324,8 @@ class _Failure(Exception):
 class _RunState:
     """Everything one run shares between its threads (explicit, per run)."""
 
-    def __init__(self, names: Sequence[str], queue_size: int, threaded: bool) -> None:
+    def __init__(self, names: Sequence[str], queue_sizes: Sequence[int], threaded: bool
+                 ) -> None:
         self.threaded = threaded
         self.stop = threading.Event()
         self.drain = threading.Event()
@@ -332,8 +337,7 @@ class _RunState:
         self.outputs: list[Any] = []
         self.timings = Timings(names)
         # queues[i] feeds stage i + 1.
-        self.queues = [queue.Queue(maxsize=queue_size) for _ in names[1:]] if threaded \
-            else []
+        self.queues = [queue.Queue(maxsize=n) for n in queue_sizes] if threaded else []
         self.high_water = [0 for _ in names[1:]]
 
     def fail(self, stage: str, position: tuple[str, int] | None, exc: BaseException
@@ -365,7 +369,8 @@ class Graph:
 
     Args:
         stages: the source first, then the stages in order; names must be unique.
-        queue_size: capacity of each queue between two stages (>= 1).
+        queue_size: capacity of each queue between two stages (>= 1), unless the stage
+            after it sets its own `input_queue_size`.
         observer: told about outputs, timings and finished fragments (the recorder).
         keep_outputs: collect the last stage's outputs in `RunResult.outputs`; turn off
             for long runs whose last stage is not a sink.
@@ -390,6 +395,10 @@ class Graph:
         bad = [s.name for s in stages if s.threads is not None and int(s.threads) < 1]
         if bad:
             raise ValueError(f"stage threads must be None or >= 1, not for {bad}")
+        bad = [s.name for s in stages
+               if s.input_queue_size is not None and int(s.input_queue_size) < 1]
+        if bad:
+            raise ValueError(f"stage input_queue_size must be None or >= 1, not for {bad}")
         self.stages = stages
         self.queue_size = int(queue_size)
         self.observer = observer
@@ -432,7 +441,9 @@ class Graph:
             KeyboardInterrupt: a second Ctrl-C.
         """
         names = [s.name for s in self.stages]
-        state = _RunState(names, self.queue_size, threaded=not sync)
+        sizes = [self.queue_size if s.input_queue_size is None else int(s.input_queue_size)
+                 for s in self.stages[1:]]
+        state = _RunState(names, sizes, threaded=not sync)
         self._state = state
         previous = None
         install = handle_sigint and threading.current_thread() is threading.main_thread()

@@ -463,6 +463,11 @@ def _run(config: RunConfig) -> RunSummary:
     models = model_stages(net, bf16=config.bf16, recorder=recorder,
                           serialize=not config.overlap_model, gate=gate)
     stages = [capture, pose, keyframes, *models, fusion]
+    if gate is not None:
+        # The lane is the run's bottleneck: windows queued before it only wait (a
+        # 2.5 s fragment each on the 2-core EPYC), so one waiting input is enough.
+        for stage in (*models, fusion):
+            stage.input_queue_size = 1
 
     progress = sys.stderr.isatty() if config.progress is None else config.progress
     trace = None

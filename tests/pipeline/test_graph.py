@@ -601,3 +601,17 @@ def test_a_saturated_gated_lane_finishes_each_message_before_the_next():
     assert log == [(f"g{k}", i) for i in range(12) for k in range(3)]
     # One message between two gated stages, and at the end the sentinel behind it.
     assert result.queue_high_water["g1"] <= 2 and result.queue_high_water["g2"] <= 2
+
+
+def test_a_stage_sets_its_own_input_queue_size():
+    slow = Collect(delay_s=0.01)
+    slow.input_queue_size = 1
+    result = Graph([Counter(10), slow], queue_size=4).run()
+    assert [m.value for m in result.outputs] == list(range(10))
+    assert result.queue_high_water["sink"] == 1
+    assert Graph([Counter(10), Collect(delay_s=0.01)], queue_size=4).run(
+        ).queue_high_water["sink"] > 1   # the graph's size otherwise (the test can fail)
+    bad = Collect()
+    bad.input_queue_size = 0
+    with pytest.raises(ValueError, match=r"input_queue_size .* \['sink'\]"):
+        Graph([Counter(1), bad])
