@@ -105,11 +105,15 @@ def main(argv: list[str] | None = None) -> int:
           f"{s['keyframes']} keyframes, {s['fragments']} fragments; model {s['model']}, "
           f"{s['threads']} torch threads, bf16 {s.get('bf16')}")
     print(f"{'mode':<17}{'wall s':>8}{'keyframes/s':>13}{'peak MB':>9}{'recording MB':>14}"
-          f"{'vs sync:off':>13}")
+          f"{'vs sync:off':>13}{'update s p50/p90':>18}")
     for mode, (summary, recorded_mb) in rows.items():
         ratio = f"{summary['wall_s'] / base[0]['wall_s']:.2f}x" if base else "-"
+        lat = summary.get("update_latency_s")
+        lat = f"{lat['p50']:.1f} / {lat['p90']:.1f}" if lat else "-"
         print(f"{mode:<17}{summary['wall_s']:>8.1f}{summary['keyframes_per_s']:>13.2f}"
-              f"{summary['peak_rss_mb']:>9.0f}{recorded_mb:>14.1f}{ratio:>13}")
+              f"{summary['peak_rss_mb']:>9.0f}{recorded_mb:>14.1f}{ratio:>13}{lat:>18}")
+    print("update s: from a fragment's last keyframe leaving the keyframe stage to its "
+          "scene update")
     print(f"targets: >= {TARGET_KEYFRAMES_PER_S:g} keyframes/s (>= 3 on AVX2-only CPUs), "
           f"peak <= {TARGET_PEAK_MB:.0f} MB")
     print()

@@ -4,11 +4,11 @@ A run allocates and frees hundreds of MB of tensors per fragment, of sizes that 
 with every fragment's voxels, from several threads. glibc's malloc keeps what is freed
 for reuse: inside up to 8 arenas per core (one per thread that met contention), and, once
 a large block has been freed, it raises its mmap threshold, so that later large tensors
-come from the arenas too. The free space fragments and is not given back: on a looped
-demo walk (2026-12-24, AMD EPYC, 2 threads, no recording) RSS grew 1219 -> 1476 MB over
-30 fragments while the scene's voxels stayed flat, and tracemalloc found < 1 MB of
-Python / numpy objects growing. With at most 2 arenas and the free heap given back
-after every fragment it stayed within 550-670 MB over 140 fragments.
+come from the arenas too; the free space is not given back. With at most 2 arenas and
+the free heap given back after every fragment, a looped walk's resident memory after
+each fragment stays within a band (2026-12-25, AMD EPYC, 2 threads, the review
+recording: RssAnon after the trim 459-528 MB per minute's median over 8 minutes), where
+between trims the heap holds a further 250-450 MB that the fragment freed.
 
 Both calls are glibc's (`mallopt`, `malloc_trim`); elsewhere (macOS, musl) they do
 nothing and say so by returning False.
@@ -19,6 +19,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import os
 import platform
 import resource
 import sys
@@ -44,6 +45,24 @@ def limit_heap_arenas(arenas: int = 2) -> bool:
         raise ValueError(f"arenas must be >= 1, got {arenas}")
     libc = _glibc()
     return bool(libc is not None and libc.mallopt(_M_ARENA_MAX, int(arenas)) == 1)
+
+
+def purge_rerun_heap_promptly() -> bool:
+    """Have the Rerun SDK's allocator (a mimalloc linked into its bindings, with its own
+    pages outside glibc's heap) give freed pages back at once, also those of threads that
+    ended, rather than after a second or never. mimalloc reads these options when the
+    bindings load, so this works only before `rerun` is first imported (returns whether
+    it was in time); a value the user set in the environment is kept.
+
+    On a looped walk (2026-12-25, AMD EPYC, the review recording) the process's anonymous
+    memory outside glibc's heap rose 196 -> 311 MB over 8 minutes with rerun's defaults
+    and stayed at 248-256 MB from minute 5 on with these (one run each).
+    """
+    if "rerun_bindings" in sys.modules:
+        return False
+    os.environ.setdefault("MIMALLOC_PURGE_DELAY", "0")
+    os.environ.setdefault("MIMALLOC_ABANDONED_PAGE_PURGE", "1")
+    return True
 
 
 def release_free_heap() -> bool:

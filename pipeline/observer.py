@@ -48,6 +48,10 @@ class RunObserver:
         # For the per-fragment run figures (perf/run/... on the fragment timeline).
         self.t0 = time.monotonic()
         self.keyframes = 0
+        # What a person watching sees: from a fragment's window leaving the keyframe
+        # stage (its last keyframe is in) to its scene update, seconds.
+        self._window_out: dict[int, float] = {}
+        self.update_latency_s: list[float] = []
         self.frames_bar = self.fragments_bar = None
         if progress:
             self.frames_bar = tqdm(total=frames_total, desc="frames", unit="frame",
@@ -66,7 +70,11 @@ class RunObserver:
                 self.frames_bar.update(1)
         elif stage == "keyframes" and isinstance(msg, KeyframeWindowMsg):
             self.keyframes += len(msg.frames)
+            self._window_out[int(msg.fragment)] = time.monotonic()
         elif stage == "fusion":
+            sent = self._window_out.pop(int(msg.fragment), None)
+            if sent is not None:
+                self.update_latency_s.append(time.monotonic() - sent)
             if self.fragments_bar is not None:
                 self.fragments_bar.update(1)
             if self.on_fragment is not None:

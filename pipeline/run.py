@@ -55,7 +55,7 @@ from eprecon.machine import cpu_kernels
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
 from pipeline.graph import Graph, StageError, StageGate, Timings
-from pipeline.memory import limit_heap_arenas, peak_rss_mb
+from pipeline.memory import limit_heap_arenas, peak_rss_mb, purge_rerun_heap_promptly
 from pipeline.observer import FragmentProgress, RunObserver
 from pipeline.outlock import FolderBusy, OutputLock
 from pipeline.outputs import file_sha256, move_into_place, poses_text, scannet_export, write_synced
@@ -149,7 +149,8 @@ class RunConfig:
             after the graph (`pipeline.trace.FragmentTrace`).
         bound_heap: keep the heap from growing with the walk (`pipeline.memory`: at most
             2 malloc arenas from the run's start on, process-wide, and the free heap given
-            back after every fragment; glibc only).
+            back after every fragment, glibc only; Rerun's allocator told to give pages
+            back at once, where rerun is not imported yet).
     """
 
     input: str | Path
@@ -243,6 +244,15 @@ def _check_pose_numbers(path: Path) -> None:
         if any(math.isnan(v) for v in values):
             raise DataError(path, "a pose holds NaN (mark a frame without a pose with "
                                   "-inf, as ScanNet does)", line=line)
+
+
+def _latency_figures(seconds: list[float]) -> dict[str, float] | None:
+    """p50 / p90 / max of the fragments' update latencies, seconds; None for none."""
+    if not seconds:
+        return None
+    v = np.sort(np.asarray(seconds, dtype=np.float64))
+    return {"p50": round(float(np.percentile(v, 50)), 3),
+            "p90": round(float(np.percentile(v, 90)), 3), "max": round(float(v[-1]), 3)}
 
 
 def _intrinsics_origin(config: RunConfig, capture: Any, focal: Any) -> dict:
@@ -392,6 +402,7 @@ def _run(config: RunConfig) -> RunSummary:
     if config.bound_heap:
         # Before the model and the stage threads allocate: arenas are made on demand.
         limit_heap_arenas(2)
+        purge_rerun_heap_promptly()
     t_start = time.perf_counter()
     out = Path(config.out_dir)
     check_out_dir(out)
@@ -579,6 +590,7 @@ def _run(config: RunConfig) -> RunSummary:
             # sweeps, and the final mesh): what the end of the input adds to the run.
             "end_of_input_s": round(sum(t.finish_ms for t in result.timings) / 1000.0, 3),
             "queue_high_water": result.queue_high_water,
+            "update_latency_s": _latency_figures(observer.update_latency_s),
             "mesh": {"vertices": scene.mesh.num_vertices, "faces": scene.mesh.num_faces},
             "instances": len(scene.instances),
             "scene_voxels": scene.scene.num_voxels,

@@ -67,3 +67,17 @@ def test_without_glibc_nothing_is_done(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(memory, "_glibc", lambda: None)
     assert memory.release_free_heap() is False
     assert memory.limit_heap_arenas(2) is False
+
+
+def test_rerun_heap_purge_is_set_before_rerun_loads_and_keeps_the_users_value():
+    code = (
+        "import os\n"
+        "from pipeline.memory import purge_rerun_heap_promptly as p\n"
+        "os.environ['MIMALLOC_ABANDONED_PAGE_PURGE'] = '0'\n"
+        "first = p()\n"
+        "import rerun\n"
+        "print(first, p(), os.environ['MIMALLOC_PURGE_DELAY'],"
+        " os.environ['MIMALLOC_ABANDONED_PAGE_PURGE'])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["True", "False", "0", "0"]

@@ -600,4 +600,7 @@ def test_on_fragment_reports_each_fused_fragment(scene, checkpoint, tmp_path):
     import itertools
 
     assert all(a.elapsed_s <= b.elapsed_s for a, b in itertools.pairwise(got))
+    # Each fragment's update came after its window; the summary's figures are ordered.
+    lat = result.summary["update_latency_s"]
+    assert 0.0 < lat["p50"] <= lat["p90"] <= lat["max"] < result.summary["wall_s"]
     assert all(p.scene_voxels > 0 for p in got)
