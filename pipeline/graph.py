@@ -98,11 +98,11 @@ class StageGate:
     With a plain lock whichever waiter happens to win runs next. On a saturated lane (the
     model stages and the fusion on one gate) the first stage wins often enough to run a
     queue's worth of fragments ahead: every queue between the gated stages fills with
-    fragments' tensors (a looped walk, 2026-12-25: all six queues at their bound of 4,
-    glibc's bytes in use at the end of a fragment rising 460 -> 680 MB over 10 minutes),
-    and a fragment's scene update lands a dozen fragments after its keyframes. Downstream
-    first, the lane finishes fragment k before it starts fragment k + 1: the same work,
-    one fragment in flight, each update as early as the lane allows.
+    fragments' tensors (a looped walk, 2026-12-25: all six queues at their bound of 4),
+    and each fragment's scene update waits behind them. Downstream first, the lane
+    finishes fragment k before it starts fragment k + 1: the same work, one fragment in
+    flight, each update as early as the lane allows (on that walk, with the lane's inputs
+    at one, 5.3 s after the fragment's last keyframe, against 16.9 s by priority alone).
 
     A stage that hands its outputs to the next gated stage says so when it releases
     (`release(expect=...)`): the next stage's thread has yet to wake and ask, and until it

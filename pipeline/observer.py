@@ -72,7 +72,8 @@ class RunObserver:
             self.keyframes += len(msg.frames)
             self._window_out[int(msg.fragment)] = time.monotonic()
         elif stage == "fusion":
-            sent = self._window_out.pop(int(msg.fragment), None)
+            fragment = getattr(msg, "fragment", None)
+            sent = None if fragment is None else self._window_out.pop(int(fragment), None)
             if sent is not None:
                 self.update_latency_s.append(time.monotonic() - sent)
             if self.fragments_bar is not None:

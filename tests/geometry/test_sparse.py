@@ -270,11 +270,11 @@ def test_kernel_map_forms_agree_and_transpose() -> None:
     gc.disable()
     try:
         alone = KernelMap(3, 3, 2, neighbors=nbr)
-        t = alone.transpose()
+        t_alone = alone.transpose()
         gone = weakref.ref(alone)
         del alone
         assert gone() is None
-        assert t.transpose().num_pairs == 4   # rebuilt
+        assert t_alone.transpose().num_pairs == 4   # rebuilt
     finally:
         gc.enable()
     assert [p[0].tolist() for p in t.pairs] == [[0, 2], [1, 2]]
