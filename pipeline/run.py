@@ -284,8 +284,10 @@ def _check_intrinsics_text(spec: str) -> None:
     try:
         values = [float(v) for v in spec.replace(",", " ").split()]
     except ValueError:
-        raise RunError(f"--intrinsics {spec!r}: expected a matrix file or 'fx,fy,cx,cy'"
-                       ) from None
+        # Not numbers: most likely a file name with a typo in it.
+        what = "no such file" if os.sep in spec or Path(spec).suffix else "not a file"
+        raise RunError(f"--intrinsics {spec!r}: {what}; expected a matrix file or "
+                       "'fx,fy,cx,cy'") from None
     if len(values) != 4:
         raise RunError(f"--intrinsics {spec!r}: expected a matrix file or 'fx,fy,cx,cy' "
                        f"(4 numbers), got {len(values)} numbers")

@@ -291,6 +291,8 @@ def _bad_input(case: str, scene: Path, tmp: Path, checkpoint: Path) -> tuple[lis
         return [video, "--intrinsics", k, "--poses", tmp / "poses.txt"], "poses.txt"
     if case == "zero intrinsics":
         return [video, "--intrinsics", "0,0,79.5,59.5"], "0,0,79.5,59.5"
+    if case == "missing intrinsics file":
+        return [video, "--intrinsics", tmp / "K.txt"], "K.txt': no such file"
     if case == "negative intrinsics file":
         (tmp / "k.txt").write_text("-80 0 79.5\n0 80 59.5\n0 0 1\n")
         return [video, "--intrinsics", tmp / "k.txt"], "k.txt"
@@ -317,7 +319,8 @@ def _bad_input(case: str, scene: Path, tmp: Path, checkpoint: Path) -> tuple[lis
 @pytest.mark.parametrize("case", [
     "missing input", "empty folder", "empty video", "not a video", "truncated video",
     "NaN pose", "non-rigid pose", "pose count", "zero intrinsics",
-    "negative intrinsics file", "output is a file", "output under a file",
+    "missing intrinsics file", "negative intrinsics file", "output is a file",
+    "output under a file",
     "checkpoint not safetensors", "checkpoint not ours", "checkpoint missing"])
 def test_bad_input_is_one_line_and_overwrites_nothing(case, scene, checkpoint, tmp_path,
                                                       capsys):
