@@ -54,7 +54,8 @@ from eprecon.geometry.mvs import MvsConfig
 from eprecon.machine import cpu_kernels
 from pipeline.calibrate import check_focal
 from pipeline.diskspace import DiskSpaceError, check_free_space, recording_limits
-from pipeline.graph import Graph, StageError, StageGate, Timings
+from pipeline.gate import StageGate
+from pipeline.graph import Graph, StageError, Timings
 from pipeline.memory import limit_heap_arenas, peak_rss_mb, purge_rerun_heap_promptly
 from pipeline.observer import FragmentProgress, RunObserver
 from pipeline.outlock import FolderBusy, OutputLock

@@ -65,7 +65,8 @@ from eprecon.model.types import (
     SparseState,
     lattice_offset,
 )
-from pipeline.graph import Stage, StageGate
+from pipeline.gate import StageGate
+from pipeline.graph import Stage
 from pipeline.messages import DepthPriorMsg, KeyframeWindowMsg, PanopticMsg, VolumeMsg
 from pipeline.record.tee import Recorder
 

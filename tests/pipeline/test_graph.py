@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.graph import Graph, Source, Stage, StageError, StageGate
+from pipeline.gate import StageGate
+from pipeline.graph import Graph, Source, Stage, StageError
 from pipeline.messages import EndOfStream
 
 REPO = Path(__file__).resolve().parents[2]
