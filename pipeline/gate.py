@@ -75,8 +75,3 @@ class StageGate:
             if expect is not None and count > 0:
                 self._claims[expect] = self._claims.get(expect, 0) + int(count)
             self._cond.notify_all()
-
-    @property
-    def locked(self) -> bool:
-        with self._cond:
-            return self._held

@@ -557,7 +557,8 @@ def test_a_stage_gate_serves_the_highest_priority_waiting_first():
     for th in threads:
         th.join(5.0)
     assert order == [3, 2, 1]
-    assert not gate.locked
+    assert gate.acquire(0, timeout=0.1)   # free again
+    gate.release()
 
 
 def test_a_stage_gate_times_out_is_cancelled_and_refuses_a_stray_release():
