@@ -174,6 +174,40 @@ def _resize_map(x: Tensor, size: tuple[int, int]) -> Tensor:
     return nn.functional.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
+# Pixels one call of an image network takes outside training (`_in_chunks`).
+_PIXELS_PER_CALL = 1 << 17
+
+
+def _in_chunks(module: nn.Module, images: Tensor, size: tuple[int, int] | None = None
+               ) -> Any:
+    """`module(images)` for (V, 3, H, W) images, a few views at a time outside training:
+    at most `_PIXELS_PER_CALL` pixels a call (counted at `size` = (h, w), the resolution
+    the module works at, default the images'), at least one view.
+
+    Every op of the image networks is per image (convolutions, group norm), so the
+    outputs are a batched call's, to float rounding (oneDNN's blocking follows the batch
+    size). Why: the activations of 9 views at 320 x 240 held ~100 MB at once (the
+    backbone's stride-2 expansion layers), the largest short-lived allocation of a
+    fragment, and a long run's memory swung by that much from fragment to fragment; one
+    view at a time holds ~25 MB. Measured 2026-12-25 (AMD EPYC, 2 threads, 9 views,
+    median of 5): the backbone at 320 x 240 took 184 / 166 / 253 ms at 1 / 2 / 9 views a
+    call, the cue network at 180 x 240 107 / 60 / 62 ms at 1 / 3 / 9. Small images
+    (tests, the golden recording) stay one call.
+    """
+    v, _, h, w = images.shape
+    if size is not None:
+        h, w = size
+    step = max(1, _PIXELS_PER_CALL // max(1, h * w))
+    if module.training or step >= v:
+        return module(images)
+    outs = [module(images[i:i + step]) for i in range(0, v, step)]
+    first = outs[0]
+    if isinstance(first, Tensor):
+        return torch.cat(outs)
+    return type(first)(None if first[j] is None else torch.cat([o[j] for o in outs])
+                       for j in range(len(first)))
+
+
 # Config fields that hold a part's config or None (JSON: an object or null).
 _OPTIONAL_PARTS: dict[str, type] = {"mono": MonoConfig, "refiner": RefinerConfig}
 
@@ -239,7 +273,7 @@ class EPRecon(nn.Module):
     # -- the parts, in dataflow order ---------------------------------------------------
     def encode(self, images: Tensor) -> list[Tensor]:
         """(V, 3, H, W) images -> backbone features at strides 4 / 8 / 16."""
-        return self.backbone(images)
+        return _in_chunks(self.backbone, images)
 
     def prior(self, inp: FragmentInput, features: list[Tensor]) -> DepthPriorOutput:
         """Depth prior of the fragment (or, without it, every coarse voxel in view).
@@ -297,7 +331,7 @@ class EPRecon(nn.Module):
             # The cue network trains in its own stage (`eprecon.train.mono`, which calls it
             # directly) and is frozen everywhere else.
             with torch.no_grad():
-                m_depth, m_logits = self.mono(images)
+                m_depth, m_logits = _in_chunks(self.mono, images, self.mono.config.image_size)
             if self.config.mono_depth and m_depth is not None:
                 depth_m = _resize_map(m_depth, (h, w))
             if self.config.mono_semantics and m_logits is not None:

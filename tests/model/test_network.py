@@ -241,3 +241,42 @@ def test_a_head_of_both_features_narrows_to_one_kind(mode, cols):
     # The same kind stored as wanted: nothing changes.
     same = net.widen_weights(net.state_dict(), cfg)
     assert all(torch.equal(same[k], v) for k, v in net.state_dict().items())
+
+
+def test_image_networks_run_a_few_views_at_a_time_outside_training(monkeypatch):
+    # Outside training large views go through the image networks in chunks (memory);
+    # the outputs must be the batched call's, and training keeps one batched call.
+    import eprecon.model.network as network
+
+    calls = []
+
+    class Probe(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 4, 3, padding=1)
+
+        def forward(self, x):
+            calls.append(x.shape[0])
+            return [self.conv(x), None, self.conv(x).mean(1, keepdim=True)]
+
+    torch.manual_seed(0)
+    probe = Probe().eval()
+    images = torch.rand(5, 3, 16, 24)
+    monkeypatch.setattr(network, "_PIXELS_PER_CALL", 2 * 16 * 24)
+    with torch.no_grad():
+        got = network._in_chunks(probe, images)
+        assert calls == [2, 2, 1]
+        want = probe(images)
+    assert isinstance(got, list) and got[1] is None
+    for g, w in zip((got[0], got[2]), (want[0], want[2])):
+        assert g.shape == w.shape
+        assert torch.allclose(g, w, atol=1e-6)
+    # The module's own resolution decides the chunk, not the input's.
+    calls.clear()
+    with torch.no_grad():
+        network._in_chunks(probe, images, size=(8, 12))
+    assert calls == [5]
+    calls.clear()
+    probe.train()
+    network._in_chunks(probe, images)
+    assert calls == [5]

@@ -37,11 +37,18 @@ def backproject_features(grid: VoxelGrid, coords: Tensor, feats: Tensor,
     views = project_to_views(centres, world_from_cam, intrinsics, tuple(feats.shape[-2:]),
                              stride, max_depth_m)
     # The mean only, not `masked_mean_var`: its variance is not used here and would cost
-    # 2.5x the mean at the fine level (9 views x ~140k voxels).
+    # 2.5x the mean at the fine level (9 views x ~140k voxels). Summed a view at a time:
+    # the (V, N, C) samples of every view at once held ~120 MB at the fine level of a
+    # large fragment, for one sum (the adds are in view order either way).
     m = views.valid.to(feats.dtype)
     count = m.sum(0)
-    mean = (sample_features(feats, views.grid) * m.unsqueeze(-1)).sum(0)
-    mean = mean / count.clamp_min(1.0).unsqueeze(1)
+    total = None
+    for v in range(feats.shape[0]):
+        part = sample_features(feats[v:v + 1], views.grid[v:v + 1])[0] * m[v].unsqueeze(-1)
+        total = part if total is None else total + part
+    if total is None:  # no views
+        total = feats.new_zeros((centres.shape[0], feats.shape[1]))
+    mean = total / count.clamp_min(1.0).unsqueeze(1)
     out = [mean, torch.log1p(count).unsqueeze(1)]
     if depth_m is not None:
         out.append(depth_cue_features(depth_m.to(feats.dtype), views, trunc_m))
