@@ -34,11 +34,10 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-# Planes swept at once (`PlaneSweep.add`). Measured 2026-12-24 (AMD EPYC with AVX-512,
-# keyframes of a photometric generated room, 90 x 120, 48 planes, four sources): CPU time
-# per keyframe 84 -> 57 ms at 1 thread, 159 -> 56 ms at 2 (wall time there about equal,
-# 35-40 ms: one pass over the whole volume kept both cores busy waiting on memory);
-# chunks of 4 and 16 planes did about as well.
+# Planes swept at once (`PlaneSweep.add`): a chunk's maps stay in cache where the whole
+# volume's do not. Measured 2026-12-25 (AMD EPYC with AVX-512, 90 x 120, 48 planes, four
+# sources, one keyframe, best of 8): 52-62 ms at 1 thread with chunks of 4 or 8 planes,
+# 79 with 16, 105 with all 48 at once.
 _PLANE_CHUNK = 8
 
 
@@ -210,32 +209,40 @@ def decided_sources(world_from_cam: np.ndarray, ref: int, config: MvsConfig = Mv
     return before + (far if pending else _chosen(far, near, config)), pending
 
 
+def _stacked_window_sum(stacked: Tensor, r: int) -> Tensor:
+    """Sums over (2r+1)^2 windows of images stacked in rows with r zero rows between
+    them: `stacked` (..., h + 2r, w) float32 whose first and last r rows are 0; the same
+    shape out, each image's rows the sums over its own pixels, zero outside (the gap
+    rows' own sums are not meaningful).
+
+    OpenCV's box filter over the whole stack at once, as one tall image: the zero rows
+    keep the images apart. Measured 2026-12-25 (AMD EPYC, 1 thread, 24 maps of
+    90 x 120): 240 us, against 570 us for torch's shifted adds of a padded tensor
+    (torch has no box filter of its own on CPU; avg_pool2d was ~5x slower still).
+    """
+    import cv2  # imported where used: `pipeline.run` imports this module at its top
+
+    if stacked.dtype != torch.float32 or not stacked.is_contiguous():
+        raise ValueError("stacked images must be contiguous float32")
+    k = 2 * r + 1
+    flat = stacked.numpy().reshape(-1, stacked.shape[-1])
+    out = cv2.boxFilter(flat, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return torch.from_numpy(out).reshape(stacked.shape)
+
+
+def _with_gaps(x: Tensor, r: int) -> Tensor:
+    """(..., h, w) -> (..., h + 2r, w): r zero rows above and below each image."""
+    return F.pad(x, (0, 0, r, r)).contiguous()
+
+
 def _window_sum(x: Tensor, r: int) -> Tensor:
-    # Sum over a (2r+1)^2 window, zero outside the image: 2 (2r+1) shifted adds of the
-    # padded tensor (r is 1-3 here), ~5x faster on CPU than avg_pool2d at these sizes.
-    h, w = x.shape[-2:]
-    xp = F.pad(x, (r, r, r, r))
-    rows = xp[..., 0:h, :].clone()
-    for i in range(1, 2 * r + 1):
-        rows += xp[..., i:i + h, :]
-    out = rows[..., 0:w].clone()
-    for j in range(1, 2 * r + 1):
-        out += rows[..., j:j + w]
-    return out
+    """Sum over a (2r+1)^2 window, zero outside the image, of (..., h, w) float32."""
+    return _stacked_window_sum(_with_gaps(x.float(), r), r)[..., r:r + x.shape[-2], :]
 
 
-def _window_count(shape: tuple[int, int], r: int, dtype: torch.dtype) -> Tensor:
-    """(1, 1, h, w): how many pixels of the image each clipped window holds."""
-    return _window_sum(torch.ones((1, 1, *shape), dtype=dtype), r)
-
-
-def _box(x: Tensor, r: int, count: Tensor | None = None) -> Tensor:
-    """Mean over a (2r+1)^2 window clipped at the borders (avg_pool2d with
-    count_include_pad=False), of (N, C, h, w) float; `count`: `_window_count` of its
-    size, when the caller has it."""
-    if count is None:
-        count = _window_count(tuple(x.shape[-2:]), r, x.dtype)
-    return _window_sum(x, r) / count
+def _window_count(shape: tuple[int, int], r: int) -> Tensor:
+    """(h, w) float32: how many pixels of the image each clipped window holds."""
+    return _window_sum(torch.ones(shape), r)
 
 
 class PlaneSweep:
@@ -267,17 +274,24 @@ class PlaneSweep:
         self.config = config
         self.sources = 0
         h, w = ref.shape
-        self._a = ref.to(dt)[None, None]
-        v, u = torch.meshgrid(torch.arange(h, dtype=dt), torch.arange(w, dtype=dt),
+        r = config.ncc_radius
+        # Per plane the warped source is laid out with r zero rows above and below
+        # (h + 2r rows), so that the window sums of every plane of a chunk are one box
+        # filter call (`_stacked_window_sum`); those rows are projected too and dropped.
+        v, u = torch.meshgrid(torch.arange(-r, h + r, dtype=dt), torch.arange(w, dtype=dt),
                               indexing="ij")
         pix = torch.stack([u, v, torch.ones_like(u)], -1).reshape(-1, 3)  # (P, 3)
         self._rays = pix @ torch.linalg.inv(k_ref.to(dt)).T  # (P, 3), z = 1
         self._world_from_ref = world_from_ref.to(torch.float64)
-        r = config.ncc_radius
-        self._count = _window_count((h, w), r, dt)
-        self._mu_a = _box(self._a, r, self._count)
-        self._sd_a = (_box(self._a * self._a, r, self._count) - self._mu_a * self._mu_a
-                      ).clamp_min(1e-6).sqrt()
+        a = ref.to(dt)
+        self._a_gaps = _with_gaps(a, r)  # (h + 2r, w)
+        inv_count = 1.0 / _window_count((h, w), r)
+        mu_a = _window_sum(a, r) * inv_count
+        inv_sd_a = (_window_sum(a * a, r) * inv_count - mu_a * mu_a).clamp_min(1e-6).rsqrt()
+        # (h + 2r, w), any finite value in the gap rows.
+        self._inv_count = F.pad(inv_count, (0, 0, r, r), value=1.0)
+        self._mu_a = F.pad(mu_a, (0, 0, r, r))
+        self._inv_sd_a = F.pad(inv_sd_a, (0, 0, r, r), value=1.0)
         n = config.num_planes
         self._inv_lo, self._inv_hi = 1.0 / config.max_depth_m, 1.0 / config.min_depth_m
         self._planes = torch.linspace(self._inv_hi, self._inv_lo, n, dtype=dt)  # inverse depths
@@ -293,48 +307,64 @@ class PlaneSweep:
             k_source: (3, 3) float intrinsics at that size, pixels.
             world_from_source: (4, 4) float pose, metres.
         """
-        h, w = self._a.shape[-2:]
+        h, w = self._cost_sum.shape[-2:]
         if tuple(source.shape) != (h, w):
             raise ValueError(f"a source must be ({h}, {w}), got {tuple(source.shape)}")
         if tuple(k_source.shape) != (3, 3) or tuple(world_from_source.shape) != (4, 4):
             raise ValueError(f"a source's intrinsics and pose must be (3, 3) and (4, 4), got "
                              f"{tuple(k_source.shape)} and {tuple(world_from_source.shape)}")
         dt = torch.float32
-        a = self._a
+        r = self.config.ncc_radius
+        hg = h + 2 * r
         # Source-from-reference: a point x_ref = d * ray maps to R x_ref + t in the
-        # source camera, and projects to pixel (q0 / q2, q1 / q2) with
-        # q = d * (K_s R ray) + K_s t: two products per plane, no matrix product.
+        # source camera, at pixel (q0 / q2, q1 / q2) with q = d * (K_s R ray) + K_s t.
+        # grid_sample's x = q0 / q2 * sx - 1 = (d * (sx A0 - A2) + (sx B0 - B2)) / q2 (y
+        # likewise): per plane one multiply-add and one division for both coordinates.
         src_from_ref = torch.linalg.inv(world_from_source.to(torch.float64)[None])[0] @ \
             self._world_from_ref
         rot, trans = src_from_ref[:3, :3].to(dt), src_from_ref[:3, 3].to(dt)
         k_s = k_source.to(dt)
-        a_i, b_i = self._rays @ rot.T @ k_s.T, k_s @ trans
-        sx, sy = 2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)
+        a_i, b_i = self._rays @ rot.T @ k_s.T, k_s @ trans  # (P, 3), (3,)
+        scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], dtype=dt)
+        a_xy2 = (a_i[:, :2] * scale - a_i[:, 2:]).reshape(-1)  # (2P,): x, y of each pixel
+        b_xy2 = (b_i[:2] * scale - b_i[2]).repeat(a_i.shape[0])  # (2P,)
+        a_z2 = a_i[:, 2].repeat_interleave(2)  # (2P,)
+        # z is affine in the pixel, so its corners bound it: only a plane that crosses
+        # the source's image plane needs the z test.
+        corners = a_i[[0, w - 1, (hg - 1) * w, hg * w - 1], 2]
+        z_min = float((self._depth * corners + b_i[2]).min())
         src = source.to(dt)[None, None]
-        r = self.config.ncc_radius
         # A few planes at a time (`_PLANE_CHUNK`): every step below is per plane, and a
         # chunk's tensors stay in cache where the whole volume's (48 planes at 90 x 120,
         # ~2 MB each) do not; the values are bit for bit those of one pass.
         for lo in range(0, self.config.num_planes, _PLANE_CHUNK):
-            depth = self._depth[lo:lo + _PLANE_CHUNK]
+            depth = self._depth[lo:lo + _PLANE_CHUNK]  # (n, 1)
             n = depth.shape[0]
-            z = depth * a_i[:, 2] + b_i[2]  # (n, P)
-            zc = z.clamp_min(1e-6)
-            gx = (depth * a_i[:, 0] + b_i[0]) / zc * sx - 1
-            gy = (depth * a_i[:, 1] + b_i[1]) / zc * sy - 1
-            grid = torch.stack([gx, gy], -1).reshape(n, h, w, 2)
-            ok = ((gx.abs() <= 1) & (gy.abs() <= 1) & (z > 1e-3)).reshape(n, h, w)
-            b = F.grid_sample(src.expand(n, 1, h, w), grid, mode="bilinear",
-                              padding_mode="border", align_corners=True)
-            # One box filter over the three window sums ZNCC needs.
-            mu_b, mu_bb, mu_ab = _box(torch.cat([b, b * b, a * b], 1), r,
-                                      self._count).unbind(1)
-            mu_b, mu_bb, mu_ab = mu_b[:, None], mu_bb[:, None], mu_ab[:, None]
-            sd_b = (mu_bb - mu_b * mu_b).clamp_min(1e-6).sqrt()
-            ncc = (mu_ab - self._mu_a * mu_b) / (self._sd_a * sd_b)
-            c = (1.0 - ncc.clamp(-1.0, 1.0))[:, 0]
-            self._cost_sum[lo:lo + n] += torch.where(ok, c, torch.zeros_like(c))
-            self._seen[lo:lo + n] += ok.to(dt)
+            # x and y side by side ((n, 2P), grid_sample's layout), z twice to match.
+            z = torch.addcmul(b_i[2], depth, a_z2)
+            grid = torch.addcmul(b_xy2, depth, a_xy2).div_(z.clamp_min(1e-6))
+            inside = (grid.abs() <= 1).view(n, -1, 2)
+            ok = inside[..., 0] & inside[..., 1]  # (n, P)
+            if z_min <= 1e-3:
+                ok &= z[:, ::2] > 1e-3
+            maps = torch.empty((3, n, hg, w), dtype=dt)
+            b = maps[0]
+            b.copy_(F.grid_sample(src.expand(n, 1, h, w), grid.view(n, hg, w, 2),
+                                  mode="bilinear", padding_mode="border",
+                                  align_corners=True)[:, 0])
+            b[:, :r] = 0
+            b[:, hg - r:] = 0
+            torch.mul(b, b, out=maps[1])
+            torch.mul(b, self._a_gaps, out=maps[2])
+            sums = _stacked_window_sum(maps, r).mul_(self._inv_count)
+            mu_b, mu_bb, mu_ab = sums.unbind(0)
+            var_b = torch.addcmul(mu_bb, mu_b, mu_b, value=-1.0).clamp_min_(1e-6)
+            ncc = torch.addcmul(mu_ab, self._mu_a, mu_b, value=-1.0) \
+                .mul_(var_b.rsqrt_()).mul_(self._inv_sd_a)
+            ok = ok.view(n, hg, w)[:, r:r + h]
+            c = ncc[:, r:r + h].clamp_(-1.0, 1.0).neg_().add_(1.0).mul_(ok)
+            self._cost_sum[lo:lo + n] += c
+            self._seen[lo:lo + n] += ok
         self.sources += 1
 
     def result(self) -> tuple[Tensor, Tensor]:
@@ -352,9 +382,8 @@ class PlaneSweep:
         cost = torch.where(seen > 0, self._cost_sum / seen.clamp_min(1.0),
                            torch.full_like(self._cost_sum, 2.0))
         if config.aggregate_radius > 0:
-            count = _window_count(tuple(cost.shape[-2:]), config.aggregate_radius, cost.dtype)
-            cost = torch.cat([_box(cost[lo:lo + _PLANE_CHUNK, None], config.aggregate_radius,
-                                   count)[:, 0] for lo in range(0, n, _PLANE_CHUNK)])
+            ra = config.aggregate_radius
+            cost = _window_sum(cost, ra) / _window_count(tuple(cost.shape[-2:]), ra)
         # The best plane, moved to the vertex of the parabola through it and its two
         # neighbours (planes are equally spaced in inverse depth).
         best_cost, best = cost.min(0)
