@@ -128,11 +128,23 @@ def semantic_cue_probs(logits: Tensor, views: ViewSamples,
     if views.grid.shape[0] != logits.shape[0]:
         raise ValueError(f"{logits.shape[0]} logit maps for {views.grid.shape[0]} views")
     c = logits.shape[1]
-    p = torch.softmax(sample_features(logits, views.grid).float(), dim=-1)  # (V, N, C)
-    w = view_weights(views, depth_m).to(p.dtype).unsqueeze(-1)  # (V, N, 1)
-    total = w.sum(0)  # (N, 1)
-    mean = (p * w).sum(0) / total.clamp_min(1e-6)
-    return torch.where(total > 0, mean, torch.full_like(mean, 1.0 / c))
+    w = view_weights(views, depth_m).float()  # (V, N)
+    total = w.sum(0)  # (N,)
+    # A view at a time, classes first ((C, N): the softmax runs along contiguous
+    # voxels): the (V, N, C) samples at once held ~60 MB at a large fragment's fine
+    # level, and their softmax along the strided class axis took 15 ms a call
+    # (2026-12-25, AMD EPYC, 1 thread, 9 views x 25k voxels).
+    acc = None
+    for v in range(logits.shape[0]):
+        grid = views.grid[v:v + 1, None].to(logits.dtype)  # (1, 1, N, 2)
+        s = F.grid_sample(logits[v:v + 1], grid, mode="bilinear", padding_mode="zeros",
+                          align_corners=False)[0, :, 0]  # (C, N), as `sample_features`
+        p = torch.softmax(s.float(), dim=0) * w[v]
+        acc = p if acc is None else acc + p
+    if acc is None:  # no views
+        return torch.full((views.grid.shape[1], c), 1.0 / c)
+    mean = (acc / total.clamp_min(1e-6)).T.contiguous()
+    return torch.where(total[:, None] > 0, mean, torch.full_like(mean, 1.0 / c))
 
 
 def balanced_cross_entropy(logits: Tensor, target: Tensor, power: float = 0.5,
