@@ -7,6 +7,7 @@ EPYC with AVX2 only), so every timing is reported beside these.
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import re
@@ -59,6 +60,18 @@ def cpu_info() -> CpuInfo:
     except AttributeError:
         cores = os.cpu_count() or 1
     return CpuInfo(model or platform.processor() or platform.machine(), extensions, cores)
+
+
+@functools.lru_cache(maxsize=1)
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices in hardware (AVX512-BF16 or AMX-BF16).
+
+    Where it does, bf16 matrix products are several times faster than fp32 (2026-12-25,
+    AMD EPYC with AVX512-BF16, 2 threads: the scene refiner's products 9.4 against 40 ms,
+    4.2x); where it does not, ~100x slower (`matmul_peak_gflops`).
+    """
+    extensions = cpu_info().extensions
+    return "avx512_bf16" in extensions or "amx_bf16" in extensions
 
 
 def cpu_kernels() -> str:

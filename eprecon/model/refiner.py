@@ -37,6 +37,7 @@ from torch import Tensor, nn
 
 from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
 from eprecon.geometry.normals import tsdf_normals
+from eprecon.machine import native_bf16
 
 __all__ = ["RefinerConfig", "SceneRefiner", "class_index", "edge_features", "join_refiners",
            "refiner_features"]
@@ -286,9 +287,18 @@ class SceneRefiner(nn.Module):
         return out / (len(self.members) + 1)
 
     @torch.no_grad()
-    def classes(self, features: Tensor, batch: int = 4096) -> Tensor:
+    def classes(self, features: Tensor, batch: int = 4096,
+                dtype: torch.dtype | None = None) -> Tensor:
         """(V, F) features -> (V,) int64 NYU40 ids of the most likely class, as `forward`
         in eval mode gives them (dropout off, whatever the module's mode).
+
+        `dtype`: of the matrix products (the log-softmax and the sum are fp32); None:
+        bfloat16 where the CPU multiplies it in hardware (`eprecon.machine.native_bf16`),
+        else float32. Measured 2026-12-25 (AMD EPYC with AVX512-BF16, 2 threads, the
+        finished scenes of two generated rooms, 86k and 100k voxels): bf16 3.8x / 2.8x
+        faster (350 against 1334 ms, 495 against 1398 ms), the same class at 99.88 % of
+        the voxels (the others near ties: the two best classes' summed log-probabilities
+        a median 0.05 apart).
 
         Every member at once: the feature normalisations folded into the first layers,
         the members' first layers one matrix product, their other layers batched ones,
@@ -312,13 +322,16 @@ class SceneRefiner(nn.Module):
         b2 = torch.stack([mlp[3].bias for _, _, mlp in parts])[:, None]
         w3 = torch.stack([mlp[6].weight.T for _, _, mlp in parts])  # (M, H, C)
         b3 = torch.stack([mlp[6].bias for _, _, mlp in parts])[:, None]
+        if dtype is None:
+            dtype = torch.bfloat16 if native_bf16() else torch.float32
+        w1, b1, w2, b2, w3, b3 = (t.to(dtype) for t in (w1, b1, w2, b2, w3, b3))
         m, h = len(parts), self.config.hidden
         out = []
         for i in range(0, len(features), batch):
-            x = features[i:i + batch].float()
+            x = features[i:i + batch].to(dtype)
             y = torch.addmm(b1, x, w1).clamp_(min=0).view(len(x), m, h).transpose(0, 1)
             y = torch.baddbmm(b2, y, w2).clamp_(min=0)
-            y = torch.baddbmm(b3, y, w3)
+            y = torch.baddbmm(b3, y, w3).float()
             out.append((y.log_softmax(2).sum(0) if m > 1 else y[0]).argmax(1))
         return ids[torch.cat(out)]
 

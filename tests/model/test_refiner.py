@@ -213,9 +213,31 @@ def test_classes_equal_the_forward_pass_for_a_single_refiner_and_an_ensemble():
     ids = torch.tensor(SCANNET20_IDS)
     for r in (nets[0].eval(), ensemble.eval()):
         want = ids[r(x).argmax(1)]
-        assert torch.equal(r.classes(x), want)
+        assert torch.equal(r.classes(x, dtype=torch.float32), want)
         assert r.classes(x[:0]).shape == (0,)
+        # In bf16 (the default where the CPU has it) only near ties may change.
+        fast = r.classes(x, dtype=torch.bfloat16)
+        assert fast.shape == want.shape and float((fast == want).float().mean()) > 0.97
     with pytest.raises(ValueError, match="features must be"):
         ensemble.classes(x[:, :5])
     # Dropout plays no part, whatever the mode.
     assert torch.equal(ensemble.train().classes(x), ensemble.eval().classes(x))
+
+
+def test_classes_default_to_bf16_only_where_the_cpu_has_it(monkeypatch):
+    import eprecon.machine as machine
+    import eprecon.model.refiner as refiner_module
+
+    torch.manual_seed(2)
+    net = SceneRefiner(RefinerConfig(hidden=8)).eval()
+    x = torch.randn(50, net.config.num_features)
+    for native, dtype in ((False, torch.float32), (True, torch.bfloat16)):
+        monkeypatch.setattr(refiner_module, "native_bf16", lambda native=native: native)
+        assert torch.equal(net.classes(x), net.classes(x, dtype=dtype))
+    for extensions, native in ((("avx2", "fma"), False), (("avx512f", "avx512_bf16"), True),
+                               (("amx_bf16",), True)):
+        machine.native_bf16.cache_clear()
+        monkeypatch.setattr(machine, "cpu_info",
+                            lambda e=extensions: machine.CpuInfo("cpu", e, 2))
+        assert machine.native_bf16() is native
+    machine.native_bf16.cache_clear()
