@@ -39,6 +39,12 @@ from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
 from eprecon.geometry.normals import tsdf_normals
 from eprecon.machine import native_bf16
 
+# `SceneRefiner.classes` pads each batch to a multiple of this many rows. Why: oneDNN,
+# which runs torch's bf16 matrix products on CPU, compiles and keeps code for every new
+# shape; voxel counts that change with every fragment grew a 20-minute walk's memory
+# from 0.9 to 1.9 GB (2026-12-25), while padded rows keep the shapes to 8 per batch size.
+_ROW_QUANTUM = 512
+
 __all__ = ["RefinerConfig", "SceneRefiner", "class_index", "edge_features", "join_refiners",
            "refiner_features"]
 
@@ -329,9 +335,13 @@ class SceneRefiner(nn.Module):
         out = []
         for i in range(0, len(features), batch):
             x = features[i:i + batch].to(dtype)
-            y = torch.addmm(b1, x, w1).clamp_(min=0).view(len(x), m, h).transpose(0, 1)
+            rows = len(x)
+            padded = -(-rows // _ROW_QUANTUM) * _ROW_QUANTUM
+            if padded != rows:  # rows are independent: zero rows change no other row
+                x = torch.cat([x, x.new_zeros((padded - rows, x.shape[1]))])
+            y = torch.addmm(b1, x, w1).clamp_(min=0).view(padded, m, h).transpose(0, 1)
             y = torch.baddbmm(b2, y, w2).clamp_(min=0)
-            y = torch.baddbmm(b3, y, w3).float()
+            y = torch.baddbmm(b3, y, w3)[:, :rows].float()
             out.append((y.log_softmax(2).sum(0) if m > 1 else y[0]).argmax(1))
         return ids[torch.cat(out)]
 

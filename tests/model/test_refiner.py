@@ -241,3 +241,36 @@ def test_classes_default_to_bf16_only_where_the_cpu_has_it(monkeypatch):
                             lambda e=extensions: machine.CpuInfo("cpu", e, 2))
         assert machine.native_bf16() is native
     machine.native_bf16.cache_clear()
+
+
+def test_classes_multiply_whole_blocks_of_rows_whatever_the_voxel_count():
+    # oneDNN keeps compiled code for every shape its bf16 products see: voxel counts that
+    # change with every fragment must not reach the products as new shapes.
+    from torch.overrides import TorchFunctionMode
+
+    class Rows(TorchFunctionMode):
+        def __init__(self) -> None:
+            super().__init__()
+            self.rows: set[int] = set()
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if func in (torch.addmm, torch.baddbmm):
+                self.rows.add(int(args[1].shape[-2]))
+            return func(*args, **(kwargs or {}))
+
+    torch.manual_seed(3)
+    net = SceneRefiner(RefinerConfig(hidden=8)).eval()
+    x = torch.randn(5000, net.config.num_features)
+    ids = torch.tensor(SCANNET20_IDS)
+    for dtype in (torch.float32, torch.bfloat16):
+        seen = Rows()
+        for n in (1, 37, 511, 513, 4096, 5000):
+            with seen:
+                got = net.classes(x[:n], dtype=dtype)
+            assert got.shape == (n,)
+            # Each voxel's class is its own: the padding rows change none.
+            alone = torch.cat([net.classes(x[i:i + 1], dtype=dtype) for i in range(0, n, 97)])
+            assert torch.equal(got[::97], alone)
+            if dtype == torch.float32:
+                assert torch.equal(got, ids[net(x[:n]).argmax(1)])
+        assert seen.rows == {512, 1024, 4096}, seen.rows
