@@ -88,10 +88,11 @@ def main() -> None:
              f"{matmul_peak_gflops(torch.float32):.0f} GFLOP/s")
 
     args.out.mkdir(parents=True, exist_ok=True)
-    # Enough passes for the time at 15 frames/s (this machine reads ~10-12).
+    # Enough passes for the time at 30 frames/s (2026-12-25 this machine read 16 a second
+    # of the demo room; a walk that runs out of frames ends before `--minutes`).
     n = len(list((args.scene / "color").glob("*.jpg")))
     frames = looped_scene(args.scene, args.out / "input",
-                          passes=math.ceil(args.minutes * 60 * 15 / max(n - 1, 1)) + 1)
+                          passes=math.ceil(args.minutes * 60 * 30 / max(n - 1, 1)) + 1)
     progress: dict[str, float] = {"fragment": -1, "keyframes": 0, "voxels": 0}
 
     def on_fragment(p) -> None:
