@@ -125,9 +125,50 @@ def matmul_peak_gflops(dtype: object, n: int = 2048, repeats: int = 4,
     return 2 * size ** 3 / best / 1e9
 
 
+def onednn_fp32_peak_gflops(n: int = 2048, repeats: int = 4,
+                            max_seconds: float = 0.25) -> float | None:
+    """Best GFLOP/s of a square fp32 product through oneDNN (torch's `mkldnn` linear op)
+    at torch's current thread count, sized as `matmul_peak_gflops`; None where torch has
+    no oneDNN.
+
+    Why beside the BLAS figure: torch's fp32 `mm` calls its BLAS, and MKL takes a generic
+    code path on AMD CPUs, while oneDNN (which runs torch's convolutions) picks its
+    kernels by the vector extensions alone. On an AMD EPYC with AVX-512 (2026-12-25,
+    2 threads) MKL reached 140-147 GFLOP/s at 2048^3 and oneDNN 282-300.
+    """
+    import torch
+
+    op = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
+    if op is None or not torch.backends.mkldnn.is_available():
+        return None
+
+    def product(a, w):
+        return op(a, w, None, "none", [], "")
+
+    size = 256
+    try:
+        while True:
+            a, w = torch.randn(size, size), torch.randn(size, size)
+            t = time.perf_counter()
+            product(a, w)
+            once = time.perf_counter() - t
+            if size >= n or once * 8 > max_seconds:
+                break
+            size *= 2
+        best = float("inf")
+        for _ in range(repeats):
+            t = time.perf_counter()
+            product(a, w)
+            best = min(best, time.perf_counter() - t)
+    except RuntimeError:  # a torch built without this op's kernels
+        return None
+    return 2 * size ** 3 / best / 1e9
+
+
 def describe_machine(peaks: bool = True) -> str:
     """One line: CPU model, cores, extensions, torch's BLAS, threads and (with `peaks`)
-    the measured fp32 / bf16 matmul peak, for beside a figure."""
+    the measured fp32 (BLAS, and oneDNN where torch has it) and bf16 matmul peaks, for
+    beside a figure."""
     import torch
 
     cpu = cpu_info()
@@ -135,6 +176,8 @@ def describe_machine(peaks: bool = True) -> str:
     text = (f"{cpu.model}, {cpu.cores} cores ({extensions}); torch {torch.__version__}, "
             f"{torch_blas()}, {torch.get_num_threads()} threads")
     if peaks:
-        text += (f"; matmul peak fp32 {matmul_peak_gflops(torch.float32):.0f}, bf16 "
-                 f"{matmul_peak_gflops(torch.bfloat16):.0f} GFLOP/s")
+        onednn = onednn_fp32_peak_gflops()
+        text += (f"; matmul peak fp32 {matmul_peak_gflops(torch.float32):.0f}"
+                 + ("" if onednn is None else f" (oneDNN {onednn:.0f})")
+                 + f", bf16 {matmul_peak_gflops(torch.bfloat16):.0f} GFLOP/s")
     return text

@@ -10,6 +10,7 @@ from eprecon.machine import (
     cpu_kernels,
     describe_machine,
     matmul_peak_gflops,
+    onednn_fp32_peak_gflops,
     parse_cpuinfo,
 )
 
@@ -59,5 +60,19 @@ def test_the_peak_is_a_positive_rate():
     torch.set_num_threads(1)
     try:
         assert matmul_peak_gflops(torch.float32, n=256, repeats=1) > 0.1
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_the_onednn_peak_is_a_positive_rate_or_absent(monkeypatch):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        peak = onednn_fp32_peak_gflops(n=256, repeats=1)
+        assert (peak is None) == (not torch.backends.mkldnn.is_available())
+        assert peak is None or peak > 0.1
+        # Without oneDNN there is no figure rather than a wrong one.
+        monkeypatch.setattr(torch.backends.mkldnn, "is_available", lambda: False)
+        assert onednn_fp32_peak_gflops(n=256, repeats=1) is None
     finally:
         torch.set_num_threads(threads)

@@ -28,7 +28,7 @@ def run_info(args: argparse.Namespace) -> int:
     print(f"torch {torch.__version__} (threads {torch.get_num_threads()}), "
           f"numpy {numpy.__version__}")
     print(f"cuda available: {torch.cuda.is_available()}")
-    from eprecon.machine import cpu_info, matmul_peak_gflops, torch_blas
+    from eprecon.machine import cpu_info, matmul_peak_gflops, onednn_fp32_peak_gflops, torch_blas
 
     cpu = cpu_info()
     print(f"cpu: {cpu.model}, {cpu.cores} cores")
@@ -36,9 +36,13 @@ def run_info(args: argparse.Namespace) -> int:
     print(f"math: {torch_blas()}")
     # Measured, not looked up: the same model name runs at different speeds on
     # differently shared machines.
+    # fp32 twice: torch's `mm` runs on its BLAS, whose code path on AMD CPUs can be far
+    # below what the same CPU reaches through oneDNN (`onednn_fp32_peak_gflops`).
+    onednn = onednn_fp32_peak_gflops()
     print(f"matmul peak at {torch.get_num_threads()} threads: fp32 "
-          f"{matmul_peak_gflops(torch.float32):.0f} GFLOP/s, bf16 "
-          f"{matmul_peak_gflops(torch.bfloat16):.0f} GFLOP/s")
+          f"{matmul_peak_gflops(torch.float32):.0f} GFLOP/s (torch.mm, the BLAS)"
+          + ("" if onednn is None else f", {onednn:.0f} GFLOP/s (oneDNN)")
+          + f"; bf16 {matmul_peak_gflops(torch.bfloat16):.0f} GFLOP/s")
     return 0
 
 

@@ -44,6 +44,11 @@ def test_info_says_what_the_machine_is(capsys):
     assert "math: BLAS " in out
     fp32 = float(out.split("fp32 ")[1].split(" GFLOP/s")[0])
     assert fp32 > 0.1
+    import torch
+
+    if torch.backends.mkldnn.is_available():  # fp32 through oneDNN beside the BLAS's
+        onednn = float(out.split("(torch.mm, the BLAS), ")[1].split(" GFLOP/s (oneDNN)")[0])
+        assert onednn > 0.1
 
 
 def test_config_show_prints_the_resolved_config(capsys, tmp_path):
