@@ -125,6 +125,17 @@ def matmul_peak_gflops(dtype: object, n: int = 2048, repeats: int = 4,
     return 2 * size ** 3 / best / 1e9
 
 
+def onednn_linear_op():
+    """torch's oneDNN linear op, `op(x (N, K), weight (O, K), bias (O,) or None, "none" |
+    "relu", [], "") -> (N, O)` (`torch.ops.mkldnn._linear_pointwise`, what torch's
+    compiler emits for linear layers on CPU), or None where this torch lacks it or
+    oneDNN."""
+    import torch
+
+    op = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
+    return op if op is not None and torch.backends.mkldnn.is_available() else None
+
+
 def onednn_fp32_peak_gflops(n: int = 2048, repeats: int = 4,
                             max_seconds: float = 0.25) -> float | None:
     """Best GFLOP/s of a square fp32 product through oneDNN (torch's `mkldnn` linear op)
@@ -138,8 +149,8 @@ def onednn_fp32_peak_gflops(n: int = 2048, repeats: int = 4,
     """
     import torch
 
-    op = getattr(getattr(torch.ops, "mkldnn", None), "_linear_pointwise", None)
-    if op is None or not torch.backends.mkldnn.is_available():
+    op = onednn_linear_op()
+    if op is None:
         return None
 
     def product(a, w):

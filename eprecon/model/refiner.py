@@ -37,12 +37,12 @@ from torch import Tensor, nn
 
 from eprecon.data.labels import NUM_CLASSES, SCANNET20_IDS
 from eprecon.geometry.normals import tsdf_normals
-from eprecon.machine import native_bf16
+from eprecon.machine import native_bf16, onednn_linear_op
 
 # `SceneRefiner.classes` pads each batch to a multiple of this many rows. Why: oneDNN,
-# which runs torch's bf16 matrix products on CPU, compiles and keeps code for every new
-# shape; voxel counts that change with every fragment grew a 20-minute walk's memory
-# from 0.9 to 1.9 GB (2026-12-25), while padded rows keep the shapes to 8 per batch size.
+# which runs its products, compiles and keeps code for every new shape; voxel counts that
+# change with every fragment grew a 20-minute walk's memory from 0.9 to 1.9 GB
+# (2026-12-25), while padded rows keep the shapes to 8 per batch size.
 _ROW_QUANTUM = 512
 
 __all__ = ["RefinerConfig", "SceneRefiner", "class_index", "edge_features", "join_refiners",
@@ -300,18 +300,20 @@ class SceneRefiner(nn.Module):
 
         `dtype`: of the matrix products (the log-softmax and the sum are fp32); None:
         bfloat16 where the CPU multiplies it in hardware (`eprecon.machine.native_bf16`),
-        else float32. Measured 2026-12-25 (AMD EPYC with AVX512-BF16, 2 threads, the
-        finished scenes of two generated rooms, 86k and 100k voxels): bf16 3.8x / 2.8x
-        faster (350 against 1334 ms, 495 against 1398 ms), the same class at 99.88 % of
-        the voxels (the others near ties: the two best classes' summed log-probabilities
-        a median 0.05 apart).
+        else float32. The products go through oneDNN where torch has it (`_linear`).
+        Measured 2026-12-25 (AMD EPYC with AVX-512 and AVX512-BF16, 2 threads, the shipped
+        five members): on the finished scenes of two generated rooms (86k and 100k voxels)
+        bf16 350 / 495 ms against 1334 / 1398 ms for fp32 through torch's BLAS, the same
+        class at 99.88 % of the voxels (the others near ties); on 100k voxels fp32 through
+        oneDNN 515-595 ms against 892-1025 ms through the BLAS (MKL takes a generic code
+        path on AMD CPUs), the same class at every voxel.
 
         Every member at once: the feature normalisations folded into the first layers,
-        the members' first layers one matrix product, their other layers batched ones,
-        in batches of `batch` voxels, small enough to stay in cache. Why: the end of a
-        sequence, and the online scene after every fragment, spend most of their time
-        here; 1.8x faster than calling each member (2026-12-23, five members, 136k
-        voxels, 2 threads: 1.45 s against 2.6 s, the same classes).
+        the members' first layers one matrix product, in batches of `batch` voxels, small
+        enough to stay in cache. Why: the end of a sequence, and the online scene after
+        every fragment, spend most of their time here; 1.8x faster than calling each
+        member (2026-12-23, five members, 136k voxels, 2 threads: 1.45 s against 2.6 s,
+        the same classes).
         """
         if features.dim() != 2 or features.shape[1] != self.config.num_features:
             raise ValueError(f"features must be (V, {self.config.num_features}), got "
@@ -319,19 +321,18 @@ class SceneRefiner(nn.Module):
         ids = torch.tensor(SCANNET20_IDS, dtype=torch.int64)
         if len(features) == 0:
             return torch.zeros(0, dtype=torch.int64)
+        if dtype is None:
+            dtype = torch.bfloat16 if native_bf16() else torch.float32
         parts = [(self.feature_mean, self.feature_std, self.mlp)] + \
             [(m.feature_mean, m.feature_std, m.mlp) for m in self.members]
         first = [mlp[0].weight / std for _, std, mlp in parts]
-        w1 = torch.cat(first, 0).T.contiguous()  # (F, M * H)
+        w1 = torch.cat(first, 0).to(dtype).contiguous()  # (M * H, F)
         b1 = torch.cat([mlp[0].bias - w @ mean for (mean, _, mlp), w in zip(parts, first)])
-        w2 = torch.stack([mlp[3].weight.T for _, _, mlp in parts])  # (M, H, H)
-        b2 = torch.stack([mlp[3].bias for _, _, mlp in parts])[:, None]
-        w3 = torch.stack([mlp[6].weight.T for _, _, mlp in parts])  # (M, H, C)
-        b3 = torch.stack([mlp[6].bias for _, _, mlp in parts])[:, None]
-        if dtype is None:
-            dtype = torch.bfloat16 if native_bf16() else torch.float32
-        w1, b1, w2, b2, w3, b3 = (t.to(dtype) for t in (w1, b1, w2, b2, w3, b3))
-        m, h = len(parts), self.config.hidden
+        b1 = b1.to(dtype)
+        later = [tuple(t.to(dtype).contiguous() for t in (mlp[3].weight, mlp[3].bias,
+                                                          mlp[6].weight, mlp[6].bias))
+                 for _, _, mlp in parts]
+        h = self.config.hidden
         out = []
         for i in range(0, len(features), batch):
             x = features[i:i + batch].to(dtype)
@@ -339,11 +340,27 @@ class SceneRefiner(nn.Module):
             padded = -(-rows // _ROW_QUANTUM) * _ROW_QUANTUM
             if padded != rows:  # rows are independent: zero rows change no other row
                 x = torch.cat([x, x.new_zeros((padded - rows, x.shape[1]))])
-            y = torch.addmm(b1, x, w1).clamp_(min=0).view(padded, m, h).transpose(0, 1)
-            y = torch.baddbmm(b2, y, w2).clamp_(min=0)
-            y = torch.baddbmm(b3, y, w3)[:, :rows].float()
-            out.append((y.log_softmax(2).sum(0) if m > 1 else y[0]).argmax(1))
+            y = _linear(x, w1, b1, relu=True)
+            total = None
+            for j, (w2, b2, w3, b3) in enumerate(later):
+                z = _linear(_linear(y[:, j * h:(j + 1) * h], w2, b2, relu=True), w3, b3,
+                            relu=False)[:rows].float()
+                if len(later) > 1:
+                    z = z.log_softmax(1)
+                total = z if total is None else total + z
+            out.append(total.argmax(1))
         return ids[torch.cat(out)]
+
+
+def _linear(x: Tensor, weight: Tensor, bias: Tensor, relu: bool) -> Tensor:
+    """`x @ weight.T + bias` (then ReLU) in x's dtype: x (N, K), weight (O, K), bias (O,)
+    -> (N, O). Through oneDNN's linear op where torch has it (`SceneRefiner.classes`:
+    faster than the BLAS on AMD CPUs, the same classes), else torch's `addmm`."""
+    op = onednn_linear_op()
+    if op is not None:
+        return op(x, weight, bias, "relu" if relu else "none", [], "")
+    y = torch.addmm(bias, x, weight.T)
+    return y.clamp_(min=0) if relu else y
 
 
 def join_refiners(refiners: list[SceneRefiner]) -> SceneRefiner:

@@ -243,29 +243,45 @@ def test_classes_default_to_bf16_only_where_the_cpu_has_it(monkeypatch):
     machine.native_bf16.cache_clear()
 
 
+def test_classes_are_the_same_through_onednn_and_through_the_blas(monkeypatch):
+    import eprecon.model.refiner as refiner_module
+
+    torch.manual_seed(2)
+    net = join_refiners([SceneRefiner(RefinerConfig(hidden=16)) for _ in range(3)]).eval()
+    x = torch.randn(3000, net.config.num_features) * 3
+    got = net.classes(x, dtype=torch.float32)
+    got_bf16 = net.classes(x, dtype=torch.bfloat16)
+    monkeypatch.setattr(refiner_module, "onednn_linear_op", lambda: None)
+    assert torch.equal(net.classes(x, dtype=torch.float32), got)
+    # bf16 products in another library round differently: near ties only.
+    assert float((net.classes(x, dtype=torch.bfloat16) == got_bf16).float().mean()) > 0.99
+    y = torch.randn(7, 5)
+    w, b = torch.randn(4, 5), torch.randn(4)
+    assert torch.allclose(refiner_module._linear(y, w, b, relu=True),
+                          (y @ w.T + b).clamp(min=0))
+
+
 def test_classes_multiply_whole_blocks_of_rows_whatever_the_voxel_count():
-    # oneDNN keeps compiled code for every shape its bf16 products see: voxel counts that
+    # oneDNN keeps compiled code for every shape its products see: voxel counts that
     # change with every fragment must not reach the products as new shapes.
-    from torch.overrides import TorchFunctionMode
+    import eprecon.model.refiner as refiner_module
 
-    class Rows(TorchFunctionMode):
-        def __init__(self) -> None:
-            super().__init__()
-            self.rows: set[int] = set()
+    rows: set[int] = set()
+    linear = refiner_module._linear
 
-        def __torch_function__(self, func, types, args=(), kwargs=None):
-            if func in (torch.addmm, torch.baddbmm):
-                self.rows.add(int(args[1].shape[-2]))
-            return func(*args, **(kwargs or {}))
+    def recording(x, *args, **kwargs):
+        rows.add(int(x.shape[0]))
+        return linear(x, *args, **kwargs)
 
     torch.manual_seed(3)
     net = SceneRefiner(RefinerConfig(hidden=8)).eval()
     x = torch.randn(5000, net.config.num_features)
     ids = torch.tensor(SCANNET20_IDS)
     for dtype in (torch.float32, torch.bfloat16):
-        seen = Rows()
+        rows.clear()
         for n in (1, 37, 511, 513, 4096, 5000):
-            with seen:
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(refiner_module, "_linear", recording)
                 got = net.classes(x[:n], dtype=dtype)
             assert got.shape == (n,)
             # Each voxel's class is its own: the padding rows change none.
@@ -273,4 +289,4 @@ def test_classes_multiply_whole_blocks_of_rows_whatever_the_voxel_count():
             assert torch.equal(got[::97], alone)
             if dtype == torch.float32:
                 assert torch.equal(got, ids[net(x[:n]).argmax(1)])
-        assert seen.rows == {512, 1024, 4096}, seen.rows
+        assert rows == {512, 1024, 4096}, rows
