@@ -97,6 +97,30 @@ def torch_blas() -> str:
     return f"BLAS {blas}, oneDNN {'on' if torch.backends.mkldnn.is_available() else 'off'}"
 
 
+def _square_product_rate(product, dtype: object, n: int, repeats: int,
+                         max_seconds: float) -> float:
+    """Best GFLOP/s of `product(a, b)` on square (size, size) operands in `dtype`, the
+    size growing from 256 up to `n` while one product takes under `max_seconds`."""
+    import torch
+
+    size = 256
+    while True:
+        a = torch.randn(size, size).to(dtype)
+        b = torch.randn(size, size).to(dtype)
+        t = time.perf_counter()
+        product(a, b)
+        once = time.perf_counter() - t
+        if size >= n or once * 8 > max_seconds:
+            break
+        size *= 2
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        product(a, b)
+        best = min(best, time.perf_counter() - t)
+    return 2 * size ** 3 / best / 1e9
+
+
 def matmul_peak_gflops(dtype: object, n: int = 2048, repeats: int = 4,
                        max_seconds: float = 0.25) -> float:
     """Best GFLOP/s of a square `torch.mm` in `dtype` at torch's current thread count.
@@ -107,22 +131,7 @@ def matmul_peak_gflops(dtype: object, n: int = 2048, repeats: int = 4,
     """
     import torch
 
-    size = 256
-    while True:
-        a = torch.randn(size, size).to(dtype)
-        b = torch.randn(size, size).to(dtype)
-        t = time.perf_counter()
-        torch.mm(a, b)
-        once = time.perf_counter() - t
-        if size >= n or once * 8 > max_seconds:
-            break
-        size *= 2
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        torch.mm(a, b)
-        best = min(best, time.perf_counter() - t)
-    return 2 * size ** 3 / best / 1e9
+    return _square_product_rate(torch.mm, dtype, n, repeats, max_seconds)
 
 
 def onednn_linear_op():
@@ -138,9 +147,9 @@ def onednn_linear_op():
 
 def onednn_fp32_peak_gflops(n: int = 2048, repeats: int = 4,
                             max_seconds: float = 0.25) -> float | None:
-    """Best GFLOP/s of a square fp32 product through oneDNN (torch's `mkldnn` linear op)
-    at torch's current thread count, sized as `matmul_peak_gflops`; None where torch has
-    no oneDNN.
+    """Best GFLOP/s of a square fp32 product through oneDNN (`onednn_linear_op`) at
+    torch's current thread count, sized as `matmul_peak_gflops`; None where torch has no
+    oneDNN.
 
     Why beside the BLAS figure: torch's fp32 `mm` calls its BLAS, and MKL takes a generic
     code path on AMD CPUs, while oneDNN (which runs torch's convolutions) picks its
@@ -152,28 +161,11 @@ def onednn_fp32_peak_gflops(n: int = 2048, repeats: int = 4,
     op = onednn_linear_op()
     if op is None:
         return None
-
-    def product(a, w):
-        return op(a, w, None, "none", [], "")
-
-    size = 256
     try:
-        while True:
-            a, w = torch.randn(size, size), torch.randn(size, size)
-            t = time.perf_counter()
-            product(a, w)
-            once = time.perf_counter() - t
-            if size >= n or once * 8 > max_seconds:
-                break
-            size *= 2
-        best = float("inf")
-        for _ in range(repeats):
-            t = time.perf_counter()
-            product(a, w)
-            best = min(best, time.perf_counter() - t)
+        return _square_product_rate(lambda a, w: op(a, w, None, "none", [], ""),
+                                    torch.float32, n, repeats, max_seconds)
     except RuntimeError:  # a torch built without this op's kernels
         return None
-    return 2 * size ** 3 / best / 1e9
 
 
 def describe_machine(peaks: bool = True) -> str:
