@@ -176,8 +176,8 @@ class RerunSink:
             None stores raw RGB (exact, ~30x larger).
         camera_path_max_points: the most camera centres the camera path keeps
             (`CameraPath`).
-        max_bytes: the most the file may take (within what the stream has buffered, about
-            a MB); None: no limit. From `THIN_AT` of it on, the camera images and voxel
+        max_bytes: the most the file may take (within what the stream has buffered since
+            the last `flush`, a fragment's worth); None: no limit. From `THIN_AT` of it on, the camera images and voxel
             sets are no longer logged and the mesh only every `THIN_MESH_EVERY`-th time
             (cameras, camera path, boxes, id changes and timings still are;
             `thinned_at_frame` says from when); at `max_bytes` nothing more is logged
@@ -186,6 +186,14 @@ class RerunSink:
 
     # The share of `max_bytes` from which only the light entities are logged.
     THIN_AT = 0.8
+    # Seconds the stream batches rows before it writes a chunk unasked. Rerun keeps an
+    # entry of every chunk written (about 1 KB, measured with rerun-sdk 0.41) until the
+    # file is closed, for the footer's manifest; at its default of 0.2 s a looped walk
+    # wrote 35 chunks a second (2026-12-25). A run flushes after every fragment, so a
+    # tick longer than a fragment leaves one chunk per entity and fragment: 20 a second,
+    # and nothing is held longer than a fragment. A viewer reading the file live sees
+    # the same fragment-by-fragment updates.
+    FLUSH_TICK_S = 5.0
     THIN_MESH_EVERY = 10
 
     def __init__(self, path: str | Path | None, *, recording_id: str | None = None,
@@ -204,7 +212,9 @@ class RerunSink:
         self._meshes_thinned = 0
         self._last_frame: int | None = None
         if stream is None:
-            stream = rr.RecordingStream(app_id, recording_id=recording_id or str(uuid.uuid4()))
+            stream = rr.RecordingStream(
+                app_id, recording_id=recording_id or str(uuid.uuid4()),
+                batcher_config=rr.ChunkBatcherConfig(flush_tick=self.FLUSH_TICK_S))
         self.stream = stream
         self.path = Path(path) if path is not None else None
         self.image_jpeg_quality = image_jpeg_quality

@@ -217,6 +217,26 @@ def _rrd_summary(path: Path) -> str:
     return str(rr.chunk.RrdReader(str(path)).stream().collect().summary())
 
 
+def test_rrd_writes_a_chunk_per_entity_and_flush_not_per_batcher_tick(tmp_path):
+    """Rerun holds an entry per chunk written until the file closes: rows logged between
+    two flushes go out as one chunk per entity, however long apart they came."""
+    import time
+
+    import rerun as rr
+
+    path = tmp_path / "t.rrd"
+    sink = RerunSink(path, recording_id="ticks")
+    for i in range(24):
+        sink.log_latency("pose", float(i), frame=i)
+        time.sleep(0.025)  # 0.6 s between flushes: three of Rerun's default ticks
+        if i in (11, 23):
+            sink.flush()
+    sink.close()
+    chunks = [c for c in rr.chunk.RrdReader(str(path)).stream().to_chunks()
+              if c.entity_path == "/" + paths.perf_entity("pose")]
+    assert [c.num_rows for c in chunks] == [12, 12]
+
+
 def test_rrd_is_written_and_readable(tmp_path):
     rng = np.random.default_rng(3)
     sink = RerunSink(tmp_path / "r.rrd", recording_id="test-run-1")
