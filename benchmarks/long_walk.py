@@ -113,11 +113,23 @@ def main() -> None:
             a @ a
         return (time.perf_counter() - t) * 1e3
 
+    # Each sample is one moment of a fragment's cycle (its tensors in flight, then the
+    # heap trimmed after it): the highest RSS between samples, polled twice a second, is
+    # what a memory limit meets.
+    peak = {"mb": 0.0}
+
+    def poll_peak() -> None:
+        while not done.wait(0.5):
+            peak["mb"] = max(peak["mb"], _rss_mb())
+
     def sample() -> None:
         # Left at this thread's default torch threads, the same all walk long.
         while not done.wait(args.every_s):
             t = time.monotonic() - t0
-            rows.append({"t_s": round(t, 1), "rss_mb": round(_rss_mb(), 1),
+            rss = _rss_mb()
+            high, peak["mb"] = max(peak["mb"], rss), 0.0
+            rows.append({"t_s": round(t, 1), "rss_mb": round(rss, 1),
+                         "rss_peak_mb": round(high, 1),
                          "control_ms": round(control_ms(), 2),
                          "scene_voxels": progress["voxels"],
                          "keyframes": progress["keyframes"],
@@ -126,6 +138,7 @@ def main() -> None:
                 os.kill(os.getpid(), signal.SIGINT)  # a Ctrl-C: drain and write
                 return
 
+    threading.Thread(target=poll_peak, daemon=True).start()
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
     try:
@@ -159,6 +172,13 @@ def main() -> None:
         inside = sorted(r["control_ms"] for r in rows if lo_s <= r["t_s"] <= hi_s)
         return inside[len(inside) // 2] if inside else float("nan")
 
+    def minute_peaks() -> dict[int, float]:
+        peaks: dict[int, float] = {}
+        for r in rows:
+            m = int(r["t_s"] // 60)
+            peaks[m] = max(peaks.get(m, 0.0), r["rss_peak_mb"])
+        return peaks
+
     end = rows[-1]["t_s"]
     at5 = next((r for r in rows if r["t_s"] >= 300.0), rows[-1])
     after5 = [r["rss_mb"] for r in rows if r["t_s"] >= 300.0] or [at5["rss_mb"]]
@@ -170,6 +190,13 @@ def main() -> None:
     print(f"RSS at minute 5: {at5['rss_mb']:.0f} MB; from minute 5 on: "
           f"{min(after5):.0f}-{max(after5):.0f} MB "
           f"({100 * (max(after5) / at5['rss_mb'] - 1):+.1f} % at most)")
+    peaks = minute_peaks()
+    later = [v for m, v in peaks.items() if m >= 5 and (m + 1) * 60 <= end] or [float("nan")]
+    if 5 in peaks:
+        print(f"RSS peak per minute: minute 5 {peaks[5]:.0f} MB; whole minutes after it "
+              f"{min(later):.0f}-{max(later):.0f} MB "
+              f"({100 * (min(later) / peaks[5] - 1):+.1f} % to "
+              f"{100 * (max(later) / peaks[5] - 1):+.1f} %)")
     print(f"keyframes/s: first 2 minutes {rate(0, 120):.2f}, minutes 2-5 {rate(120, 300):.2f}, "
           f"last 2 minutes {rate(end - 120, end):.2f}")
     print(f"the machine's control (a 384 x 384 matmul 10 times; median ms): "
@@ -187,14 +214,17 @@ def main() -> None:
 
     t = [r["t_s"] / 60.0 for r in rows]
     fig, axes = plt.subplots(5, 1, figsize=(8, 11), sharex=True)
+    axes[0].plot(t, [r["rss_peak_mb"] for r in rows], color="tab:red", lw=0.8,
+                 label="peak since the last sample")
     for ax, key, label in zip(axes, ("rss_mb", "scene_voxels", "written_mb",
                                      "keyframes_per_s", "control_ms"),
                               ("RSS, MB", "scene voxels", "written to --out, MB",
                                "keyframes/s (5 s windows)",
                                "machine control, ms")):
-        ax.plot(t, [r[key] for r in rows])
+        ax.plot(t, [r[key] for r in rows], label="sample" if key == "rss_mb" else None)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="lower right")
     axes[-1].set_xlabel("minutes")
     axes[0].set_title(f"eprecon run, a looped walk, {args.threads} threads ({title})",
                       fontsize=9)

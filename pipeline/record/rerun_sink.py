@@ -177,10 +177,11 @@ class RerunSink:
         camera_path_max_points: the most camera centres the camera path keeps
             (`CameraPath`).
         max_bytes: the most the file may take (within what the stream has buffered since
-            the last `flush`, a fragment's worth); None: no limit. From `THIN_AT` of it on, the camera images and voxel
-            sets are no longer logged and the mesh only every `THIN_MESH_EVERY`-th time
-            (cameras, camera path, boxes, id changes and timings still are;
-            `thinned_at_frame` says from when); at `max_bytes` nothing more is logged
+            the last `flush`, a fragment's worth); None: no limit. From `THIN_AT` of it
+            on, the camera images and voxel sets are no longer logged and the mesh only
+            every `THIN_MESH_EVERY`-th time (cameras, camera path, boxes, id changes and
+            timings still are; `thinned_at_frame` says from when); at `max_bytes`
+            nothing more is logged
             (`stopped`, `stopped_at_frame`). The file stays readable either way.
     """
 
