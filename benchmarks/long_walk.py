@@ -193,7 +193,7 @@ def main() -> None:
     peaks = minute_peaks()
     later = [v for m, v in peaks.items() if m >= 5 and (m + 1) * 60 <= end] or [float("nan")]
     if 5 in peaks:
-        print(f"RSS peak per minute: minute 5 {peaks[5]:.0f} MB; whole minutes after it "
+        print(f"RSS peak per minute: minute 5 {peaks[5]:.0f} MB; whole minutes from it on "
               f"{min(later):.0f}-{max(later):.0f} MB "
               f"({100 * (min(later) / peaks[5] - 1):+.1f} % to "
               f"{100 * (max(later) / peaks[5] - 1):+.1f} %)")
