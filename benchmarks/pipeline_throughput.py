@@ -10,7 +10,10 @@ Generates (once, into --work) a room walk in ScanNet's layout with its video, or
 process per mode, with the shipped weights or --checkpoint. Prints the machine, then per
 mode the wall time, keyframes/s, peak RSS and recording size, each mode's time against
 `sync:off` (one stage at a time, nothing recorded), and the per-stage p50 / p95 / max
-process times of the first mode. Targets on 2 cores: >= 6 keyframes/s where the 2-thread
+process times of the first mode. With `--rounds N` every mode runs N times, in turn and
+in reverse order every other round (this machine's speed drifts over minutes, and the
+first run of a session meets cold caches), and each mode's figures are those of its
+median run, its range of wall times beside. Targets on 2 cores: >= 6 keyframes/s where the 2-thread
 fp32 matmul peak is >= 150 GFLOP/s (>= 3 on the slower AVX2 machines), <= 2 GB for a
 10 m x 10 m room.
 """
@@ -71,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--modes", nargs="+", default=list(MODES), metavar="GRAPH:LEVEL",
                         help=f"threaded|sync : full|review|off (default: {' '.join(MODES)})")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="runs of every mode, alternating the order (default 1)")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages compute at once (eprecon run's option)")
     parser.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
@@ -93,24 +98,36 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"machine: {describe_machine()}", flush=True)
-    rows = {}
-    for mode in args.modes:
-        rows[mode] = _run_mode(args, scene, mode)
-        if rows[mode] is None:
-            return 1
+    if args.rounds < 1:
+        parser.error("--rounds must be >= 1")
+    runs: dict[str, list[tuple[dict, float]]] = {mode: [] for mode in args.modes}
+    for r in range(args.rounds):
+        for mode in (args.modes if r % 2 == 0 else args.modes[::-1]):
+            run = _run_mode(args, scene, mode)
+            if run is None:
+                return 1
+            runs[mode].append(run)
+    # Each mode's median run (by wall time), and the range of its wall times.
+    rows = {mode: sorted(rs, key=lambda x: x[0]["wall_s"])[(len(rs) - 1) // 2]
+            for mode, rs in runs.items()}
+    spread = {mode: (min(x[0]["wall_s"] for x in rs), max(x[0]["wall_s"] for x in rs))
+              for mode, rs in runs.items()}
     base = rows.get("sync:off")
     s = next(iter(rows.values()))[0]
     print()
     print(f"input: {s['frames']} frames of {scene / 'video.mp4'}, given poses; "
           f"{s['keyframes']} keyframes, {s['fragments']} fragments; model {s['model']}, "
-          f"{s['threads']} torch threads, bf16 {s.get('bf16')}")
-    print(f"{'mode':<17}{'wall s':>8}{'keyframes/s':>13}{'peak MB':>9}{'recording MB':>14}"
-          f"{'vs sync:off':>13}{'update s p50/p90':>18}")
+          f"{s['threads']} torch threads, bf16 {s.get('bf16')}; "
+          f"{args.rounds} round(s), the median run of each mode")
+    print(f"{'mode':<17}{'wall s':>8}{'range s':>13}{'keyframes/s':>13}{'peak MB':>9}"
+          f"{'recording MB':>14}{'vs sync:off':>13}{'update s p50/p90':>18}")
     for mode, (summary, recorded_mb) in rows.items():
         ratio = f"{summary['wall_s'] / base[0]['wall_s']:.2f}x" if base else "-"
         lat = summary.get("update_latency_s")
         lat = f"{lat['p50']:.1f} / {lat['p90']:.1f}" if lat else "-"
-        print(f"{mode:<17}{summary['wall_s']:>8.1f}{summary['keyframes_per_s']:>13.2f}"
+        lo, hi = spread[mode]
+        print(f"{mode:<17}{summary['wall_s']:>8.1f}{f'{lo:.1f}-{hi:.1f}':>13}"
+              f"{summary['keyframes_per_s']:>13.2f}"
               f"{summary['peak_rss_mb']:>9.0f}{recorded_mb:>14.1f}{ratio:>13}{lat:>18}")
     print("update s: from a fragment's last keyframe leaving the keyframe stage to its "
           "scene update")
