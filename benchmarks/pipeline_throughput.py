@@ -13,9 +13,9 @@ mode the wall time, keyframes/s, peak RSS and recording size, each mode's time a
 process times of the first mode. With `--rounds N` every mode runs N times, in turn and
 in reverse order every other round (this machine's speed drifts over minutes, and the
 first run of a series meets cold caches), and each mode's figures are those of its
-median run, its range of wall times beside. Targets on 2 cores: >= 6 keyframes/s where the 2-thread
-fp32 matmul peak is >= 150 GFLOP/s (>= 3 on the slower AVX2 machines), <= 2 GB for a
-10 m x 10 m room.
+median run, its range of wall times beside. Targets on 2 cores: >= 6 keyframes/s where
+the 2-thread fp32 matmul peak is >= 150 GFLOP/s (>= 3 on the slower AVX2 machines),
+<= 2 GB for a 10 m x 10 m room.
 """
 
 from __future__ import annotations

@@ -181,21 +181,20 @@ class RerunSink:
             on, the camera images and voxel sets are no longer logged and the mesh only
             every `THIN_MESH_EVERY`-th time (cameras, camera path, boxes, id changes and
             timings still are; `thinned_at_frame` says from when); at `max_bytes`
-            nothing more is logged
-            (`stopped`, `stopped_at_frame`). The file stays readable either way.
+            nothing more is logged (`stopped`, `stopped_at_frame`). The file stays
+            readable either way.
     """
 
     # The share of `max_bytes` from which only the light entities are logged.
     THIN_AT = 0.8
-    # Seconds the stream batches rows before it writes a chunk unasked. Rerun keeps an
-    # entry of every chunk written (about 1 KB, measured with rerun-sdk 0.41) until the
-    # file is closed, for the footer's manifest; at its default of 0.2 s a looped walk
-    # wrote 35 chunks a second (2026-12-25). A run flushes after every fragment, so a
-    # tick longer than a fragment leaves one chunk per entity and fragment: 20 a second,
-    # and nothing is held longer than a fragment. A viewer reading the file live sees
-    # the same fragment-by-fragment updates.
-    FLUSH_TICK_S = 5.0
     THIN_MESH_EVERY = 10
+    # Seconds the stream batches rows before it writes a chunk unasked. Rerun keeps an
+    # entry of every chunk written (1-1.6 KB, rerun-sdk 0.41) until the file is closed,
+    # for the footer's manifest; at Rerun's default of 0.2 s a looped walk wrote 35
+    # chunks a second (2026-12-25). A run flushes after every fragment, so a tick longer
+    # than a fragment leaves one chunk per entity and fragment (20 a second there), and a
+    # viewer reading the file while it is written sees it grow a fragment at a time.
+    FLUSH_TICK_S = 5.0
 
     def __init__(self, path: str | Path | None, *, recording_id: str | None = None,
                  app_id: str = paths.APP_ID, stream: rr.RecordingStream | None = None,
