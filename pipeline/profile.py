@@ -209,21 +209,28 @@ class _Series:
     ms: np.ndarray  # (N,) float64
 
 
-def read_rrd_timings(rrd: Path) -> tuple[dict[str, dict[str, _Series]], dict[int, int]]:
-    """The `perf/<stage>/<what>` Scalars of a run's .rrd, and fragment -> the frame of its
-    last keyframe (from the FBV entity, which is on both timelines).
-
-    Raises:
-        ReplayError: the file cannot be read as a Rerun recording.
-    """
-
+def _read_chunks(rrd: Path) -> list[Any]:
     try:
-        chunks = rrc.RrdReader(str(rrd)).stream().filter(
+        return rrc.RrdReader(str(rrd)).stream().filter(
             content=[f"/{paths.PERF}/**", f"/{paths.FBV}"]).to_chunks()
     except Exception as err:  # rerun's reader errors vary by damage
         raise ReplayError(f"{rrd}: cannot read the Rerun recording ({type(err).__name__}: "
                           f"{str(err).strip().splitlines()[0] if str(err).strip() else ''})"
                           ) from None
+
+
+def read_rrd_timings(rrd: Path | list[Path]
+                     ) -> tuple[dict[str, dict[str, _Series]], dict[int, int]]:
+    """The `perf/<stage>/<what>` Scalars of a run's .rrd (or of all its parts, in order),
+    and fragment -> the frame of its last keyframe (from the FBV entity, which is on both
+    timelines).
+
+    Raises:
+        ReplayError: a file cannot be read as a Rerun recording.
+    """
+
+    files = [rrd] if isinstance(rrd, Path) else list(rrd)
+    chunks = [c for f in files for c in _read_chunks(f)]
     raw: dict[tuple[str, str], list[tuple[str, list[int], list[float]]]] = {}
     last_frame: dict[int, int] = {}
     for chunk in chunks:
@@ -290,8 +297,9 @@ def _read_summary(folder: Path) -> dict[str, Any]:
 
 
 def profile_rrd(rrd: Path, summary: dict[str, Any]) -> ProfileResult:
-    """A profile from a run's logged timings (`rrd`) and its summary (may be empty)."""
-    timings, last_frame = read_rrd_timings(rrd)
+    """A profile from a run's logged timings (`rrd` and the parts after it,
+    `paths.recording_parts`) and its summary (may be empty)."""
+    timings, last_frame = read_rrd_timings(paths.recording_parts(rrd) or [rrd])
     if not timings:
         raise ReplayError(f"{rrd}: holds no timings (no {paths.PERF}/ entities)")
     fragment_counts = [int(s["process_ms"].index.max()) + 1 for s in timings.values()

@@ -142,6 +142,9 @@ class RunConfig:
             (`recording_limits`; `McapSink`, `RerunSink`:
             thinned to what a person reviews from 80 % of it, stopped at it); None: no
             limit.
+        rrd_part_fragments: fragments per part of the .rrd (`recording.rrd`, then
+            `recording.part1.rrd`, ...: `pipeline.record.tee.Recorder`); 0: one file;
+            None: the recorder's default (`RRD_PART_FRAGMENTS`).
         handle_sigint: Ctrl-C drains the graph (main thread only).
         on_fragment: called after each fragment is fused, with its `FragmentProgress`
             (for long-run monitoring; from the graph's thread, so keep it short).
@@ -179,6 +182,7 @@ class RunConfig:
     max_frames: int | None = None
     max_image_side_px: int | None = 1280
     max_recording_gb: float | None = None
+    rrd_part_fragments: int | None = None
     handle_sigint: bool = True
     torch_profile: bool = False
     on_fragment: Callable[[FragmentProgress], None] | None = None
@@ -464,9 +468,13 @@ def _run(config: RunConfig) -> RunSummary:
         raise RunError(str(err)) from None
     staging = _prepare_out_dir(out)
     try:
+        # A killed run's parts would read as this run's.
+        _rrd_parts_removed(out, _PARTIAL, 1)
+        parts = {} if config.rrd_part_fragments is None else {
+            "rrd_part_fragments": config.rrd_part_fragments or None}
         recorder = (Recorder.open(out, rrd=config.rrd, mcap=config.mcap, name=_PARTIAL,
                                   max_mcap_bytes=max_mcap, max_rrd_bytes=max_rrd,
-                                  level=config.record)
+                                  level=config.record, **parts)
                     if config.rrd or config.mcap else Recorder())
     except OSError as err:
         shutil.rmtree(staging, ignore_errors=True)
@@ -613,6 +621,8 @@ def _run(config: RunConfig) -> RunSummary:
             "notes": list(cap_summary.notes) + list(pose_summary.notes) + recording_notes,
             "max_recording_gb": config.max_recording_gb,
             "record": config.record if config.mcap else "off",
+            "rrd_parts": [] if recorder.rerun is None else [
+                p.name.replace(_PARTIAL, RECORDING_NAME, 1) for p in recorder.rerun.parts],
         }
         write_synced(staging / "summary.json", json.dumps(summary, indent=1) + "\n")
         names.append("summary.json")
@@ -625,10 +635,36 @@ def _run(config: RunConfig) -> RunSummary:
         raise RunError(f"--out {out}: cannot write the outputs ({err})") from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    for ext, enabled in (("rrd", config.rrd), ("mcap", config.mcap)):
-        partial = out / f"{_PARTIAL}.{ext}"
-        if enabled and partial.is_file():
-            final = out / f"{RECORDING_NAME}.{ext}"
-            os.replace(partial, final)
-            files[f"{RECORDING_NAME}.{ext}"] = final
+    if config.mcap and (out / f"{_PARTIAL}.mcap").is_file():
+        final = out / f"{RECORDING_NAME}.mcap"
+        os.replace(out / f"{_PARTIAL}.mcap", final)
+        files[final.name] = final
+    if config.rrd:
+        files.update(_rrd_into_place(out))
     return RunSummary(out, files, summary, result.interrupted, warnings)
+
+
+def _rrd_parts_removed(out: Path, name: str, start: int) -> None:
+    """Remove the parts `start`, `start` + 1, ... of `out/<name>.rrd` (an earlier run's)."""
+    from pipeline.record.paths import part_path
+
+    part = start
+    while part_path(out / f"{name}.rrd", part).is_file():
+        part_path(out / f"{name}.rrd", part).unlink()
+        part += 1
+
+
+def _rrd_into_place(out: Path) -> dict[str, Path]:
+    """Rename the staged .rrd parts to their final names, part 0 last (it names the
+    recording, so it replaces the last good one only once its parts are in place), and
+    remove the parts of an earlier run's recording beyond this one's."""
+    from pipeline.record.paths import part_path, recording_parts
+
+    staged = recording_parts(out / f"{_PARTIAL}.rrd")
+    if not staged:
+        return {}
+    finals = [part_path(out / f"{RECORDING_NAME}.rrd", k) for k in range(len(staged))]
+    for src, dst in list(zip(staged, finals))[::-1]:
+        os.replace(src, dst)
+    _rrd_parts_removed(out, RECORDING_NAME, len(staged))
+    return {p.name: p for p in finals}

@@ -114,6 +114,11 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
                              "from 80 %% of it only what a person reviews is written (replay "
                              "covers the run up to there), at G it stops; summary.json says "
                              "where (default: no limit)")
+    parser.add_argument("--rrd-part-fragments", default=None, metavar="N",
+                        help="write the .rrd in parts of N fragments (recording.rrd, "
+                             "recording.part1.rrd, ...: one recording in the viewer; a "
+                             "part's end gives back the memory Rerun keeps per chunk "
+                             "written); 0: one file (default: 100)")
     parser.add_argument("--torch-profile", action="store_true",
                         help="also write DIR/trace.json, a Chrome trace (torch.profiler) of "
                              "one fragment through the model stages")
@@ -130,6 +135,8 @@ def run_run(args: argparse.Namespace) -> int:
     max_gb = (None if args.max_recording_gb is None
               else parse_positive_float("max-recording-gb", args.max_recording_gb))
     max_side = parse_int("max-image-side", args.max_image_side, 0)
+    part_fragments = (None if args.rrd_part_fragments is None
+                      else parse_int("rrd-part-fragments", args.rrd_part_fragments, 0))
     if args.record not in ("full", "review", "off"):
         raise UserError(f"--record must be full, review or off, got {args.record!r}")
     record_on = args.record != "off"
@@ -152,7 +159,8 @@ def run_run(args: argparse.Namespace) -> int:
                        overlap_model=args.overlap_model, sensor_depth=args.sensor_depth,
                        mvs=not args.no_mvs, cue_tta=not args.no_cue_tta,
                        check_focal=not args.keep_intrinsics,
-                       max_image_side_px=max_side or None, max_recording_gb=max_gb)
+                       max_image_side_px=max_side or None, max_recording_gb=max_gb,
+                       rrd_part_fragments=part_fragments)
     try:
         result = run(config)
     except RunError as err:
@@ -169,5 +177,7 @@ def run_run(args: argparse.Namespace) -> int:
           f"intrinsics: {s['intrinsics']['from']}")
     print(f"wrote {result.out_dir}/: " + ", ".join(sorted(result.files)))
     if "recording.rrd" in result.files:
-        print(f"open the recording: rerun {result.files['recording.rrd']}")
+        rrd = [str(result.files[n]) for n in result.summary.get("rrd_parts", ["recording.rrd"])]
+        # The parts of a long run are one recording to the viewer (the same recording id).
+        print("open the recording: rerun " + " ".join(rrd))
     return 130 if result.interrupted else 0

@@ -12,6 +12,8 @@ any stage can be re-run from a recording.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 APP_ID = "eprecon"
 
 # -- Rerun timelines
@@ -97,3 +99,27 @@ def _clean(name: str) -> str:
     if not text:
         raise ValueError("an entity/topic name must not be empty")
     return text
+
+
+# -- files: a long run's .rrd is written in parts (`RerunSink.next_part`)
+
+def part_path(first: str | Path, part: int) -> Path:
+    """The file of part `part` of the recording whose part 0 is `first`:
+    `recording.rrd` -> `recording.part1.rrd`, `recording.part2.rrd`, ..."""
+    if part < 0:
+        raise ValueError(f"a part number is >= 0, got {part}")
+    first = Path(first)
+    return first if part == 0 else first.with_name(f"{first.stem}.part{part}{first.suffix}")
+
+
+def recording_parts(first: str | Path) -> list[Path]:
+    """The parts on disk of the recording whose part 0 is `first`, in order: `first`
+    and each `part_path(first, k)` that exists for k = 1, 2, ... up to the first missing
+    one; [] when `first` does not exist."""
+    first = Path(first)
+    if not first.is_file():
+        return []
+    parts = [first]
+    while part_path(first, len(parts)).is_file():
+        parts.append(part_path(first, len(parts)))
+    return parts

@@ -1,4 +1,4 @@
-"""Rerun recording of a run: one `rr.RecordingStream` per run, saved to an `.rrd` file.
+"""Rerun recording of a run: one recording per run, saved to an `.rrd` file, or to parts.
 
 The stream is never Rerun's global one: a sink owns (or is handed) its stream and every
 call goes through it, so several runs (tests, a server) can record side by side. Times
@@ -16,6 +16,13 @@ What is logged (entity paths in `pipeline.record.paths`):
   strip, re-logged whole, so the latest row is the path up to the time cursor).
 - per fragment: the FBV, named voxel sets, the scene mesh, instance boxes.
 - timings: Scalars under `perf/<stage>/...` on the stage's own timeline.
+
+A long run's recording is written in parts (`RerunSink.next_part`, `paths.part_path`): each part
+is a file of its own, written by a fresh `rr.RecordingStream` with the run's application
+and recording ids, so the viewer given all of them (`rerun recording.rrd
+recording.part1.rrd ...`) shows one recording; each part also opens alone, with the
+static entities and the blueprint. A stream keeps memory for every chunk it has written
+until it is closed (`RerunSink.FLUSH_TICK_S`), which a part's end gives back.
 
 The wall-clock `log_time` timeline is turned off, so two runs on the same input give the
 same recording apart from `perf/` (what `rerun rrd compare` checks).
@@ -182,7 +189,9 @@ class RerunSink:
             every `THIN_MESH_EVERY`-th time (cameras, camera path, boxes, id changes and
             timings still are; `thinned_at_frame` says from when); at `max_bytes`
             nothing more is logged (`stopped`, `stopped_at_frame`). The file stays
-            readable either way.
+            readable either way. The limit is on all parts together.
+
+    `parts` lists the files written so far (`next_part` adds one).
     """
 
     # The share of `max_bytes` from which only the light entities are logged.
@@ -211,29 +220,75 @@ class RerunSink:
         self.stopped_at_frame: int | None = None
         self._meshes_thinned = 0
         self._last_frame: int | None = None
+        # Only a stream of the sink's own is replaced by a new part's: a caller's may
+        # feed a viewer of its own.
+        self._owns_stream = stream is None
+        self.app_id = app_id
         if stream is None:
-            stream = rr.RecordingStream(
-                app_id, recording_id=recording_id or str(uuid.uuid4()),
-                batcher_config=rr.ChunkBatcherConfig(flush_tick=self.FLUSH_TICK_S))
+            stream = self._new_stream(recording_id or str(uuid.uuid4()))
         self.stream = stream
         self.path = Path(path) if path is not None else None
+        self.parts: list[Path] = [] if self.path is None else [self.path]
+        self._parts_bytes = 0  # the finished parts' bytes
         self.image_jpeg_quality = image_jpeg_quality
         self.camera_path = CameraPath(camera_path_max_points)
+        self._summaries: dict[str, str] = {}
         self._lock = threading.Lock()
         self._closed = False
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self._lock:
+            self._start(stream, self.path)
+
+    def _new_stream(self, recording_id: str) -> rr.RecordingStream:
+        return rr.RecordingStream(
+            self.app_id, recording_id=recording_id,
+            batcher_config=rr.ChunkBatcherConfig(flush_tick=self.FLUSH_TICK_S))
+
+    def _start(self, stream: rr.RecordingStream, path: Path | None) -> None:
+        """Open `path` (when given) on `stream` and log what every part holds: the
+        blueprint, the world's axes, the annotation context and the summaries so far."""
         # Wall-clock times would make every run's recording differ; timings are logged
         # explicitly under perf/ instead.
         stream.set_log_time_enabled(False)
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            stream.save(self.path)
+        if path is not None:
+            stream.save(path)
         # Active as well as default: a viewer that kept another layout for this app id
         # from an earlier recording still opens this one on the mesh.
         stream.send_blueprint(default_blueprint(), make_active=True, make_default=True)
+        stream.reset_time()
+        stream.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        stream.log(paths.WORLD, annotation_context(), static=True)
+        for name, text in self._summaries.items():
+            stream.log(paths.summary_entity(name),
+                       rr.TextDocument(text, media_type="text/markdown"), static=True)
+
+    def next_part(self) -> Path | None:
+        """End the current part and go on in the next file (`paths.part_path`), with a fresh
+        stream of the same recording; the part's path, or None when nothing was started
+        (no file, a caller's stream, closed, stopped at `max_bytes`).
+
+        Raises:
+            OSError: the next file cannot be created; the current part goes on.
+        """
         with self._lock:
-            stream.reset_time()
-            stream.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            stream.log(paths.WORLD, annotation_context(), static=True)
+            if (self.path is None or not self._owns_stream or self._closed
+                    or self.stopped is not None):
+                return None
+            path = paths.part_path(self.path, len(self.parts))
+            stream = self._new_stream(str(self.stream.get_recording_id()))
+            try:
+                self._start(stream, path)
+            except RuntimeError as err:  # Rerun's error for a file it cannot create
+                stream.disconnect()
+                raise OSError(f"{path}: {err}") from None
+            old = self.stream
+            old.flush(timeout_sec=30.0)
+            old.disconnect()
+            self._parts_bytes += _size(self.parts[-1])
+            self.stream = stream
+            self.parts.append(path)
+            return path
 
     @property
     def recording_id(self) -> str:
@@ -248,10 +303,7 @@ class RerunSink:
             return True
         if self.stopped is not None:
             return False
-        try:
-            size = self.path.stat().st_size  # type: ignore[union-attr]
-        except OSError:
-            size = 0
+        size = self._parts_bytes + _size(self.parts[-1])
         if size >= self.max_bytes:
             self.stopped = f"the {self.max_bytes / 1e9:g} GB limit"
             self.stopped_at_frame = self._last_frame
@@ -423,6 +475,7 @@ class RerunSink:
         with self._lock:
             if not self._admit(False):
                 return
+            self._summaries[name] = text
             self.stream.reset_time()
             self.stream.log(paths.summary_entity(name),
                             rr.TextDocument(text, media_type="text/markdown"), static=True)
@@ -442,6 +495,13 @@ class RerunSink:
             self._closed = True
             self.stream.flush(timeout_sec=30.0)
             self.stream.disconnect()
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
 
 
 def _mesh_colors(mesh: Mesh, color_by: str) -> np.ndarray | None:

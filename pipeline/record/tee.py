@@ -23,6 +23,12 @@ from pipeline.record.rerun_sink import RerunSink
 
 # The one stage whose frame outputs keep their images in the MCAP tensors.
 FRAME_IMAGE_STAGE = "capture"
+# Fragments per part of the .rrd (`RerunSink.next_part`). A Rerun stream holds memory for
+# every chunk it has written until it closes: on a looped walk (~20 chunks a second, 36
+# fragments a minute) one 1 GiB reservation of Rerun's allocator rose 27 -> 74 MB in 5.5
+# minutes, and a part's end gave it back (37 -> 25 MB, 2026-12-25). A 150-frame walk
+# (~40 fragments) stays one file.
+RRD_PART_FRAGMENTS = 100
 
 
 class Recorder:
@@ -35,23 +41,33 @@ class Recorder:
         record_tensors: write every stage output's `tensors()` to MCAP: exact on the
             stage's tensor topic when the MCAP sink's level is "full", as hashes on its
             hash topic when it is "review".
+        rrd_part_fragments: start a new part of the .rrd after this many fragments
+            (`RerunSink.next_part`); None: one file.
     """
 
     def __init__(self, rerun: RerunSink | None = None, mcap: McapSink | None = None, *,
-                 record_tensors: bool = True) -> None:
+                 record_tensors: bool = True,
+                 rrd_part_fragments: int | None = RRD_PART_FRAGMENTS) -> None:
+        if rrd_part_fragments is not None and rrd_part_fragments < 1:
+            raise ValueError(f"rrd_part_fragments must be >= 1, got {rrd_part_fragments}")
         self.rerun = rerun
         self.mcap = mcap
         self.record_tensors = record_tensors
         self.hashes_only = mcap is not None and mcap.level == "review"
+        self.rrd_part_fragments = rrd_part_fragments
+        self._fragments_in_part = 0
+        # Why the .rrd went on in one file after a part could not be started.
+        self.part_error: str | None = None
 
     @classmethod
     def open(cls, out_dir: str | Path, *, rrd: bool = True, mcap: bool = True,
              recording_id: str | None = None, name: str = "recording",
              image_jpeg_quality: int = 85, max_mcap_bytes: int | None = None,
-             max_rrd_bytes: int | None = None, level: str = "full") -> Recorder:
-        """Recorder writing `out_dir/<name>.rrd` and/or `out_dir/<name>.mcap` (at most
-        `max_rrd_bytes` / `max_mcap_bytes`: `RerunSink`, `McapSink`; the MCAP at `level`,
-        `mcap_sink.RECORD_LEVELS`)."""
+             max_rrd_bytes: int | None = None, level: str = "full",
+             rrd_part_fragments: int | None = RRD_PART_FRAGMENTS) -> Recorder:
+        """Recorder writing `out_dir/<name>.rrd` (and its parts, `rrd_part_fragments`)
+        and/or `out_dir/<name>.mcap` (at most `max_rrd_bytes` / `max_mcap_bytes`:
+        `RerunSink`, `McapSink`; the MCAP at `level`, `mcap_sink.RECORD_LEVELS`)."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         rerun_sink = RerunSink(out / f"{name}.rrd", recording_id=recording_id,
@@ -59,7 +75,7 @@ class Recorder:
                                max_bytes=max_rrd_bytes) if rrd else None
         mcap_sink = McapSink(out / f"{name}.mcap", image_jpeg_quality=image_jpeg_quality,
                              max_bytes=max_mcap_bytes, level=level) if mcap else None
-        return cls(rerun_sink, mcap_sink)
+        return cls(rerun_sink, mcap_sink, rrd_part_fragments=rrd_part_fragments)
 
     def limit_notes(self, name: str) -> list[str]:
         """One line per file that a limit thinned or stopped (`--max-recording-gb`, a
@@ -79,6 +95,9 @@ class Recorder:
                                                       else "")
                          + f" ({m.stopped}): it holds the run up to there and replays so far")
         r = self.rerun
+        if r is not None and self.part_error is not None:
+            notes.append(f"{name}.rrd: part {len(r.parts)} could not be started "
+                         f"({self.part_error}); part {len(r.parts) - 1} holds the rest")
         if r is not None and r.thinned_at_frame is not None:
             notes.append(f"{name}.rrd thinned from frame {r.thinned_at_frame} (80 % of "
                          f"--max-recording-gb): no camera images or voxels from there, "
@@ -208,6 +227,16 @@ class Recorder:
 
     def on_fragment_done(self, fragment: int) -> None:
         self.flush()
+        if self.rerun is None or self.rrd_part_fragments is None or self.part_error:
+            return
+        self._fragments_in_part += 1
+        if self._fragments_in_part >= self.rrd_part_fragments:
+            self._fragments_in_part = 0
+            try:
+                self.rerun.next_part()
+            except OSError as err:
+                # A full disk: the current part goes on, within the run's limits.
+                self.part_error = str(err)
 
     # -- lifetime
 
