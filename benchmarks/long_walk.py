@@ -1,6 +1,6 @@
 """A long walk: `eprecon run` streaming for many minutes with the recording on, sampled
-every few seconds (RSS, the scene's voxels, bytes written to the output folder,
-keyframes/s), then plotted.
+every few seconds (RSS of the run and of its .rrd writer's process together, the scene's
+voxels, bytes written to the output folder, keyframes/s), then plotted.
 
 The walk is one room's frames played forward and back again and again (a ScanNet-layout
 folder of links, so that the poses stay continuous): once the first pass has seen the
@@ -46,11 +46,35 @@ def looped_scene(scene: Path, dst: Path, passes: int) -> int:
     return len(order)
 
 
+def _rss_of(pid: str) -> float:
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:  # a child that has just ended
+        pass
+    return 0.0
+
+
+def _children(pid: str) -> list[str]:
+    out = []
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                out += f.read().split()
+    except OSError:
+        pass
+    return out
+
+
 def _rss_mb() -> float:
-    for line in open("/proc/self/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return float("nan")
+    """This process's resident memory and its children's (the .rrd writer), MB."""
+    pids, total = ["self"], 0.0
+    while pids:
+        pid = pids.pop()
+        total += _rss_of(pid)
+        pids += _children(pid)
+    return total
 
 
 def _bytes_under(folder: Path) -> int:

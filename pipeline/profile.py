@@ -3,10 +3,11 @@
     result = profile("out/demo")        # table, profile.json, profile.png
 
 Where the timings come from:
-- a run's folder, or a recording with its `.rrd` beside it: the per-call timings the run
-  logged as Rerun Scalars (`perf/<stage>/process_ms` and `perf/<stage>/wait_ms`; the model
-  and fusion stages on the `fragment` timeline, one sample per fragment; capture, pose
-  and keyframes on the `frame` timeline, one per frame), read back with `rerun.chunk`.
+- a run's folder, or a recording with its `.rrd` beside it (and the parts after it,
+  `paths.recording_parts`): the per-call timings the run logged as Rerun Scalars
+  (`perf/<stage>/process_ms` and `perf/<stage>/wait_ms`; the model and fusion stages on
+  the `fragment` timeline, one sample per fragment; capture, pose and keyframes on the
+  `frame` timeline, one per frame), read back with `rerun.chunk`.
   The MCAP holds no timings on purpose (two recordings of one input must be equal), so
   this is the only per-fragment record of a run's latencies. `summary.json` beside it
   gives keyframes per second (over the run's wall time) and peak memory.

@@ -15,9 +15,11 @@ Outputs in the output folder (`eprecon.eval` reads the first two):
   (the format labels *that* mesh's vertices, so nothing else can be exported);
 - `poses.txt`: one line per posed frame: the frame's index in the stream (the recording's
   `frame` timeline), then its camera-to-world 4x4, 16 numbers, row-major;
-- `recording.rrd`, `recording.mcap`;
+- `recording.rrd` (a long run's in parts: `recording.part1.rrd`, ...; `Recorder`),
+  `recording.mcap`;
 - `summary.json`: counts (frames, keyframes, fragments, skipped_frames), how the poses
-  were got (pose_source, scale), wall_s, keyframes_per_s, peak_rss_mb, and per stage
+  were got (pose_source, scale), wall_s, keyframes_per_s, peak_rss_mb (and the .rrd
+  writer process's, rrd_writer_peak_rss_mb), and per stage
   the p50 / p95 / max of its per-message process times (`stages`).
 
 Nothing already in the folder is damaged by a failed run: inputs, poses and weights are
@@ -596,6 +598,9 @@ def _run(config: RunConfig) -> RunSummary:
             "graph_s": round(graph_s, 3),
             "keyframes_per_s": round(kf / wall_s, 3) if wall_s > 0 else 0.0,
             "peak_rss_mb": round(peak_rss_mb(), 1),
+            # The .rrd's writer process (the largest of its parts'), beside the run's.
+            "rrd_writer_peak_rss_mb": round(peak_rss_mb(children=True), 1)
+            if config.rrd else None,
             "stages": stage_percentiles(result.timings),
             # The stages' end-of-stream work (the last step of the last keyframes' plane
             # sweeps, and the final mesh): what the end of the input adds to the run.

@@ -9,17 +9,30 @@ Entity paths and topics: `pipeline.record.paths`.
 
 from __future__ import annotations
 
-from pipeline.record.mcap_read import (
-    TensorRecord,
-    iter_tensors,
-    read_metadata,
-    read_tensors,
-    recorded_topics,
-    recording_is_complete,
-)
-from pipeline.record.mcap_sink import McapSink
-from pipeline.record.rerun_sink import RerunSink
-from pipeline.record.tee import Recorder
+import importlib
+from typing import Any
+
+# Imported when first used, so that `pipeline.record.paths` and the .rrd writer's process
+# (`pipeline.record.rerun_writer`) load neither torch nor the sinks.
+_EXPORTS = {
+    "McapSink": "pipeline.record.mcap_sink",
+    "Recorder": "pipeline.record.tee",
+    "RerunSink": "pipeline.record.rerun_sink",
+    "TensorRecord": "pipeline.record.mcap_read",
+    "iter_tensors": "pipeline.record.mcap_read",
+    "read_metadata": "pipeline.record.mcap_read",
+    "read_tensors": "pipeline.record.mcap_read",
+    "recorded_topics": "pipeline.record.mcap_read",
+    "recording_is_complete": "pipeline.record.mcap_read",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'pipeline.record' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
 
 __all__ = [
     "McapSink",

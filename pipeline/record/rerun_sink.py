@@ -1,28 +1,28 @@
 """Rerun recording of a run: one recording per run, saved to an `.rrd` file, or to parts.
 
-The stream is never Rerun's global one: a sink owns (or is handed) its stream and every
-call goes through it, so several runs (tests, a server) can record side by side. Times
-are per thread in Rerun, so every method sets the timelines it logs on itself
-(`frame` and/or `fragment`, as sequences) after clearing the thread's others.
+The stream is never Rerun's global one: a sink owns (or is handed) its stream, so several
+runs (tests, a server) can record side by side. A sink with a file of its own writes it
+from a child process (`pipeline.record.rerun_writer.WriterProcess`): Rerun's encoding
+and the memory it keeps per chunk written stay out of the run's process. Every row carries
+the timelines it is logged on (`frame` and/or `fragment`, as sequences).
 
 What is logged (entity paths in `pipeline.record.paths`):
 - static: world axes (+z up) and an AnnotationContext of the ScanNet-20 classes keyed
   by NYU40 id (so `class_ids` colour voxels, boxes and points).
-- the default blueprint (`default_blueprint`), sent to the sink's own stream: it opens
-  on the labelled mesh (back faces culled) and the camera path, with the voxels, FBV
-  and instance boxes hidden.
+- the default blueprint (`rerun_writer.default_blueprint`), sent to the sink's own
+  stream: it opens on the labelled mesh (back faces culled) and the camera path, with
+  the voxels, FBV and instance boxes hidden.
 - per frame: the camera (Pinhole; Transform3D once the pose is known) and its image;
   per posed frame the camera path (`CameraPath`: the camera centres so far as one line
   strip, re-logged whole, so the latest row is the path up to the time cursor).
 - per fragment: the FBV, named voxel sets, the scene mesh, instance boxes.
 - timings: Scalars under `perf/<stage>/...` on the stage's own timeline.
 
-A long run's recording is written in parts (`RerunSink.next_part`, `paths.part_path`): each part
-is a file of its own, written by a fresh `rr.RecordingStream` with the run's application
-and recording ids, so the viewer given all of them (`rerun recording.rrd
-recording.part1.rrd ...`) shows one recording; each part also opens alone, with the
-static entities and the blueprint. A stream keeps memory for every chunk it has written
-until it is closed (`RerunSink.FLUSH_TICK_S`), which a part's end gives back.
+A long run's recording is written in parts (`RerunSink.next_part`, `paths.part_path`),
+each a file of its own with the run's application and recording ids, so the viewer
+given all of them (`rerun recording.rrd recording.part1.rrd ...`) shows one recording;
+each part also opens alone, with the static entities and the blueprint. Each part has a
+writer of its own, whose memory goes with it.
 
 The wall-clock `log_time` timeline is turned off, so two runs on the same input give the
 same recording apart from `perf/` (what `rerun rrd compare` checks).
@@ -37,67 +37,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
-from eprecon.data.labels import CEILING_ID, SCANNET20, class_colors, nyu40_name
+from eprecon.data.labels import class_colors, nyu40_name
 from eprecon.geometry.mesh import Mesh
 from eprecon.geometry.volume import VoxelGrid
 from pipeline.messages import FrameMsg
 from pipeline.record import paths
+from pipeline.record.rerun_writer import StreamWriter, WriterError, WriterProcess
 
-# The camera path: a fixed colour (black reads against the class colours and the
-# viewer's light background) and a width in UI points, so it shows at any zoom.
-CAMERA_PATH_COLOR = (0, 0, 0)
-CAMERA_PATH_RADIUS_UI = 2.0
 # Every posed frame re-logs the whole strip, so a recording stores about N^2 / 2 points
 # for a path of N: past this many the path is thinned (`CameraPath`).
 CAMERA_PATH_MAX_POINTS = 1024
-
-
-def default_blueprint() -> rrb.Blueprint:
-    """Two tabs: "scene" (the labelled mesh, the camera path and the camera with its
-    image in 3D, the current image in 2D beside it) and "stage latency" (the `perf/` series).
-
-    In the 3D view the voxel sets, the FBV and the instance boxes (`paths.HIDDEN_IN_3D`)
-    are hidden by an `EntityBehavior(visible=False)` override, which the viewer's eye
-    toggle undoes per entity. The mesh is drawn front faces only (`Mesh` faces are
-    counter-clockwise seen from the free space the cameras saw them from): seen from
-    outside, as the viewer's automatic eye sees a room, the near walls let the camera
-    path and the insides of the far walls show through. The frame timeline is selected
-    (the camera lives on it, the mesh is on it too) with the cursor following the latest
-    frame. The latency plot shows the stages timed per frame there; those timed per
-    fragment are on the fragment timeline.
-    """
-    overrides: dict[str, object] = {
-        path: rrb.EntityBehavior(visible=False) for path in paths.HIDDEN_IN_3D}
-    overrides[paths.MESH] = rr.Mesh3D.from_fields(
-        face_rendering=rr.components.MeshFaceRendering.Front).visualizer()
-    scene = rrb.Horizontal(
-        rrb.Spatial3DView(name="scene (3D)", origin=paths.WORLD, overrides=overrides),
-        rrb.Spatial2DView(name="camera image", origin=paths.CAMERA),
-        column_shares=[3, 1],
-        name="scene",
-    )
-    latency = rrb.TimeSeriesView(name="stage latency (ms)", origin=paths.PERF)
-    return rrb.Blueprint(
-        rrb.Tabs(scene, latency, active_tab=0),
-        # Collapsed panels leave the room to the views; the blueprint panel stays open
-        # for the eye toggles of the hidden entities.
-        rrb.SelectionPanel(state=rrb.PanelState.Collapsed),
-        # Following: the time cursor sits on the latest frame, where the mesh is the
-        # whole scene so far (a file otherwise plays from frame 0, before any mesh).
-        rrb.TimePanel(timeline=paths.TIMELINE_FRAME, state=rrb.PanelState.Collapsed,
-                      play_state="following"),
-    )
-
-
-def annotation_context() -> rr.AnnotationContext:
-    """Class id -> name and colour for NYU40 ids of the ScanNet-20 classes (+ 0, ceiling)."""
-    colors = class_colors()
-    infos = [rr.AnnotationInfo(id=0, label="unlabelled", color=colors[0]),
-             rr.AnnotationInfo(id=CEILING_ID, label="ceiling", color=colors[CEILING_ID])]
-    infos += [rr.AnnotationInfo(id=i, label=name, color=colors[i]) for i, name in SCANNET20]
-    return rr.AnnotationContext(infos)
 
 
 def label_colors(labels: np.ndarray) -> np.ndarray:
@@ -172,61 +122,65 @@ class CameraPath:
 
 
 class RerunSink:
-    """Writes a run to an `.rrd` file through one RecordingStream (thread-safe).
+    """Writes a run to an `.rrd` file (thread-safe).
 
     Args:
         path: the `.rrd` file (created / overwritten); None records into `stream`'s
             own sinks only (e.g. a viewer the caller connected).
         recording_id: this run's id (default: a fresh UUID); every run needs its own.
-        stream: a RecordingStream to use instead of creating one.
+        stream: a RecordingStream to log on, in this process, instead of a writer of the
+            sink's own.
         image_jpeg_quality: camera images are stored JPEG-compressed at this quality;
             None stores raw RGB (exact, ~30x larger).
         camera_path_max_points: the most camera centres the camera path keeps
             (`CameraPath`).
-        max_bytes: the most the file may take (within what the stream has buffered since
+        max_bytes: the most the file may take (within what the writer has buffered since
             the last `flush`, a fragment's worth); None: no limit. From `THIN_AT` of it
             on, the camera images and voxel sets are no longer logged and the mesh only
             every `THIN_MESH_EVERY`-th time (cameras, camera path, boxes, id changes and
             timings still are; `thinned_at_frame` says from when); at `max_bytes`
             nothing more is logged (`stopped`, `stopped_at_frame`). The file stays
             readable either way. The limit is on all parts together.
+        in_process: write the file from this process (`StreamWriter`) rather than from
+            a child (`WriterProcess`, the default).
 
-    `parts` lists the files written so far (`next_part` adds one).
+    Raises:
+        OSError: the file cannot be created.
+
+    `parts` lists the files written so far (`next_part` adds one). A writer that fails
+    (its disk, its process) stops the recording where it was (`stopped`); one that fails
+    as its part ends is in `part_errors`, and the next part goes on.
     """
 
     # The share of `max_bytes` from which only the light entities are logged.
     THIN_AT = 0.8
     THIN_MESH_EVERY = 10
-    # Seconds the stream batches rows before it writes a chunk unasked. Rerun keeps an
-    # entry of every chunk written (1-1.6 KB, rerun-sdk 0.41) until the file is closed,
-    # for the footer's manifest; at Rerun's default of 0.2 s a looped walk wrote 35
-    # chunks a second (2026-12-25). A run flushes after every fragment, so a tick longer
-    # than a fragment leaves one chunk per entity and fragment (20 a second there), and a
-    # viewer reading the file while it is written sees it grow a fragment at a time.
-    FLUSH_TICK_S = 5.0
 
     def __init__(self, path: str | Path | None, *, recording_id: str | None = None,
                  app_id: str = paths.APP_ID, stream: rr.RecordingStream | None = None,
                  image_jpeg_quality: int | None = 85,
                  camera_path_max_points: int = CAMERA_PATH_MAX_POINTS,
-                 max_bytes: int | None = None) -> None:
+                 max_bytes: int | None = None, in_process: bool = False) -> None:
         if max_bytes is not None and max_bytes <= 0:
             raise ValueError(f"max_bytes must be positive, got {max_bytes}")
         if max_bytes is not None and path is None:
             raise ValueError("max_bytes needs a path: the limit is the .rrd file's size")
+        if path is None and stream is None:
+            raise ValueError("a Rerun sink needs a path or a stream")
         self.max_bytes = max_bytes
         self.thinned_at_frame: int | None = None
         self.stopped: str | None = None
         self.stopped_at_frame: int | None = None
+        # Why a finished part may lack its last rows (its writer failed as it closed).
+        self.part_errors: list[str] = []
         self._meshes_thinned = 0
         self._last_frame: int | None = None
-        # Only a stream of the sink's own is replaced by a new part's: a caller's may
-        # feed a viewer of its own.
-        self._owns_stream = stream is None
         self.app_id = app_id
-        if stream is None:
-            stream = self._new_stream(recording_id or str(uuid.uuid4()))
-        self.stream = stream
+        self._recording_id = (str(stream.get_recording_id()) if stream is not None
+                              else recording_id or str(uuid.uuid4()))
+        # Only a writer of the sink's own is replaced by a new part's: a caller's stream
+        # may feed a viewer of its own.
+        self._in_process = in_process or stream is not None
         self.path = Path(path) if path is not None else None
         self.parts: list[Path] = [] if self.path is None else [self.path]
         self._parts_bytes = 0  # the finished parts' bytes
@@ -237,72 +191,72 @@ class RerunSink:
         self._closed = False
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-        with self._lock:
-            self._start(stream, self.path)
+        self._owns_writer = stream is None
+        if stream is not None:
+            self._writer: StreamWriter | WriterProcess = StreamWriter(
+                self.path, app_id, self._recording_id, stream=stream)
+        else:
+            self._writer = self._new_writer(self.path)  # type: ignore[arg-type]
 
-    def _new_stream(self, recording_id: str) -> rr.RecordingStream:
-        return rr.RecordingStream(
-            self.app_id, recording_id=recording_id,
-            batcher_config=rr.ChunkBatcherConfig(flush_tick=self.FLUSH_TICK_S))
+    def _new_writer(self, path: Path) -> StreamWriter | WriterProcess:
+        kind = StreamWriter if self._in_process else WriterProcess
+        return kind(path, self.app_id, self._recording_id, dict(self._summaries))
 
-    def _start(self, stream: rr.RecordingStream, path: Path | None) -> None:
-        """Open `path` (when given) on `stream` and log what every part holds: the
-        blueprint, the world's axes, the annotation context and the summaries so far."""
-        # Wall-clock times would make every run's recording differ; timings are logged
-        # explicitly under perf/ instead.
-        stream.set_log_time_enabled(False)
-        if path is not None:
-            stream.save(path)
-        # Active as well as default: a viewer that kept another layout for this app id
-        # from an earlier recording still opens this one on the mesh.
-        stream.send_blueprint(default_blueprint(), make_active=True, make_default=True)
-        stream.reset_time()
-        stream.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        stream.log(paths.WORLD, annotation_context(), static=True)
-        for name, text in self._summaries.items():
-            stream.log(paths.summary_entity(name),
-                       rr.TextDocument(text, media_type="text/markdown"), static=True)
+    @property
+    def recording_id(self) -> str:
+        return self._recording_id
 
     def next_part(self) -> Path | None:
-        """End the current part and go on in the next file (`paths.part_path`), with a fresh
-        stream of the same recording; the part's path, or None when nothing was started
-        (no file, a caller's stream, closed, stopped at `max_bytes`).
+        """End the current part and go on in the next file (`paths.part_path`), with a
+        writer of its own for the same recording; the part's path, or None when nothing
+        was started (no file, a caller's stream, closed, stopped).
 
         Raises:
             OSError: the next file cannot be created; the current part goes on.
         """
         with self._lock:
-            if (self.path is None or not self._owns_stream or self._closed
+            if (self.path is None or not self._owns_writer or self._closed
                     or self.stopped is not None):
                 return None
             path = paths.part_path(self.path, len(self.parts))
-            stream = self._new_stream(str(self.stream.get_recording_id()))
+            writer = self._new_writer(path)
+            old, self._writer = self._writer, writer
             try:
-                self._start(stream, path)
-            except RuntimeError as err:  # Rerun's error for a file it cannot create
-                stream.disconnect()
-                raise OSError(f"{path}: {err}") from None
-            old = self.stream
-            old.flush(timeout_sec=30.0)
-            old.disconnect()
+                old.close()
+            except WriterError as err:
+                # The finished part keeps what its writer wrote; the next goes on.
+                self._stop_writing(err, stop=False)
             self._parts_bytes += _size(self.parts[-1])
-            self.stream = stream
             self.parts.append(path)
             return path
 
-    @property
-    def recording_id(self) -> str:
-        return str(self.stream.get_recording_id())
+    def _stop_writing(self, err: WriterError, *, stop: bool = True) -> None:
+        if not stop:
+            self.part_errors.append(str(err))
+        elif self.stopped is None:
+            self.stopped = f"the .rrd writer failed: {err}"
+            self.stopped_at_frame = self._last_frame
+
+    def _log(self, entity: str, kind: str, fields: dict[str, object], *,
+             frame: int | None = None, fragment: int | None = None,
+             static: bool = False) -> None:
+        """One row through the writer (the caller holds the lock); a failed writer stops
+        the recording."""
+        try:
+            self._writer.log(entity, kind, fields, frame=frame, fragment=fragment,
+                             static=static)
+        except WriterError as err:
+            self._stop_writing(err)
 
     def _admit(self, detail: bool, frame: int | None = None) -> bool:
         """Whether to log the next entity under `max_bytes` (the caller holds the lock);
         `detail`: one that a thinned recording leaves out."""
         if frame is not None:
             self._last_frame = int(frame)
+        if self.stopped is not None or self._closed:
+            return False
         if self.max_bytes is None:
             return True
-        if self.stopped is not None:
-            return False
         size = self._parts_bytes + _size(self.parts[-1])
         if size >= self.max_bytes:
             self.stopped = f"the {self.max_bytes / 1e9:g} GB limit"
@@ -313,13 +267,6 @@ class RerunSink:
                 self.thinned_at_frame = self._last_frame
             return not detail
         return True
-
-    def _set_time(self, frame: int | None = None, fragment: int | None = None) -> None:
-        self.stream.reset_time()
-        if frame is not None:
-            self.stream.set_time(paths.TIMELINE_FRAME, sequence=int(frame))
-        if fragment is not None:
-            self.stream.set_time(paths.TIMELINE_FRAGMENT, sequence=int(fragment))
 
     # -- per frame
 
@@ -335,28 +282,25 @@ class RerunSink:
         # that pixel's centre, so the principal point moves by half a pixel.
         matrix = np.array([[k.fx, 0.0, k.cx + 0.5], [0.0, k.fy, k.cy + 0.5], [0.0, 0.0, 1.0]])
         if jpeg is not None:
-            image = rr.EncodedImage(contents=jpeg, media_type="image/jpeg")
+            image = ("EncodedImage", {"contents": jpeg, "media_type": "image/jpeg"})
         else:
-            image = rr.Image(frame.image)
-            if self.image_jpeg_quality is not None:
-                image = image.compress(jpeg_quality=int(self.image_jpeg_quality))
+            image = ("Image", {"image": np.ascontiguousarray(frame.image),
+                               "jpeg_quality": self.image_jpeg_quality})
+        t = {"frame": frame.index}
         with self._lock:
             if not self._admit(False, frame.index):
                 return
-            self._set_time(frame=frame.index)
-            self.stream.log(paths.CAMERA, rr.Pinhole(
-                image_from_camera=matrix, resolution=[k.width, k.height],
-                camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
+            self._log(paths.CAMERA, "Pinhole", {"image_from_camera": matrix,
+                                                "resolution": [k.width, k.height]}, **t)
             if frame.world_from_cam is not None:
-                pose = frame.world_from_cam
-                self.stream.log(paths.CAMERA, rr.Transform3D(
-                    translation=pose[:3, 3], mat3x3=pose[:3, :3]))
+                pose = np.asarray(frame.world_from_cam)
+                self._log(paths.CAMERA, "Transform3D", {"translation": pose[:3, 3],
+                                                        "mat3x3": pose[:3, :3]}, **t)
                 if self.camera_path.add(pose[:3, 3]):
-                    self.stream.log(paths.CAMERA_PATH, rr.LineStrips3D(
-                        [self.camera_path.points_m()], colors=[CAMERA_PATH_COLOR],
-                        radii=rr.Radius.ui_points(CAMERA_PATH_RADIUS_UI)))
+                    self._log(paths.CAMERA_PATH, "CameraPath",
+                              {"points_m": self.camera_path.points_m()}, **t)
             if self._admit(True):
-                self.stream.log(paths.CAMERA_IMAGE, image)
+                self._log(paths.CAMERA_IMAGE, *image, **t)
 
     # -- per fragment
 
@@ -365,10 +309,11 @@ class RerunSink:
         with self._lock:
             if not self._admit(False, frame):
                 return
-            self._set_time(frame=frame, fragment=fragment)
-            self.stream.log(paths.FBV, rr.Boxes3D(
-                mins=[grid.origin_m], sizes=[grid.extent_m], colors=[(255, 200, 0)],
-                labels=[f"fragment {fragment}"]))
+            self._log(paths.FBV, "Boxes3D", {
+                "mins": [np.asarray(grid.origin_m, dtype=np.float32)],
+                "sizes": [np.asarray(grid.extent_m, dtype=np.float32)],
+                "colors": [(255, 200, 0)], "labels": [f"fragment {fragment}"]},
+                frame=frame, fragment=fragment)
 
     def log_voxels(self, fragment: int, name: str, coords_world: np.ndarray,
                    values: np.ndarray | None = None, class_ids: np.ndarray | None = None,
@@ -383,7 +328,7 @@ class RerunSink:
             radius_m: point radius (e.g. half the voxel size).
             frame: also place it on the frame timeline (e.g. the last keyframe's index).
         """
-        pts = np.asarray(coords_world, dtype=np.float32).reshape(-1, 3)
+        pts = np.ascontiguousarray(coords_world, dtype=np.float32).reshape(-1, 3)
         colors = None
         ids = None
         if class_ids is not None:
@@ -393,15 +338,16 @@ class RerunSink:
         with self._lock:
             if not self._admit(True, frame):
                 return
-            self._set_time(frame=frame, fragment=fragment)
-            self.stream.log(paths.voxel_entity(name), rr.Points3D(
-                pts, class_ids=ids, colors=colors,
-                radii=None if radius_m is None else float(radius_m)))
+            self._log(paths.voxel_entity(name), "Points3D", {
+                "positions": pts, "class_ids": ids, "colors": colors,
+                "radii": None if radius_m is None else float(radius_m)},
+                frame=frame, fragment=fragment)
 
     def log_mesh(self, mesh: Mesh, fragment: int, frame: int | None = None,
                  color_by: str = "labels") -> None:
         """The scene mesh; vertices coloured by class ("labels") or by `mesh.colors`
         ("colors"), whichever the mesh has, preferring `color_by`."""
+        colors = _mesh_colors(mesh, color_by)
         with self._lock:
             if not self._admit(False, frame):
                 return
@@ -409,15 +355,15 @@ class RerunSink:
                 self._meshes_thinned += 1
                 if (self._meshes_thinned - 1) % self.THIN_MESH_EVERY:
                     return
-            self._set_time(frame=frame, fragment=fragment)
+            t = {"frame": frame, "fragment": fragment}
             if mesh.num_faces == 0:
-                self.stream.log(paths.MESH, rr.Clear(recursive=False))
+                self._log(paths.MESH, "Clear", {}, **t)
                 return
-            self.stream.log(paths.MESH, rr.Mesh3D(
-                vertex_positions=mesh.vertices,
-                triangle_indices=mesh.faces.astype(np.uint32),
-                vertex_normals=mesh.normals,
-                vertex_colors=_mesh_colors(mesh, color_by)))
+            self._log(paths.MESH, "Mesh3D", {
+                "vertex_positions": _array(mesh.vertices),
+                "triangle_indices": _array(mesh.faces, np.uint32),
+                "vertex_normals": None if mesh.normals is None else _array(mesh.normals),
+                "vertex_colors": colors}, **t)
 
     def log_boxes(self, fragment: int, centers: np.ndarray, half_sizes: np.ndarray,
                   class_ids: np.ndarray | None = None, instance_ids: np.ndarray | None = None,
@@ -438,10 +384,10 @@ class RerunSink:
         with self._lock:
             if not self._admit(False, frame):
                 return
-            self._set_time(frame=frame, fragment=fragment)
-            self.stream.log(paths.BOXES, rr.Boxes3D(
-                centers=c, half_sizes=h, labels=labels, colors=colors,
-                class_ids=None if cls is None else cls.astype(np.uint16)))
+            self._log(paths.BOXES, "Boxes3D", {
+                "centers": c, "half_sizes": h, "labels": labels, "colors": colors,
+                "class_ids": None if cls is None else cls.astype(np.uint16)},
+                frame=frame, fragment=fragment)
 
     def log_id_changes(self, fragment: int, merged: list[tuple[int, int]],
                        split: list[tuple[int, int]], frame: int | None = None) -> None:
@@ -454,9 +400,9 @@ class RerunSink:
         with self._lock:
             if not self._admit(False, frame):
                 return
-            self._set_time(frame=frame, fragment=fragment)
-            self.stream.log(paths.ID_CHANGES, rr.TextLog(
-                f"fragment {fragment}: " + "; ".join(parts), level="INFO"))
+            self._log(paths.ID_CHANGES, "TextLog", {
+                "text": f"fragment {fragment}: " + "; ".join(parts), "level": "INFO"},
+                frame=frame, fragment=fragment)
 
     # -- timings and summaries
 
@@ -466,8 +412,8 @@ class RerunSink:
         with self._lock:
             if not self._admit(False, frame):
                 return
-            self._set_time(frame=frame, fragment=fragment)
-            self.stream.log(paths.perf_entity(stage, what), rr.Scalars([float(ms)]))
+            self._log(paths.perf_entity(stage, what), "Scalars", {"values": [float(ms)]},
+                      frame=frame, fragment=fragment)
 
     def log_summary(self, name: str, data: dict[str, object]) -> None:
         """A key/value summary (e.g. how poses were obtained) as a static text document."""
@@ -476,16 +422,20 @@ class RerunSink:
             if not self._admit(False):
                 return
             self._summaries[name] = text
-            self.stream.reset_time()
-            self.stream.log(paths.summary_entity(name),
-                            rr.TextDocument(text, media_type="text/markdown"), static=True)
+            self._log(paths.summary_entity(name), "TextDocument", {"text": text},
+                      static=True)
 
     # -- lifetime
 
     def flush(self) -> None:
+        """Write what was logged so far (the file readable up to here)."""
         with self._lock:
-            if not self._closed:
-                self.stream.flush(timeout_sec=30.0)
+            if self._closed:
+                return
+            try:
+                self._writer.flush()
+            except WriterError as err:
+                self._stop_writing(err)
 
     def close(self) -> None:
         """Flush and close the file (idempotent)."""
@@ -493,8 +443,14 @@ class RerunSink:
             if self._closed:
                 return
             self._closed = True
-            self.stream.flush(timeout_sec=30.0)
-            self.stream.disconnect()
+            try:
+                self._writer.close()
+            except WriterError as err:
+                self._stop_writing(err)
+
+
+def _array(values: np.ndarray, dtype: type = np.float32) -> np.ndarray:
+    return np.ascontiguousarray(values, dtype=dtype)
 
 
 def _size(path: Path) -> int:

@@ -95,6 +95,8 @@ class Recorder:
                                                       else "")
                          + f" ({m.stopped}): it holds the run up to there and replays so far")
         r = self.rerun
+        if r is not None:
+            notes += [f"{name}.rrd: a part may lack its last rows ({e})" for e in r.part_errors]
         if r is not None and self.part_error is not None:
             notes.append(f"{name}.rrd: part {len(r.parts)} could not be started "
                          f"({self.part_error}); part {len(r.parts) - 1} holds the rest")

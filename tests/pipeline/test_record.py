@@ -415,7 +415,7 @@ def test_a_short_run_records_the_camera_path_so_far(tmp_path):
 def test_the_camera_path_skips_unposed_frames_and_is_thinned_past_its_limit(tmp_path):
     import rerun as rr
 
-    from pipeline.record.rerun_sink import CAMERA_PATH_COLOR, CAMERA_PATH_RADIUS_UI
+    from pipeline.record.rerun_writer import CAMERA_PATH_COLOR, CAMERA_PATH_RADIUS_UI
 
     sink = RerunSink(tmp_path / "p.rrd", recording_id="path", camera_path_max_points=4)
     for i in range(15):
