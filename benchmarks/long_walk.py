@@ -69,7 +69,11 @@ def _children(pid: str) -> list[str]:
 
 def _rss_mb() -> float:
     """This process's resident memory and its children's (the .rrd writer), MB."""
-    pids, total = ["self"], 0.0
+    return _rss_of("self") + _children_rss_mb()
+
+
+def _children_rss_mb() -> float:
+    pids, total = _children("self"), 0.0
     while pids:
         pid = pids.pop()
         total += _rss_of(pid)
@@ -150,10 +154,12 @@ def main() -> None:
         # Left at this thread's default torch threads, the same all walk long.
         while not done.wait(args.every_s):
             t = time.monotonic() - t0
-            rss = _rss_mb()
+            writer = _children_rss_mb()
+            rss = _rss_of("self") + writer
             high, peak["mb"] = max(peak["mb"], rss), 0.0
             rows.append({"t_s": round(t, 1), "rss_mb": round(rss, 1),
                          "rss_peak_mb": round(high, 1),
+                         "rss_writer_mb": round(writer, 1),
                          "control_ms": round(control_ms(), 2),
                          "scene_voxels": progress["voxels"],
                          "keyframes": progress["keyframes"],
@@ -240,9 +246,11 @@ def main() -> None:
     fig, axes = plt.subplots(5, 1, figsize=(8, 11), sharex=True)
     axes[0].plot(t, [r["rss_peak_mb"] for r in rows], color="tab:red", lw=0.8,
                  label="peak since the last sample")
+    axes[0].plot(t, [r["rss_writer_mb"] for r in rows], color="tab:green", lw=0.8,
+                 label="of it the .rrd writer's process")
     for ax, key, label in zip(axes, ("rss_mb", "scene_voxels", "written_mb",
                                      "keyframes_per_s", "control_ms"),
-                              ("RSS, MB", "scene voxels", "written to --out, MB",
+                              ("RSS (run + writer), MB", "scene voxels", "written to --out, MB",
                                "keyframes/s (5 s windows)",
                                "machine control, ms")):
         ax.plot(t, [r[key] for r in rows], label="sample" if key == "rss_mb" else None)

@@ -219,15 +219,25 @@ class RerunSink:
                     or self.stopped is not None):
                 return None
             path = paths.part_path(self.path, len(self.parts))
-            writer = self._new_writer(path)
-            old, self._writer = self._writer, writer
+            # Where the next part cannot go, the current one goes on. Checked first: the
+            # next writer starts once the current one has ended, so that the two
+            # processes' memory never adds up.
             try:
-                old.close()
+                with open(path, "wb"):
+                    pass
+            except OSError as err:
+                raise OSError(f"{path}: {err.strerror or err}") from None
+            try:
+                self._writer.close()
             except WriterError as err:
                 # The finished part keeps what its writer wrote; the next goes on.
                 self._stop_writing(err, stop=False)
             self._parts_bytes += _size(self.parts[-1])
             self.parts.append(path)
+            try:
+                self._writer = self._new_writer(path)
+            except WriterError as err:
+                self._stop_writing(err)
             return path
 
     def _stop_writing(self, err: WriterError, *, stop: bool = True) -> None:

@@ -23,11 +23,10 @@ from pipeline.record.rerun_sink import RerunSink
 
 # The one stage whose frame outputs keep their images in the MCAP tensors.
 FRAME_IMAGE_STAGE = "capture"
-# Fragments per part of the .rrd (`RerunSink.next_part`). A Rerun stream holds memory for
-# every chunk it has written until it closes: on a looped walk (~20 chunks a second, 36
-# fragments a minute) one 1 GiB reservation of Rerun's allocator rose 27 -> 74 MB in 5.5
-# minutes, and a part's end gave it back (37 -> 25 MB, 2026-12-25). A 150-frame walk
-# (~40 fragments) stays one file.
+# Fragments per part of the .rrd (`RerunSink.next_part`): each part's writer process
+# ends with it, and with it what Rerun keeps per chunk written (~20 chunks a second on a
+# looped walk, 36 fragments a minute: a part of 100 is ~3 minutes there). A 150-frame
+# walk (~40 fragments) stays one file.
 RRD_PART_FRAGMENTS = 100
 
 
