@@ -73,10 +73,8 @@ def release_free_heap() -> bool:
     return bool(libc is not None and libc.malloc_trim(0) == 1)
 
 
-def peak_rss_mb(children: bool = False) -> float:
-    """The process's peak resident memory so far, MiB; `children`: the largest of its
-    children's that have ended and been waited for (the .rrd writers)."""
-    who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
-    peak = resource.getrusage(who).ru_maxrss
+def peak_rss_mb() -> float:
+    """The process's peak resident memory so far, MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # Linux reports KiB, macOS bytes.
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0

@@ -598,9 +598,10 @@ def _run(config: RunConfig) -> RunSummary:
             "graph_s": round(graph_s, 3),
             "keyframes_per_s": round(kf / wall_s, 3) if wall_s > 0 else 0.0,
             "peak_rss_mb": round(peak_rss_mb(), 1),
-            # The .rrd's writer process (the largest of its parts'), beside the run's.
-            "rrd_writer_peak_rss_mb": round(peak_rss_mb(children=True), 1)
-            if config.rrd else None,
+            # The .rrd's writer processes' (the largest of its parts'), beside the run's.
+            "rrd_writer_peak_rss_mb": None if recorder.rerun is None or
+            recorder.rerun.writer_peak_rss_mb is None else
+            round(recorder.rerun.writer_peak_rss_mb, 1),
             "stages": stage_percentiles(result.timings),
             # The stages' end-of-stream work (the last step of the last keyframes' plane
             # sweeps, and the final mesh): what the end of the input adds to the run.

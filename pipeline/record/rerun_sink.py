@@ -173,6 +173,9 @@ class RerunSink:
         self.stopped_at_frame: int | None = None
         # Why a finished part may lack its last rows (its writer failed as it closed).
         self.part_errors: list[str] = []
+        # The largest peak memory of the writer processes so far, MiB (None: none ended
+        # yet, or the writer runs in this process).
+        self.writer_peak_rss_mb: float | None = None
         self._meshes_thinned = 0
         self._last_frame: int | None = None
         self.app_id = app_id
@@ -228,7 +231,7 @@ class RerunSink:
             except OSError as err:
                 raise OSError(f"{path}: {err.strerror or err}") from None
             try:
-                self._writer.close()
+                self._writer_closed()
             except WriterError as err:
                 # The finished part keeps what its writer wrote; the next goes on.
                 self._stop_writing(err, stop=False)
@@ -239,6 +242,15 @@ class RerunSink:
             except WriterError as err:
                 self._stop_writing(err)
             return path
+
+    def _writer_closed(self) -> None:
+        """Close the current writer and keep its process's peak memory."""
+        try:
+            self._writer.close()
+        finally:
+            peak = getattr(self._writer, "peak_rss_mb", None)
+            if peak is not None:
+                self.writer_peak_rss_mb = max(self.writer_peak_rss_mb or 0.0, peak)
 
     def _stop_writing(self, err: WriterError, *, stop: bool = True) -> None:
         if not stop:
@@ -454,7 +466,7 @@ class RerunSink:
                 return
             self._closed = True
             try:
-                self._writer.close()
+                self._writer_closed()
             except WriterError as err:
                 self._stop_writing(err)
 

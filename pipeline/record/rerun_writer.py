@@ -206,11 +206,25 @@ def _receive(pipe: BinaryIO) -> Any:
     return pickle.loads(data)
 
 
+def _peak_rss_mb() -> float | None:
+    """This process's peak resident memory, MiB, since it started its program (Linux's
+    VmHWM; `getrusage` would count the parent's memory at the fork); None elsewhere."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def serve(commands: BinaryIO, replies: BinaryIO) -> int:
     """The child's loop: ("open", path, app_id, recording_id, summaries), then rows
     ("log", entity, kind, fields, frame, fragment, static), ("flush",) and ("close",);
     "open", "flush" and "close" are answered ("ok", None) or ("error", message), the
-    latter with the first error since the last answer. The end of `commands` (the run's
+    latter with the first error since the last answer; "close" with ("ok", its peak
+    resident memory in MiB, or None). The end of `commands` (the run's
     process has gone) closes the file too, so it stays readable."""
     writer: StreamWriter | None = None
     error: str | None = None
@@ -223,7 +237,7 @@ def serve(commands: BinaryIO, replies: BinaryIO) -> int:
                 except Exception as err:
                     error = error or f"{type(err).__name__}: {err}"
             if msg is not None:
-                _send(replies, ("error", error) if error else ("ok", None))
+                _send(replies, ("error", error) if error else ("ok", _peak_rss_mb()))
             return 0
         op = msg[0]
         try:
@@ -266,6 +280,7 @@ class WriterProcess:
             # its graph and then closes this writer, and not the child.
             stdout=subprocess.PIPE, env=env, start_new_session=True)
         self._closed = False
+        self.peak_rss_mb: float | None = None
         try:
             self._call(("open", str(self.path), app_id, recording_id, dict(summaries or {})))
         except WriterError:
@@ -290,7 +305,7 @@ class WriterProcess:
             raise WriterError(f"{self.path}: the .rrd writer's process has gone (exit "
                               f"code {self._proc.poll()})") from None
 
-    def _call(self, msg: tuple) -> None:
+    def _call(self, msg: tuple) -> Any:
         self._put(msg)
         reply = _receive(self._proc.stdout)  # type: ignore[arg-type]
         if reply is None:
@@ -298,6 +313,7 @@ class WriterProcess:
                               f"code {self._proc.wait()})")
         if reply[0] == "error":
             raise WriterError(f"{self.path}: {reply[1]}")
+        return reply[1]
 
     def log(self, entity: str, kind: str, fields: dict[str, Any], *,
             frame: int | None = None, fragment: int | None = None,
@@ -308,12 +324,13 @@ class WriterProcess:
         self._call(("flush",))
 
     def close(self) -> None:
-        """Finish the file and wait for the child (idempotent)."""
+        """Finish the file and wait for the child (idempotent); `peak_rss_mb` then holds
+        the child's peak resident memory (None where unknown)."""
         if self._closed:
             return
         self._closed = True
         try:
-            self._call(("close",))
+            self.peak_rss_mb = self._call(("close",))
         finally:
             self._end()
 

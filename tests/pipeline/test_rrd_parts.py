@@ -154,6 +154,8 @@ def test_a_run_leaves_its_parts_in_place_and_no_earlier_runs(scene, checkpoint, 
     # (the final mesh, the run's figures).
     names = ["recording.rrd"] + [f"recording.part{k}.rrd" for k in range(1, fragments + 1)]
     assert summary["rrd_parts"] == names
+    # The writers' memory, beside the run's: a process that imported rerun.
+    assert 30 < summary["rrd_writer_peak_rss_mb"] < summary["peak_rss_mb"]
     assert sorted(p.name for p in out.glob("recording*.rrd")) == sorted(names)
     ids = {s.recording_id for n in names for s in rr.chunk.RrdReader(str(out / n)).recordings()}
     assert len(ids) == 1
