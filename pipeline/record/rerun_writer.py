@@ -276,8 +276,8 @@ class WriterProcess:
         self.path = Path(path)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "pipeline.record.rerun_writer"], stdin=subprocess.PIPE,
-            # A session of its own: a Ctrl-C at the terminal reaches the run, which drains
-            # its graph and then closes this writer, and not the child.
+            # A process group of its own (setsid): a Ctrl-C at the terminal reaches the
+            # run, which drains its graph and then closes this writer, not the child.
             stdout=subprocess.PIPE, env=env, start_new_session=True)
         self._closed = False
         self.peak_rss_mb: float | None = None
