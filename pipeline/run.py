@@ -62,6 +62,7 @@ from pipeline.memory import limit_heap_arenas, peak_rss_mb, purge_rerun_heap_pro
 from pipeline.observer import FragmentProgress, RunObserver
 from pipeline.outlock import FolderBusy, OutputLock
 from pipeline.outputs import file_sha256, move_into_place, poses_text, scannet_export, write_synced
+from pipeline.record.paths import part_path, recording_parts
 from pipeline.trace import FragmentTrace
 
 log = logging.getLogger(__name__)
@@ -652,8 +653,6 @@ def _run(config: RunConfig) -> RunSummary:
 
 def _rrd_parts_removed(out: Path, name: str, start: int) -> None:
     """Remove the parts `start`, `start` + 1, ... of `out/<name>.rrd` (an earlier run's)."""
-    from pipeline.record.paths import part_path
-
     part = start
     while part_path(out / f"{name}.rrd", part).is_file():
         part_path(out / f"{name}.rrd", part).unlink()
@@ -664,8 +663,6 @@ def _rrd_into_place(out: Path) -> dict[str, Path]:
     """Rename the staged .rrd parts to their final names, part 0 last (it names the
     recording, so it replaces the last good one only once its parts are in place), and
     remove the parts of an earlier run's recording beyond this one's."""
-    from pipeline.record.paths import part_path, recording_parts
-
     staged = recording_parts(out / f"{_PARTIAL}.rrd")
     if not staged:
         return {}

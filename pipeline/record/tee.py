@@ -55,7 +55,7 @@ class Recorder:
         self.hashes_only = mcap is not None and mcap.level == "review"
         self.rrd_part_fragments = rrd_part_fragments
         self._fragments_in_part = 0
-        # Why the .rrd went on in one file after a part could not be started.
+        # Why the .rrd stayed in its current part where the next could not be started.
         self.part_error: str | None = None
 
     @classmethod
