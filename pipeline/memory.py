@@ -52,7 +52,9 @@ def purge_rerun_heap_promptly() -> bool:
     pages outside glibc's heap) give freed pages back at once, also those of threads that
     ended, rather than after a second or never. mimalloc reads these options when the
     bindings load, so this works only before `rerun` is first imported (returns whether
-    it was in time); a value the user set in the environment is kept.
+    it was in time); a value the user set in the environment is kept. The options are
+    environment variables, so the .rrd writer's processes (`pipeline.record.rerun_writer`),
+    started later, inherit them.
 
     On a looped walk (2026-12-25, AMD EPYC, the review recording) the process's anonymous
     memory outside glibc's heap rose 196 -> 311 MB over 8 minutes with rerun's defaults

@@ -181,8 +181,6 @@ class RerunSink:
         self.app_id = app_id
         self._recording_id = (str(stream.get_recording_id()) if stream is not None
                               else recording_id or str(uuid.uuid4()))
-        # Only a writer of the sink's own is replaced by a new part's: a caller's stream
-        # may feed a viewer of its own.
         self._in_process = in_process or stream is not None
         self.path = Path(path) if path is not None else None
         self.parts: list[Path] = [] if self.path is None else [self.path]
@@ -194,6 +192,8 @@ class RerunSink:
         self._closed = False
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+        # Only a writer of the sink's own is replaced by a new part's: a caller's stream
+        # may feed a viewer of its own.
         self._owns_writer = stream is None
         if stream is not None:
             self._writer: StreamWriter | WriterProcess = StreamWriter(

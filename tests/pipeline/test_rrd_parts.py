@@ -173,13 +173,6 @@ def test_a_run_leaves_its_parts_in_place_and_no_earlier_runs(scene, checkpoint, 
     assert "--rrd-part-fragments must be >= 0" in capsys.readouterr().err
 
 
-def _perf_rows(path: Path, stage: str) -> list[int]:
-    rows = []
-    for chunk in _entities(path).get(paths.perf_entity(stage), []):
-        rows += chunk.to_record_batch().column(paths.TIMELINE_FRAME).to_pylist()
-    return sorted(rows)
-
-
 def test_the_file_is_written_from_a_child_process_of_each_part(tmp_path):
     import os
 
@@ -193,12 +186,12 @@ def test_the_file_is_written_from_a_child_process_of_each_part(tmp_path):
     sink.log_latency("pose", 2.0, frame=1)
     sink.close()
     assert sink._writer._proc.returncode == 0
-    assert [_perf_rows(p, "pose") for p in sink.parts] == [[0], [1]]
+    assert [_frames(p, paths.perf_entity("pose")) for p in sink.parts] == [[0], [1]]
     # In this process instead: the same rows.
     inline = RerunSink(tmp_path / "i.rrd", recording_id="child", in_process=True)
     inline.log_latency("pose", 1.0, frame=0)
     inline.close()
-    assert _perf_rows(tmp_path / "i.rrd", "pose") == [0]
+    assert _frames(tmp_path / "i.rrd", paths.perf_entity("pose")) == [0]
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed writer's file
@@ -218,7 +211,7 @@ def test_a_writer_that_dies_stops_the_recording_and_keeps_what_it_wrote(tmp_path
     assert sink.stopped.startswith("the .rrd writer failed: ")
     assert "process has gone" in sink.stopped
     assert sink.stopped_at_frame in (1, 2, 3)
-    assert _perf_rows(tmp_path / "recording.rrd", "pose") == [0]
+    assert _frames(tmp_path / "recording.rrd", paths.perf_entity("pose")) == [0]
     [note] = recorder.limit_notes("recording")
     assert note.startswith("recording.rrd stopped at frame ")
 
@@ -242,8 +235,8 @@ def test_the_writer_finishes_the_file_when_the_run_is_killed(tmp_path):
     # The orphaned writer reads the end of its pipe, closes the file and exits.
     for _ in range(100):
         reader = rr.chunk.RrdReader(str(tmp_path / "k.rrd"))
-        if _perf_rows(tmp_path / "k.rrd", "pose") == [0, 1]:
+        if _frames(tmp_path / "k.rrd", paths.perf_entity("pose")) == [0, 1]:
             break
         time.sleep(0.1)
-    assert _perf_rows(tmp_path / "k.rrd", "pose") == [0, 1]
+    assert _frames(tmp_path / "k.rrd", paths.perf_entity("pose")) == [0, 1]
     assert [s.recording_id for s in reader.recordings()] == ["killed"]
