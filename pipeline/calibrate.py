@@ -59,7 +59,7 @@ class FocalCheck:
 
 def check_focal(source: str | Path, *, intrinsics: object = None, poses: str | Path | None,
                 scale: float | None, mvs: MvsConfig, frames: int = CALIBRATION_FRAMES,
-                search: FocalSearch | None = None) -> FocalCheck | None:
+                search: FocalSearch | None = None, workers: int = 1) -> FocalCheck | None:
     """The focal check of an input (module docstring), or None where it does not apply:
     poses from structure from motion (their scale is not metric), an MCAP recording (its
     frames carry the intrinsics they were run with), too few posed frames, or images
@@ -70,6 +70,7 @@ def check_focal(source: str | Path, *, intrinsics: object = None, poses: str | P
         source, intrinsics, poses, scale: as `RunConfig` gives them.
         mvs: the run's plane-sweep settings.
         frames: the first frames read.
+        workers: keyframes swept at once (`estimate_focal_scale`); the run's threads.
     """
     # The stages (mcap, rerun, cv2, scipy) are imported where a calibration runs:
     # `pipeline.run` imports this module at its top.
@@ -93,5 +94,5 @@ def check_focal(source: str | Path, *, intrinsics: object = None, poses: str | P
     world_from_cam = np.stack([np.asarray(m.world_from_cam, np.float64) for m in msgs])
     keys = [int(i) for i in select_keyframes(world_from_cam)]
     estimate = estimate_focal_scale([m.image for m in msgs], [m.intrinsics for m in msgs],
-                                    world_from_cam, keys, mvs, search)
+                                    world_from_cam, keys, mvs, search, workers)
     return FocalCheck(estimate, len(msgs), len(keys), float(msgs[0].intrinsics.fx))

@@ -442,7 +442,8 @@ def _run(config: RunConfig) -> RunSummary:
     if mvs is not None and config.check_focal:
         try:
             focal = check_focal(config.input, intrinsics=config.intrinsics,
-                                poses=config.poses, scale=config.scale, mvs=mvs)
+                                poses=config.poses, scale=config.scale, mvs=mvs,
+                                workers=int(config.threads or torch.get_num_threads()))
         except DataError as err:
             raise RunError(str(err)) from None
         if focal is not None and focal.estimate.used:

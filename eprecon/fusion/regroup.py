@@ -42,7 +42,7 @@ from torch import Tensor
 from eprecon.data.labels import SCANNET20_IDS
 from eprecon.fusion.scene import InstanceTable, SceneState
 from eprecon.geometry.normals import tsdf_normals
-from eprecon.geometry.sparse import encode_coords, find_keys
+from eprecon.geometry.sparse import KeyTable, encode_coords
 from eprecon.model.refiner import SceneRefiner, refiner_features
 
 # Half of the 26 neighbour offsets (the other half are their negatives): an undirected
@@ -86,14 +86,11 @@ def neighbour_pairs(coords: Tensor, connectivity: int = 6) -> tuple[Tensor, Tens
         return z, z
     keys = encode_coords(coords.long())
     sorted_keys, order = torch.sort(keys)
-    rows, cols = [], []
-    for off in CONNECTIVITY[connectivity]:
-        q = encode_coords(coords.long() + torch.tensor(off, dtype=torch.int64))
-        pos = find_keys(sorted_keys, q)
-        hit = pos >= 0
-        rows.append(torch.nonzero(hit).squeeze(1))
-        cols.append(order[pos[hit]])
-    return torch.cat(rows), torch.cat(cols)
+    # Every neighbour offset against the same voxels: one table, one gather per offset.
+    pos = KeyTable(sorted_keys).find_shifted(
+        coords.long(), torch.tensor(CONNECTIVITY[connectivity], dtype=torch.int64))
+    which, rows = torch.nonzero(pos >= 0, as_tuple=True)  # offset by offset, as before
+    return rows, order[pos[which, rows]]
 
 
 def _components(n: int, src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, int]:

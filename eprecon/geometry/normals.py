@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from eprecon.geometry.sparse import encode_coords, find_keys
+from eprecon.geometry.sparse import KeyTable, encode_coords
 
 
 def tsdf_normals(coords: Tensor, tsdf: Tensor, query: Tensor) -> Tensor:
@@ -34,22 +34,19 @@ def tsdf_normals(coords: Tensor, tsdf: Tensor, query: Tensor) -> Tensor:
     values = tsdf.float()
     keys, order = torch.sort(encode_coords(coords.long()))
     vals = values[order] if values.numel() else values
-
-    def at(c: Tensor) -> tuple[Tensor, Tensor]:
-        pos = find_keys(keys, encode_coords(c))
-        hit = pos >= 0
-        v = vals[pos.clamp_min(0)] if vals.numel() else torch.zeros(c.shape[0],
-                                                                    device=c.device)
-        return torch.where(hit, v, torch.zeros_like(v)), hit
-
     q = query.long()
-    centre, has_c = at(q)
+    # The voxel and its six neighbours, against the same voxels: one table.
+    steps = torch.tensor([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
+                          [0, 0, 1], [0, 0, -1]], dtype=torch.int64, device=q.device)
+    pos = KeyTable(keys).find_shifted(q, steps)  # (7, N)
+    hits = pos >= 0
+    got = vals[pos.clamp_min(0)] if vals.numel() else torch.zeros(pos.shape, device=q.device)
+    got = torch.where(hits, got, torch.zeros_like(got))
+    centre, has_c = got[0], hits[0]
     grads = []
     for axis in range(3):
-        step = torch.zeros(3, dtype=torch.int64, device=q.device)
-        step[axis] = 1
-        plus, has_p = at(q + step)
-        minus, has_m = at(q - step)
+        plus, has_p = got[1 + 2 * axis], hits[1 + 2 * axis]
+        minus, has_m = got[2 + 2 * axis], hits[2 + 2 * axis]
         g = torch.where(has_p & has_m, 0.5 * (plus - minus),
                         torch.where(has_p & has_c, plus - centre,
                                     torch.where(has_m & has_c, centre - minus,

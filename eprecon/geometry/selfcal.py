@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,7 +79,7 @@ def scaled_focal(k, scale: float):
 
 def sweep_cost(greys: Sequence[torch.Tensor], intrinsics: Sequence, world_from_cam: np.ndarray,
                refs: Sequence[int], sources: Sequence[Sequence[int]], scale: float,
-               config: MvsConfig) -> float:
+               config: MvsConfig, pool: Executor | None = None) -> float:
     """Mean best plane-sweep cost (1 - ZNCC) over the pixels some source sees, averaged
     over `refs`, with every focal length times `scale`.
 
@@ -87,26 +88,47 @@ def sweep_cost(greys: Sequence[torch.Tensor], intrinsics: Sequence, world_from_c
         intrinsics: their `Intrinsics` (full resolution).
         world_from_cam: (N, 4, 4) float poses, metres.
         refs, sources: reference frames and each one's source frames.
+        pool: sweeps the references at once on its workers (None: one after another);
+            the cost is the same either way.
     """
     h, w = config.size
     poses = torch.from_numpy(np.asarray(world_from_cam, np.float64))
-    costs = []
-    for ref, src in zip(refs, sources):
+
+    def ref_cost(ref: int, src: Sequence[int]) -> float | None:
         k_ref = scaled_focal(intrinsics[ref], scale).resized(w, h).matrix(torch.float32)
         k_src = torch.stack([scaled_focal(intrinsics[j], scale).resized(w, h).matrix(torch.float32)
                              for j in src])
         _, cost = plane_sweep_depth(greys[ref], torch.stack([greys[j] for j in src]), k_ref,
                                     k_src, poses[ref], poses[list(src)], config)
         seen = cost < 2.0
-        if seen.any():
-            costs.append(float(cost[seen].mean()))
+        return float(cost[seen].mean()) if seen.any() else None
+
+    got = pool.map(ref_cost, refs, sources) if pool is not None else map(ref_cost, refs, sources)
+    costs = [c for c in got if c is not None]
     return float(np.mean(costs)) if costs else float("nan")
+
+
+def _one_torch_thread() -> None:
+    torch.set_num_threads(1)  # per thread: OpenMP's and MKL's counts are the caller's
+
+
+def sweep_pool(workers: int) -> ThreadPoolExecutor | None:
+    """Threads that sweep references at once, one torch thread each (None for 1).
+
+    A sweep's operations are too small for torch to split well: measured 2026-12-25 (AMD
+    EPYC, 2 cores, the shared real kitchen's focal check, 54 sweeps at 90 x 120): 1.65 s
+    one after another at 1 torch thread, 1.21 s at 2, 0.93-0.96 s on two such threads.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    return None if workers == 1 else ThreadPoolExecutor(workers, initializer=_one_torch_thread)
 
 
 def estimate_focal_scale(images: Sequence[np.ndarray], intrinsics: Sequence,
                          world_from_cam: np.ndarray, refs: Sequence[int],
                          config: MvsConfig | None = None,
-                         search: FocalSearch | None = None) -> FocalEstimate:
+                         search: FocalSearch | None = None, workers: int = 1
+                         ) -> FocalEstimate:
     """The focal-length scale that makes the sweep most photo-consistent (module
     docstring); 1.0 (unused) when no reference frame has sources or the gain is small.
 
@@ -116,7 +138,19 @@ def estimate_focal_scale(images: Sequence[np.ndarray], intrinsics: Sequence,
         world_from_cam: (N, 4, 4) float metric poses.
         refs: candidate reference frames (e.g. the keyframes so far).
         config: the sweep's settings (default `MvsConfig()`); search: `FocalSearch()`.
+        workers: references swept at once (`sweep_pool`); the estimate is the same.
     """
+    pool = sweep_pool(workers)
+    try:
+        return _estimate(images, intrinsics, world_from_cam, refs, config, search, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _estimate(images: Sequence[np.ndarray], intrinsics: Sequence, world_from_cam: np.ndarray,
+              refs: Sequence[int], config: MvsConfig | None, search: FocalSearch | None,
+              pool: Executor | None) -> FocalEstimate:
     config = config or MvsConfig()
     search = search or FocalSearch()
     poses = np.asarray(world_from_cam, np.float64)
@@ -137,7 +171,7 @@ def estimate_focal_scale(images: Sequence[np.ndarray], intrinsics: Sequence,
     def cost(scale: float) -> float:
         key = round(scale, 6)
         if key not in tried:
-            tried[key] = sweep_cost(g, intrinsics, poses, rs, ss, key, config)
+            tried[key] = sweep_cost(g, intrinsics, poses, rs, ss, key, config, pool)
         return tried[key]
 
     # The given focal length first, with its coarse neighbours. The cost curve is smooth

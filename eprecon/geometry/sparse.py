@@ -34,6 +34,7 @@ __all__ = [
     "COORD_LIMIT",
     "CoordinateCache",
     "KernelMap",
+    "KeyTable",
     "SparseVoxelTensor",
     "decode_keys",
     "encode_coords",
@@ -102,6 +103,89 @@ def find_keys(sorted_keys: Tensor, query: Tensor) -> Tensor:
         return torch.full(query.shape, -1, dtype=torch.int64, device=query.device)
     pos = torch.searchsorted(sorted_keys, query).clamp_(max=n - 1)
     return torch.where(sorted_keys[pos] == query, pos, -1)
+
+
+class KeyTable:
+    """Where voxels sit in a sorted key array, for many lookups against the same keys.
+
+    Where the keys' bounding box holds few cells per key (a room's or a fragment's voxels:
+    a few to a few tens), a dense table over the box (and `pad` cells around it) answers
+    each lookup with one gather, and the neighbours of voxels inside the box
+    (`find_shifted`) with one add and one gather per offset; elsewhere a binary search
+    (`find_keys`). The answers are the same. Measured 2026-12-25 (AMD EPYC, 1 thread; a
+    4 x 4 x 3 m room's shell of 86 k voxels): one offset of every voxel 4.1 ms by binary
+    search, 1.7 ms by `find_coords`, and the table built in 3-5 ms.
+
+    Args:
+        sorted_keys: (S,) int64 increasing keys (`encode_coords`).
+        pad: cells of table around the box (the reach of `find_shifted`'s fast path).
+        max_cells_per_key, max_cells: the largest table, in cells per key and in all (it
+            is int32, 4 bytes a cell).
+    """
+
+    def __init__(self, sorted_keys: Tensor, pad: int = 1, max_cells_per_key: int = 64,
+                 max_cells: int = 1 << 24) -> None:
+        self.keys = sorted_keys
+        self.pad = int(pad)
+        self._table: Tensor | None = None
+        n = sorted_keys.numel()
+        if n == 0:
+            return
+        coords = decode_keys(sorted_keys)
+        self._lo = coords.min(0).values - self.pad
+        self._ext = coords.max(0).values + self.pad - self._lo + 1
+        cells = int(torch.prod(self._ext))
+        if cells > max_cells or cells > max_cells_per_key * n:
+            return
+        table = torch.full((cells,), -1, dtype=torch.int32, device=sorted_keys.device)
+        table[self._linear(coords - self._lo)] = torch.arange(
+            n, dtype=torch.int32, device=sorted_keys.device)
+        self._table = table
+
+    def _linear(self, rel: Tensor) -> Tensor:
+        return (rel[..., 0] * self._ext[1] + rel[..., 1]) * self._ext[2] + rel[..., 2]
+
+    def find(self, query: Tensor) -> Tensor:
+        """(M,) int64 keys -> (M,) int64 index into the sorted keys, -1 where absent."""
+        if self._table is None:
+            return find_keys(self.keys, query)
+        pos = self.find_coords(decode_keys(query))
+        return torch.where(query >= 0, pos, -1)
+
+    def find_coords(self, coords: Tensor) -> Tensor:
+        """(M, 3) int64 voxels -> (M,) int64 index into the sorted keys, -1 where absent
+        (any values: those outside the keys' box are absent)."""
+        if self._table is None:
+            inside = _in_range(coords)
+            return torch.where(inside, find_keys(self.keys, torch.where(
+                inside, encode_coords(coords), -1)), -1)
+        rel = coords - self._lo
+        inside = ((rel >= 0) & (rel < self._ext)).all(dim=1)
+        pos = self._table[torch.where(inside, self._linear(rel), 0)].long()
+        return torch.where(inside, pos, -1)
+
+    def find_shifted(self, coords: Tensor, offsets: Tensor) -> Tensor:
+        """(K, M) int64 index of `coords[m] + offsets[k]` into the sorted keys, -1 where
+        absent.
+
+        Args:
+            coords: (M, 3) int64 voxels (any values).
+            offsets: (K, 3) int64 shifts.
+        """
+        offsets = offsets.to(coords.device, torch.int64)
+        if self._table is None or offsets.numel() == 0 or int(offsets.abs().max()) > self.pad:
+            return torch.stack([self.find_coords(coords + o) for o in offsets]) \
+                if offsets.shape[0] else torch.zeros((0, coords.shape[0]), dtype=torch.int64)
+        rel = coords - self._lo
+        # A voxel inside the box stays inside the table within `pad` of it: no bounds
+        # test per offset.
+        inside = ((rel >= self.pad) & (rel < self._ext - self.pad)).all(dim=1)
+        base = torch.where(inside, self._linear(rel), 0)
+        out = self._table[base[None, :] + self._linear(offsets)[:, None]].long()
+        if not bool(inside.all()):
+            out[:, ~inside] = torch.stack([self.find_coords(coords[~inside] + o)
+                                           for o in offsets])
+        return out
 
 
 def _in_range(coords: Tensor) -> Tensor:
@@ -302,8 +386,9 @@ class CoordinateCache:
     def lookup_offsets(self, offsets: Tensor) -> Tensor:
         """Row index of `coords[i] + offsets[k]` for every voxel i and offset k, -1 where absent.
 
-        Faster than `lookup` on the shifted coordinates: a shift adds a constant to every key,
-        so the queries are the sorted keys plus a constant, still sorted.
+        Faster than `lookup` on the shifted coordinates: every offset of every voxel is
+        one gather from a `KeyTable` of the coordinates (a binary search where their box
+        is too sparse for a table).
 
         Args:
             offsets: (K, 3) integer offsets.
@@ -316,18 +401,9 @@ class CoordinateCache:
         out = torch.full((n, k), -1, dtype=torch.int64, device=self.device)
         if n == 0 or k == 0:
             return out
-        keys = self._sorted_keys
-        shift = (offsets[:, 0] << (2 * COORD_BITS)) + (offsets[:, 1] << COORD_BITS) + offsets[:, 2]
-        query = keys[None, :] + shift[:, None]  # (K, N), each row sorted
-        pos = torch.searchsorted(keys, query.reshape(-1)).clamp_(max=n - 1).view(k, n)
-        found = keys[pos] == query
-        reach = int(offsets.abs().max())
-        lo, hi = int(self.coords.min()), int(self.coords.max())
-        if lo - reach < -COORD_LIMIT or hi + reach >= COORD_LIMIT:
-            # Near the range limit a shift can carry into the next bit field.
-            shifted = self.coords[self._perm][None, :, :] + offsets[:, None, :]
-            found &= _in_range(shifted.reshape(-1, 3)).view(k, n)
-        out[self._perm] = torch.where(found, self._perm[pos], -1).t()
+        table = KeyTable(self._sorted_keys, pad=int(offsets.abs().max()))
+        pos = table.find_shifted(self.coords[self._perm], offsets)  # (K, N), sorted order
+        out[self._perm] = torch.where(pos >= 0, self._perm[pos.clamp_min(0)], -1).t()
         return out
 
     def cached(self, key: tuple[Any, ...], build: Callable[[], Any]) -> Any:

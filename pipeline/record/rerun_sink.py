@@ -199,6 +199,10 @@ class RerunSink:
             self._writer: StreamWriter | WriterProcess = StreamWriter(
                 self.path, app_id, self._recording_id, stream=stream)
         else:
+            # The writer process reports a file it cannot open only when next waited on:
+            # checked here, so that such a file fails the constructor, as documented.
+            if not self._in_process:
+                _check_creatable(self.path)  # type: ignore[arg-type]
             self._writer = self._new_writer(self.path)  # type: ignore[arg-type]
 
     def _new_writer(self, path: Path) -> StreamWriter | WriterProcess:
@@ -225,11 +229,7 @@ class RerunSink:
             # Where the next part cannot go, the current one goes on. Checked first: the
             # next writer starts once the current one has ended, so that the two
             # processes' memory never adds up.
-            try:
-                with open(path, "wb"):
-                    pass
-            except OSError as err:
-                raise OSError(f"{path}: {err.strerror or err}") from None
+            _check_creatable(path)
             try:
                 self._writer_closed()
             except WriterError as err:
@@ -473,6 +473,15 @@ class RerunSink:
 
 def _array(values: np.ndarray, dtype: type = np.float32) -> np.ndarray:
     return np.ascontiguousarray(values, dtype=dtype)
+
+
+def _check_creatable(path: Path) -> None:
+    """Create (or empty) `path`; OSError naming it when that fails."""
+    try:
+        with open(path, "wb"):
+            pass
+    except OSError as err:
+        raise OSError(f"{path}: {err.strerror or err}") from None
 
 
 def _size(path: Path) -> int:

@@ -260,8 +260,11 @@ def serve(commands: BinaryIO, replies: BinaryIO) -> int:
 class WriterProcess:
     """A `StreamWriter` in a child process of its own (`serve`), with the same calls.
 
-    Starting it takes about a second (the child imports numpy and rerun); `log` returns
-    once the row is in the pipe, `flush` once the child has written what it was sent.
+    Starting it takes about half a second (the child imports numpy and rerun), and the
+    constructor does not wait for it: the child's answer to opening the file is read at
+    the first call that waits (`ready`, `flush`, `close`), so that the start overlaps
+    the run's own. `log` returns once the row is in the pipe (a full pipe blocks until
+    the child reads), `flush` once the child has written what it was sent.
 
     Raises (every call):
         WriterError: the file cannot be created or written, or the child has gone.
@@ -281,11 +284,17 @@ class WriterProcess:
             stdout=subprocess.PIPE, env=env, start_new_session=True)
         self._closed = False
         self.peak_rss_mb: float | None = None
-        try:
-            self._call(("open", str(self.path), app_id, recording_id, dict(summaries or {})))
-        except WriterError:
-            self._end()
-            raise
+        self._put(("open", str(self.path), app_id, recording_id, dict(summaries or {})))
+        # Answers owed to calls that did not wait for them (the open's).
+        self._owed = 1
+
+    def ready(self) -> None:
+        """Wait until the child has opened the file.
+
+        Raises:
+            WriterError: it could not (the message says why), or the child has gone.
+        """
+        self._settle()
 
     def _end(self) -> None:
         """Close the pipes, so the child ends, and wait for it."""
@@ -305,8 +314,18 @@ class WriterProcess:
             raise WriterError(f"{self.path}: the .rrd writer's process has gone (exit "
                               f"code {self._proc.poll()})") from None
 
+    def _settle(self) -> None:
+        """Read the answers owed (in order: the child answers in the order it was sent)."""
+        while self._owed:
+            self._owed -= 1
+            self._reply()
+
     def _call(self, msg: tuple) -> Any:
         self._put(msg)
+        self._settle()
+        return self._reply()
+
+    def _reply(self) -> Any:
         reply = _receive(self._proc.stdout)  # type: ignore[arg-type]
         if reply is None:
             raise WriterError(f"{self.path}: the .rrd writer's process has gone (exit "

@@ -61,6 +61,20 @@ def test_a_wrong_focal_length_is_found_and_a_right_one_kept():
     assert tried[0.85] > tried[0.9] < tried[0.95] < tried[1.0]
 
 
+def test_references_swept_at_once_give_the_same_estimate():
+    import torch
+
+    images, poses = _walk()
+    ks = [scaled_focal(K, 1.12)] * len(images)
+    threads = torch.get_num_threads()
+    one = estimate_focal_scale(images, ks, poses, [2, 4, 6], CFG)
+    two = estimate_focal_scale(images, ks, poses, [2, 4, 6], CFG, workers=2)
+    assert two == one  # every cost tried, bit for bit
+    assert torch.get_num_threads() == threads  # the workers' one thread stays theirs
+    with pytest.raises(ValueError, match="workers"):
+        estimate_focal_scale(images, ks, poses, [2], CFG, workers=0)
+
+
 def test_nothing_to_compare_keeps_the_focal_length():
     images, poses = _walk()
     lone = estimate_focal_scale(images[:1], [K], poses[:1], [0], CFG)

@@ -294,6 +294,53 @@ def test_cache_cached_counts_builds() -> None:
     assert calls == [1] and cache.num_builds == 1
 
 
+def _key_table_case(seed: int = 0):
+    """Voxels of a thin box shell with negative coordinates, queries in and around it."""
+    from eprecon.geometry.sparse import encode_coords
+
+    g = torch.stack(torch.meshgrid(torch.arange(-6, 14), torch.arange(-3, 9),
+                                   torch.arange(0, 7), indexing="ij"), -1).reshape(-1, 3)
+    keep = (g[:, 0] < -4) | (g[:, 1] > 6) | (g[:, 2] == 0) | (g.sum(1) % 7 == 0)
+    coords = g[keep]
+    keys = torch.sort(encode_coords(coords)).values
+    gen = torch.Generator().manual_seed(seed)
+    query = torch.randint(-9, 17, (500, 3), generator=gen)
+    return coords, keys, query
+
+
+@pytest.mark.parametrize("max_cells", [1 << 24, 10])  # the dense table, and the search
+def test_key_table_answers_as_the_binary_search(max_cells):
+    from eprecon.geometry.sparse import KeyTable, encode_coords, find_keys
+
+    coords, keys, query = _key_table_case()
+    table = KeyTable(keys, max_cells=max_cells)
+    assert (table._table is not None) == (max_cells > 10)
+    want = find_keys(keys, encode_coords(query))
+    assert torch.equal(table.find_coords(query), want)
+    assert torch.equal(table.find(encode_coords(query)), want)
+    assert table.find(torch.tensor([-1])).tolist() == [-1]  # no key aliases -1
+    # Every voxel's neighbours, inside the box and beyond it, within the pad and past it.
+    offsets = torch.tensor([[0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 0, 1], [-1, 1, -1]])
+    for q in (coords, query):
+        got = table.find_shifted(q, offsets)
+        assert got.shape == (5, q.shape[0])
+        for k, off in enumerate(offsets):
+            assert torch.equal(got[k], find_keys(keys, encode_coords(q + off)))
+    far = torch.tensor([[3, 0, 0], [0, -2, 0]])
+    assert torch.equal(table.find_shifted(coords, far)[1],
+                       find_keys(keys, encode_coords(coords + far[1])))
+    assert table.find_shifted(coords, far[:0]).shape == (0, coords.shape[0])
+
+
+def test_key_table_of_no_keys_finds_nothing():
+    from eprecon.geometry.sparse import KeyTable
+
+    empty = KeyTable(torch.zeros(0, dtype=torch.int64))
+    assert empty.find_coords(torch.zeros((3, 3), dtype=torch.int64)).tolist() == [-1] * 3
+    assert empty.find_shifted(torch.zeros((2, 3), dtype=torch.int64),
+                              torch.tensor([[1, 0, 0]])).tolist() == [[-1, -1]]
+
+
 def test_find_keys_known_answer():
     from eprecon.geometry.sparse import find_keys
 

@@ -194,6 +194,31 @@ def test_the_file_is_written_from_a_child_process_of_each_part(tmp_path):
     assert _frames(tmp_path / "i.rrd", paths.perf_entity("pose")) == [0]
 
 
+def test_a_writer_that_cannot_open_its_file_says_so_at_the_first_wait(tmp_path):
+    from pipeline.record.rerun_writer import WriterError, WriterProcess
+
+    # The constructor does not wait for the child (its start overlaps the run's).
+    path = tmp_path / "missing" / "w.rrd"
+    writer = WriterProcess(path, paths.APP_ID, "x")
+    writer.log("a", "scalar", {"value": 1.0})
+    with pytest.raises(WriterError, match=r"w\.rrd"):
+        writer.ready()
+    writer.close()  # the error was read; the child ends cleanly
+    assert writer._proc.returncode == 0
+    other = WriterProcess(path, paths.APP_ID, "x")
+    with pytest.raises(WriterError, match=r"w\.rrd"):
+        other.flush()
+    other.close()
+    # A sink checks its first file itself, so that it fails as it is made.
+    (tmp_path / "d.rrd").mkdir()
+    with pytest.raises(OSError, match=r"d\.rrd"):
+        RerunSink(tmp_path / "d.rrd")
+    good = WriterProcess(tmp_path / "ok.rrd", paths.APP_ID, "x")
+    good.ready()
+    good.close()
+    assert (tmp_path / "ok.rrd").stat().st_size > 0
+
+
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed writer's file
 def test_a_writer_that_dies_stops_the_recording_and_keeps_what_it_wrote(tmp_path):
     import signal
