@@ -81,6 +81,32 @@ def _children_rss_mb() -> float:
     return total
 
 
+def _cpu_s_of(pid: str, reaped: bool) -> float:
+    """User + system CPU seconds of a process (and, with `reaped`, of its children that
+    have ended and been waited for: the finished .rrd writers)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:  # a child that has just ended
+        return 0.0
+    ticks = int(fields[11]) + int(fields[12])  # utime, stime
+    if reaped:
+        ticks += int(fields[13]) + int(fields[14])  # cutime, cstime
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s() -> float:
+    """CPU seconds of the run so far: this process, its live children, its ended ones.
+    Unlike wall time it does not count the time the machine gave to others, so per
+    keyframe it says whether the run itself slows down over a walk."""
+    total, pids = _cpu_s_of("self", reaped=True), _children("self")
+    while pids:
+        pid = pids.pop()
+        total += _cpu_s_of(pid, reaped=False)
+        pids += _children(pid)
+    return total
+
+
 def _bytes_under(folder: Path) -> int:
     total = 0
     for root, _, files in os.walk(folder):
@@ -160,6 +186,7 @@ def main() -> None:
             rows.append({"t_s": round(t, 1), "rss_mb": round(rss, 1),
                          "rss_peak_mb": round(high, 1),
                          "rss_writer_mb": round(writer, 1),
+                         "cpu_s": round(_cpu_s(), 2),
                          "control_ms": round(control_ms(), 2),
                          "scene_voxels": progress["voxels"],
                          "keyframes": progress["keyframes"],
@@ -186,6 +213,13 @@ def main() -> None:
         dt = row["t_s"] - prev["t_s"]
         row["keyframes_per_s"] = round((row["keyframes"] - prev["keyframes"]) / dt, 3) \
             if dt > 0 else 0.0
+    # CPU seconds per keyframe over the minute before each sample (a 5 s window holds
+    # too few fragments).
+    for i, row in enumerate(rows):
+        first = next(r for r in rows[:i + 1] if r["t_s"] >= row["t_s"] - 60.0)
+        made = row["keyframes"] - first["keyframes"]
+        row["cpu_s_per_keyframe"] = round((row["cpu_s"] - first["cpu_s"]) / made, 4) \
+            if made > 0 else float("nan")
     with open(args.out / "long_walk.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
@@ -197,6 +231,13 @@ def main() -> None:
             return float("nan")
         return (inside[-1]["keyframes"] - inside[0]["keyframes"]) / (
             inside[-1]["t_s"] - inside[0]["t_s"])
+
+    def cpu_per_keyframe(lo_s: float, hi_s: float) -> float:
+        inside = [r for r in rows if lo_s <= r["t_s"] <= hi_s]
+        if len(inside) < 2 or inside[-1]["keyframes"] == inside[0]["keyframes"]:
+            return float("nan")
+        return (inside[-1]["cpu_s"] - inside[0]["cpu_s"]) / (
+            inside[-1]["keyframes"] - inside[0]["keyframes"])
 
     def control(lo_s: float, hi_s: float) -> float:
         inside = sorted(r["control_ms"] for r in rows if lo_s <= r["t_s"] <= hi_s)
@@ -229,6 +270,10 @@ def main() -> None:
               f"{100 * (max(later) / peaks[5] - 1):+.1f} %)")
     print(f"keyframes/s: first 2 minutes {rate(0, 120):.2f}, minutes 2-5 {rate(120, 300):.2f}, "
           f"last 2 minutes {rate(end - 120, end):.2f}")
+    print(f"CPU seconds per keyframe (the run and its writers, the control's matmul "
+          f"included, ~0.2 %): first 2 minutes {cpu_per_keyframe(0, 120):.3f}, "
+          f"minutes 2-5 {cpu_per_keyframe(120, 300):.3f}, "
+          f"last 2 minutes {cpu_per_keyframe(end - 120, end):.3f}")
     print(f"the machine's control (a 384 x 384 matmul 10 times; median ms): "
           f"first 2 minutes {control(0, 120):.1f}, minutes 2-5 {control(120, 300):.1f}, "
           f"last 2 minutes {control(end - 120, end):.1f}")
@@ -243,15 +288,17 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     t = [r["t_s"] / 60.0 for r in rows]
-    fig, axes = plt.subplots(5, 1, figsize=(8, 11), sharex=True)
+    fig, axes = plt.subplots(6, 1, figsize=(8, 13), sharex=True)
     axes[0].plot(t, [r["rss_peak_mb"] for r in rows], color="tab:red", lw=0.8,
                  label="peak since the last sample")
     axes[0].plot(t, [r["rss_writer_mb"] for r in rows], color="tab:green", lw=0.8,
                  label="of it the .rrd writer's process")
     for ax, key, label in zip(axes, ("rss_mb", "scene_voxels", "written_mb",
-                                     "keyframes_per_s", "control_ms"),
+                                     "keyframes_per_s", "cpu_s_per_keyframe",
+                                     "control_ms"),
                               ("RSS (run + writer), MB", "scene voxels", "written to --out, MB",
                                "keyframes/s (5 s windows)",
+                               "CPU s per keyframe (60 s windows)",
                                "machine control, ms")):
         ax.plot(t, [r[key] for r in rows], label="sample" if key == "rss_mb" else None)
         ax.set_ylabel(label)

@@ -105,7 +105,7 @@ def configure_run(parser: argparse.ArgumentParser) -> None:
                              "(summary.json: focal_check)")
     parser.add_argument("--overlap-model", action="store_true",
                         help="let the model stages of consecutive fragments compute at "
-                             "once (default: one at a time, each with every torch thread)")
+                             "once (default: one at a time; the fusion runs beside them)")
     parser.add_argument("--max-image-side", default="1280", metavar="PX",
                         help="frames with a longer side above PX pixels (a 4K video) are "
                              "resized to it as read (default: 1280; 0: frames as read)")

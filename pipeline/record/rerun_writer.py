@@ -206,6 +206,28 @@ def _receive(pipe: BinaryIO) -> Any:
     return pickle.loads(data)
 
 
+# Linux's fcntl to size a pipe (F_SETPIPE_SZ; Python's fcntl names it from 3.10 on).
+_F_SETPIPE_SZ = 1031
+# The pipe to the child holds this much (Linux's default limit for a user, 1 MiB;
+# elsewhere the system's size stays): the first frames of a run and a fragment's rows
+# pass without waiting for the child, which starts while the run does. Measured
+# 2026-12-25 (AMD EPYC, 2 cores, the shared real kitchen): with the 64 KiB default the
+# pose stage's thread waited 446 ms for the child's start at its first frames.
+PIPE_BYTES = 1 << 20
+
+
+def _widen(pipe: BinaryIO | None) -> None:
+    """Make `pipe` hold `PIPE_BYTES` where the system allows it (best effort)."""
+    if pipe is None or not sys.platform.startswith("linux"):
+        return
+    import fcntl
+
+    try:
+        fcntl.fcntl(pipe.fileno(), getattr(fcntl, "F_SETPIPE_SZ", _F_SETPIPE_SZ), PIPE_BYTES)
+    except OSError:  # above the system's limit for this user: the default size stays
+        pass
+
+
 def _peak_rss_mb() -> float | None:
     """This process's peak resident memory, MiB, since it started its program (Linux's
     VmHWM; `getrusage` would count the parent's memory at the fork); None elsewhere."""
@@ -282,6 +304,7 @@ class WriterProcess:
             # A process group of its own (setsid): a Ctrl-C at the terminal reaches the
             # run, which drains its graph and then closes this writer, not the child.
             stdout=subprocess.PIPE, env=env, start_new_session=True)
+        _widen(self._proc.stdin)
         self._closed = False
         self.peak_rss_mb: float | None = None
         self._put(("open", str(self.path), app_id, recording_id, dict(summaries or {})))
