@@ -19,7 +19,7 @@ import torch
 
 # Poses that drift this far from a rotation are rejected rather than silently used:
 # readers report them as bad input.
-_RIGID_ATOL = 1e-3
+RIGID_ATOL = 1e-3
 
 
 @dataclass(frozen=True)
@@ -134,7 +134,7 @@ def stack_intrinsics(intrinsics: list[Intrinsics], dtype: torch.dtype = torch.fl
     return torch.stack([k.matrix(dtype) for k in intrinsics])
 
 
-def check_rigid(world_from_cam: torch.Tensor, atol: float = _RIGID_ATOL) -> torch.Tensor:
+def check_rigid(world_from_cam: torch.Tensor, atol: float = RIGID_ATOL) -> torch.Tensor:
     """Per-pose validity of rigid transforms.
 
     Args:

@@ -117,6 +117,22 @@ def test_non_rigid_poses_are_described():
     np.testing.assert_allclose(snapped[:3, :3] @ snapped[:3, :3].T, np.eye(3), atol=1e-12)
 
 
+def test_the_rigid_verdict_is_check_rigids_on_both_sides_of_its_tolerance():
+    import torch
+
+    from eprecon.geometry.camera import RIGID_ATOL, check_rigid
+
+    good = fx.pose(3)
+    rng = np.random.default_rng(0)
+    for scale in (0.2, 0.9, 0.9995, 1.0005, 1.5, 4.0):  # in units of the tolerance
+        for _ in range(20):
+            m = good.copy()
+            m[:3, :3] += rng.normal(0.0, 1.0, (3, 3)) * scale * RIGID_ATOL / 3.0
+            m[3, :3] = rng.normal(0.0, 1.0, 3) * scale * RIGID_ATOL / 3.0
+            want = bool(check_rigid(torch.from_numpy(m.copy())))
+            assert (non_rigid_reason(m) is None) == want
+
+
 def test_parse_intrinsics_accepts_strings_matrices_and_open3d_json(tmp_path):
     expected = Intrinsics(500.0, 510.0, 30.5, 20.5, W, H)
     assert parse_intrinsics("500,510,30.5,20.5", W, H) == expected

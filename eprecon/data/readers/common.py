@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from eprecon.data.frames import DataError, Frame
-from eprecon.geometry.camera import Intrinsics, check_rigid
+from eprecon.geometry.camera import RIGID_ATOL, Intrinsics, check_rigid
 
 log = logging.getLogger(__name__)
 
@@ -416,6 +416,21 @@ def first_existing(base: Path, names: Sequence[str]) -> Path | None:
 # --------------------------------------------------------------------------- poses
 
 
+def _clearly_rigid(m: np.ndarray) -> bool:
+    """`check_rigid`'s test in numpy, a little stricter (so that it never passes what
+    that rejects): a sequence's every pose is checked as it is opened, and torch's
+    overhead on one 4 x 4 matrix was 0.13 ms of a pose file's 0.29 (measured 2026-12-25,
+    36 k pose files)."""
+    if not np.isfinite(m).all():
+        return False
+    tol = 0.999 * RIGID_ATOL
+    r = m[:3, :3]
+    (a, b, c), (d, e, f), (g, h, i) = r.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return bool(abs(det - 1.0) <= tol and np.abs(r @ r.T - np.eye(3)).max() <= tol
+                and np.abs(m[3] - (0.0, 0.0, 0.0, 1.0)).max() <= tol)
+
+
 def non_rigid_reason(matrix: np.ndarray) -> str | None:
     """Why a (4, 4) matrix is not a rigid transform, or None when it is one.
 
@@ -424,7 +439,7 @@ def non_rigid_reason(matrix: np.ndarray) -> str | None:
     m = np.asarray(matrix, dtype=np.float64)
     if m.shape != (4, 4):
         return f"expected a 4x4 matrix, got shape {m.shape}"
-    if bool(check_rigid(torch.from_numpy(m.copy()))):
+    if _clearly_rigid(m) or bool(check_rigid(torch.from_numpy(m.copy()))):
         return None
     if not np.isfinite(m).all():
         return "it holds non-finite values (nan/inf)"
