@@ -269,7 +269,8 @@ def main() -> None:
               f"({100 * (min(later) / peaks[5] - 1):+.1f} % to "
               f"{100 * (max(later) / peaks[5] - 1):+.1f} %)")
     print(f"keyframes/s: first 2 minutes {rate(0, 120):.2f}, minutes 2-5 {rate(120, 300):.2f}, "
-          f"last 2 minutes {rate(end - 120, end):.2f}")
+          f"last 2 minutes {rate(end - 120, end):.2f}; per 5 minutes "
+          + ", ".join(f"{rate(lo, lo + 300):.2f}" for lo in range(0, int(end) - 299, 300)))
     print(f"CPU seconds per keyframe (the run and its writers, the control's matmul "
           f"included, ~0.2 %): first 2 minutes {cpu_per_keyframe(0, 120):.3f}, "
           f"minutes 2-5 {cpu_per_keyframe(120, 300):.3f}, "
