@@ -145,13 +145,6 @@ class KeyTable:
     def _linear(self, rel: Tensor) -> Tensor:
         return (rel[..., 0] * self._ext[1] + rel[..., 1]) * self._ext[2] + rel[..., 2]
 
-    def find(self, query: Tensor) -> Tensor:
-        """(M,) int64 keys -> (M,) int64 index into the sorted keys, -1 where absent."""
-        if self._table is None:
-            return find_keys(self.keys, query)
-        pos = self.find_coords(decode_keys(query))
-        return torch.where(query >= 0, pos, -1)
-
     def find_coords(self, coords: Tensor) -> Tensor:
         """(M, 3) int64 voxels -> (M,) int64 index into the sorted keys, -1 where absent
         (any values: those outside the keys' box are absent)."""

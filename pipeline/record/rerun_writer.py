@@ -284,7 +284,7 @@ class WriterProcess:
 
     Starting it takes about half a second (the child imports numpy and rerun), and the
     constructor does not wait for it: the child's answer to opening the file is read at
-    the first call that waits (`ready`, `flush`, `close`), so that the start overlaps
+    the first call that waits (`flush`, `close`), so that the start overlaps
     the run's own. `log` returns once the row is in the pipe (a full pipe blocks until
     the child reads), `flush` once the child has written what it was sent.
 
@@ -311,14 +311,6 @@ class WriterProcess:
         # Answers owed to calls that did not wait for them (the open's).
         self._owed = 1
 
-    def ready(self) -> None:
-        """Wait until the child has opened the file.
-
-        Raises:
-            WriterError: it could not (the message says why), or the child has gone.
-        """
-        self._settle()
-
     def _end(self) -> None:
         """Close the pipes, so the child ends, and wait for it."""
         self._closed = True
@@ -337,15 +329,15 @@ class WriterProcess:
             raise WriterError(f"{self.path}: the .rrd writer's process has gone (exit "
                               f"code {self._proc.poll()})") from None
 
-    def _settle(self) -> None:
-        """Read the answers owed (in order: the child answers in the order it was sent)."""
-        while self._owed:
-            self._owed -= 1
-            self._reply()
-
     def _call(self, msg: tuple) -> Any:
         self._put(msg)
-        self._settle()
+        # The child answers in the order it was sent: the answers owed first. One that
+        # raises leaves this call's answer owed, to be read first by the next call.
+        self._owed += 1
+        while self._owed > 1:
+            self._owed -= 1
+            self._reply()
+        self._owed -= 1
         return self._reply()
 
     def _reply(self) -> Any:

@@ -317,8 +317,6 @@ def test_key_table_answers_as_the_binary_search(max_cells):
     assert (table._table is not None) == (max_cells > 10)
     want = find_keys(keys, encode_coords(query))
     assert torch.equal(table.find_coords(query), want)
-    assert torch.equal(table.find(encode_coords(query)), want)
-    assert table.find(torch.tensor([-1])).tolist() == [-1]  # no key aliases -1
     # Every voxel's neighbours, inside the box and beyond it, within the pad and past it.
     offsets = torch.tensor([[0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 0, 1], [-1, 1, -1]])
     for q in (coords, query):

@@ -202,19 +202,15 @@ def test_a_writer_that_cannot_open_its_file_says_so_at_the_first_wait(tmp_path):
     writer = WriterProcess(path, paths.APP_ID, "x")
     writer.log("a", "scalar", {"value": 1.0})
     with pytest.raises(WriterError, match=r"w\.rrd"):
-        writer.ready()
+        writer.flush()
     writer.close()  # the error was read; the child ends cleanly
     assert writer._proc.returncode == 0
-    other = WriterProcess(path, paths.APP_ID, "x")
-    with pytest.raises(WriterError, match=r"w\.rrd"):
-        other.flush()
-    other.close()
     # A sink checks its first file itself, so that it fails as it is made.
     (tmp_path / "d.rrd").mkdir()
     with pytest.raises(OSError, match=r"d\.rrd"):
         RerunSink(tmp_path / "d.rrd")
     good = WriterProcess(tmp_path / "ok.rrd", paths.APP_ID, "x")
-    good.ready()
+    good.flush()
     good.close()
     assert (tmp_path / "ok.rrd").stat().st_size > 0
 
