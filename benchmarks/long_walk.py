@@ -98,7 +98,8 @@ def _cpu_s_of(pid: str, reaped: bool) -> float:
 def _cpu_s() -> float:
     """CPU seconds of the run so far: this process, its live children, its ended ones.
     Unlike wall time it does not count the time the machine gave to others, so per
-    keyframe it says whether the run itself slows down over a walk."""
+    keyframe it tells the run's own cost from the machine's (a contended machine still
+    makes it grow: on the 2-core EPYC it swung 0.22-0.32 s a keyframe with the control)."""
     total, pids = _cpu_s_of("self", reaped=True), _children("self")
     while pids:
         pid = pids.pop()
