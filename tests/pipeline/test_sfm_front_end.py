@@ -73,3 +73,33 @@ def test_pycolmap_logging_is_quiet_unless_asked_for():
             assert pycolmap.logging.minloglevel == 0
     finally:
         pycolmap.logging.minloglevel = before
+
+
+def test_link_checks_on_two_threads_match_one_thread(tmp_path):
+    """The two-view checks run on a pool: the verified links, and the order they reach
+    the database, are those of one thread."""
+    from pipeline.stages.sfm import IncrementalSfm, SfmConfig
+
+    big = _texture(240, 320 + 8 * 12)
+    images = [big[:, i * 3:i * 3 + 320].copy() for i in range(12)]
+    links = []
+    for threads in (1, 2):
+        # No first map yet (bootstrap_frames beyond the stream): every frame's links are
+        # checked as it comes.
+        sfm = IncrementalSfm(SfmConfig(features="klt", num_threads=threads,
+                                       bootstrap_frames=50, max_bootstrap_frames=60),
+                             work_dir=tmp_path / f"sfm{threads}")
+        try:
+            for frame in _frames(images):
+                sfm.add(frame)
+            assert (sfm._pool is None) == (threads == 1)
+            links.append({(j, f.index): m.tolist() for f in sfm._feats.values()
+                          for j, m in f.matches.items()})
+            checked = sorted(sfm._verified)
+        finally:
+            sfm.close()
+    assert links[0] == links[1]
+    # Frames 1 .. 11, each checked against every earlier frame at the match offsets.
+    assert len(checked) == sum(sum(1 for off in SfmConfig().match_offsets if off <= n)
+                               for n in range(1, 12))
+    assert len(links[0]) >= len(checked)

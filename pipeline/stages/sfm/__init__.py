@@ -12,7 +12,8 @@ frame in, the frames whose pose is decided out:
    frames' corner motion decides. Links are checked by pycolmap's two-view
    verification when the mapper may need them: SIFT links, and every link until the
    world is fixed (the settle step re-maps those frames), as they come; tracked links
-   after that only for a re-mapping (each check costs ~35 ms);
+   after that only for a re-mapping (each check costs ~35 ms; a frame's checks run on
+   `num_threads` threads, written to the database in order);
 2. bootstrap: once `bootstrap_frames` (12) frames are in, pycolmap's incremental mapper
    builds a first map from them (retried as frames arrive);
 3. register: each new frame's pose from 2D-3D matches against the map

@@ -65,7 +65,8 @@ class SfmConfig:
             ahead of the camera: refine early (at least 5 frames after the last).
         floor_inlier_frac: plane distance threshold, as a fraction of the median
             camera-to-point distance.
-        num_threads: pycolmap threads; seed: its random seed.
+        num_threads: pycolmap threads (the mapper's, and the two-view checks' of a frame's
+            links); seed: its random seed.
         quiet: keep pycolmap's own log lines (glog, on stderr) off the terminal.
     """
 

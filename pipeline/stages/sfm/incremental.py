@@ -7,6 +7,7 @@ import shutil
 import tempfile
 import weakref
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -30,10 +31,10 @@ from pipeline.stages.sfm.bundle import local_bundle_adjust
 from pipeline.stages.sfm.config import SfmConfig
 from pipeline.stages.sfm.state import (
     FrameFeatures,
+    check_links,
     incremental_map,
     load_model,
     quiet_colmap,
-    verify_link,
 )
 from pipeline.stages.sfm.world import fix_world, window_similarity
 
@@ -93,6 +94,7 @@ class IncrementalSfm:
         self._watched: tuple[np.ndarray, np.ndarray] | None = None  # the last watched
         self._tracker = self._new_tracker()
         self._db = pycolmap.Database.open(self.db_path)
+        self._pool: ThreadPoolExecutor | None = None  # two-view checks, made when needed
         self._camera = None  # pycolmap.Camera, set by the first frame
         self._intrinsics: Intrinsics | None = None
         self._feats: dict[int, FrameFeatures] = {}
@@ -197,6 +199,7 @@ class IncrementalSfm:
     def _match_previous(self, feats: FrameFeatures) -> None:
         n = len(self._order) - 1
         verify = set(self.config.match_offsets)
+        checks = []
         for off in self._link_offsets:
             if off > n:
                 break
@@ -221,30 +224,35 @@ class IncrementalSfm:
                 # needs it (`_verify_links`): each check costs ~35 ms.
                 feats.matches[other.index] = m
                 continue
-            verified = self._verify(other, feats, m)
+            checks.append((other, feats, m))
+        for (other, _, _m), verified in zip(checks, self._verify(checks), strict=True):
             if verified is not None:
                 feats.matches[other.index] = verified
 
-    def _verify(self, a: FrameFeatures, b: FrameFeatures, m: np.ndarray) -> np.ndarray | None:
-        """`verify_link`, remembered as checked."""
-        self._verified.add((a.index, b.index))
-        return verify_link(self._db, self._camera, a, b, m, self.config.seed)
+    def _verify(self, links: list[tuple[FrameFeatures, FrameFeatures, np.ndarray]]
+                ) -> list[np.ndarray | None]:
+        """`check_links` on `num_threads` threads, the links remembered as checked."""
+        for a, b, _ in links:
+            self._verified.add((a.index, b.index))
+        if self._pool is None and self.config.num_threads > 1 and len(links) > 1:
+            self._pool = ThreadPoolExecutor(self.config.num_threads - 1,
+                                            thread_name_prefix="sfm-check")
+        return check_links(self._db, self._camera, links, self.config.seed, self._pool,
+                           self.config.num_threads)
 
     def _verify_links(self, frames: list[int]) -> None:
         """Verify the links at `match_offsets` among `frames` not yet checked (tracked
         links after the first map), so that the mapper sees them."""
         position = {i: n for n, i in enumerate(self._order)}
-        for i in frames:
-            f = self._feats[i]
-            for j, m in list(f.matches.items()):
-                if j not in self._feats or (j, i) in self._verified or \
-                        position.get(i, 0) - position.get(j, 0) not in self.config.match_offsets:
-                    continue
-                verified = self._verify(self._feats[j], f, m)
-                if verified is None:
-                    del f.matches[j]
-                else:
-                    f.matches[j] = verified
+        todo = [(self._feats[j], self._feats[i], m) for i in frames
+                for j, m in self._feats[i].matches.items()
+                if j in self._feats and (j, i) not in self._verified
+                and position.get(i, 0) - position.get(j, 0) in self.config.match_offsets]
+        for (a, b, _), verified in zip(todo, self._verify(todo), strict=True):
+            if verified is None:
+                del b.matches[a.index]
+            else:
+                b.matches[a.index] = verified
 
     # -- map building with pycolmap's mapper
 
@@ -681,6 +689,9 @@ class IncrementalSfm:
         return early + self._release(force=True)
 
     def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
         with contextlib.suppress(Exception):
             self._db.close()
         if self._cleanup is not None:

@@ -55,11 +55,13 @@ def quiet_colmap(quiet: bool = True) -> Iterator[None]:
         pycolmap.logging.minloglevel = before
 
 
-def verify_link(db, camera, a: FrameFeatures, b: FrameFeatures, m: np.ndarray,
-                seed: int = 0) -> np.ndarray | None:
-    """pycolmap's two-view check of matches (M, 2) int64 [keypoint of a, of b]; the
-    inliers, written to the database (pycolmap.Database) with the geometry, or None
-    when fewer than 15."""
+def two_view_inliers(camera, a: FrameFeatures, b: FrameFeatures, m: np.ndarray,
+                     seed: int = 0):
+    """pycolmap's two-view check of matches (M, 2) int64 [keypoint of a, of b]: the
+    geometry (pycolmap.TwoViewGeometry, its `inlier_matches` rows of `m`), or None when
+    fewer than 15 inliers. Touches no database, so checks may run on several threads
+    (pycolmap releases the GIL; each call's RANSAC is seeded, so the answer does not
+    depend on the thread)."""
     import pycolmap
 
     opts = pycolmap.TwoViewGeometryOptions()
@@ -70,11 +72,36 @@ def verify_link(db, camera, a: FrameFeatures, b: FrameFeatures, m: np.ndarray,
     inl = np.asarray(geom.inlier_matches, dtype=np.int64).reshape(-1, 2)
     if len(inl) < 15:
         return None
-    verified = m[inl[:, 0]]
-    geom.inlier_matches = verified.astype(np.uint32)
+    geom.inlier_matches = m[inl[:, 0]].astype(np.uint32)
+    return geom
+
+
+def check_links(db, camera, links: list[tuple[FrameFeatures, FrameFeatures, np.ndarray]],
+                seed: int = 0, pool=None, workers: int = 1) -> list[np.ndarray | None]:
+    """`two_view_inliers` of links (a, b, matches (M, 2) int64), the checked ones written
+    to the database (pycolmap.Database) in order; each link's verified matches ((K, 2)
+    int64) or None.
+
+    With a `pool` (a ThreadPoolExecutor of `workers` - 1 threads) it takes the first
+    links and this thread the rest, the last one last: pycolmap seeds the calling
+    thread's generator at each check, so what this thread draws next (registration, the
+    mapper) follows the same check as when every check ran here.
+    """
+    split = len(links) * (workers - 1) // workers if pool is not None and len(links) > 1 \
+        else 0
+    rest = [pool.submit(two_view_inliers, camera, *link, seed) for link in links[:split]]
+    mine = [two_view_inliers(camera, *link, seed) for link in links[split:]]
+    geoms = [f.result() for f in rest] + mine
+    return [None if g is None else write_link(db, a, b, m, g)
+            for (a, b, m), g in zip(links, geoms, strict=True)]
+
+
+def write_link(db, a: FrameFeatures, b: FrameFeatures, m: np.ndarray, geom) -> np.ndarray:
+    """Write a checked link (`two_view_inliers`' geometry) to the database
+    (pycolmap.Database); the verified matches, (K, 2) int64."""
     db.write_matches(a.image_id, b.image_id, m.astype(np.uint32))
     db.write_two_view_geometry(a.image_id, b.image_id, geom)
-    return verified
+    return np.asarray(geom.inlier_matches, dtype=np.int64).reshape(-1, 2)
 
 
 def incremental_map(db_path: Path, work_dir: Path, indices: list[int], *, refine_focal: bool,
