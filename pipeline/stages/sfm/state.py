@@ -83,9 +83,10 @@ def check_links(db, camera, links: list[tuple[FrameFeatures, FrameFeatures, np.n
     int64) or None.
 
     With a `pool` (a ThreadPoolExecutor of `workers` - 1 threads) it takes the first
-    links and this thread the rest, the last one last: pycolmap seeds the calling
-    thread's generator at each check, so what this thread draws next (registration, the
-    mapper) follows the same check as when every check ran here.
+    links and this thread the rest, the last one last, so that this thread's random
+    generator has last served a check, as when every check ran here (with the pool's
+    checks elsewhere, its draws after them differed more: a generated walk's ATE moved
+    from 6.75 to 16.3 cm, against 6.56-6.67 this way; docs/findings.md).
     """
     split = len(links) * (workers - 1) // workers if pool is not None and len(links) > 1 \
         else 0
